@@ -1,0 +1,110 @@
+//! `marvin bench`: the speed targets, measured on this machine (release build).
+
+use anyhow::{bail, Context};
+use clap::Subcommand;
+use indicatif::{ProgressBar, ProgressStyle};
+use marvin::graph::{self, road::RoadOptions};
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// Import every extract in a folder (PBF and XML) to its SCC graph; median of N runs.
+    Import {
+        /// Folder of extracts (searched one level deep, so `networks/xml/` is included).
+        #[arg(long, default_value = "networks")]
+        networks: PathBuf,
+        /// Runs per file.
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Every OSM extract in a folder and its direct subfolders, sorted.
+pub fn extracts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut dirs = vec![(dir.to_path_buf(), 0)];
+    while let Some((d, depth)) = dirs.pop() {
+        for e in std::fs::read_dir(&d).with_context(|| format!("{}: cannot list", d.display()))? {
+            let p = e?.path();
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if p.is_dir() && depth == 0 {
+                dirs.push((p, 1));
+            } else if name.ends_with(".osm.pbf") || name.ends_with(".osm") || name.ends_with(".osm.gz") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
+    match cmd {
+        BenchCmd::Import {
+            networks,
+            repeat,
+            json,
+        } => {
+            if repeat == 0 {
+                bail!("--repeat must be at least 1");
+            }
+            if cfg!(debug_assertions) {
+                eprintln!("warning: this is a debug build; run `cargo run --release -- bench ...` for real numbers");
+            }
+            let files = extracts(&networks)?;
+            if files.is_empty() {
+                bail!("{}: no .osm.pbf, .osm or .osm.gz files", networks.display());
+            }
+            let bar = ProgressBar::new((files.len() * repeat) as u64).with_style(
+                ProgressStyle::with_template("{bar:40} {pos}/{len} {msg}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            let mut rows = Vec::new();
+            for f in &files {
+                bar.set_message(f.display().to_string());
+                let bytes = std::fs::metadata(f)?.len();
+                let mut times = Vec::with_capacity(repeat);
+                let mut scc = 0;
+                for _ in 0..repeat {
+                    let t = Instant::now();
+                    let g = graph::import(f, RoadOptions::default())?;
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                    scc = g.stats.scc_segments;
+                    bar.inc(1);
+                }
+                times.sort_by(f64::total_cmp);
+                rows.push(serde_json::json!({
+                    "file": f.display().to_string(),
+                    "bytes": bytes,
+                    "scc_segments": scc,
+                    "median_ms": times[times.len() / 2],
+                    "min_ms": times[0],
+                    "max_ms": times[times.len() - 1],
+                }));
+            }
+            bar.finish_and_clear();
+            let threads = rayon::current_num_threads();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&serde_json::json!({"threads": threads, "repeat": repeat, "results": rows}))?);
+            } else {
+                println!("import to SCC graph, median of {repeat} runs, {threads} threads");
+                println!("{:<44} {:>9} {:>8} {:>10} {:>10}", "file", "bytes", "scc", "median ms", "max ms");
+                for r in &rows {
+                    println!(
+                        "{:<44} {:>9} {:>8} {:>10.1} {:>10.1}",
+                        r["file"].as_str().unwrap_or(""),
+                        r["bytes"],
+                        r["scc_segments"],
+                        r["median_ms"].as_f64().unwrap_or(0.0),
+                        r["max_ms"].as_f64().unwrap_or(0.0)
+                    );
+                }
+            }
+            Ok(())
+        }
+    }
+}

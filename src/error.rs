@@ -1,0 +1,98 @@
+//! The library's error type: every variant names the file and what is wrong with it.
+
+use std::path::PathBuf;
+
+/// Errors raised while reading inputs or writing outputs.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The file could not be opened or read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// File that failed.
+        path: PathBuf,
+        /// Underlying I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file exists but holds no bytes.
+    #[error("{}: the file is empty", path.display())]
+    Empty {
+        /// File that is empty.
+        path: PathBuf,
+    },
+    /// The file is neither OSM XML (plain or gzip) nor OSM PBF.
+    #[error("{}: not an OpenStreetMap file ({reason})", path.display())]
+    NotOsm {
+        /// Offending file.
+        path: PathBuf,
+        /// What was found instead.
+        reason: String,
+    },
+    /// OSM XML that does not parse.
+    #[error("{}: XML error at line {line}, column {column} (byte {offset}): {message}", path.display())]
+    Xml {
+        /// Offending file.
+        path: PathBuf,
+        /// 1-based line of the error.
+        line: usize,
+        /// 1-based column of the error.
+        column: usize,
+        /// Byte offset (of the decompressed stream for `.gz`).
+        offset: u64,
+        /// What the parser reported.
+        message: String,
+    },
+    /// A PBF file whose block cannot be read or decoded.
+    #[error("{}: PBF block {block} (byte offset {offset}): {message}", path.display())]
+    Pbf {
+        /// Offending file.
+        path: PathBuf,
+        /// 0-based index of the block.
+        block: usize,
+        /// Byte offset of the block in the file.
+        offset: u64,
+        /// What the decoder reported.
+        message: String,
+    },
+    /// The file parsed but has no drivable roads at all.
+    #[error("{}: no drivable roads in this extract ({detail})", path.display())]
+    NoRoads {
+        /// Offending file.
+        path: PathBuf,
+        /// What was found.
+        detail: String,
+    },
+    /// An invalid argument or option value.
+    #[error("{0}")]
+    Invalid(String),
+    /// Drawing a picture failed.
+    #[error("{}: cannot draw: {message}", path.display())]
+    Draw {
+        /// Output file.
+        path: PathBuf,
+        /// What the drawing backend reported.
+        message: String,
+    },
+    /// Writing JSON failed.
+    #[error("{}: {source}", path.display())]
+    Json {
+        /// Output file.
+        path: PathBuf,
+        /// Underlying serde error.
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+/// Result alias for the library.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

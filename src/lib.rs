@@ -1,0 +1,12 @@
+//! marvin: routing a fleet of mapping vehicles across real cities.
+//!
+//! The data flows OSM extract ([`osm`]) -> directed segment graph ([`graph`]) -> pictures and
+//! exports ([`viz`]). See ARCHITECTURE.md for the whole map.
+
+pub mod error;
+pub mod fsutil;
+pub mod graph;
+pub mod osm;
+pub mod viz;
+
+pub use error::{Error, Result};

@@ -1,0 +1,38 @@
+//! Pictures and exports: GeoJSON for GIS tools, and drawn maps (PNG or SVG) through plotters.
+
+pub mod geojson;
+pub mod map;
+
+use crate::error::{Error, Result};
+use std::path::Path;
+
+/// Output formats of `marvin graph export`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// GeoJSON FeatureCollection of LineStrings (QGIS, kepler.gl).
+    Geojson,
+    /// Vector drawing.
+    Svg,
+    /// Raster drawing.
+    Png,
+}
+
+impl ExportFormat {
+    /// Guesses the format from a file extension.
+    pub fn from_path(path: &Path) -> Result<Self> {
+        match path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            Some("geojson" | "json") => Ok(ExportFormat::Geojson),
+            Some("svg") => Ok(ExportFormat::Svg),
+            Some("png") => Ok(ExportFormat::Png),
+            _ => Err(Error::Invalid(format!(
+                "{}: cannot tell the format from the extension; pass --format geojson|svg|png",
+                path.display()
+            ))),
+        }
+    }
+}
