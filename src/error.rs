@@ -11,7 +11,6 @@ pub enum Error {
         /// File that failed.
         path: PathBuf,
         /// Underlying I/O error.
-        #[source]
         source: std::io::Error,
     },
     /// The file exists but holds no bytes.
@@ -73,13 +72,20 @@ pub enum Error {
         /// What the drawing backend reported.
         message: String,
     },
+    /// A dataset file that cannot be read: wrong magic, other format version, or corrupt.
+    #[error("{}: {message}", path.display())]
+    Dataset {
+        /// Offending file.
+        path: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
     /// Writing JSON failed.
     #[error("{}: {source}", path.display())]
     Json {
         /// Output file.
         path: PathBuf,
         /// Underlying serde error.
-        #[source]
         source: serde_json::Error,
     },
 }

@@ -3,10 +3,16 @@
 //! The data flows OSM extract ([`osm`]) -> directed segment graph ([`graph`]) -> pictures and
 //! exports ([`viz`]). See ARCHITECTURE.md for the whole map.
 
+pub mod dataset;
+pub mod env;
 pub mod error;
+pub mod eval;
 pub mod fsutil;
 pub mod graph;
 pub mod osm;
+pub mod policy;
+pub mod solver;
+pub mod traffic;
 pub mod viz;
 
 pub use error::{Error, Result};

@@ -21,6 +21,27 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Tour solver: default-budget runs against the best of long runs, on regions of a city.
+    Solver {
+        /// City extract the regions are drawn from.
+        #[arg(long, default_value = "networks/monaco.osm.pbf")]
+        network: PathBuf,
+        /// Instances per (segments, vehicles) cell.
+        #[arg(long, default_value_t = 5)]
+        instances: usize,
+        /// Seed of the instance draws.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Reference runs use this many times the default iteration budget.
+        #[arg(long, default_value_t = 20)]
+        reference_factor: usize,
+        /// Reference runs (seeds) per instance.
+        #[arg(long, default_value_t = 3)]
+        reference_seeds: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// Every OSM extract in a folder and its direct subfolders, sorted.
@@ -30,10 +51,16 @@ pub fn extracts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
     while let Some((d, depth)) = dirs.pop() {
         for e in std::fs::read_dir(&d).with_context(|| format!("{}: cannot list", d.display()))? {
             let p = e?.path();
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             if p.is_dir() && depth == 0 {
                 dirs.push((p, 1));
-            } else if name.ends_with(".osm.pbf") || name.ends_with(".osm") || name.ends_with(".osm.gz") {
+            } else if name.ends_with(".osm.pbf")
+                || name.ends_with(".osm")
+                || name.ends_with(".osm.gz")
+            {
                 out.push(p);
             }
         }
@@ -44,6 +71,24 @@ pub fn extracts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
 
 pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
     match cmd {
+        BenchCmd::Solver {
+            network,
+            instances,
+            seed,
+            reference_factor,
+            reference_seeds,
+            json,
+        } => bench_solver(
+            marvin::solver::QualityOptions {
+                network,
+                instances,
+                seed,
+                reference_factor,
+                reference_seeds,
+                ..Default::default()
+            },
+            json,
+        ),
         BenchCmd::Import {
             networks,
             repeat,
@@ -89,10 +134,18 @@ pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
             bar.finish_and_clear();
             let threads = rayon::current_num_threads();
             if json {
-                println!("{}", serde_json::to_string_pretty(&serde_json::json!({"threads": threads, "repeat": repeat, "results": rows}))?);
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({"threads": threads, "repeat": repeat, "results": rows})
+                    )?
+                );
             } else {
                 println!("import to SCC graph, median of {repeat} runs, {threads} threads");
-                println!("{:<44} {:>9} {:>8} {:>10} {:>10}", "file", "bytes", "scc", "median ms", "max ms");
+                println!(
+                    "{:<44} {:>9} {:>8} {:>10} {:>10}",
+                    "file", "bytes", "scc", "median ms", "max ms"
+                );
                 for r in &rows {
                     println!(
                         "{:<44} {:>9} {:>8} {:>10.1} {:>10.1}",
@@ -107,4 +160,55 @@ pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `marvin bench solver`: the quality report of [`marvin::solver::quality_report`].
+fn bench_solver(opts: marvin::solver::QualityOptions, json: bool) -> anyhow::Result<()> {
+    if cfg!(debug_assertions) {
+        eprintln!("warning: this is a debug build; run `cargo run --release -- bench ...` for real numbers");
+    }
+    let cells = opts.sizes.len() * opts.fleets.len() * opts.instances;
+    let bar = ProgressBar::new(cells as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} instances")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let report = marvin::solver::quality_report(&opts, Some(&bar))?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!(
+        "tour solver on {} (seed {}): default options vs best of {} runs at {}x the budget",
+        report.network, report.seed, report.reference_seeds, report.reference_factor
+    );
+    println!(
+        "{:>8} {:>8} {:>5} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>10}",
+        "segments",
+        "vehicles",
+        "inst",
+        "sites",
+        "mean ms",
+        "max ms",
+        "mean gap",
+        "max gap",
+        "matched",
+        "ref ms"
+    );
+    for r in &report.rows {
+        println!(
+            "{:>8} {:>8} {:>5} {:>7.1} {:>9.1} {:>9.1} {:>8.3}% {:>8.3}% {:>7.0}% {:>10.0}",
+            r.segments,
+            r.vehicles,
+            r.instances,
+            r.mean_sites,
+            r.mean_ms,
+            r.max_ms,
+            100.0 * r.mean_gap,
+            100.0 * r.max_gap,
+            100.0 * r.matched,
+            r.reference_ms
+        );
+    }
+    Ok(())
 }

@@ -67,7 +67,12 @@ pub fn run(cmd: GraphCmd) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(s)?);
                 return Ok(());
             }
-            println!("{} ({}, imported in {:.0} ms)", s.file, s.format, elapsed.as_secs_f64() * 1e3);
+            println!(
+                "{} ({}, imported in {:.0} ms)",
+                s.file,
+                s.format,
+                elapsed.as_secs_f64() * 1e3
+            );
             let rows: [(&str, String); 12] = [
                 ("nodes", s.nodes.to_string()),
                 ("ways", s.ways.to_string()),
@@ -82,12 +87,21 @@ pub fn run(cmd: GraphCmd) -> anyhow::Result<()> {
                         s.scc_segments, s.scc_transitions, s.length_km, s.components
                     ),
                 ),
-                ("dropped segments", (s.segments - s.scc_segments).to_string()),
+                (
+                    "dropped segments",
+                    (s.segments - s.scc_segments).to_string(),
+                ),
                 (
                     "missing node refs",
-                    format!("{} (in {} clipped ways)", s.missing_node_refs, s.clipped_ways),
+                    format!(
+                        "{} (in {} clipped ways)",
+                        s.missing_node_refs, s.clipped_ways
+                    ),
                 ),
-                ("turn restrictions", format!("{} applied", s.turn_restrictions_applied)),
+                (
+                    "turn restrictions",
+                    format!("{} applied", s.turn_restrictions_applied),
+                ),
                 (
                     "  skipped",
                     if s.turn_restrictions_skipped == 0 {
@@ -101,7 +115,10 @@ pub fn run(cmd: GraphCmd) -> anyhow::Result<()> {
                         format!("{} ({})", s.turn_restrictions_skipped, why.join(", "))
                     },
                 ),
-                ("  transitions forbidden", s.transitions_forbidden.to_string()),
+                (
+                    "  transitions forbidden",
+                    s.transitions_forbidden.to_string(),
+                ),
             ];
             for (k, v) in rows {
                 println!("  {k:<24} {v}");

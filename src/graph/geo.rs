@@ -43,7 +43,10 @@ impl Projection {
             }
         }
         if !lo[0].is_finite() {
-            return Projection { lon0: 0.0, lat0: 0.0 };
+            return Projection {
+                lon0: 0.0,
+                lat0: 0.0,
+            };
         }
         Projection {
             lon0: (lo[0] + hi[0]) / 2.0,

@@ -352,7 +352,10 @@ fn cut_pieces(data: &OsmData, opts: RoadOptions) -> Pieces {
     let mut segments: Vec<Segment> = Vec::new();
     for (wi, info, way_runs) in &runs {
         let way = &data.ways[*wi];
-        let name = way.tag("name").or_else(|| way.tag("ref")).map(str::to_string);
+        let name = way
+            .tag("name")
+            .or_else(|| way.tag("ref"))
+            .map(str::to_string);
         let mut piece = 0u32;
         for run in way_runs {
             let mut start = 0;
@@ -375,8 +378,16 @@ fn cut_pieces(data: &OsmData, opts: RoadOptions) -> Pieces {
                         way_id: way.id,
                         piece,
                         forward,
-                        from_node: if forward { nodes[0] } else { nodes[nodes.len() - 1] },
-                        to_node: if forward { nodes[nodes.len() - 1] } else { nodes[0] },
+                        from_node: if forward {
+                            nodes[0]
+                        } else {
+                            nodes[nodes.len() - 1]
+                        },
+                        to_node: if forward {
+                            nodes[nodes.len() - 1]
+                        } else {
+                            nodes[0]
+                        },
                         length_m,
                         speed_mps: if forward {
                             info.speed_forward

@@ -110,7 +110,11 @@ pub fn collect(data: &OsmData, segments: &[Segment]) -> Rules {
                         if value == "no_u_turn" || value == "only_u_turn" {
                             twin.into_iter().collect()
                         } else {
-                            to_segs.iter().copied().filter(|&b| Some(b) != twin).collect()
+                            to_segs
+                                .iter()
+                                .copied()
+                                .filter(|&b| Some(b) != twin)
+                                .collect()
                         }
                     } else {
                         to_segs.clone()

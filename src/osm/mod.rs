@@ -44,9 +44,7 @@ pub(crate) fn keep_way_tag(key: &str) -> bool {
 
 /// Whether a relation tag is one the turn-restriction model reads.
 pub(crate) fn keep_relation_tag(key: &str) -> bool {
-    matches!(key, "type" | "except")
-        || key == "restriction"
-        || key.starts_with("restriction:")
+    matches!(key, "type" | "except") || key == "restriction" || key.starts_with("restriction:")
 }
 
 /// The container format of an extract, detected from its first bytes.
@@ -251,7 +249,11 @@ pub fn detect_format(path: &Path, head: &[u8]) -> Result<Format> {
     }
     // A PBF file opens with a 4-byte big-endian header length and a BlobHeader whose first
     // field is the string "OSMHeader".
-    if head.len() >= 8 && head[..64.min(head.len())].windows(9).any(|w| w == b"OSMHeader") {
+    if head.len() >= 8
+        && head[..64.min(head.len())]
+            .windows(9)
+            .any(|w| w == b"OSMHeader")
+    {
         return Ok(Format::Pbf);
     }
     Err(Error::NotOsm {

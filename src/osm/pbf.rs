@@ -7,8 +7,44 @@ use super::{keep_relation_tag, keep_way_tag, Coord, Member, MemberKind, OsmData,
 use crate::error::{Error, Result};
 use osmpbf::{BlobDecode, BlobReader, Element, RelMemberType};
 use rayon::prelude::*;
+use std::cell::Cell;
 use std::io::Cursor;
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
+use std::sync::Once;
+
+thread_local! {
+    /// Set while a block is decoded, so the panic hook stays quiet for panics we turn into errors.
+    static DECODING: Cell<bool> = const { Cell::new(false) };
+}
+static QUIET_HOOK: Once = Once::new();
+
+/// Runs `f`, turning a panic inside osmpbf into an error message.
+///
+/// osmpbf trusts the numbers in a block: crafted deltas or granularities overflow its integer
+/// arithmetic (found by the `osm_pbf` fuzz target), which panics in builds with overflow checks.
+/// A bad file must give an error naming the block, never a crash.
+fn guarded<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
+    QUIET_HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !DECODING.with(Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+    DECODING.with(|d| d.set(true));
+    let out = catch_unwind(AssertUnwindSafe(f));
+    DECODING.with(|d| d.set(false));
+    out.map_err(|p| {
+        let what = p
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown".into());
+        format!("malformed block ({what})")
+    })
+}
 
 pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
     let pbf_err = |block: usize, offset: u64, message: String| Error::Pbf {
@@ -17,8 +53,8 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
         offset,
         message,
     };
-    let reader = BlobReader::new_seekable(Cursor::new(bytes))
-        .map_err(|e| pbf_err(0, 0, e.to_string()))?;
+    let reader =
+        BlobReader::new_seekable(Cursor::new(bytes)).map_err(|e| pbf_err(0, 0, e.to_string()))?;
     let mut blobs = Vec::new();
     let mut next_offset = 0u64;
     for (i, blob) in reader.enumerate() {
@@ -37,34 +73,42 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
                 .decode()
                 .map_err(|e| pbf_err(*i, *offset, e.to_string()))?;
             match decoded {
-                BlobDecode::OsmData(block) => scan_block(&block)
-                    .map_err(|e| pbf_err(*i, *offset, format!("bad string table entry: {e}"))),
+                BlobDecode::OsmData(block) => guarded(|| scan_block(&block))
+                    .map_err(|m| pbf_err(*i, *offset, m))?
+                    .map_err(|e| pbf_err(*i, *offset, e)),
                 BlobDecode::OsmHeader(_) | BlobDecode::Unknown(_) => Ok(Partial::default()),
             }
         })
+        .collect::<Vec<Result<Partial>>>()
+        // Collected in block order, so the error reported is always that of the first bad block.
+        .into_iter()
         .collect::<Result<Vec<_>>>()?;
     Ok(Partial::merge(parts))
 }
 
-fn scan_block(block: &osmpbf::PrimitiveBlock) -> osmpbf::Result<Partial> {
+/// A coordinate in range, or the reason it is not.
+fn coord(id: i64, lat: i32, lon: i32) -> std::result::Result<Coord, String> {
+    if !(-900_000_000..=900_000_000).contains(&lat)
+        || !(-1_800_000_000..=1_800_000_000).contains(&lon)
+    {
+        return Err(format!("node {id} has coordinates out of range"));
+    }
+    Ok(Coord { lat, lon })
+}
+
+fn scan_block(block: &osmpbf::PrimitiveBlock) -> std::result::Result<Partial, String> {
     let mut p = Partial::default();
     for element in block.elements() {
         match element {
             Element::DenseNode(n) => {
                 let signal = n.tags().any(|t| t == ("highway", "traffic_signals"));
-                let coord = Coord {
-                    lat: n.decimicro_lat(),
-                    lon: n.decimicro_lon(),
-                };
-                p.push_node(n.id(), coord, signal);
+                let c = coord(n.id(), n.decimicro_lat(), n.decimicro_lon())?;
+                p.push_node(n.id(), c, signal);
             }
             Element::Node(n) => {
                 let signal = n.tags().any(|t| t == ("highway", "traffic_signals"));
-                let coord = Coord {
-                    lat: n.decimicro_lat(),
-                    lon: n.decimicro_lon(),
-                };
-                p.push_node(n.id(), coord, signal);
+                let c = coord(n.id(), n.decimicro_lat(), n.decimicro_lon())?;
+                p.push_node(n.id(), c, signal);
             }
             Element::Way(w) => {
                 let tags = w
@@ -89,7 +133,10 @@ fn scan_block(block: &osmpbf::PrimitiveBlock) -> osmpbf::Result<Partial> {
                             RelMemberType::Relation => MemberKind::Relation,
                         },
                         id: m.member_id,
-                        role: m.role()?.to_string(),
+                        role: m
+                            .role()
+                            .map_err(|e| format!("bad string table entry: {e}"))?
+                            .to_string(),
                     });
                 }
                 p.push_relation(r.id(), members, tags);

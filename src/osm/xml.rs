@@ -34,7 +34,12 @@ fn line_col(bytes: &[u8], offset: u64) -> (usize, usize) {
     let end = (offset as usize).min(bytes.len());
     let before = &bytes[..end];
     let line = before.iter().filter(|&&b| b == b'\n').count() + 1;
-    let col = end - before.iter().rposition(|&b| b == b'\n').map_or(0, |p| p + 1) + 1;
+    let col = end
+        - before
+            .iter()
+            .rposition(|&b| b == b'\n')
+            .map_or(0, |p| p + 1)
+        + 1;
     (line, col)
 }
 
@@ -85,10 +90,7 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
             if name.as_ref() != "osm" {
                 return Err(Error::NotOsm {
                     path: path.to_path_buf(),
-                    reason: format!(
-                        "the root element is <{}>, not <osm>",
-                        name.as_ref()
-                    ),
+                    reason: format!("the root element is <{}>, not <osm>", name.as_ref()),
                 });
             }
             seen_root = true;
@@ -98,7 +100,9 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
         let attrs = Attrs::parse(e).map_err(|m| err_at(pos, m))?;
         match name.as_ref() {
             "node" => {
-                let id = attrs.int("id").map_err(|m| err_at(pos, format!("<node>: {m}")))?;
+                let id = attrs
+                    .int("id")
+                    .map_err(|m| err_at(pos, format!("<node>: {m}")))?;
                 let lat = attrs
                     .degrees("lat")
                     .map_err(|m| err_at(pos, format!("node {id}: {m}")))?;
@@ -113,7 +117,9 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
                 };
             }
             "way" => {
-                let id = attrs.int("id").map_err(|m| err_at(pos, format!("<way>: {m}")))?;
+                let id = attrs
+                    .int("id")
+                    .map_err(|m| err_at(pos, format!("<way>: {m}")))?;
                 open = Open::Way {
                     id,
                     refs: Vec::new(),
@@ -133,8 +139,12 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
                 };
             }
             "tag" => {
-                let k = attrs.text("k").map_err(|m| err_at(pos, format!("<tag>: {m}")))?;
-                let v = attrs.text("v").map_err(|m| err_at(pos, format!("<tag>: {m}")))?;
+                let k = attrs
+                    .text("k")
+                    .map_err(|m| err_at(pos, format!("<tag>: {m}")))?;
+                let v = attrs
+                    .text("v")
+                    .map_err(|m| err_at(pos, format!("<tag>: {m}")))?;
                 match &mut open {
                     Open::Node { signal, .. } => {
                         *signal |= k == "highway" && v == "traffic_signals";
@@ -256,7 +266,9 @@ impl Attrs {
     }
 
     fn int(&self, key: &str) -> std::result::Result<i64, String> {
-        let v = self.get(key).ok_or_else(|| format!("missing attribute {key:?}"))?;
+        let v = self
+            .get(key)
+            .ok_or_else(|| format!("missing attribute {key:?}"))?;
         v.trim()
             .parse()
             .map_err(|_| format!("attribute {key}={v:?} is not an integer"))
@@ -264,7 +276,9 @@ impl Attrs {
 
     /// A coordinate in 1e-7 degrees, the unit PBF stores, so both formats agree exactly.
     fn degrees(&self, key: &str) -> std::result::Result<i32, String> {
-        let v = self.get(key).ok_or_else(|| format!("missing attribute {key:?}"))?;
+        let v = self
+            .get(key)
+            .ok_or_else(|| format!("missing attribute {key:?}"))?;
         let deg: f64 = v
             .trim()
             .parse()

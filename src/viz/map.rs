@@ -102,7 +102,10 @@ pub const DROPPED: RGBColor = RGBColor(185, 185, 185);
 /// The map of a road network: SCC coloured by class, the dropped parts in grey.
 pub fn network_map(g: &RoadGraph, width: u32) -> MapSpec {
     let project = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
-        s.geometry.iter().map(|&p| g.projection.project(p)).collect()
+        s.geometry
+            .iter()
+            .map(|&p| g.projection.project(p))
+            .collect()
     };
     let mut lines: Vec<Line> = g
         .dropped
@@ -167,7 +170,8 @@ pub fn render(spec: &MapSpec, path: &Path, format: ImageFormat) -> Result<()> {
         ImageFormat::Png => {
             let mut buf = vec![255u8; (width * height * 3) as usize];
             {
-                let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+                let root =
+                    BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
                 draw(&root, spec, lo, hi, header).map_err(|e| draw_err(e.to_string()))?;
                 root.present().map_err(|e| draw_err(e.to_string()))?;
             }
@@ -274,12 +278,18 @@ fn draw<DB: DrawingBackend>(
         let x0 = w as i32 - box_w - 10;
         let y0 = header as i32;
         root.draw(&Rectangle::new(
-            [(x0 - 6, y0 - 6), (x0 + box_w, y0 + row * spec.legend.len() as i32 + 4)],
+            [
+                (x0 - 6, y0 - 6),
+                (x0 + box_w, y0 + row * spec.legend.len() as i32 + 4),
+            ],
             WHITE.mix(0.85).filled(),
         ))?;
         for (i, (label, color)) in spec.legend.iter().enumerate() {
             let y = y0 + row * i as i32;
-            root.draw(&Rectangle::new([(x0, y + 4), (x0 + 18, y + 10)], color.filled()))?;
+            root.draw(&Rectangle::new(
+                [(x0, y + 4), (x0 + 18, y + 10)],
+                color.filled(),
+            ))?;
             root.draw(&Text::new(
                 label.clone(),
                 (x0 + 24, y),

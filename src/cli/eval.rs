@@ -1,0 +1,87 @@
+//! `marvin eval`: the rows of the paper's Table 1 on a dataset's graphs.
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use marvin::dataset::{self, Split};
+use marvin::env::passes::PassDist;
+use marvin::eval::{self, Setting, TrafficKind};
+use marvin::fsutil::write_atomic;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Dataset folder (from `marvin dataset generate`).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Split to evaluate on.
+    #[arg(long, value_enum, default_value = "test")]
+    split: Split,
+    /// Size bucket: test graphs of the bucket with this bound (25, 50, 100).
+    #[arg(long, default_value_t = 25)]
+    max_size: usize,
+    /// Fleet size.
+    #[arg(long, default_value_t = 2)]
+    agents: usize,
+    /// Methods, comma-separated: oracle, random, greedy, replan.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "oracle,random,greedy,replan"
+    )]
+    methods: Vec<String>,
+    /// Pass distribution: uniform:K, tgauss[:MEAN:SD:MAX], 2or4, only:K, exp:MEAN.
+    #[arg(long, default_value = "uniform:3")]
+    passes: String,
+    /// Traffic model for the hidden congestion.
+    #[arg(long, value_enum, default_value = "macro")]
+    traffic: TrafficKind,
+    /// Episodes (default: one per graph of the bucket).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Seed of the hidden draws and of the randomised methods.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also write the report as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Also write the table as Markdown.
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+}
+
+pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+    // Cheap checks first: a typo should not cost a dataset load.
+    a.passes.parse::<PassDist>()?;
+    marvin::policy::check_methods(&a.methods)?;
+    if a.agents == 0 {
+        anyhow::bail!("--agents must be at least 1");
+    }
+    let ds = dataset::read(&a.dataset)?;
+    let setting = Setting {
+        dataset: a.dataset.display().to_string(),
+        split: a.split,
+        max_size: a.max_size,
+        agents: a.agents,
+        methods: a.methods,
+        passes: a.passes,
+        traffic: a.traffic,
+        episodes: a.episodes,
+        seed: a.seed,
+    };
+    let bar = ProgressBar::new(0).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let report = eval::run(&ds, &setting, &bar)?;
+    let md = report.markdown();
+    print!("{md}");
+    if let Some(p) = &a.json {
+        let bytes = serde_json::to_vec_pretty(&report)?;
+        write_atomic(p, &bytes).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(p) = &a.markdown {
+        write_atomic(p, md.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

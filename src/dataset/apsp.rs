@@ -1,0 +1,224 @@
+//! All-pairs shortest travel times and next hops of a small directed graph.
+//!
+//! The time from i to j is the sum of the weights of the edges on the path, and an edge weight is
+//! the time to drive its target, so it counts every segment entered after i up to and including j;
+//! `dist[(i, i)] = 0`. Floyd–Warshall is used up to [`FLOYD_WARSHALL_MAX_N`] nodes (cache friendly
+//! and branch-light on tiny graphs), Dijkstra from every source in parallel above (O(n m log n)
+//! beats O(n³) on sparse road graphs). Both give the same times up to floating-point rounding;
+//! when several shortest paths tie, their next hops may differ.
+
+use super::Edge;
+use nalgebra::DMatrix;
+use rayon::prelude::*;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// Largest graph solved by Floyd–Warshall under [`Method::Auto`].
+pub const FLOYD_WARSHALL_MAX_N: usize = 150;
+
+/// Next-hop entry of a pair with no path (never present in a strongly connected graph).
+pub const NO_PATH: u32 = u32::MAX;
+
+/// Which algorithm computes the matrices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// Floyd–Warshall up to [`FLOYD_WARSHALL_MAX_N`] nodes, parallel Dijkstra above.
+    Auto,
+    /// Always Floyd–Warshall.
+    FloydWarshall,
+    /// Always Dijkstra from every source (in parallel).
+    Dijkstra,
+}
+
+/// All-pairs shortest travel times and the matching next-hop matrix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AllPairs {
+    /// `dist[(i, j)]`: shortest time from i to j, seconds (infinite when unreachable).
+    pub dist: DMatrix<f64>,
+    /// `next_hop[(i, j)]`: the node after i on a shortest path to j; i when i == j;
+    /// [`NO_PATH`] when unreachable.
+    pub next_hop: DMatrix<u32>,
+}
+
+/// Computes all-pairs shortest times over `edges` of a graph with `n` nodes.
+pub fn all_pairs(n: usize, edges: &[Edge], method: Method) -> AllPairs {
+    let use_fw = match method {
+        Method::Auto => n <= FLOYD_WARSHALL_MAX_N,
+        Method::FloydWarshall => true,
+        Method::Dijkstra => false,
+    };
+    let (dist, next) = if use_fw {
+        floyd_warshall(n, edges)
+    } else {
+        dijkstra_all(n, edges)
+    };
+    AllPairs {
+        dist: DMatrix::from_row_slice(n, n, &dist),
+        next_hop: DMatrix::from_row_slice(n, n, &next),
+    }
+}
+
+/// The nodes of the shortest path from i to j (both included), by following next hops.
+pub fn path(next_hop: &DMatrix<u32>, i: usize, j: usize) -> Option<Vec<usize>> {
+    let n = next_hop.nrows();
+    let mut out = vec![i];
+    let mut cur = i;
+    while cur != j {
+        let nx = next_hop[(cur, j)];
+        // A corrupt matrix could cycle; a simple path never has more than n nodes.
+        if nx == NO_PATH || nx as usize >= n || out.len() > n {
+            return None;
+        }
+        cur = nx as usize;
+        out.push(cur);
+    }
+    Some(out)
+}
+
+/// Row-major (dist, next) by Floyd–Warshall.
+fn floyd_warshall(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
+    let mut d = vec![f64::INFINITY; n * n];
+    let mut nx = vec![NO_PATH; n * n];
+    for i in 0..n {
+        d[i * n + i] = 0.0;
+        nx[i * n + i] = i as u32;
+    }
+    for e in edges {
+        let (a, b) = (e.from as usize, e.to as usize);
+        if e.weight_s < d[a * n + b] {
+            d[a * n + b] = e.weight_s;
+            nx[a * n + b] = e.to;
+        }
+    }
+    let mut row_k = vec![0.0; n];
+    for k in 0..n {
+        // Row k does not change during pass k (d[k][k] = 0), so a copy lets rows be borrowed apart.
+        row_k.copy_from_slice(&d[k * n..(k + 1) * n]);
+        for i in 0..n {
+            let dik = d[i * n + k];
+            if !dik.is_finite() || i == k {
+                continue;
+            }
+            let nik = nx[i * n + k];
+            let (di, ni) = (&mut d[i * n..(i + 1) * n], &mut nx[i * n..(i + 1) * n]);
+            for j in 0..n {
+                let c = dik + row_k[j];
+                if c < di[j] {
+                    di[j] = c;
+                    ni[j] = nik;
+                }
+            }
+        }
+    }
+    (d, nx)
+}
+
+/// Heap entry ordered so that the smallest time (then the smallest node) pops first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Entry(f64, u32);
+
+impl Eq for Entry {}
+
+impl Ord for Entry {
+    fn cmp(&self, other: &Self) -> Ordering {
+        other.0.total_cmp(&self.0).then(other.1.cmp(&self.1))
+    }
+}
+
+impl PartialOrd for Entry {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+/// Row-major (dist, next) by Dijkstra from every source, rows in parallel.
+fn dijkstra_all(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
+    // Compressed adjacency: the hot loop reads contiguous memory.
+    let mut start = vec![0usize; n + 1];
+    for e in edges {
+        start[e.from as usize + 1] += 1;
+    }
+    for i in 0..n {
+        start[i + 1] += start[i];
+    }
+    let mut fill = start.clone();
+    let mut adj = vec![(0u32, 0.0f64); edges.len()];
+    for e in edges {
+        adj[fill[e.from as usize]] = (e.to, e.weight_s);
+        fill[e.from as usize] += 1;
+    }
+    let rows: Vec<(Vec<f64>, Vec<u32>)> = (0..n)
+        .into_par_iter()
+        .map(|s| {
+            let mut dist = vec![f64::INFINITY; n];
+            let mut first = vec![NO_PATH; n];
+            let mut done = vec![false; n];
+            let mut heap = BinaryHeap::new();
+            dist[s] = 0.0;
+            first[s] = s as u32;
+            heap.push(Entry(0.0, s as u32));
+            while let Some(Entry(du, u)) = heap.pop() {
+                let u = u as usize;
+                if done[u] {
+                    continue;
+                }
+                done[u] = true;
+                for &(v, w) in &adj[start[u]..start[u + 1]] {
+                    let v = v as usize;
+                    let nd = du + w;
+                    if nd < dist[v] {
+                        dist[v] = nd;
+                        first[v] = if u == s { v as u32 } else { first[u] };
+                        heap.push(Entry(nd, v as u32));
+                    }
+                }
+            }
+            (dist, first)
+        })
+        .collect();
+    let mut d = Vec::with_capacity(n * n);
+    let mut nx = Vec::with_capacity(n * n);
+    for (dr, nr) in rows {
+        d.extend(dr);
+        nx.extend(nr);
+    }
+    (d, nx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn e(from: u32, to: u32, weight_s: f64) -> Edge {
+        Edge { from, to, weight_s }
+    }
+
+    #[test]
+    fn ring_with_shortcut() {
+        // 0 -> 1 -> 2 -> 3 -> 0, plus a slow shortcut 0 -> 2.
+        let edges = [
+            e(0, 1, 1.0),
+            e(1, 2, 2.0),
+            e(2, 3, 3.0),
+            e(3, 0, 4.0),
+            e(0, 2, 5.0),
+        ];
+        for m in [Method::FloydWarshall, Method::Dijkstra] {
+            let ap = all_pairs(4, &edges, m);
+            assert_eq!(ap.dist[(0, 2)], 3.0);
+            assert_eq!(ap.dist[(2, 1)], 8.0);
+            assert_eq!(ap.dist[(1, 1)], 0.0);
+            assert_eq!(ap.next_hop[(0, 2)], 1);
+            assert_eq!(ap.next_hop[(3, 3)], 3);
+            assert_eq!(path(&ap.next_hop, 2, 1), Some(vec![2, 3, 0, 1]));
+        }
+    }
+
+    #[test]
+    fn unreachable_pairs_are_marked() {
+        let ap = all_pairs(2, &[e(0, 1, 1.0)], Method::Auto);
+        assert!(ap.dist[(1, 0)].is_infinite());
+        assert_eq!(ap.next_hop[(1, 0)], NO_PATH);
+        assert_eq!(path(&ap.next_hop, 1, 0), None);
+    }
+}

@@ -1,0 +1,131 @@
+//! Drawing one dataset graph on its city's map (`marvin dataset show`).
+
+use super::GraphRecord;
+use crate::error::{Error, Result};
+use crate::graph::RoadGraph;
+use crate::viz::map::{class_color, Line, MapSpec, Marker};
+use plotters::style::RGBColor;
+use std::collections::HashMap;
+
+/// Grey of the surrounding city network.
+const CONTEXT: RGBColor = RGBColor(215, 215, 215);
+/// Colour of the node dots.
+const NODE: RGBColor = RGBColor(20, 20, 20);
+/// Colour of the seed segment's dot.
+const SEED: RGBColor = RGBColor(220, 20, 60);
+
+/// The map of one graph: its segments coloured by class with a dot per node, over the city's SCC
+/// in light grey. With `margin_m`, only city segments lying within that many metres of the
+/// graph's bounding box are drawn, so that a small graph is not lost in a large city.
+pub fn graph_map(
+    g: &GraphRecord,
+    city: &RoadGraph,
+    margin_m: Option<f64>,
+    width: u32,
+) -> Result<MapSpec> {
+    let by_id: HashMap<u32, &crate::graph::Segment> = city.segments().map(|s| (s.id, s)).collect();
+    let mut segs = Vec::with_capacity(g.len());
+    for (id, key) in g.segment_ids.iter().zip(&g.segment_keys) {
+        match by_id.get(id) {
+            Some(s) if s.key() == *key => segs.push(*s),
+            _ => {
+                return Err(Error::Invalid(format!(
+                    "{}: segment {id} ({key}) of graph {} is not in this extract's SCC; the \
+                     extract or the importer changed since the dataset was generated",
+                    city.stats.file, g.id
+                )))
+            }
+        }
+    }
+    let project = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
+        s.geometry
+            .iter()
+            .map(|&p| city.projection.project(p))
+            .collect()
+    };
+    let sub_lines: Vec<Line> = segs
+        .iter()
+        .map(|s| Line {
+            points: project(s),
+            color: class_color(s.class),
+            width: 3,
+        })
+        .collect();
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    for p in sub_lines.iter().flat_map(|l| l.points.iter()) {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let inside = |pts: &[[f64; 2]]| match margin_m {
+        None => true,
+        Some(m) => pts
+            .iter()
+            .all(|p| (0..2).all(|k| p[k] >= lo[k] - m && p[k] <= hi[k] + m)),
+    };
+    let members: std::collections::HashSet<u32> = g.segment_ids.iter().copied().collect();
+    let mut lines: Vec<Line> = city
+        .segments()
+        .filter(|s| !members.contains(&s.id))
+        .map(|s| Line {
+            points: project(s),
+            color: CONTEXT,
+            width: 1,
+        })
+        .filter(|l| inside(&l.points))
+        .collect();
+    lines.extend(sub_lines);
+    let label = g.len() <= 30;
+    let mut markers: Vec<Marker> = g
+        .positions
+        .iter()
+        .enumerate()
+        .map(|(i, &at)| Marker {
+            at,
+            color: if g.segment_ids[i] == g.seed_segment {
+                SEED
+            } else {
+                NODE
+            },
+            radius: 3,
+            label: label.then(|| i.to_string()),
+        })
+        .collect();
+    if !members.contains(&g.seed_segment) {
+        if let Some(s) = by_id.get(&g.seed_segment) {
+            markers.push(Marker {
+                at: s.midpoint,
+                color: SEED,
+                radius: 3,
+                label: Some("seed".into()),
+            });
+        }
+    }
+    let bucket = g
+        .bucket
+        .map(|b| format!(", bucket <= {b}"))
+        .unwrap_or_default();
+    Ok(MapSpec {
+        title: format!("{} graph {} ({}{bucket})", g.city, g.id, g.split.as_str()),
+        subtitle: format!(
+            "{} segments, {} transitions, {:.2} km; grown from segment {}",
+            g.len(),
+            g.edges.len(),
+            g.lengths_m.iter().sum::<f64>() / 1000.0,
+            g.seed_segment
+        ),
+        lines,
+        markers,
+        legend: vec![
+            (
+                format!("graph ({} segments)", g.len()),
+                segs.first().map_or(NODE, |s| class_color(s.class)),
+            ),
+            ("seed segment".into(), SEED),
+            ("rest of the city".into(), CONTEXT),
+        ],
+        width,
+    })
+}

@@ -1,0 +1,534 @@
+//! The mapping environment of SPEC §3–4: hidden pass counts and congestion, what each agent
+//! knows, shortest-path driving where every entered segment is a pass, synchronous and
+//! asynchronous execution, the return to the start, costs and load balance.
+//!
+//! A decision is executed whole: the agent drives the shortest path (by the times it believes:
+//! free flow until a segment's congestion has been observed by anyone) to its target, and each
+//! segment it enters is one pass, which reveals that segment's congestion and whether it is now
+//! fully mapped. In asynchronous mode the next agent to decide is the one with the lowest clock;
+//! in synchronous mode agents decide in turn.
+
+pub mod graph;
+pub mod passes;
+
+use crate::error::{Error, Result};
+use crate::policy::Policy;
+use crate::traffic::{Congestion, TrafficModel};
+use graph::EnvGraph;
+use passes::PassDist;
+use rand::seq::index::sample;
+use rand_chacha::ChaCha8Rng;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// Number of node features per agent without the communication channels (SPEC §4).
+pub const NODE_FEATURES: usize = 10;
+
+/// Names of the observation columns, in order.
+pub const FEATURE_NAMES: [&str; NODE_FEATURES] = [
+    "in_weight_sum",
+    "out_weight_sum",
+    "in_degree",
+    "out_degree",
+    "agent_here",
+    "unexplored_by_agent",
+    "visited_not_mapped",
+    "distance_from_agent",
+    "traffic",
+    "adjacent_to_agent",
+];
+
+/// The hidden draws of one episode, shared by every method evaluated on it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeSetup {
+    /// Start segment of each agent (distinct).
+    pub starts: Vec<usize>,
+    /// Passes each segment needs in total (>= 1).
+    pub passes: Vec<u32>,
+    /// Congestion of each segment.
+    pub congestion: Congestion,
+}
+
+impl EpisodeSetup {
+    /// Draws starts, pass counts and congestion.
+    pub fn draw(
+        g: &EnvGraph,
+        agents: usize,
+        dist: PassDist,
+        traffic: &dyn TrafficModel,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        check_agents(g.n, agents)?;
+        let starts = sample(rng, g.n, agents).into_vec();
+        let passes = (0..g.n).map(|_| dist.sample(rng)).collect();
+        let congestion = traffic.congestion(g, rng)?;
+        Ok(EpisodeSetup {
+            starts,
+            passes,
+            congestion,
+        })
+    }
+}
+
+/// Rejects fleets that cannot start on distinct segments.
+pub fn check_agents(n: usize, agents: usize) -> Result<()> {
+    if agents == 0 {
+        return Err(Error::Invalid("the fleet needs at least one agent".into()));
+    }
+    if agents > n {
+        return Err(Error::Invalid(format!(
+            "{agents} agents cannot start on distinct segments of a {n}-segment graph"
+        )));
+    }
+    Ok(())
+}
+
+/// Synchronous (training) or asynchronous (evaluation) execution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Execution {
+    /// Agents decide in turn, whatever their clocks.
+    Sync,
+    /// The agent with the lowest clock decides next.
+    Async,
+}
+
+/// What one episode cost.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeResult {
+    /// Total travel time of the fleet including the return, hours.
+    pub cost_h: f64,
+    /// Travel time of each agent including its return, seconds.
+    pub agent_times_s: Vec<f64>,
+    /// Gini coefficient of the agents' times.
+    pub gini: f64,
+    /// Decisions taken.
+    pub decisions: usize,
+    /// Segments entered, return included.
+    pub segments_driven: usize,
+    /// Segments entered by each agent in order, starting with its start segment.
+    pub routes: Vec<Vec<usize>>,
+}
+
+/// Gini coefficient of non-negative loads: 0 when equal, towards 1 when one agent does all.
+pub fn gini(x: &[f64]) -> f64 {
+    let total: f64 = x.iter().sum();
+    if x.len() < 2 || total <= 0.0 {
+        return 0.0;
+    }
+    let mut diff = 0.0;
+    for a in x {
+        for b in x {
+            diff += (a - b).abs();
+        }
+    }
+    diff / (2.0 * x.len() as f64 * total)
+}
+
+#[derive(Debug, Copy, Clone, PartialEq)]
+struct HeapItem(f64, usize);
+impl Eq for HeapItem {}
+impl Ord for HeapItem {
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then_with(|| o.1.cmp(&self.1))
+    }
+}
+impl PartialOrd for HeapItem {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+/// Reusable Dijkstra buffers, so that driving allocates nothing per decision.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    dist: Vec<f64>,
+    prev: Vec<usize>,
+    heap: BinaryHeap<HeapItem>,
+    path: Vec<usize>,
+}
+
+/// One episode in progress.
+#[derive(Debug, Clone)]
+pub struct Env<'g> {
+    g: &'g EnvGraph,
+    setup: EpisodeSetup,
+    factor: Vec<f64>,
+    remaining: Vec<u32>,
+    mapped: Vec<bool>,
+    unmapped: usize,
+    observed: Vec<bool>,
+    visited: Vec<Vec<bool>>,
+    pos: Vec<usize>,
+    clock: Vec<f64>,
+    retired: Vec<bool>,
+    routes: Vec<Vec<usize>>,
+    decisions: usize,
+    scratch: Scratch,
+    static_max: [f64; 4],
+}
+
+impl<'g> Env<'g> {
+    /// Starts an episode: every agent on its start segment, which counts as one pass.
+    pub fn new(g: &'g EnvGraph, setup: EpisodeSetup) -> Result<Self> {
+        check_agents(g.n, setup.starts.len())?;
+        if setup.passes.len() != g.n || setup.congestion.rho.len() != g.n {
+            return Err(Error::Invalid(format!(
+                "episode setup is for {} segments, the graph has {}",
+                setup.passes.len(),
+                g.n
+            )));
+        }
+        if let Some(&s) = setup.starts.iter().find(|&&s| s >= g.n) {
+            return Err(Error::Invalid(format!(
+                "start segment {s} is not in the graph"
+            )));
+        }
+        let agents = setup.starts.len();
+        let mut static_max = [0.0f64; 4];
+        for (c, m) in static_max.iter_mut().enumerate() {
+            *m = g.static_features.column(c).max();
+        }
+        let mut env = Env {
+            g,
+            factor: setup.congestion.factors(),
+            remaining: setup.passes.clone(),
+            mapped: vec![false; g.n],
+            unmapped: g.n,
+            observed: vec![false; g.n],
+            visited: vec![vec![false; g.n]; agents],
+            pos: setup.starts.clone(),
+            clock: vec![0.0; agents],
+            retired: vec![false; agents],
+            routes: setup.starts.iter().map(|&s| vec![s]).collect(),
+            decisions: 0,
+            scratch: Scratch::default(),
+            static_max,
+            setup,
+        };
+        for a in 0..agents {
+            let s = env.pos[a];
+            env.pass(a, s);
+        }
+        Ok(env)
+    }
+
+    /// The static graph.
+    pub fn graph(&self) -> &'g EnvGraph {
+        self.g
+    }
+
+    /// Number of agents.
+    pub fn agents(&self) -> usize {
+        self.pos.len()
+    }
+
+    /// Whether a segment is fully mapped (known to the whole fleet).
+    pub fn is_mapped(&self, v: usize) -> bool {
+        self.mapped[v]
+    }
+
+    /// Segments not yet fully mapped.
+    pub fn unmapped_count(&self) -> usize {
+        self.unmapped
+    }
+
+    /// Iterator over the segments not yet fully mapped.
+    pub fn unmapped(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.g.n).filter(|&v| !self.mapped[v])
+    }
+
+    /// Current segment of an agent.
+    pub fn position(&self, agent: usize) -> usize {
+        self.pos[agent]
+    }
+
+    /// Start segment of an agent.
+    pub fn start(&self, agent: usize) -> usize {
+        self.setup.starts[agent]
+    }
+
+    /// Travel time of an agent so far, seconds.
+    pub fn clock(&self, agent: usize) -> f64 {
+        self.clock[agent]
+    }
+
+    /// Whether an agent has entered a segment (its own knowledge).
+    pub fn visited(&self, agent: usize, v: usize) -> bool {
+        self.visited[agent][v]
+    }
+
+    /// Observed congestion of a segment, if any agent has driven it.
+    pub fn observed_congestion(&self, v: usize) -> Option<f64> {
+        self.observed[v].then(|| self.setup.congestion.rho[v])
+    }
+
+    /// The time the fleet believes entering `v` takes: free flow until observed.
+    pub fn believed_time(&self, v: usize) -> f64 {
+        if self.observed[v] {
+            self.g.free_flow_s[v] * self.factor[v]
+        } else {
+            self.g.free_flow_s[v]
+        }
+    }
+
+    /// The hidden state. Only full-information methods (the oracle) may read it.
+    pub fn hidden(&self) -> &EpisodeSetup {
+        &self.setup
+    }
+
+    /// The true time to enter `v` (hidden; for the oracle).
+    pub fn true_time(&self, v: usize) -> f64 {
+        self.g.free_flow_s[v] * self.factor[v]
+    }
+
+    /// Passes `v` still needs (hidden; for the oracle).
+    pub fn remaining_passes(&self, v: usize) -> u32 {
+        self.remaining[v]
+    }
+
+    /// Believed shortest times from an agent's position to every segment, leaving the position
+    /// at least once (so its own segment is reached by the shortest cycle). Writes into `out`.
+    pub fn believed_distances(&self, agent: usize, out: &mut Vec<f64>) {
+        let mut heap = BinaryHeap::new();
+        out.clear();
+        out.resize(self.g.n, f64::INFINITY);
+        seed_successors(
+            self.g,
+            self.pos[agent],
+            |v| self.believed_time(v),
+            out,
+            &mut heap,
+            None,
+        );
+        run_dijkstra(
+            self.g,
+            |v| self.believed_time(v),
+            out,
+            &mut heap,
+            None,
+            None,
+        );
+    }
+
+    fn pass(&mut self, agent: usize, v: usize) {
+        self.observed[v] = true;
+        self.visited[agent][v] = true;
+        if self.remaining[v] > 0 {
+            self.remaining[v] -= 1;
+            if self.remaining[v] == 0 {
+                self.mapped[v] = true;
+                self.unmapped -= 1;
+            }
+        }
+    }
+
+    /// Drives `agent` along the believed shortest path to `target`; `leave` forces at least one
+    /// move (a target equal to the position is then reached by a cycle).
+    fn drive(&mut self, agent: usize, target: usize, leave: bool, full_info: bool) {
+        let from = self.pos[agent];
+        if from == target && !leave {
+            return;
+        }
+        let mut s = std::mem::take(&mut self.scratch);
+        s.dist.clear();
+        s.dist.resize(self.g.n, f64::INFINITY);
+        s.prev.clear();
+        s.prev.resize(self.g.n, usize::MAX);
+        s.heap.clear();
+        let time = |v: usize| {
+            if full_info {
+                self.true_time(v)
+            } else {
+                self.believed_time(v)
+            }
+        };
+        seed_successors(
+            self.g,
+            from,
+            time,
+            &mut s.dist,
+            &mut s.heap,
+            Some(&mut s.prev),
+        );
+        run_dijkstra(
+            self.g,
+            time,
+            &mut s.dist,
+            &mut s.heap,
+            Some(&mut s.prev),
+            Some(target),
+        );
+        s.path.clear();
+        let mut v = target;
+        // The graph is strongly connected, so the walk back always reaches `from`'s successor.
+        while v != usize::MAX {
+            s.path.push(v);
+            let p = s.prev[v];
+            if p == from || p == usize::MAX {
+                break;
+            }
+            v = p;
+        }
+        for i in (0..s.path.len()).rev() {
+            let v = s.path[i];
+            self.clock[agent] += self.true_time(v);
+            self.routes[agent].push(v);
+            self.pass(agent, v);
+        }
+        self.pos[agent] = target;
+        self.scratch = s;
+    }
+
+    /// Runs the episode to full coverage and the return home.
+    pub fn run(mut self, policy: &mut dyn Policy, mode: Execution) -> Result<EpisodeResult> {
+        policy.reset(&self)?;
+        let total_passes: u64 = self.setup.passes.iter().map(|&p| u64::from(p)).sum();
+        // Every decision targets an unmapped segment and so makes at least one pass.
+        let limit = total_passes as usize + self.agents() * 2 + 10;
+        let mut turn = 0usize;
+        while self.unmapped > 0 {
+            let agent = match mode {
+                Execution::Async => (0..self.agents())
+                    .filter(|&a| !self.retired[a])
+                    .min_by(|&a, &b| self.clock[a].total_cmp(&self.clock[b]).then(a.cmp(&b))),
+                Execution::Sync => (0..self.agents())
+                    .map(|k| (turn + k) % self.agents())
+                    .find(|&a| !self.retired[a]),
+            };
+            let Some(agent) = agent else {
+                return Err(Error::Invalid(format!(
+                    "policy {} retired every agent with {} segments still unmapped",
+                    policy.name(),
+                    self.unmapped
+                )));
+            };
+            turn = agent + 1;
+            match policy.act(&self, agent)? {
+                Some(target) => {
+                    if target >= self.g.n || self.mapped[target] {
+                        return Err(Error::Invalid(format!(
+                            "policy {} chose segment {target}, which is {}",
+                            policy.name(),
+                            if target >= self.g.n {
+                                "not in the graph"
+                            } else {
+                                "already mapped"
+                            }
+                        )));
+                    }
+                    self.drive(agent, target, true, policy.full_information());
+                    policy.observe(&self, agent);
+                }
+                None => self.retired[agent] = true,
+            }
+            self.decisions += 1;
+            if self.decisions > limit {
+                return Err(Error::Invalid(format!(
+                    "policy {} made no progress after {} decisions",
+                    policy.name(),
+                    self.decisions
+                )));
+            }
+        }
+        let full_info = policy.full_information();
+        for a in 0..self.agents() {
+            let home = self.setup.starts[a];
+            self.drive(a, home, false, full_info);
+        }
+        let cost_h = self.clock.iter().sum::<f64>() / 3600.0;
+        Ok(EpisodeResult {
+            cost_h,
+            gini: gini(&self.clock),
+            agent_times_s: self.clock.clone(),
+            decisions: self.decisions,
+            segments_driven: self.routes.iter().map(|r| r.len() - 1).sum(),
+            routes: self.routes,
+        })
+    }
+
+    /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
+    /// `out` as n rows of [`NODE_FEATURES`], row-major; nothing is allocated.
+    pub fn observe_into(&self, agent: usize, out: &mut [f32]) {
+        let n = self.g.n;
+        assert_eq!(
+            out.len(),
+            n * NODE_FEATURES,
+            "observation buffer has the wrong size"
+        );
+        let pos = self.pos[agent];
+        let drow = self.g.dist_s.row(pos);
+        let dmax = drow.max();
+        let mut tmax = 0.0f64;
+        for v in 0..n {
+            if self.observed[v] {
+                tmax = tmax.max(self.setup.congestion.rho[v]);
+            }
+        }
+        let scale = |x: f64, m: f64| if m > 0.0 { (x / m) as f32 } else { 0.0 };
+        for v in 0..n {
+            let row = &mut out[v * NODE_FEATURES..(v + 1) * NODE_FEATURES];
+            for (c, cell) in row.iter_mut().take(4).enumerate() {
+                *cell = scale(self.g.static_features[(v, c)], self.static_max[c]);
+            }
+            row[4] = f32::from(u8::from(v == pos));
+            row[5] = f32::from(u8::from(!self.visited[agent][v]));
+            row[6] = f32::from(u8::from(self.visited[agent][v] && !self.mapped[v]));
+            row[7] = scale(drow[v], dmax);
+            row[8] = match self.observed_congestion(v) {
+                Some(r) => scale(r, tmax),
+                None => 0.0,
+            };
+            let adjacent = self.g.out_edges[pos].iter().any(|&(u, _)| u == v)
+                || self.g.in_edges[pos].contains(&v);
+            row[9] = f32::from(u8::from(adjacent));
+        }
+    }
+}
+
+fn seed_successors(
+    g: &EnvGraph,
+    from: usize,
+    time: impl Fn(usize) -> f64,
+    dist: &mut [f64],
+    heap: &mut BinaryHeap<HeapItem>,
+    mut prev: Option<&mut Vec<usize>>,
+) {
+    for &(u, _) in &g.out_edges[from] {
+        let d = time(u);
+        if d < dist[u] {
+            dist[u] = d;
+            if let Some(p) = prev.as_deref_mut() {
+                p[u] = from;
+            }
+            heap.push(HeapItem(d, u));
+        }
+    }
+}
+
+fn run_dijkstra(
+    g: &EnvGraph,
+    time: impl Fn(usize) -> f64,
+    dist: &mut [f64],
+    heap: &mut BinaryHeap<HeapItem>,
+    mut prev: Option<&mut Vec<usize>>,
+    target: Option<usize>,
+) {
+    while let Some(HeapItem(d, v)) = heap.pop() {
+        if d > dist[v] {
+            continue;
+        }
+        if Some(v) == target {
+            break;
+        }
+        for &(u, _) in &g.out_edges[v] {
+            let nd = d + time(u);
+            if nd < dist[u] {
+                dist[u] = nd;
+                if let Some(p) = prev.as_deref_mut() {
+                    p[u] = v;
+                }
+                heap.push(HeapItem(nd, u));
+            }
+        }
+    }
+}

@@ -1,0 +1,288 @@
+//! `marvin eval`: methods against each other on the same hidden draws (paper Table 1).
+//!
+//! Each episode takes one graph of the chosen split and size bucket, draws the agents' starts,
+//! the pass counts and the congestion once from its own seeded generator, and runs every method on
+//! exactly those draws (asynchronous execution, as in the paper's evaluation). Episodes run in
+//! parallel; each method's runtime is the wall-clock time of its whole episode, planning included.
+
+use crate::dataset::{Dataset, GraphRecord, Split};
+use crate::env::graph::EnvGraph;
+use crate::env::passes::PassDist;
+use crate::env::{check_agents, Env, EpisodeSetup, Execution};
+use crate::error::{Error, Result};
+use crate::policy::{self, Policy};
+use crate::traffic::{MacroModel, NoTraffic, TrafficModel};
+use indicatif::ProgressBar;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Which traffic model supplies the hidden congestion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum TrafficKind {
+    /// The built-in macroscopic node flow model.
+    Macro,
+    /// No congestion: free flow everywhere.
+    None,
+}
+
+impl TrafficKind {
+    /// The model behind the name.
+    pub fn model(self) -> Box<dyn TrafficModel> {
+        match self {
+            TrafficKind::Macro => Box::new(MacroModel::default()),
+            TrafficKind::None => Box::new(NoTraffic),
+        }
+    }
+}
+
+/// Everything that defines an evaluation; written into its JSON as `setting`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Setting {
+    /// Dataset folder.
+    pub dataset: String,
+    /// Split evaluated.
+    pub split: Split,
+    /// Size bound: the test bucket of this bound, or graphs of at most this size elsewhere.
+    pub max_size: usize,
+    /// Fleet size.
+    pub agents: usize,
+    /// Methods, in report order.
+    pub methods: Vec<String>,
+    /// Pass distribution (`uniform:3`, ...).
+    pub passes: String,
+    /// Traffic model.
+    pub traffic: TrafficKind,
+    /// Episodes; `None` = one per selected graph.
+    pub episodes: Option<usize>,
+    /// Master seed.
+    pub seed: u64,
+}
+
+/// One method's row of the table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MethodRow {
+    /// Method name.
+    pub name: String,
+    /// Mean fleet cost, hours.
+    pub mean_cost_h: f64,
+    /// Half-width of the 95% confidence interval of the mean cost, hours.
+    pub ci95_h: f64,
+    /// Mean cost / oracle mean cost - 1 (`null` without an oracle row).
+    pub gap: Option<f64>,
+    /// Mean wall-clock time per episode, milliseconds.
+    pub runtime_ms: f64,
+    /// Mean Gini coefficient of the agents' times.
+    pub gini: f64,
+    /// Largest Gini coefficient seen.
+    pub gini_max: f64,
+    /// Episodes run.
+    pub episodes: usize,
+}
+
+/// The result of `marvin eval`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// The arguments.
+    pub setting: Setting,
+    /// Cities of the evaluated graphs.
+    pub cities: Vec<String>,
+    /// Graphs selected.
+    pub graphs: usize,
+    /// Mean segments per selected graph.
+    pub mean_segments: f64,
+    /// One row per method.
+    pub methods: Vec<MethodRow>,
+}
+
+/// The graphs an evaluation runs on.
+pub fn select_graphs(ds: &Dataset, split: Split, max_size: usize) -> Result<Vec<&GraphRecord>> {
+    let graphs = ds.split(split);
+    let chosen: Vec<&GraphRecord> = if split == Split::Test {
+        graphs
+            .iter()
+            .filter(|g| g.bucket == Some(max_size as u32))
+            .collect()
+    } else {
+        graphs.iter().filter(|g| g.len() <= max_size).collect()
+    };
+    if chosen.is_empty() {
+        let mut buckets: Vec<u32> = graphs.iter().filter_map(|g| g.bucket).collect();
+        buckets.sort_unstable();
+        buckets.dedup();
+        return Err(Error::Invalid(if split == Split::Test {
+            format!(
+                "the test split has no bucket of at most {max_size} segments (buckets: {buckets:?})"
+            )
+        } else {
+            format!("the {split:?} split has no graph of at most {max_size} segments")
+        }));
+    }
+    Ok(chosen)
+}
+
+/// Seed of one episode (and, with `salt`, of one method in it).
+fn mix(seed: u64, episode: u64, salt: u64) -> u64 {
+    // SplitMix64 finaliser: decorrelates neighbouring indices.
+    let mut z = seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ salt.rotate_left(32);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Per-episode outcome of one method.
+#[derive(Debug, Clone, Copy)]
+struct Outcome {
+    cost_h: f64,
+    runtime_ms: f64,
+    gini: f64,
+}
+
+/// Builds a method's policy for one episode.
+pub type PolicyFactory<'a> = dyn Fn(&str, u64) -> Result<Box<dyn Policy>> + Sync + 'a;
+
+/// Runs an evaluation with the baselines.
+pub fn run(ds: &Dataset, setting: &Setting, progress: &ProgressBar) -> Result<Report> {
+    policy::check_methods(&setting.methods)?;
+    run_with(
+        ds,
+        setting,
+        &|name, seed| policy::baseline(name, seed),
+        progress,
+    )
+}
+
+/// Runs an evaluation with any policy factory (learned methods plug in here).
+pub fn run_with(
+    ds: &Dataset,
+    setting: &Setting,
+    factory: &PolicyFactory<'_>,
+    progress: &ProgressBar,
+) -> Result<Report> {
+    let passes: PassDist = setting.passes.parse()?;
+    let graphs = select_graphs(ds, setting.split, setting.max_size)?;
+    let smallest = graphs.iter().map(|g| g.len()).min().unwrap_or(0);
+    check_agents(smallest, setting.agents)?;
+    if setting.methods.is_empty() {
+        return Err(Error::Invalid("no methods given".into()));
+    }
+    let episodes = setting.episodes.unwrap_or(graphs.len());
+    if episodes == 0 {
+        return Err(Error::Invalid("--episodes must be at least 1".into()));
+    }
+    // Build every policy once up front so that a bad name fails before any work.
+    for m in &setting.methods {
+        factory(m, 0)?;
+    }
+    let traffic = setting.traffic.model();
+    progress.set_length(episodes as u64);
+    let results: Vec<Vec<Outcome>> = (0..episodes)
+        .into_par_iter()
+        .map(|e| {
+            let record = graphs[e % graphs.len()];
+            let g = EnvGraph::from_record(record);
+            let mut rng = ChaCha8Rng::seed_from_u64(mix(setting.seed, e as u64, 0));
+            let setup = EpisodeSetup::draw(&g, setting.agents, passes, traffic.as_ref(), &mut rng)?;
+            let mut row = Vec::with_capacity(setting.methods.len());
+            for (m, name) in setting.methods.iter().enumerate() {
+                let mut policy = factory(name, mix(setting.seed, e as u64, m as u64 + 1))?;
+                let t = Instant::now();
+                let r = Env::new(&g, setup.clone())?.run(policy.as_mut(), Execution::Async)?;
+                row.push(Outcome {
+                    cost_h: r.cost_h,
+                    runtime_ms: t.elapsed().as_secs_f64() * 1e3,
+                    gini: r.gini,
+                });
+            }
+            progress.inc(1);
+            Ok(row)
+        })
+        .collect::<Result<_>>()?;
+    progress.finish_and_clear();
+
+    let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+    let mut rows: Vec<MethodRow> = setting
+        .methods
+        .iter()
+        .enumerate()
+        .map(|(m, name)| {
+            let costs: Vec<f64> = results.iter().map(|r| r[m].cost_h).collect();
+            let mu = mean(&costs);
+            let var = if costs.len() > 1 {
+                costs.iter().map(|c| (c - mu).powi(2)).sum::<f64>() / (costs.len() - 1) as f64
+            } else {
+                0.0
+            };
+            let ginis: Vec<f64> = results.iter().map(|r| r[m].gini).collect();
+            MethodRow {
+                name: name.clone(),
+                mean_cost_h: mu,
+                ci95_h: 1.96 * (var / costs.len() as f64).sqrt(),
+                gap: None,
+                runtime_ms: mean(&results.iter().map(|r| r[m].runtime_ms).collect::<Vec<_>>()),
+                gini: mean(&ginis),
+                gini_max: ginis.iter().copied().fold(0.0, f64::max),
+                episodes: costs.len(),
+            }
+        })
+        .collect();
+    if let Some(oracle) = rows
+        .iter()
+        .find(|r| r.name == "oracle")
+        .map(|r| r.mean_cost_h)
+    {
+        for r in &mut rows {
+            r.gap = Some(r.mean_cost_h / oracle - 1.0);
+        }
+    }
+    let mut cities: Vec<String> = graphs.iter().map(|g| g.city.clone()).collect();
+    cities.sort();
+    cities.dedup();
+    Ok(Report {
+        setting: setting.clone(),
+        cities,
+        graphs: graphs.len(),
+        mean_segments: graphs.iter().map(|g| g.len() as f64).sum::<f64>() / graphs.len() as f64,
+        methods: rows,
+    })
+}
+
+impl Report {
+    /// The table as Markdown.
+    pub fn markdown(&self) -> String {
+        let s = &self.setting;
+        let mut out = format!(
+            "Test city: {} · split {:?} · n ≤ {} ({} graphs, {:.1} segments on average) · {} agents · passes {} · traffic {:?} · seed {}\n\n",
+            self.cities.join(", "),
+            s.split,
+            s.max_size,
+            self.graphs,
+            self.mean_segments,
+            s.agents,
+            s.passes,
+            s.traffic,
+            s.seed
+        );
+        out.push_str(
+            "| method | cost (h) | ± 95% | gap | runtime (ms) | Gini (mean / max) | episodes |\n",
+        );
+        out.push_str("|---|---|---|---|---|---|---|\n");
+        for r in &self.methods {
+            out.push_str(&format!(
+                "| {} | {:.3} | {:.3} | {} | {:.1} | {:.3} / {:.3} | {} |\n",
+                r.name,
+                r.mean_cost_h,
+                r.ci95_h,
+                r.gap.map_or("–".into(), |g| format!("{:.1}%", g * 100.0)),
+                r.runtime_ms,
+                r.gini,
+                r.gini_max,
+                r.episodes
+            ));
+        }
+        out
+    }
+}

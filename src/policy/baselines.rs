@@ -1,0 +1,229 @@
+//! The reference methods of SPEC §7: Random, Greedy, the full-information oracle and the
+//! re-planning solver (the paper's "LKH3" row).
+
+use super::Policy;
+use crate::dataset::{apsp, Edge};
+use crate::env::Env;
+use crate::error::Result;
+use crate::solver::{self, Instance, SolverOptions};
+use nalgebra::DMatrix;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+
+/// Visits not-yet-mapped segments in random order.
+#[derive(Debug, Clone)]
+pub struct RandomPolicy {
+    rng: ChaCha8Rng,
+}
+
+impl RandomPolicy {
+    /// A seeded random policy.
+    pub fn new(seed: u64) -> Self {
+        RandomPolicy {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl Policy for RandomPolicy {
+    fn name(&self) -> &str {
+        "random"
+    }
+    fn act(&mut self, env: &Env<'_>, _agent: usize) -> Result<Option<usize>> {
+        let k = self.rng.random_range(0..env.unmapped_count());
+        Ok(env.unmapped().nth(k))
+    }
+}
+
+/// Drives to the nearest segment not yet mapped (by the believed times; the fleet shares what is
+/// mapped and what congestion was seen).
+#[derive(Debug, Clone, Default)]
+pub struct Greedy {
+    dist: Vec<f64>,
+}
+
+impl Policy for Greedy {
+    fn name(&self) -> &str {
+        "greedy"
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        env.believed_distances(agent, &mut self.dist);
+        Ok(env
+            .unmapped()
+            .min_by(|&a, &b| self.dist[a].total_cmp(&self.dist[b]).then(a.cmp(&b))))
+    }
+}
+
+/// All-pairs times of the graph with entering v costing `time(v)`, and the shortest cycles.
+fn tour_costs(env: &Env<'_>, time: impl Fn(usize) -> f64) -> Result<(DMatrix<f64>, Vec<f64>)> {
+    let g = env.graph();
+    let mut edges = Vec::with_capacity(g.edge_count());
+    let mut out = vec![Vec::new(); g.n];
+    for (u, succ) in g.out_edges.iter().enumerate() {
+        for &(v, _) in succ {
+            let w = time(v);
+            edges.push(Edge {
+                from: u as u32,
+                to: v as u32,
+                weight_s: w,
+            });
+            out[u].push((v, w));
+        }
+    }
+    let cost = apsp::all_pairs(g.n, &edges, apsp::Method::Auto).dist;
+    let cycle = solver::shortest_cycles(&cost, &out)?;
+    Ok((cost, cycle))
+}
+
+/// Turns solved tours into one queue of target locations per vehicle.
+fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
+    tours
+        .routes
+        .iter()
+        .map(|r| r.iter().map(|&s| inst.sites[s]).collect())
+        .collect()
+}
+
+/// Pops the next target of a queue that is not yet mapped.
+fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
+    while let Some(v) = q.pop_front() {
+        if !env.is_mapped(v) {
+            return Some(v);
+        }
+    }
+    None
+}
+
+/// Full information: every pass count and congestion. Expands each segment into as many sites
+/// as it needs passes, solves the closed-tour problem on the true times once, and drives it,
+/// skipping targets that were already mapped on the way.
+#[derive(Debug, Clone)]
+pub struct Oracle {
+    seed: u64,
+    tours: Vec<VecDeque<usize>>,
+    /// Planned tour cost, seconds (what the solver found; the driven cost can only be lower).
+    pub planned_s: f64,
+}
+
+impl Oracle {
+    /// A seeded oracle.
+    pub fn new(seed: u64) -> Self {
+        Oracle {
+            seed,
+            tours: Vec::new(),
+            planned_s: 0.0,
+        }
+    }
+}
+
+impl Policy for Oracle {
+    fn name(&self) -> &str {
+        "oracle"
+    }
+    fn full_information(&self) -> bool {
+        true
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        let (cost, cycle) = tour_costs(env, |v| env.true_time(v))?;
+        let n = env.graph().n;
+        let sites: Vec<usize> = (0..n)
+            .flat_map(|v| std::iter::repeat_n(v, env.remaining_passes(v) as usize))
+            .collect();
+        let starts: Vec<usize> = (0..env.agents()).map(|a| env.position(a)).collect();
+        let inst = Instance::new(cost, cycle, starts, sites)?;
+        let opts = SolverOptions::for_size(inst.sites.len()).with_seed(self.seed);
+        let tours = solver::solve(&inst, &opts)?;
+        self.planned_s = tours.cost;
+        self.tours = queues(&inst, &tours);
+        Ok(())
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        Ok(self
+            .tours
+            .get_mut(agent)
+            .and_then(|q| next_unmapped(env, q)))
+    }
+}
+
+/// The re-planning solver: free-flow times, no knowledge of pass counts. Plans tours that cover
+/// every segment not yet mapped once, drives them, and when an agent runs out of targets plans
+/// again over what is still unmapped, from where the active agents are.
+#[derive(Debug, Clone)]
+pub struct Replan {
+    seed: u64,
+    plans: usize,
+    cost: Option<(DMatrix<f64>, Vec<f64>)>,
+    tours: Vec<VecDeque<usize>>,
+    active: Vec<bool>,
+}
+
+impl Replan {
+    /// A seeded re-planning solver.
+    pub fn new(seed: u64) -> Self {
+        Replan {
+            seed,
+            plans: 0,
+            cost: None,
+            tours: Vec::new(),
+            active: Vec::new(),
+        }
+    }
+
+    /// Number of plans made so far in the episode.
+    pub fn plans(&self) -> usize {
+        self.plans
+    }
+
+    fn plan(&mut self, env: &Env<'_>) -> Result<()> {
+        let (cost, cycle) = match &self.cost {
+            Some(c) => c.clone(),
+            None => {
+                let g = env.graph();
+                let c = (
+                    g.dist_s.clone(),
+                    solver::shortest_cycles(&g.dist_s, &g.out_edges)?,
+                );
+                self.cost = Some(c.clone());
+                c
+            }
+        };
+        let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
+        let starts = agents.iter().map(|&a| env.position(a)).collect();
+        let sites: Vec<usize> = env.unmapped().collect();
+        let inst = Instance::new(cost, cycle, starts, sites)?;
+        let opts = SolverOptions::for_size(inst.sites.len())
+            .with_seed(self.seed.wrapping_add(self.plans as u64));
+        let tours = solver::solve(&inst, &opts)?;
+        for (k, q) in queues(&inst, &tours).into_iter().enumerate() {
+            self.tours[agents[k]] = q;
+        }
+        self.plans += 1;
+        Ok(())
+    }
+}
+
+impl Policy for Replan {
+    fn name(&self) -> &str {
+        "replan"
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        self.plans = 0;
+        self.cost = None;
+        self.tours = vec![VecDeque::new(); env.agents()];
+        self.active = vec![true; env.agents()];
+        self.plan(env)
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        if let Some(v) = next_unmapped(env, &mut self.tours[agent]) {
+            return Ok(Some(v));
+        }
+        self.plan(env)?;
+        let next = next_unmapped(env, &mut self.tours[agent]);
+        if next.is_none() {
+            // The new plan gave this agent nothing: the others cover what is left.
+            self.active[agent] = false;
+        }
+        Ok(next)
+    }
+}

@@ -1,0 +1,72 @@
+//! Fleet policies: the one interface that MARVIN, the baselines and the SUMO coupling all use.
+//!
+//! A policy is asked for the next target of one agent whenever that agent has reached its last
+//! target (SPEC §3). It sees the environment only through [`Env`]'s public knowledge accessors;
+//! full-information methods (the oracle) say so through [`Policy::full_information`] and may read
+//! [`Env::hidden`].
+
+mod baselines;
+
+pub use baselines::{Greedy, Oracle, RandomPolicy, Replan};
+
+use crate::env::Env;
+use crate::error::{Error, Result};
+
+/// A decentralised fleet policy.
+pub trait Policy {
+    /// Name in reports.
+    fn name(&self) -> &str;
+
+    /// Called once when an episode starts (agents on their start segments).
+    fn reset(&mut self, _env: &Env<'_>) -> Result<()> {
+        Ok(())
+    }
+
+    /// The next target segment of `agent` (not yet fully mapped), or `None` to retire it: it will
+    /// only drive home at the end.
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>>;
+
+    /// Called after `agent` reached its target (a learned policy broadcasts its message here).
+    fn observe(&mut self, _env: &Env<'_>, _agent: usize) {}
+
+    /// True if the policy knows the hidden state; the environment then routes its agents by the
+    /// true travel times instead of the believed ones.
+    fn full_information(&self) -> bool {
+        false
+    }
+}
+
+/// The methods `marvin eval` knows without trained weights.
+pub const BASELINES: [&str; 4] = ["oracle", "random", "greedy", "replan"];
+
+/// Checks a list of method names before any work starts.
+pub fn check_methods(methods: &[String]) -> Result<()> {
+    if methods.is_empty() {
+        return Err(Error::Invalid("no methods given".into()));
+    }
+    for m in methods {
+        if !BASELINES.contains(&m.as_str()) {
+            return Err(Error::Invalid(format!(
+                "unknown method {m:?}; known: {}",
+                BASELINES.join(", ")
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Builds a baseline by name, seeded for one episode.
+pub fn baseline(name: &str, seed: u64) -> Result<Box<dyn Policy>> {
+    Ok(match name {
+        "oracle" => Box::new(Oracle::new(seed)),
+        "random" => Box::new(RandomPolicy::new(seed)),
+        "greedy" => Box::new(Greedy::default()),
+        "replan" => Box::new(Replan::new(seed)),
+        other => {
+            return Err(Error::Invalid(format!(
+                "unknown method {other:?}; known: {}",
+                BASELINES.join(", ")
+            )))
+        }
+    })
+}

@@ -1,0 +1,268 @@
+//! Deterministic best-improvement local search over four neighbourhoods, priced in O(1) per move
+//! with per-route prefix sums of the forward and the reversed leg times (costs are asymmetric, so
+//! a reversed stretch is priced leg by leg in the other direction, never assumed equal).
+//!
+//! - 2-opt*: exchange the tails of two routes; each tail keeps its direction and ends at its new
+//!   vehicle's depot (multi-depot: a route always returns to its own start).
+//! - Or-opt: move a chain of 1–3 consecutive visits to another place in any route, forward or
+//!   reversed (this includes the plain relocate move).
+//! - Exchange: swap two visits, in the same or different routes.
+//! - 2-opt: reverse a stretch of one route.
+
+use super::search::Sol;
+use super::Model;
+
+/// Smallest gain (seconds) worth a move: below it a "gain" may be rounding noise, and accepting
+/// it could cycle.
+const MIN_GAIN: f64 = 1e-7;
+
+/// Prefix sums reused across calls.
+#[derive(Debug, Default)]
+pub(crate) struct LsBuffers {
+    /// `fwd[k][p]`: cost of route k from its depot to position p.
+    fwd: Vec<Vec<f64>>,
+    /// `bwd[k][p]`: cost of driving route k's first p legs backwards (position p to 0).
+    bwd: Vec<Vec<f64>>,
+}
+
+impl LsBuffers {
+    fn refresh(&mut self, model: &Model, sol: &mut Sol, k: usize) {
+        let r = &sol.routes[k];
+        let (f, b) = (&mut self.fwd[k], &mut self.bwd[k]);
+        f.clear();
+        b.clear();
+        f.push(0.0);
+        b.push(0.0);
+        for w in r.windows(2) {
+            f.push(f[f.len() - 1] + model.c(w[0], w[1]));
+            b.push(b[b.len() - 1] + model.c(w[1], w[0]));
+        }
+        sol.cost[k] = f[f.len() - 1];
+    }
+
+    fn prepare(&mut self, model: &Model, sol: &mut Sol) {
+        self.fwd.resize_with(sol.routes.len(), Vec::new);
+        self.bwd.resize_with(sol.routes.len(), Vec::new);
+        for k in 0..sol.routes.len() {
+            self.refresh(model, sol, k);
+        }
+    }
+}
+
+/// Applies improving moves until none is left; returns true if the cost went down.
+pub(crate) fn improve(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let before = sol.total;
+    buf.prepare(model, sol);
+    loop {
+        let mut moved = false;
+        while two_opt_star(model, sol, buf) {
+            moved = true;
+        }
+        while or_opt(model, sol, buf) {
+            moved = true;
+        }
+        while exchange(model, sol, buf) {
+            moved = true;
+        }
+        while two_opt(model, sol, buf) {
+            moved = true;
+        }
+        if !moved {
+            break;
+        }
+    }
+    sol.recompute(model);
+    sol.total < before
+}
+
+/// Cost from `x` through the tail of route `r` after position `j` (kept in its direction) to
+/// `depot`; just `x -> depot` when that tail is empty.
+#[inline]
+fn join(model: &Model, x: u32, r: &[u32], f: &[f64], j: usize, depot: u32) -> f64 {
+    let last = r.len() - 2;
+    if j < last {
+        model.c(x, r[j + 1]) + (f[last] - f[j + 1]) + model.c(r[last], depot)
+    } else {
+        model.c(x, depot)
+    }
+}
+
+/// Best tail exchange between two routes.
+fn two_opt_star(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let v = sol.routes.len();
+    let mut best = (-MIN_GAIN, 0, 0, 0, 0);
+    for a in 0..v {
+        for b in a + 1..v {
+            let (ra, rb) = (&sol.routes[a], &sol.routes[b]);
+            let (fa, fb) = (&buf.fwd[a], &buf.fwd[b]);
+            let (da, db) = (ra[0], rb[0]);
+            let old = sol.cost[a] + sol.cost[b];
+            for i in 0..ra.len() - 1 {
+                for j in 0..rb.len() - 1 {
+                    if i == ra.len() - 2 && j == rb.len() - 2 {
+                        continue;
+                    }
+                    let new_a = fa[i] + join(model, ra[i], rb, fb, j, da);
+                    let new_b = fb[j] + join(model, rb[j], ra, fa, i, db);
+                    let delta = new_a + new_b - old;
+                    if delta < best.0 {
+                        best = (delta, a, b, i, j);
+                    }
+                }
+            }
+        }
+    }
+    if best.0 >= -MIN_GAIN {
+        return false;
+    }
+    let (_, a, b, i, j) = best;
+    let (da, db) = (sol.routes[a][0], sol.routes[b][0]);
+    let tail_a: Vec<u32> = sol.routes[a][i + 1..sol.routes[a].len() - 1].to_vec();
+    let tail_b: Vec<u32> = sol.routes[b][j + 1..sol.routes[b].len() - 1].to_vec();
+    sol.routes[a].truncate(i + 1);
+    sol.routes[a].extend_from_slice(&tail_b);
+    sol.routes[a].push(da);
+    sol.routes[b].truncate(j + 1);
+    sol.routes[b].extend_from_slice(&tail_a);
+    sol.routes[b].push(db);
+    buf.refresh(model, sol, a);
+    buf.refresh(model, sol, b);
+    sol.total = sol.cost.iter().sum();
+    true
+}
+
+/// Best move of a chain of 1–3 visits to another edge, forward or reversed.
+fn or_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let v = sol.routes.len();
+    // (delta, from route, chain start, chain length, to route, edge index, reversed)
+    let mut best = (-MIN_GAIN, 0, 0, 0, 0, 0, false);
+    for a in 0..v {
+        let ra = &sol.routes[a];
+        let (fa, ba) = (&buf.fwd[a], &buf.bwd[a]);
+        let la = ra.len();
+        for p in 1..la - 1 {
+            for k in 1..=3 {
+                let e = p + k - 1;
+                if e > la - 2 {
+                    break;
+                }
+                let (first, last, prev, next) = (ra[p], ra[e], ra[p - 1], ra[e + 1]);
+                let inner_f = fa[e] - fa[p];
+                let inner_b = ba[e] - ba[p];
+                let gain =
+                    model.c(prev, first) + inner_f + model.c(last, next) - model.c(prev, next);
+                // With the triangle inequality no insertion costs less than nothing.
+                if gain <= MIN_GAIN {
+                    continue;
+                }
+                for (b, rb) in sol.routes.iter().enumerate() {
+                    for q in 0..rb.len() - 1 {
+                        if b == a && q + 1 >= p && q <= e {
+                            continue;
+                        }
+                        let (x, y) = (rb[q], rb[q + 1]);
+                        let base = model.c(x, y) + gain;
+                        let fwd = model.c(x, first) + inner_f + model.c(last, y) - base;
+                        if fwd < best.0 {
+                            best = (fwd, a, p, k, b, q, false);
+                        }
+                        if k > 1 {
+                            let rev = model.c(x, last) + inner_b + model.c(first, y) - base;
+                            if rev < best.0 {
+                                best = (rev, a, p, k, b, q, true);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if best.0 >= -MIN_GAIN {
+        return false;
+    }
+    let (_, a, p, k, b, mut q, reversed) = best;
+    let mut chain: Vec<u32> = sol.routes[a].drain(p..p + k).collect();
+    if reversed {
+        chain.reverse();
+    }
+    if b == a && q >= p + k {
+        q -= k;
+    }
+    sol.routes[b].splice(q + 1..q + 1, chain);
+    buf.refresh(model, sol, a);
+    if b != a {
+        buf.refresh(model, sol, b);
+    }
+    sol.total = sol.cost.iter().sum();
+    true
+}
+
+/// Best swap of two visits that are not neighbours in one route (that case is a 2-opt).
+fn exchange(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let v = sol.routes.len();
+    let mut best = (-MIN_GAIN, 0, 0, 0, 0);
+    for a in 0..v {
+        let ra = &sol.routes[a];
+        for p in 1..ra.len() - 1 {
+            let (pu, u, nu) = (ra[p - 1], ra[p], ra[p + 1]);
+            let out_u = model.c(pu, u) + model.c(u, nu);
+            for (b, rb) in sol.routes.iter().enumerate().skip(a) {
+                let from = if b == a { p + 2 } else { 1 };
+                for q in from..rb.len().saturating_sub(1) {
+                    let (pv, w, nv) = (rb[q - 1], rb[q], rb[q + 1]);
+                    let delta =
+                        model.c(pu, w) + model.c(w, nu) - out_u + model.c(pv, u) + model.c(u, nv)
+                            - model.c(pv, w)
+                            - model.c(w, nv);
+                    if delta < best.0 {
+                        best = (delta, a, p, b, q);
+                    }
+                }
+            }
+        }
+    }
+    if best.0 >= -MIN_GAIN {
+        return false;
+    }
+    let (_, a, p, b, q) = best;
+    let u = sol.routes[a][p];
+    sol.routes[a][p] = sol.routes[b][q];
+    sol.routes[b][q] = u;
+    buf.refresh(model, sol, a);
+    if b != a {
+        buf.refresh(model, sol, b);
+    }
+    sol.total = sol.cost.iter().sum();
+    true
+}
+
+/// Best reversal of a stretch within one route.
+fn two_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let mut best = (-MIN_GAIN, 0, 0, 0);
+    for (a, r) in sol.routes.iter().enumerate() {
+        let (f, bw) = (&buf.fwd[a], &buf.bwd[a]);
+        let l = r.len();
+        for i in 1..l.saturating_sub(2) {
+            let (before, first) = (r[i - 1], r[i]);
+            let old_in = model.c(before, first);
+            for j in i + 1..l - 1 {
+                let (last, after) = (r[j], r[j + 1]);
+                let delta = model.c(before, last) + (bw[j] - bw[i]) + model.c(first, after)
+                    - old_in
+                    - (f[j] - f[i])
+                    - model.c(last, after);
+                if delta < best.0 {
+                    best = (delta, a, i, j);
+                }
+            }
+        }
+    }
+    if best.0 >= -MIN_GAIN {
+        return false;
+    }
+    let (_, a, i, j) = best;
+    sol.routes[a][i..=j].reverse();
+    buf.refresh(model, sol, a);
+    sol.total = sol.cost.iter().sum();
+    true
+}

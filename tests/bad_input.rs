@@ -1,0 +1,176 @@
+//! Bad input gives a one-line error naming the file and the place, a non-zero exit, no panic.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn networks() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("networks")
+}
+
+/// Runs `marvin graph info FILE` and returns its stderr, asserting it failed cleanly.
+fn fails(file: &Path) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["graph", "info"])
+        .arg(file)
+        .output()
+        .expect("marvin runs");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(
+        !out.status.success(),
+        "{}: expected failure",
+        file.display()
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    assert!(
+        stderr.contains(&file.display().to_string()),
+        "names the file: {stderr}"
+    );
+    stderr
+}
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).expect("temp file");
+    p
+}
+
+#[test]
+fn missing_empty_and_foreign_files() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let e = fails(&dir.path().join("nope.osm.pbf"));
+    assert!(e.contains("No such file"), "{e}");
+    let e = fails(&write(dir.path(), "empty.osm.pbf", b""));
+    assert!(e.contains("empty"), "{e}");
+    let e = fails(&write(
+        dir.path(),
+        "notes.osm.pbf",
+        b"hello, this is not a map\n",
+    ));
+    assert!(e.contains("not an OpenStreetMap file"), "{e}");
+    let e = fails(&write(
+        dir.path(),
+        "page.osm",
+        b"<?xml version=\"1.0\"?>\n<html><body/></html>\n",
+    ));
+    assert!(e.contains("<html>"), "{e}");
+    let e = fails(&write(
+        dir.path(),
+        "zip.osm.gz",
+        &[0x1f, 0x8b, 8, 0, 1, 2, 3],
+    ));
+    assert!(e.contains("gzip"), "{e}");
+}
+
+#[test]
+fn xml_syntax_error_names_the_line() {
+    let broken = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/broken.osm");
+    let e = fails(&broken);
+    assert!(e.contains("line 6"), "{e}");
+}
+
+#[test]
+fn truncated_xml_and_pbf() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let xml = std::fs::read(networks().join("xml/bautzen.osm")).expect("shipped");
+    let e = fails(&write(dir.path(), "cut.osm", &xml[..xml.len() / 2]));
+    assert!(e.contains("line"), "{e}");
+    let pbf = std::fs::read(networks().join("monaco.osm.pbf")).expect("shipped");
+    let e = fails(&write(dir.path(), "cut.osm.pbf", &pbf[..pbf.len() / 2]));
+    assert!(e.contains("PBF block"), "{e}");
+}
+
+#[test]
+fn corrupt_pbf_block_is_named() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut pbf = std::fs::read(networks().join("monaco.osm.pbf")).expect("shipped");
+    // Scribble over compressed data in the middle of the file: zlib's checksum catches it.
+    let mid = pbf.len() / 2;
+    for b in &mut pbf[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let e = fails(&write(dir.path(), "corrupt.osm.pbf", &pbf));
+    assert!(e.contains("PBF block"), "{e}");
+    assert!(e.contains("byte offset"), "{e}");
+}
+
+#[test]
+fn extract_without_roads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let e = fails(&write(
+        dir.path(),
+        "park.osm",
+        b"<osm version=\"0.6\"><node id=\"1\" lat=\"1\" lon=\"1\"/><node id=\"2\" lat=\"1\" lon=\"1.001\"/>\
+          <way id=\"3\"><nd ref=\"1\"/><nd ref=\"2\"/><tag k=\"highway\" v=\"footway\"/></way></osm>",
+    ));
+    assert!(e.contains("no drivable roads"), "{e}");
+}
+
+#[test]
+fn export_writes_every_format() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for name in ["b.geojson", "b.svg", "b.png"] {
+        let out = dir.path().join(name);
+        let status = Command::new(env!("CARGO_BIN_EXE_marvin"))
+            .args(["graph", "export"])
+            .arg(networks().join("bautzen.osm.pbf"))
+            .arg("-o")
+            .arg(&out)
+            .status()
+            .expect("marvin runs");
+        assert!(status.success(), "{name}");
+        let bytes = std::fs::read(&out).expect("written");
+        match name {
+            "b.png" => assert_eq!(&bytes[1..4], b"PNG"),
+            "b.svg" => assert!(String::from_utf8_lossy(&bytes).contains("<svg")),
+            _ => {
+                let v: serde_json::Value = serde_json::from_slice(&bytes).expect("valid JSON");
+                let feats = v["features"].as_array().expect("features");
+                assert_eq!(feats.len(), 79, "every segment, SCC and dropped");
+                let in_scc = feats
+                    .iter()
+                    .filter(|f| f["properties"]["in_scc"] == true)
+                    .count();
+                assert_eq!(in_scc, 47);
+                assert_eq!(feats[0]["geometry"]["type"], "LineString");
+            }
+        }
+    }
+}
+
+#[test]
+fn info_json_has_the_documented_keys() {
+    let out = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["graph", "info", "--json"])
+        .arg(networks().join("bautzen.osm.pbf"))
+        .output()
+        .expect("marvin runs");
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    for key in [
+        "file",
+        "ways",
+        "drivable_ways",
+        "segments",
+        "transitions",
+        "scc_segments",
+        "scc_transitions",
+        "length_km",
+        "missing_node_refs",
+        "turn_restrictions_applied",
+        "turn_restrictions_skipped",
+    ] {
+        assert!(v.get(key).is_some(), "missing key {key}");
+    }
+    assert_eq!(v["scc_segments"], 47);
+}
+
+#[test]
+fn fuzz_found_overflowing_block_is_an_error() {
+    // Found by fuzz/osm_pbf: a dense-node block whose coordinate arithmetic overflows inside
+    // osmpbf (a panic with overflow checks on, garbage without). Block 2 is broken as well: the
+    // first bad block is the one reported, whatever order the blocks were decoded in.
+    let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz-overflow.osm.pbf");
+    let e = fails(&f);
+    assert!(e.contains("PBF block 1 "), "{e}");
+}

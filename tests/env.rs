@@ -1,0 +1,321 @@
+//! The mapping environment on hand-made graphs where the answer is known, and every baseline on
+//! real test graphs.
+
+use marvin::dataset::{self, Edge, GenerateParams, Split};
+use marvin::env::graph::EnvGraph;
+use marvin::env::passes::PassDist;
+use marvin::env::{gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, NODE_FEATURES};
+use marvin::error::Result;
+use marvin::eval::{self, Setting, TrafficKind};
+use marvin::policy::{self, Greedy, Policy};
+use marvin::traffic::{slowdown, Congestion, MacroModel, TrafficModel};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+
+/// Segments with free-flow times `t`, edges weighted by the time of their target.
+fn graph(t: &[f64], edges: &[(u32, u32)]) -> EnvGraph {
+    let n = t.len();
+    let edges: Vec<Edge> = edges
+        .iter()
+        .map(|&(from, to)| Edge {
+            from,
+            to,
+            weight_s: t[to as usize],
+        })
+        .collect();
+    EnvGraph::from_parts(
+        n,
+        &edges,
+        t.to_vec(),
+        t.iter().map(|x| x * 10.0).collect(),
+        vec![10.0; n],
+        vec![1; n],
+        None,
+    )
+}
+
+fn setup(starts: &[usize], passes: &[u32], rho: &[f64]) -> EpisodeSetup {
+    EpisodeSetup {
+        starts: starts.to_vec(),
+        passes: passes.to_vec(),
+        congestion: Congestion {
+            rho: rho.to_vec(),
+            step_flows: Vec::new(),
+        },
+    }
+}
+
+const RING: [(u32, u32); 4] = [(0, 1), (1, 2), (2, 3), (3, 0)];
+
+#[test]
+fn ring_one_pass_each_costs_one_lap() {
+    let g = graph(&[10.0, 20.0, 30.0, 40.0], &RING);
+    let env = Env::new(&g, setup(&[0], &[1, 1, 1, 1], &[0.0; 4])).expect("valid");
+    let r = env
+        .run(&mut Greedy::default(), Execution::Async)
+        .expect("runs");
+    // 1, 2, 3, then home to 0: one lap.
+    assert!((r.cost_h * 3600.0 - 100.0).abs() < 1e-9, "{r:?}");
+    assert_eq!(r.routes, vec![vec![0, 1, 2, 3, 0]]);
+    assert_eq!(r.decisions, 3);
+    assert_eq!(r.gini, 0.0);
+}
+
+#[test]
+fn passes_are_counted_along_driven_paths() {
+    // Segment 3 needs three passes and segment 0 two: the start counts as one pass of 0.
+    let g = graph(&[10.0, 20.0, 30.0, 40.0], &RING);
+    let env = Env::new(&g, setup(&[0], &[2, 1, 1, 3], &[0.0; 4])).expect("valid");
+    let r = env
+        .run(&mut Greedy::default(), Execution::Async)
+        .expect("runs");
+    // Lap 1 maps 1 and 2 and passes 3 once and 0 twice (start + re-entry) -> 0 mapped.
+    // Greedy then drives 0 -> 1 -> 2 -> 3 twice more; every pass is counted on the way.
+    assert_eq!(r.routes[0], vec![0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0]);
+    assert!((r.cost_h * 3600.0 - 300.0).abs() < 1e-9);
+}
+
+#[test]
+fn dead_end_line_uses_the_u_turn() {
+    // A two-way street A-B-C: 0 = A->B, 1 = B->C, 2 = C->B, 3 = B->A; U-turns at both ends.
+    let g = graph(&[5.0, 7.0, 7.0, 5.0], &[(0, 1), (1, 2), (2, 3), (3, 0)]);
+    let env = Env::new(&g, setup(&[1], &[1, 1, 1, 1], &[0.0; 4])).expect("valid");
+    let r = env
+        .run(&mut Greedy::default(), Execution::Async)
+        .expect("runs");
+    assert_eq!(r.routes[0], vec![1, 2, 3, 0, 1]);
+    assert!((r.cost_h * 3600.0 - 24.0).abs() < 1e-9);
+}
+
+#[test]
+fn congestion_slows_entering_and_is_revealed_by_driving() {
+    let g = graph(&[10.0, 10.0, 10.0, 10.0], &RING);
+    let rho = [0.0, 0.9, 0.5, 0.0];
+    let env = Env::new(&g, setup(&[0], &[1; 4], &rho)).expect("valid");
+    assert_eq!(env.observed_congestion(1), None, "unknown until driven");
+    assert_eq!(env.observed_congestion(0), Some(0.0), "the start is driven");
+    assert_eq!(env.believed_time(1), 10.0);
+    let r = env
+        .run(&mut Greedy::default(), Execution::Async)
+        .expect("runs");
+    let expected = 10.0 * (1.0 + slowdown(0.9) + slowdown(0.5) + 1.0);
+    assert!((r.cost_h * 3600.0 - expected).abs() < 1e-9);
+    assert!((slowdown(0.9) - 1.0 / (1.0 - 0.729)).abs() < 1e-12);
+}
+
+/// Records which agent was asked, to check the execution order; drives to the lowest unmapped.
+struct Recorder(Vec<usize>);
+
+impl Policy for Recorder {
+    fn name(&self) -> &str {
+        "recorder"
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        self.0.push(agent);
+        Ok(env.unmapped().next())
+    }
+}
+
+#[test]
+fn async_order_follows_the_clocks_and_sync_takes_turns() {
+    // Two rings joined at nothing: agent 0 lives on a slow ring, agent 1 on a fast one, so in
+    // asynchronous mode agent 1 decides several times per decision of agent 0.
+    let t = [100.0, 100.0, 100.0, 1.0, 1.0, 1.0];
+    let edges = [
+        (0, 1),
+        (1, 2),
+        (2, 0),
+        (3, 4),
+        (4, 5),
+        (5, 3),
+        (2, 3),
+        (5, 0),
+    ];
+    let g = graph(&t, &edges);
+    let mut rec = Recorder(Vec::new());
+    Env::new(&g, setup(&[0, 3], &[1, 1, 1, 1, 1, 1], &[0.0; 6]))
+        .expect("valid")
+        .run(&mut rec, Execution::Async)
+        .expect("runs");
+    // Agent 0 (clock 0) and agent 1 (clock 0) tie: lower index first; then agent 1 is behind.
+    assert_eq!(rec.0[0], 0);
+    assert_eq!(rec.0[1], 1);
+    let mut rec = Recorder(Vec::new());
+    Env::new(&g, setup(&[0, 3], &[1, 1, 1, 1, 1, 1], &[0.0; 6]))
+        .expect("valid")
+        .run(&mut rec, Execution::Sync)
+        .expect("runs");
+    assert!(
+        rec.0.windows(2).all(|w| w[0] != w[1]),
+        "turns alternate: {:?}",
+        rec.0
+    );
+}
+
+#[test]
+fn observation_table_is_scaled_and_allocation_free() {
+    let g = graph(&[10.0, 20.0, 30.0, 40.0], &RING);
+    let env = Env::new(&g, setup(&[0], &[2, 1, 1, 1], &[0.0; 4])).expect("valid");
+    let mut buf = vec![0.0f32; g.n * NODE_FEATURES];
+    env.observe_into(0, &mut buf);
+    assert_eq!(FEATURE_NAMES.len(), NODE_FEATURES);
+    let row = |v: usize| &buf[v * NODE_FEATURES..(v + 1) * NODE_FEATURES];
+    assert_eq!(row(0)[4], 1.0, "agent here");
+    assert_eq!(row(1)[4], 0.0);
+    assert_eq!(row(0)[5], 0.0, "start is explored");
+    assert_eq!(row(2)[5], 1.0);
+    assert_eq!(row(0)[6], 1.0, "visited, needs another pass");
+    assert_eq!(row(3)[7], 1.0, "farthest segment scaled to 1");
+    assert_eq!(row(1)[9], 1.0, "successor is adjacent");
+    assert_eq!(row(3)[9], 1.0, "predecessor is adjacent");
+    assert_eq!(row(2)[9], 0.0);
+    for v in 0..g.n {
+        assert!(row(v).iter().all(|x| (0.0..=1.0).contains(x)));
+    }
+}
+
+#[test]
+fn gini_of_loads() {
+    assert_eq!(gini(&[5.0, 5.0]), 0.0);
+    assert!((gini(&[0.0, 10.0]) - 0.5).abs() < 1e-12);
+    assert_eq!(gini(&[3.0]), 0.0);
+}
+
+#[test]
+fn bad_fleets_are_refused() {
+    let g = graph(&[10.0; 4], &RING);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let m = MacroModel::default();
+    assert!(EpisodeSetup::draw(&g, 0, PassDist::default(), &m, &mut rng).is_err());
+    let e = EpisodeSetup::draw(&g, 5, PassDist::default(), &m, &mut rng)
+        .expect_err("5 agents on 4 segments");
+    assert!(e.to_string().contains("5 agents"), "{e}");
+    assert!(policy::baseline("lkh9", 0).is_err());
+    assert!("gamma:2".parse::<PassDist>().is_err());
+}
+
+/// A small real dataset: two training cities and a held-out test city.
+fn small_dataset() -> dataset::Dataset {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nets = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
+    for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
+        std::fs::copy(
+            nets.join(format!("{c}.osm.pbf")),
+            dir.path().join(format!("{c}.osm.pbf")),
+        )
+        .expect("copy");
+    }
+    let params = GenerateParams {
+        networks: dir.path().to_path_buf(),
+        train_graphs: 10,
+        test_cities: vec!["aberdeen".into()],
+        test_graphs: 6,
+        test_buckets: vec![25, 50],
+        seed: 3,
+        ..GenerateParams::default()
+    };
+    dataset::generate(&params, &indicatif::ProgressBar::hidden()).expect("generates")
+}
+
+#[test]
+fn every_baseline_covers_every_episode_and_the_oracle_is_best() {
+    let ds = small_dataset();
+    let graphs = eval::select_graphs(&ds, Split::Test, 25).expect("bucket 25");
+    let model = MacroModel::default();
+    let mut oracle_total = 0.0;
+    let mut greedy_total = 0.0;
+    for (e, record) in graphs.iter().enumerate() {
+        let g = EnvGraph::from_record(record);
+        let mut rng = ChaCha8Rng::seed_from_u64(e as u64);
+        let s = EpisodeSetup::draw(&g, 2, PassDist::Uniform(3), &model, &mut rng).expect("draw");
+        assert!(s.congestion.rho.iter().any(|&r| r > 0.0));
+        for name in policy::BASELINES {
+            let mut p = policy::baseline(name, 7).expect("known");
+            let r = Env::new(&g, s.clone())
+                .expect("valid")
+                .run(p.as_mut(), Execution::Async)
+                .unwrap_or_else(|err| panic!("{name}: {err}"));
+            // Full coverage: every segment entered at least as often as it needed.
+            let mut entered = vec![0u32; g.n];
+            for route in &r.routes {
+                for &v in route {
+                    entered[v] += 1;
+                }
+            }
+            for (v, (&got, &need)) in entered.iter().zip(&s.passes).enumerate() {
+                assert!(got >= need, "{name}: segment {v} under-mapped");
+            }
+            for (a, route) in r.routes.iter().enumerate() {
+                assert_eq!(
+                    route.first(),
+                    route.last(),
+                    "{name}: agent {a} returns home"
+                );
+            }
+            match name {
+                "oracle" => oracle_total += r.cost_h,
+                "greedy" => greedy_total += r.cost_h,
+                _ => {}
+            }
+        }
+    }
+    assert!(
+        oracle_total < greedy_total,
+        "oracle {oracle_total} vs greedy {greedy_total}"
+    );
+}
+
+#[test]
+fn eval_reports_every_method_on_the_same_draws() {
+    let ds = small_dataset();
+    let setting = Setting {
+        dataset: "small".into(),
+        split: Split::Test,
+        max_size: 25,
+        agents: 2,
+        methods: policy::BASELINES.iter().map(|s| s.to_string()).collect(),
+        passes: "uniform:3".into(),
+        traffic: TrafficKind::Macro,
+        episodes: Some(4),
+        seed: 11,
+    };
+    let bar = indicatif::ProgressBar::hidden();
+    let a = eval::run(&ds, &setting, &bar).expect("runs");
+    let b = eval::run(&ds, &setting, &bar).expect("runs");
+    assert_eq!(a.methods.len(), 4);
+    for (x, y) in a.methods.iter().zip(&b.methods) {
+        assert_eq!(
+            x.mean_cost_h, y.mean_cost_h,
+            "{}: same seed, same costs",
+            x.name
+        );
+        assert_eq!(x.episodes, 4);
+    }
+    let oracle = &a.methods[0];
+    assert_eq!(oracle.gap, Some(0.0));
+    assert!(a.methods.iter().all(|m| m.gap.is_some_and(|g| g >= -0.05)));
+    let json = serde_json::to_value(&a).expect("serialises");
+    assert!(json["setting"]["agents"] == 2);
+    for k in [
+        "name",
+        "mean_cost_h",
+        "gap",
+        "runtime_ms",
+        "gini",
+        "episodes",
+    ] {
+        assert!(json["methods"][0].get(k).is_some(), "{k}");
+    }
+    let mut bad = setting.clone();
+    bad.max_size = 40;
+    assert!(eval::run(&ds, &bad, &bar).is_err(), "no bucket of 40");
+    bad = setting.clone();
+    bad.methods = vec!["oracle".into(), "telepathy".into()];
+    assert!(eval::run(&ds, &bad, &bar).is_err());
+    bad = setting;
+    bad.agents = 0;
+    assert!(eval::run(&ds, &bad, &bar).is_err());
+    let _ = TrafficKind::None.model().name();
+    let _: &dyn TrafficModel = &MacroModel::default();
+}
