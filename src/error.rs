@@ -88,6 +88,28 @@ pub enum Error {
         /// Underlying serde error.
         source: serde_json::Error,
     },
+    /// A network or training failure (tensor shapes, numerical errors, bad weights).
+    #[error("model: {message}")]
+    Model {
+        /// What went wrong.
+        message: String,
+    },
+    /// A scenario file that cannot be used: the key and line say where.
+    #[error("{}:{line}: {message}", path.display())]
+    Scenario {
+        /// Scenario file.
+        path: PathBuf,
+        /// 1-based line of the offending key (0 if unknown).
+        line: usize,
+        /// What is wrong, naming the key.
+        message: String,
+    },
+    /// SUMO (netconvert, the simulation or the bridge to it) failed.
+    #[error("SUMO: {message}")]
+    Sumo {
+        /// What SUMO or the bridge reported.
+        message: String,
+    },
 }
 
 /// Result alias for the library.

@@ -1,4 +1,535 @@
 //! Bridge from marvin to SUMO's libsumo through an embedded Python interpreter (pyo3).
 //!
-//! Empty for now: the SUMO co-simulation issue fills it in. It is a separate crate so that the
-//! pyo3 build (which needs a Python interpreter) stays out of the core tool's dependency tree.
+//! libsumo is SUMO compiled into a Python extension: one simulation per process, driven by
+//! direct calls instead of TraCI's socket protocol. The bridge embeds CPython, puts the project's
+//! virtual environment on `sys.path`, imports libsumo, and exposes the calls the co-simulation
+//! loop needs. Per-step work goes through one helper function (`helper.py`) that steps SUMO and
+//! reads every watched vehicle in one interpreter crossing, so the bridge's cost does not grow
+//! with one Python call per vehicle.
+//!
+//! Every Python or SUMO exception becomes a [`BridgeError`] carrying SUMO's own message.
+
+use pyo3::prelude::*;
+use pyo3::types::{PyList, PyModule, PyTuple};
+use std::ffi::CString;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// The SUMO version `bridge/requirements.txt` pins; the bridge refuses any other.
+pub const SUMO_VERSION: &str = "1.28.0";
+
+/// The pinned requirements file, so the tool can create the venv without the source tree.
+pub const REQUIREMENTS: &str = include_str!("../requirements.txt");
+
+static HELPER: &str = include_str!("helper.py");
+
+/// libsumo holds one global simulation per process.
+static RUNNING: AtomicBool = AtomicBool::new(false);
+
+/// What can go wrong between marvin and SUMO.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    /// The virtual environment is missing or has no site-packages.
+    #[error("SUMO virtual environment {}: {message}", path.display())]
+    Venv {
+        /// Venv folder that was looked at.
+        path: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// The installed SUMO is not the pinned version.
+    #[error("SUMO version mismatch: {found} installed in {}, marvin needs {SUMO_VERSION} (run `marvin sumo setup`)", venv.display())]
+    Version {
+        /// Version libsumo reports.
+        found: String,
+        /// Venv it came from.
+        venv: PathBuf,
+    },
+    /// A libsumo call raised: SUMO's message is kept verbatim.
+    #[error("SUMO {call}: {message}")]
+    Sumo {
+        /// Which bridge call failed.
+        call: String,
+        /// SUMO's (or Python's) message.
+        message: String,
+    },
+    /// A second simulation was started in the same process.
+    #[error("a SUMO simulation is already running in this process (libsumo allows one)")]
+    AlreadyRunning,
+}
+
+/// Result alias of the bridge.
+pub type Result<T, E = BridgeError> = std::result::Result<T, E>;
+
+fn sumo_err(call: &str, py: Python<'_>, e: PyErr) -> BridgeError {
+    let kind = e
+        .get_type(py)
+        .name()
+        .map(|n| n.to_string())
+        .unwrap_or_default();
+    let value = e.value(py).to_string();
+    let message = if kind == "TraCIException" || kind == "FatalTraCIError" || kind.is_empty() {
+        value
+    } else {
+        format!("{kind}: {value}")
+    };
+    BridgeError::Sumo {
+        call: call.to_string(),
+        message,
+    }
+}
+
+/// Paths of a SUMO installation inside a virtual environment.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Install {
+    /// The venv folder.
+    pub venv: PathBuf,
+    /// Its `site-packages`.
+    pub site_packages: PathBuf,
+    /// SUMO_HOME (`site-packages/sumo`).
+    pub sumo_home: PathBuf,
+    /// Python version the venv was made with (from `pyvenv.cfg`).
+    pub venv_python: Option<String>,
+}
+
+impl Install {
+    /// Locates site-packages and SUMO_HOME in `venv` without starting Python.
+    pub fn locate(venv: &Path) -> Result<Install> {
+        let lib = venv.join("lib");
+        let entries = std::fs::read_dir(&lib).map_err(|e| BridgeError::Venv {
+            path: venv.to_path_buf(),
+            message: format!("cannot read {}: {e} (run `marvin sumo setup`)", lib.display()),
+        })?;
+        let mut site = None;
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let sp = e.path().join("site-packages");
+            if name.starts_with("python") && sp.is_dir() {
+                site = Some(sp);
+                break;
+            }
+        }
+        let site_packages = site.ok_or_else(|| BridgeError::Venv {
+            path: venv.to_path_buf(),
+            message: "no lib/python*/site-packages (run `marvin sumo setup`)".into(),
+        })?;
+        let sumo_home = site_packages.join("sumo");
+        if !sumo_home.join("bin").is_dir() {
+            return Err(BridgeError::Venv {
+                path: venv.to_path_buf(),
+                message: "eclipse-sumo is not installed (run `marvin sumo setup`)".into(),
+            });
+        }
+        let venv_python = std::fs::read_to_string(venv.join("pyvenv.cfg"))
+            .ok()
+            .and_then(|cfg| {
+                cfg.lines()
+                    .filter_map(|l| l.split_once('='))
+                    .find(|(k, _)| matches!(k.trim(), "version" | "version_info"))
+                    .map(|(_, v)| v.trim().to_string())
+            });
+        Ok(Install {
+            venv: venv.to_path_buf(),
+            site_packages,
+            sumo_home,
+            venv_python,
+        })
+    }
+
+    /// A SUMO command-line tool shipped with eclipse-sumo (`netconvert`, `sumo`, `duarouter`).
+    pub fn binary(&self, name: &str) -> PathBuf {
+        self.sumo_home.join("bin").join(name)
+    }
+
+    /// A Python tool under SUMO_HOME/tools (e.g. `randomTrips.py`).
+    pub fn tool(&self, name: &str) -> PathBuf {
+        self.sumo_home.join("tools").join(name)
+    }
+}
+
+/// Versions found when the bridge imported libsumo.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Versions {
+    /// `libsumo.__version__`.
+    pub libsumo: String,
+    /// SUMO's own version string (`libsumo.getVersion()`).
+    pub sumo: String,
+    /// Version of the embedded interpreter.
+    pub python: String,
+    /// Where libsumo was imported from.
+    pub libsumo_path: String,
+}
+
+/// One fleet vehicle as seen after a step: its edge (`:...` inside junctions, empty while
+/// teleporting) and its index along its current route.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct VehicleState {
+    /// Current edge id.
+    pub road: String,
+    /// Index of the current edge in the vehicle's route.
+    pub route_index: i32,
+}
+
+/// What one simulation step produced.
+#[derive(Debug, Clone, Default)]
+pub struct StepReport {
+    /// Simulation time after the step, seconds.
+    pub time: f64,
+    /// Seconds SUMO itself spent in `simulationStep` (measured inside Python).
+    pub sumo_s: f64,
+    /// Seconds the whole bridge call took (step, reads, conversions).
+    pub call_s: f64,
+    /// One entry per watched vehicle, `None` if it is not in the network.
+    pub vehicles: Vec<Option<VehicleState>>,
+    /// Vehicles that entered the network this step.
+    pub departed: Vec<String>,
+    /// Vehicles that left the network this step.
+    pub arrived: Vec<String>,
+    /// Vehicles that started a teleport this step.
+    pub teleport_start: Vec<String>,
+    /// Vehicles that ended a teleport this step.
+    pub teleport_end: Vec<String>,
+    /// Vehicles involved in a collision this step.
+    pub colliding: Vec<String>,
+    /// Vehicles in the network or still waiting to be inserted.
+    pub min_expected: i32,
+    /// Vehicles loaded this step.
+    pub loaded: i32,
+}
+
+/// How fleet vehicles are read each step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ReadMode {
+    /// `vehicle.getRoadID` / `getRouteIndex` per vehicle, inside the one helper call.
+    #[default]
+    Poll,
+    /// libsumo variable subscriptions, read with `getAllSubscriptionResults`.
+    Subscribe,
+}
+
+/// Imports libsumo from a venv and reports versions, without starting a simulation.
+pub fn probe(venv: &Path) -> Result<(Install, Versions)> {
+    let install = Install::locate(venv)?;
+    let versions = Python::attach(|py| -> Result<Versions> {
+        let helper = load_helper(py)?;
+        import(py, &helper, &install)
+    })?;
+    Ok((install, versions))
+}
+
+fn load_helper(py: Python<'_>) -> Result<Py<PyModule>> {
+    let code = CString::new(HELPER).map_err(|e| BridgeError::Sumo {
+        call: "load helper".into(),
+        message: e.to_string(),
+    })?;
+    let m = PyModule::from_code(py, &code, c"marvin_bridge_helper.py", c"marvin_bridge_helper")
+        .map_err(|e| sumo_err("load helper", py, e))?;
+    Ok(m.unbind())
+}
+
+fn import(py: Python<'_>, helper: &Py<PyModule>, install: &Install) -> Result<Versions> {
+    let site = install.site_packages.to_string_lossy().into_owned();
+    let home = install.sumo_home.to_string_lossy().into_owned();
+    let r = helper
+        .bind(py)
+        .call_method1("init", (site, home))
+        .map_err(|e| sumo_err("import libsumo", py, e))?;
+    let (libsumo, sumo, python, libsumo_path): (String, String, String, String) =
+        r.extract().map_err(|e| sumo_err("import libsumo", py, e))?;
+    Ok(Versions {
+        libsumo,
+        sumo,
+        python,
+        libsumo_path,
+    })
+}
+
+/// A running libsumo simulation. Closed on drop.
+pub struct Sumo {
+    helper: Py<PyModule>,
+    install: Install,
+    versions: Versions,
+    mode: ReadMode,
+    open: bool,
+    /// Total seconds spent in bridge calls (including SUMO's stepping).
+    pub call_s: f64,
+    /// Total seconds SUMO spent stepping.
+    pub sumo_s: f64,
+}
+
+impl std::fmt::Debug for Sumo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sumo")
+            .field("install", &self.install)
+            .field("versions", &self.versions)
+            .field("mode", &self.mode)
+            .finish()
+    }
+}
+
+impl Sumo {
+    /// Starts SUMO with command-line `args` (without the program name) from the venv's libsumo.
+    pub fn start(venv: &Path, args: &[String], mode: ReadMode) -> Result<Sumo> {
+        let install = Install::locate(venv)?;
+        if RUNNING.swap(true, Ordering::SeqCst) {
+            return Err(BridgeError::AlreadyRunning);
+        }
+        let started = Python::attach(|py| -> Result<(Py<PyModule>, Versions)> {
+            let helper = load_helper(py)?;
+            let versions = import(py, &helper, &install)?;
+            if versions.libsumo != SUMO_VERSION {
+                return Err(BridgeError::Version {
+                    found: versions.libsumo.clone(),
+                    venv: install.venv.clone(),
+                });
+            }
+            let mut full = vec![install.binary("sumo").to_string_lossy().into_owned()];
+            full.extend(args.iter().cloned());
+            helper
+                .bind(py)
+                .call_method1("start", (full,))
+                .map_err(|e| sumo_err("start", py, e))?;
+            Ok((helper, versions))
+        });
+        match started {
+            Ok((helper, versions)) => Ok(Sumo {
+                helper,
+                install,
+                versions,
+                mode,
+                open: true,
+                call_s: 0.0,
+                sumo_s: 0.0,
+            }),
+            Err(e) => {
+                RUNNING.store(false, Ordering::SeqCst);
+                Err(e)
+            }
+        }
+    }
+
+    /// Versions of the imported libsumo and interpreter.
+    pub fn versions(&self) -> &Versions {
+        &self.versions
+    }
+
+    /// Paths of the installation in use.
+    pub fn install(&self) -> &Install {
+        &self.install
+    }
+
+    /// How fleet vehicles are read.
+    pub fn mode(&self) -> ReadMode {
+        self.mode
+    }
+
+    /// Advances one step and reads the watched vehicles and the step's event lists.
+    pub fn step(&mut self, watch: &[String]) -> Result<StepReport> {
+        let t0 = Instant::now();
+        let mode = match self.mode {
+            ReadMode::Poll => 0,
+            ReadMode::Subscribe => 1,
+        };
+        let mut rep = Python::attach(|py| -> Result<StepReport> {
+            let ids = PyList::new(py, watch).map_err(|e| sumo_err("step", py, e))?;
+            let r = self
+                .helper
+                .bind(py)
+                .call_method1("step", (ids, mode))
+                .map_err(|e| sumo_err("step", py, e))?;
+            let t = r.cast::<PyTuple>().map_err(|e| BridgeError::Sumo {
+                call: "step".into(),
+                message: e.to_string(),
+            })?;
+            let get = |i: usize| t.get_item(i).map_err(|e| sumo_err("step", py, e));
+            let ex = |e: PyErr| sumo_err("step", py, e);
+            let states: Vec<Option<(String, i32)>> = get(2)?.extract().map_err(ex)?;
+            Ok(StepReport {
+                time: get(0)?.extract().map_err(ex)?,
+                sumo_s: get(1)?.extract().map_err(ex)?,
+                call_s: 0.0,
+                vehicles: states
+                    .into_iter()
+                    .map(|s| s.map(|(road, route_index)| VehicleState { road, route_index }))
+                    .collect(),
+                departed: get(3)?.extract().map_err(ex)?,
+                arrived: get(4)?.extract().map_err(ex)?,
+                teleport_start: get(5)?.extract().map_err(ex)?,
+                teleport_end: get(6)?.extract().map_err(ex)?,
+                colliding: get(7)?.extract().map_err(ex)?,
+                min_expected: get(8)?.extract().map_err(ex)?,
+                loaded: get(9)?.extract().map_err(ex)?,
+            })
+        })?;
+        rep.call_s = t0.elapsed().as_secs_f64();
+        self.call_s += rep.call_s;
+        self.sumo_s += rep.sumo_s;
+        Ok(rep)
+    }
+
+    fn call<A>(&mut self, name: &str, what: &str, args: A) -> Result<Py<PyAny>>
+    where
+        A: for<'py> pyo3::call::PyCallArgs<'py>,
+    {
+        let t0 = Instant::now();
+        let r = Python::attach(|py| {
+            self.helper
+                .bind(py)
+                .call_method1(name, args)
+                .map(|b| b.unbind())
+                .map_err(|e| sumo_err(what, py, e))
+        });
+        self.call_s += t0.elapsed().as_secs_f64();
+        r
+    }
+
+    /// Evaluates `libsumo.<domain>.<func>(*args)`, e.g. `("vehicle", "setRoute", (id, edges))`.
+    fn libsumo<A>(&mut self, domain: &str, func: &str, args: A) -> Result<Py<PyAny>>
+    where
+        A: for<'py> pyo3::call::PyCallArgs<'py>,
+    {
+        let t0 = Instant::now();
+        let what = format!("{domain}.{func}");
+        let r = Python::attach(|py| {
+            let ls = self
+                .helper
+                .bind(py)
+                .getattr("ls")
+                .map_err(|e| sumo_err(&what, py, e))?;
+            ls.getattr(domain)
+                .and_then(|d| d.call_method1(func, args))
+                .map(|b| b.unbind())
+                .map_err(|e| sumo_err(&what, py, e))
+        });
+        self.call_s += t0.elapsed().as_secs_f64();
+        r
+    }
+
+    fn extract<T>(&self, what: &str, v: Py<PyAny>) -> Result<T>
+    where
+        T: for<'a, 'py> FromPyObject<'a, 'py>,
+    {
+        Python::attach(|py| {
+            v.bind(py)
+                .extract::<T>()
+                .map_err(|e| BridgeError::Sumo {
+                    call: what.to_string(),
+                    message: e.into().to_string(),
+                })
+        })
+    }
+
+    /// Simulation time, seconds.
+    pub fn time(&mut self) -> Result<f64> {
+        let v = self.libsumo("simulation", "getTime", ())?;
+        self.extract("simulation.getTime", v)
+    }
+
+    /// Defines a vehicle type copied from SUMO's default passenger car, with a colour.
+    pub fn add_type(&mut self, id: &str, rgba: [u8; 4]) -> Result<()> {
+        self.call("add_type", "vehicletype.copy", (id, rgba.to_vec()))?;
+        Ok(())
+    }
+
+    /// Inserts a vehicle on the first edge of `edges` (a new route `route_id`), departing `depart`
+    /// (`"now"` or seconds), from the start of the edge at speed 0.
+    pub fn add_vehicle(
+        &mut self,
+        id: &str,
+        route_id: &str,
+        edges: &[String],
+        vtype: &str,
+        depart: &str,
+    ) -> Result<()> {
+        self.call(
+            "add",
+            &format!("vehicle.add({id})"),
+            (id, route_id, edges.to_vec(), vtype, depart),
+        )?;
+        Ok(())
+    }
+
+    /// Subscribes to a vehicle's edge and route index (for [`ReadMode::Subscribe`]).
+    pub fn subscribe(&mut self, id: &str) -> Result<()> {
+        self.call("subscribe", &format!("vehicle.subscribe({id})"), (id,))?;
+        Ok(())
+    }
+
+    /// Replaces a vehicle's route; the first edge must be the one it is on.
+    pub fn set_route(&mut self, id: &str, edges: &[String]) -> Result<()> {
+        self.libsumo("vehicle", "setRoute", (id, edges.to_vec()))?;
+        Ok(())
+    }
+
+    /// Lets SUMO route a vehicle to a new destination edge by its own router.
+    pub fn change_target(&mut self, id: &str, edge: &str) -> Result<()> {
+        self.libsumo("vehicle", "changeTarget", (id, edge))?;
+        Ok(())
+    }
+
+    /// Removes a vehicle from the network (reason: SUMO's REMOVE_VAPORIZED).
+    pub fn remove_vehicle(&mut self, id: &str) -> Result<()> {
+        self.libsumo("vehicle", "remove", (id, 2))?;
+        Ok(())
+    }
+
+    /// A vehicle's current edge.
+    pub fn road_id(&mut self, id: &str) -> Result<String> {
+        let v = self.libsumo("vehicle", "getRoadID", (id,))?;
+        self.extract("vehicle.getRoadID", v)
+    }
+
+    /// A vehicle's index along its route.
+    pub fn route_index(&mut self, id: &str) -> Result<i32> {
+        let v = self.libsumo("vehicle", "getRouteIndex", (id,))?;
+        self.extract("vehicle.getRouteIndex", v)
+    }
+
+    /// A vehicle's current route.
+    pub fn route(&mut self, id: &str) -> Result<Vec<String>> {
+        let v = self.libsumo("vehicle", "getRoute", (id,))?;
+        self.extract("vehicle.getRoute", v)
+    }
+
+    /// A vehicle's position along its lane, metres.
+    pub fn lane_position(&mut self, id: &str) -> Result<f64> {
+        let v = self.libsumo("vehicle", "getLanePosition", (id,))?;
+        self.extract("vehicle.getLanePosition", v)
+    }
+
+    /// Every vehicle id in the network.
+    pub fn vehicle_ids(&mut self) -> Result<Vec<String>> {
+        let v = self.libsumo("vehicle", "getIDList", ())?;
+        self.extract("vehicle.getIDList", v)
+    }
+
+    /// Current mean speed on an edge (m/s).
+    pub fn edge_mean_speed(&mut self, edge: &str) -> Result<f64> {
+        let v = self.libsumo("edge", "getLastStepMeanSpeed", (edge,))?;
+        self.extract("edge.getLastStepMeanSpeed", v)
+    }
+
+    /// SUMO's current estimate of an edge's travel time (s).
+    pub fn edge_travel_time(&mut self, edge: &str) -> Result<f64> {
+        let v = self.libsumo("edge", "getTraveltime", (edge,))?;
+        self.extract("edge.getTraveltime", v)
+    }
+
+    /// Ends the simulation (writes SUMO's output files). Safe to call twice.
+    pub fn close(&mut self) -> Result<()> {
+        if !self.open {
+            return Ok(());
+        }
+        self.open = false;
+        RUNNING.store(false, Ordering::SeqCst);
+        self.call("close", "close", ())?;
+        Ok(())
+    }
+}
+
+impl Drop for Sumo {
+    fn drop(&mut self) {
+        let _ = self.close();
+    }
+}

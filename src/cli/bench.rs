@@ -150,8 +150,8 @@ pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
                     println!(
                         "{:<44} {:>9} {:>8} {:>10.1} {:>10.1}",
                         r["file"].as_str().unwrap_or(""),
-                        r["bytes"],
-                        r["scc_segments"],
+                        r["bytes"].as_u64().unwrap_or(0),
+                        r["scc_segments"].as_u64().unwrap_or(0),
                         r["median_ms"].as_f64().unwrap_or(0.0),
                         r["max_ms"].as_f64().unwrap_or(0.0)
                     );

@@ -8,6 +8,9 @@
 //!   reversed (this includes the plain relocate move).
 //! - Exchange: swap two visits, in the same or different routes.
 //! - 2-opt: reverse a stretch of one route.
+//! - Re-rooting: read a route as a cycle of sites and open it at its best edge for its own depot
+//!   or, exchanging whole routes, for another vehicle's depot. Handing a whole tour to the vehicle
+//!   whose start lies on it is one move here but dozens of uphill steps for the other moves.
 
 use super::search::Sol;
 use super::Model;
@@ -65,6 +68,9 @@ pub(crate) fn improve(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool
             moved = true;
         }
         while two_opt(model, sol, buf) {
+            moved = true;
+        }
+        while reroot(model, sol, buf) {
             moved = true;
         }
         if !moved {
@@ -263,6 +269,83 @@ fn two_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let (_, a, i, j) = best;
     sol.routes[a][i..=j].reverse();
     buf.refresh(model, sol, a);
+    sol.total = sol.cost.iter().sum();
+    true
+}
+
+/// Cheapest way to open the cycle of route `r`'s sites for `depot`: (cost, index of the first
+/// site after the depot). An empty route costs 0.
+fn best_rooting(model: &Model, r: &[u32], f: &[f64], depot: u32) -> (f64, usize) {
+    let m = r.len() - 2;
+    match m {
+        0 => (0.0, 1),
+        1 => (model.c(depot, r[1]) + model.c(r[1], depot), 1),
+        _ => {
+            // Legs between sites along the route plus the closing leg make the cycle.
+            let ring = f[m] - f[1] + model.c(r[m], r[1]);
+            let mut best = (f64::INFINITY, 1);
+            for i in 1..=m {
+                let (x, y) = (r[i], if i == m { r[1] } else { r[i + 1] });
+                let c = ring - model.c(x, y) + model.c(x, depot) + model.c(depot, y);
+                if c < best.0 {
+                    best = (c, if i == m { 1 } else { i + 1 });
+                }
+            }
+            best
+        }
+    }
+}
+
+/// Best re-rooting of one route at its own depot, or exchange of two whole routes (each opened
+/// at its best edge for its new depot).
+fn reroot(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let v = sol.routes.len();
+    // (delta, a, b, first site index of a's cycle for b's depot, and of b's cycle for a's)
+    let mut best = (-MIN_GAIN, 0, 0, 0, 0);
+    for a in 0..v {
+        let ra = &sol.routes[a];
+        if ra.len() > 3 {
+            let (c, i) = best_rooting(model, ra, &buf.fwd[a], ra[0]);
+            let delta = c - sol.cost[a];
+            if delta < best.0 {
+                best = (delta, a, a, i, i);
+            }
+        }
+        for b in a + 1..v {
+            let rb = &sol.routes[b];
+            if ra.len() == 2 && rb.len() == 2 {
+                continue;
+            }
+            let (ca, ia) = best_rooting(model, ra, &buf.fwd[a], rb[0]);
+            let (cb, ib) = best_rooting(model, rb, &buf.fwd[b], ra[0]);
+            let delta = ca + cb - sol.cost[a] - sol.cost[b];
+            if delta < best.0 {
+                best = (delta, a, b, ia, ib);
+            }
+        }
+    }
+    if best.0 >= -MIN_GAIN {
+        return false;
+    }
+    let (_, a, b, ia, ib) = best;
+    let opened = |r: &[u32], i: usize, depot: u32| -> Vec<u32> {
+        let m = r.len() - 2;
+        let mut out = Vec::with_capacity(m + 2);
+        out.push(depot);
+        out.extend_from_slice(&r[i..=m]);
+        out.extend_from_slice(&r[1..i]);
+        out.push(depot);
+        out
+    };
+    let (da, db) = (sol.routes[a][0], sol.routes[b][0]);
+    let new_b = opened(&sol.routes[a], ia, db);
+    let new_a = opened(&sol.routes[b], ib, da);
+    sol.routes[a] = new_a;
+    sol.routes[b] = new_b;
+    buf.refresh(model, sol, a);
+    if b != a {
+        buf.refresh(model, sol, b);
+    }
     sol.total = sol.cost.iter().sum();
     true
 }

@@ -67,6 +67,8 @@ struct Context<'a> {
     neighbours: Vec<Vec<u32>>,
     /// Cheapest out-and-back time from any depot, for the far / close insertion orders.
     home: Vec<f64>,
+    /// Vehicles by increasing cost of a greedy tour that serves every site alone.
+    solo: Vec<usize>,
 }
 
 impl<'a> Context<'a> {
@@ -91,17 +93,28 @@ impl<'a> Context<'a> {
                 others.into_iter().map(|(_, b)| b).collect()
             })
             .collect();
-        let home = (0..s as u32)
+        let home: Vec<f64> = (0..s as u32)
             .map(|a| {
                 (0..model.v)
                     .map(|k| model.c(model.depot(k), a) + model.c(a, model.depot(k)))
                     .fold(f64::INFINITY, f64::min)
             })
             .collect();
+        let mut far_first: Vec<u32> = (0..s as u32).collect();
+        far_first.sort_by(|a, b| home[*b as usize].total_cmp(&home[*a as usize]).then(a.cmp(b)));
+        let mut solo: Vec<(f64, usize)> = (0..model.v)
+            .map(|k| {
+                let mut sol = Sol::empty(model);
+                recreate(model, &mut sol, &far_first, Some(k), &mut Blink::never(), None);
+                (sol.total, k)
+            })
+            .collect();
+        solo.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         Context {
             model,
             neighbours,
             home,
+            solo: solo.into_iter().map(|(_, k)| k).collect(),
         }
     }
 }
@@ -116,7 +129,11 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
             break;
         }
         let mut rng = ChaCha8Rng::seed_from_u64(restart_seed(opts.seed, r as u64));
-        let sol = anneal(&ctx, opts.max_iterations, deadline, &mut rng, &mut ls);
+        // Which vehicles serve the sites is the stickiest decision (a whole tour rarely moves
+        // to another vehicle step by step), so restarts after the first begin from one
+        // vehicle serving everything, the most promising vehicles first.
+        let only = (r > 0 && model.v > 1).then(|| ctx.solo[(r - 1) % model.v]);
+        let sol = anneal(&ctx, only, opts.max_iterations, deadline, &mut rng, &mut ls);
         if best.as_ref().is_none_or(|b| sol.total < b.total) {
             best = Some(sol);
         }
@@ -135,9 +152,11 @@ fn restart_seed(seed: u64, r: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// One restart: construction, local search, then annealed ruin and recreate.
+/// One restart: construction (into vehicle `only` if given), local search, then annealed ruin
+/// and recreate.
 fn anneal(
     ctx: &Context,
+    only: Option<usize>,
     iterations: usize,
     deadline: Instant,
     rng: &mut ChaCha8Rng,
@@ -148,7 +167,7 @@ fn anneal(
     let mut order: Vec<u32> = (0..model.s as u32).collect();
     order.shuffle(rng);
     let mut blink = Blink::new(rng);
-    recreate(model, &mut cur, &order, &mut blink, rng);
+    recreate(model, &mut cur, &order, only, &mut blink, Some(rng));
     cur.recompute(model);
     local_search::improve(model, &mut cur, ls);
 
@@ -169,7 +188,7 @@ fn anneal(
         cand.clone_from(&cur);
         ruin(ctx, &mut cand, &place, &mut ruined, &mut removed, rng);
         sort_for_insertion(ctx, &mut removed, rng);
-        recreate(model, &mut cand, &removed, &mut blink, rng);
+        recreate(model, &mut cand, &removed, None, &mut blink, Some(rng));
         cand.recompute(model);
         // 1 - U lies in (0, 1], so the threshold is finite and never negative.
         let threshold = -temperature * (1.0 - rng.random::<f64>()).ln();
@@ -294,6 +313,11 @@ impl Blink {
         }
     }
 
+    /// Never skips (deterministic insertion).
+    fn never() -> Self {
+        Blink { left: u64::MAX }
+    }
+
     fn draw(rng: &mut ChaCha8Rng) -> u64 {
         let u = 1.0 - rng.random::<f64>();
         (u.ln() / (1.0 - BLINK_RATE).ln()) as u64
@@ -301,9 +325,11 @@ impl Blink {
 
     /// True when this position is skipped.
     #[inline]
-    fn skip(&mut self, rng: &mut ChaCha8Rng) -> bool {
+    fn skip(&mut self, rng: &mut Option<&mut ChaCha8Rng>) -> bool {
         if self.left == 0 {
-            self.left = Self::draw(rng);
+            if let Some(rng) = rng {
+                self.left = Self::draw(rng);
+            }
             true
         } else {
             self.left -= 1;
@@ -312,14 +338,24 @@ impl Blink {
     }
 }
 
-/// Greedy cheapest insertion of `sites`, in order, with blinks; route costs are updated
-/// incrementally (the caller recomputes them exactly afterwards).
-fn recreate(model: &Model, sol: &mut Sol, sites: &[u32], blink: &mut Blink, rng: &mut ChaCha8Rng) {
+/// Greedy cheapest insertion of `sites`, in order, into every route or only route `only`, with
+/// blinks; route costs are updated incrementally (the caller recomputes them exactly afterwards).
+fn recreate(
+    model: &Model,
+    sol: &mut Sol,
+    sites: &[u32],
+    only: Option<usize>,
+    blink: &mut Blink,
+    mut rng: Option<&mut ChaCha8Rng>,
+) {
     for &x in sites {
         let mut best = (f64::INFINITY, 0usize, 0usize);
         for (k, r) in sol.routes.iter().enumerate() {
+            if only.is_some_and(|o| o != k) {
+                continue;
+            }
             for (p, w) in r.windows(2).enumerate() {
-                if blink.skip(rng) {
+                if blink.skip(&mut rng) {
                     continue;
                 }
                 let delta = model.c(w[0], x) + model.c(x, w[1]) - model.c(w[0], w[1]);

@@ -1,0 +1,618 @@
+//! The MARVIN network of SPEC §5 in candle: encoder, K value iterations of pairwise attention
+//! fused with the dense adjacency through the MLP g, a 2-layer LSTM over nodes, the masked value
+//! decoder, the message head and the attention over the agents' messages.
+//!
+//! Tensors are batched over graphs padded to the largest n: node tensors are (B, n, ·), pair
+//! tensors (B, n, n[, 16]). Padded columns get a −1e9 bias before every softmax, so a padded or
+//! forbidden node never receives weight; padded rows compute junk that nothing reads.
+//!
+//! Choices the paper leaves open, fixed here:
+//! - W (edge weights) is divided by the graph's largest edge weight, so it lies in [0, 1] like
+//!   the other inputs of g; A is `(D − mean) / std` over all n² entries (population std, 0 → 1).
+//! - Q Kᵀ and the message attention are scaled by 1/√16 (transformer convention): at
+//!   initialisation the logits stay O(1).
+//! - The LSTM state starts at zero for every decision and carries across the K iterations.
+//! - The message is computed from X^(K) of the decision the agent just took.
+//! - `Gat`: attention with the binary adjacency (self-loops added) as g's third input and the
+//!   softmax restricted to neighbours. `Gvin`: no attention (Q Kᵀ replaced by 0), binary
+//!   adjacency, neighbour-restricted softmax, plain residual update without LSTM.
+
+mod policy;
+mod weights;
+
+pub use policy::{MarvinPolicy, PolicyOptions};
+pub use weights::{load, load_bytes, save, save_bytes, to_bytes};
+
+use crate::env::graph::EnvGraph;
+use crate::env::NODE_FEATURES;
+use crate::error::{Error, Result};
+use candle_core::{DType, Device, Tensor, Var, D};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Width of the node encodings.
+pub const HIDDEN: usize = 16;
+/// Communication channels per node.
+pub const CHANNELS: usize = 16;
+/// Hidden width of the pairwise MLP g.
+pub const G_HIDDEN: usize = 16;
+/// Bias added to forbidden logits before a softmax (exp underflows to exactly 0).
+const NEG: f64 = -1e9;
+/// Pairs per block of the chunked pairwise step (64 MiB of f32 per 16-wide pair tensor).
+pub const PAIRS_PER_BLOCK: usize = 1 << 20;
+
+/// Which network (the ablations of paper Table 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// Attention fused with the dense adjacency, LSTM update.
+    Marvin,
+    /// As Marvin, residual update without the LSTM.
+    Nolstm,
+    /// Attention on the binary adjacency only.
+    Gat,
+    /// Graph value iteration: edge-weight kernel on the binary adjacency, no attention.
+    Gvin,
+}
+
+/// How an agent aggregates the fleet's messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Comm {
+    /// Attention over agents per node.
+    Att,
+    /// Mean of the messages.
+    Mean,
+    /// Element-wise max of the messages.
+    Max,
+    /// No communication: U = 0.
+    None,
+}
+
+/// Everything that defines a network's shape; stored with its weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Network variant.
+    pub variant: Variant,
+    /// Communication module.
+    pub comm: Comm,
+    /// Value iterations K used in training (evaluation may run more).
+    pub iterations: usize,
+    /// Node encoding width (16).
+    pub hidden: usize,
+    /// Message channels (16).
+    pub channels: usize,
+    /// Seed of the initial weights.
+    pub seed: u64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            variant: Variant::Marvin,
+            comm: Comm::Att,
+            iterations: 5,
+            hidden: HIDDEN,
+            channels: CHANNELS,
+            seed: 0,
+        }
+    }
+}
+
+/// A linear layer x W + b with W stored (in, out).
+#[derive(Debug, Clone)]
+pub(crate) struct Lin {
+    pub(crate) w: Var,
+    pub(crate) b: Var,
+}
+
+impl Lin {
+    /// Applies the layer over the last axis of a tensor of any rank.
+    fn fwd(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let last = dims[dims.len() - 1];
+        let rows = x.elem_count() / last.max(1);
+        let out = self.w.dims()[1];
+        let y = x
+            .reshape((rows, last))?
+            .matmul(self.w.as_tensor())?
+            .broadcast_add(self.b.as_tensor())?;
+        let mut shape = dims;
+        let k = shape.len() - 1;
+        shape[k] = out;
+        y.reshape(shape)
+    }
+}
+
+/// The network's parameters and configuration.
+#[derive(Debug, Clone)]
+pub struct Marvin {
+    /// Shape of the network.
+    pub config: ModelConfig,
+    pub(crate) enc: Lin,
+    pub(crate) q: Lin,
+    pub(crate) k: Lin,
+    pub(crate) v: Lin,
+    pub(crate) g1: Lin,
+    pub(crate) g2: Lin,
+    pub(crate) g3: Lin,
+    pub(crate) lstm: [LstmLayer; 2],
+    pub(crate) dec: Lin,
+    pub(crate) msg: Lin,
+    pub(crate) cq: Lin,
+    pub(crate) ck: Lin,
+    pub(crate) cv: Lin,
+    dtype: DType,
+    device: Device,
+}
+
+/// One LSTM layer: gates = x W_ih + h W_hh + b, gate order i, f, g, o.
+#[derive(Debug, Clone)]
+pub(crate) struct LstmLayer {
+    pub(crate) wih: Var,
+    pub(crate) whh: Var,
+    pub(crate) b: Var,
+}
+
+/// Static per-batch graph tensors: the inputs of g that do not change during an episode.
+#[derive(Debug, Clone)]
+pub struct GraphBatch {
+    /// Graphs in the batch.
+    pub b: usize,
+    /// Padded node count.
+    pub n: usize,
+    /// Real node count of each graph.
+    pub sizes: Vec<usize>,
+    /// W / max W, (B, n, n).
+    pub weight: Tensor,
+    /// Dense adjacency A (Marvin, NoLstm) or binary adjacency with self-loops (Gat, Gvin).
+    pub adj: Tensor,
+    /// 0 where node i may attend to j, −1e9 elsewhere, (B, n, n).
+    pub pair_bias: Tensor,
+}
+
+/// Per-graph model inputs computed once from the static graph (row-major n × n).
+#[derive(Debug, Clone)]
+pub struct GraphInput {
+    /// Nodes.
+    pub n: usize,
+    /// Edge weights divided by the largest one, 0 where no edge.
+    pub weight: Vec<f32>,
+    /// (D − mean) / std.
+    pub dense: Vec<f32>,
+    /// 1 where an edge i → j exists or i == j.
+    pub binary: Vec<f32>,
+}
+
+impl GraphInput {
+    /// Derives W, A and the binary adjacency from an environment graph.
+    pub fn from_env_graph(g: &EnvGraph) -> Self {
+        let n = g.n;
+        let mut weight = vec![0.0f32; n * n];
+        let mut binary = vec![0.0f32; n * n];
+        let wmax = g
+            .out_edges
+            .iter()
+            .flatten()
+            .map(|&(_, w)| w)
+            .fold(0.0f64, f64::max);
+        for (u, succ) in g.out_edges.iter().enumerate() {
+            for &(v, w) in succ {
+                weight[u * n + v] = if wmax > 0.0 { (w / wmax) as f32 } else { 0.0 };
+                binary[u * n + v] = 1.0;
+            }
+            binary[u * n + u] = 1.0;
+        }
+        let count = (n * n) as f64;
+        let d = &g.dist_s;
+        let mean = d.iter().sum::<f64>() / count.max(1.0);
+        let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / count.max(1.0);
+        let std = if var > 0.0 { var.sqrt() } else { 1.0 };
+        let mut dense = vec![0.0f32; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                dense[i * n + j] = ((d[(i, j)] - mean) / std) as f32;
+            }
+        }
+        GraphInput {
+            n,
+            weight,
+            dense,
+            binary,
+        }
+    }
+}
+
+/// What one forward pass returns.
+#[derive(Debug, Clone)]
+pub struct Forward {
+    /// Final encodings X^(K), (B, n, 16).
+    pub enc: Tensor,
+    /// Masked values (logits), (B, n): −1e9 where the node may not be chosen.
+    pub logits: Tensor,
+}
+
+/// Wraps a candle error as the library's model error.
+pub fn model_err(e: candle_core::Error) -> Error {
+    Error::Model {
+        message: e.to_string(),
+    }
+}
+
+/// Softmax over the last axis; the max is detached since the softmax does not depend on it.
+pub fn softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
+    let m = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&m)?.exp()?;
+    e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+}
+
+/// Log-softmax over the last axis.
+pub fn log_softmax_last(x: &Tensor) -> candle_core::Result<Tensor> {
+    let m = x.max_keepdim(D::Minus1)?.detach();
+    let d = x.broadcast_sub(&m)?;
+    let lse = d.exp()?.sum_keepdim(D::Minus1)?.log()?;
+    d.broadcast_sub(&lse)
+}
+
+fn sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
+    // Written with primitive ops so that f64 gradient checks run through it too.
+    (x.neg()?.exp()? + 1.0)?.recip()
+}
+
+impl Marvin {
+    /// A freshly initialised network (uniform ±1/√fan_in, seeded by `config.seed`).
+    pub fn new(config: ModelConfig, dtype: DType, device: &Device) -> Result<Self> {
+        if config.hidden != HIDDEN || config.channels != CHANNELS {
+            return Err(Error::Model {
+                message: format!(
+                    "only hidden = {HIDDEN} and channels = {CHANNELS} are supported, not {} and {}",
+                    config.hidden, config.channels
+                ),
+            });
+        }
+        if config.iterations == 0 {
+            return Err(Error::Model {
+                message: "iterations must be at least 1".into(),
+            });
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        let mut mk = |rows: usize, cols: usize, fan_in: usize| -> Result<Var> {
+            let bound = 1.0 / (fan_in as f64).sqrt();
+            let data: Vec<f64> = (0..rows * cols)
+                .map(|_| rng.random_range(-bound..bound))
+                .collect();
+            let t = Tensor::from_vec(data, (rows, cols), device)
+                .and_then(|t| t.to_dtype(dtype))
+                .map_err(model_err)?;
+            Var::from_tensor(&t).map_err(model_err)
+        };
+        let h = HIDDEN;
+        let mut lin = |i: usize, o: usize| -> Result<Lin> {
+            let w = mk(i, o, i)?;
+            let b = mk(1, o, i)?;
+            let b = Var::from_tensor(&b.as_tensor().reshape(o).map_err(model_err)?)
+                .map_err(model_err)?;
+            Ok(Lin { w, b })
+        };
+        let enc = lin(NODE_FEATURES + CHANNELS, h)?;
+        let q = lin(h, h)?;
+        let k = lin(h, h)?;
+        let v = lin(h, h)?;
+        let g1 = lin(3, G_HIDDEN)?;
+        let g2 = lin(G_HIDDEN, G_HIDDEN)?;
+        let g3 = lin(G_HIDDEN, 1)?;
+        let mut layers = Vec::new();
+        for _ in 0..2 {
+            let a = lin(h, 4 * h)?;
+            let c = lin(h, 4 * h)?;
+            layers.push(LstmLayer {
+                wih: a.w,
+                whh: c.w,
+                b: a.b,
+            });
+        }
+        let dec = lin(h, 1)?;
+        let msg = lin(h, CHANNELS)?;
+        let cq = lin(CHANNELS, CHANNELS)?;
+        let ck = lin(CHANNELS, CHANNELS)?;
+        let cv = lin(CHANNELS, CHANNELS)?;
+        let l1 = layers.pop();
+        let l0 = layers.pop();
+        let (Some(l0), Some(l1)) = (l0, l1) else {
+            unreachable!("two layers were pushed")
+        };
+        Ok(Marvin {
+            config,
+            enc,
+            q,
+            k,
+            v,
+            g1,
+            g2,
+            g3,
+            lstm: [l0, l1],
+            dec,
+            msg,
+            cq,
+            ck,
+            cv,
+            dtype,
+            device: device.clone(),
+        })
+    }
+
+    /// Element type of the parameters.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// Device of the parameters.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Every parameter with its stable name (the safetensors keys).
+    pub fn named_vars(&self) -> Vec<(String, &Var)> {
+        let mut out: Vec<(String, &Var)> = Vec::new();
+        for (name, l) in [
+            ("enc", &self.enc),
+            ("q", &self.q),
+            ("k", &self.k),
+            ("v", &self.v),
+            ("g1", &self.g1),
+            ("g2", &self.g2),
+            ("g3", &self.g3),
+            ("dec", &self.dec),
+            ("msg", &self.msg),
+            ("cq", &self.cq),
+            ("ck", &self.ck),
+            ("cv", &self.cv),
+        ] {
+            out.push((format!("{name}.w"), &l.w));
+            out.push((format!("{name}.b"), &l.b));
+        }
+        for (i, l) in self.lstm.iter().enumerate() {
+            out.push((format!("lstm{i}.wih"), &l.wih));
+            out.push((format!("lstm{i}.whh"), &l.whh));
+            out.push((format!("lstm{i}.b"), &l.b));
+        }
+        out
+    }
+
+    /// Number of scalar parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.named_vars().iter().map(|(_, v)| v.elem_count()).sum()
+    }
+
+    /// Whether the variant uses the binary adjacency instead of the dense matrix.
+    fn binary_adjacency(&self) -> bool {
+        matches!(self.config.variant, Variant::Gat | Variant::Gvin)
+    }
+
+    /// Pads and stacks the static inputs of several graphs into one batch.
+    pub fn batch(&self, graphs: &[&GraphInput]) -> Result<GraphBatch> {
+        let b = graphs.len();
+        let n = graphs.iter().map(|g| g.n).max().unwrap_or(0);
+        if b == 0 || n == 0 {
+            return Err(Error::Model {
+                message: "a batch needs at least one non-empty graph".into(),
+            });
+        }
+        let binary = self.binary_adjacency();
+        let mut weight = vec![0.0f32; b * n * n];
+        let mut adj = vec![0.0f32; b * n * n];
+        let mut bias = vec![NEG as f32; b * n * n];
+        for (k, g) in graphs.iter().enumerate() {
+            let m = g.n;
+            for i in 0..m {
+                for j in 0..m {
+                    let dst = k * n * n + i * n + j;
+                    let src = i * m + j;
+                    weight[dst] = g.weight[src];
+                    adj[dst] = if binary { g.binary[src] } else { g.dense[src] };
+                    if !binary || g.binary[src] > 0.0 {
+                        bias[dst] = 0.0;
+                    }
+                }
+            }
+        }
+        let mk = |v: Vec<f32>| {
+            Tensor::from_vec(v, (b, n, n), &self.device)
+                .and_then(|t| t.to_dtype(self.dtype))
+                .map_err(model_err)
+        };
+        Ok(GraphBatch {
+            b,
+            n,
+            sizes: graphs.iter().map(|g| g.n).collect(),
+            weight: mk(weight)?,
+            adj: mk(adj)?,
+            pair_bias: mk(bias)?,
+        })
+    }
+
+    /// The static part of g's first layer, W w₁ + A w₂ + b₁, (B, n, n, 16): computed once per
+    /// batch of episodes since neither W nor A changes during one.
+    pub fn prepare(&self, gb: &GraphBatch) -> Result<Tensor> {
+        self.static_pairs(&gb.weight, &gb.adj).map_err(model_err)
+    }
+
+    fn static_pairs(&self, weight: &Tensor, adj: &Tensor) -> candle_core::Result<Tensor> {
+        let w1 = self.g1.w.as_tensor();
+        let ww = w1.narrow(0, 1, 1)?.flatten_all()?;
+        let wa = w1.narrow(0, 2, 1)?.flatten_all()?;
+        weight
+            .unsqueeze(D::Minus1)?
+            .broadcast_mul(&ww)?
+            .broadcast_add(&adj.unsqueeze(D::Minus1)?.broadcast_mul(&wa)?)?
+            .broadcast_add(self.g1.b.as_tensor())
+    }
+
+    /// g over every pair, masked and soft-maxed over j: the fused attention rows, (…, n).
+    /// `att` is (…, n), `s1` the static first-layer part (…, n, 16), `bias` (…, n).
+    pub fn fuse(&self, att: &Tensor, s1: &Tensor, bias: &Tensor) -> candle_core::Result<Tensor> {
+        let wt = self.g1.w.as_tensor().narrow(0, 0, 1)?.flatten_all()?;
+        let h1 = att
+            .unsqueeze(D::Minus1)?
+            .broadcast_mul(&wt)?
+            .broadcast_add(s1)?
+            .relu()?;
+        let h2 = self.g2.fwd(&h1)?.relu()?;
+        let e = self.g3.fwd(&h2)?.squeeze(D::Minus1)?;
+        softmax_last(&(e + bias)?)
+    }
+
+    /// fused · V for all rows, in blocks of rows when `s1` is not given (large graphs), so that
+    /// no (n, n, 16) tensor is ever held whole.
+    fn aggregate(
+        &self,
+        gb: &GraphBatch,
+        s1: Option<&Tensor>,
+        q: Option<&Tensor>,
+        k: Option<&Tensor>,
+        v: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let scale = 1.0 / (HIDDEN as f64).sqrt();
+        let att_rows = |r0: usize, len: usize| -> candle_core::Result<Tensor> {
+            match (q, k) {
+                (Some(q), Some(k)) => {
+                    let qr = q.narrow(1, r0, len)?;
+                    qr.matmul(&k.transpose(1, 2)?.contiguous()?)? * scale
+                }
+                _ => Tensor::zeros((gb.b, len, gb.n), self.dtype, &self.device),
+            }
+        };
+        if let Some(s1) = s1 {
+            let att = att_rows(0, gb.n)?;
+            let fused = self.fuse(&att, s1, &gb.pair_bias)?;
+            return fused.matmul(v);
+        }
+        let rows = (PAIRS_PER_BLOCK / (gb.n * gb.b).max(1)).max(1);
+        let mut parts = Vec::new();
+        let mut r0 = 0;
+        while r0 < gb.n {
+            let len = rows.min(gb.n - r0);
+            let att = att_rows(r0, len)?;
+            let s1 = self.static_pairs(
+                &gb.weight.narrow(1, r0, len)?,
+                &gb.adj.narrow(1, r0, len)?,
+            )?;
+            let fused = self.fuse(&att, &s1, &gb.pair_bias.narrow(1, r0, len)?)?;
+            parts.push(fused.matmul(v)?);
+            r0 += len;
+        }
+        Tensor::cat(&parts, 1)
+    }
+
+    /// Aggregated messages U for each graph's acting agent: `msgs` is (B, L, n, C), `own` a
+    /// one-hot (B, L) of the acting agent. Returns (B, n, C).
+    pub fn receive(&self, msgs: &Tensor, own: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, l, n, c) = msgs.dims4()?;
+        match self.config.comm {
+            Comm::None => Tensor::zeros((b, n, c), self.dtype, &self.device),
+            Comm::Mean => msgs.mean(1),
+            Comm::Max => msgs.max(1),
+            Comm::Att => {
+                let mine = msgs
+                    .broadcast_mul(&own.reshape((b, l, 1, 1))?)?
+                    .sum(1)?; // (B, n, C)
+                let key = self.ck.fwd(&mine)?; // (B, n, C)
+                let qs = self.cq.fwd(msgs)?; // (B, L, n, C)
+                let vs = self.cv.fwd(msgs)?;
+                let scale = 1.0 / (c as f64).sqrt();
+                let scores = (qs.broadcast_mul(&key.unsqueeze(1)?)?.sum(D::Minus1)? * scale)?; // (B, L, n)
+                let alpha = softmax_last(&scores.transpose(1, 2)?.contiguous()?)?; // (B, n, L)
+                let vs = vs.permute((0, 2, 1, 3))?; // (B, n, L, C)
+                vs.broadcast_mul(&alpha.unsqueeze(D::Minus1)?)?.sum(2)
+            }
+        }
+    }
+
+    /// The broadcast message c = tanh(X W_c + b), (B, n, C).
+    pub fn message(&self, enc: &Tensor) -> candle_core::Result<Tensor> {
+        self.msg.fwd(enc)?.tanh()
+    }
+
+    /// One decision for every graph of the batch.
+    ///
+    /// `x` holds the observations (B, n, 10), `u` the aggregated messages (B, n, 16),
+    /// `choice_bias` 0 for selectable nodes and −1e9 elsewhere (B, n); `s1` the prepared static
+    /// pairs, or `None` for the chunked computation. `iterations` overrides K.
+    pub fn forward(
+        &self,
+        gb: &GraphBatch,
+        s1: Option<&Tensor>,
+        x: &Tensor,
+        u: &Tensor,
+        choice_bias: &Tensor,
+        iterations: Option<usize>,
+    ) -> Result<Forward> {
+        self.forward_inner(gb, s1, x, u, choice_bias, iterations)
+            .map_err(model_err)
+    }
+
+    fn forward_inner(
+        &self,
+        gb: &GraphBatch,
+        s1: Option<&Tensor>,
+        x: &Tensor,
+        u: &Tensor,
+        choice_bias: &Tensor,
+        iterations: Option<usize>,
+    ) -> candle_core::Result<Forward> {
+        let (b, n) = (gb.b, gb.n);
+        let mut h = self.enc.fwd(&Tensor::cat(&[x, u], D::Minus1)?)?;
+        let k_iter = iterations.unwrap_or(self.config.iterations).max(1);
+        let use_lstm = self.config.variant == Variant::Marvin;
+        let attention = self.config.variant != Variant::Gvin;
+        let zeros = Tensor::zeros((b * n, HIDDEN), self.dtype, &self.device)?;
+        let mut state = [
+            (zeros.clone(), zeros.clone()),
+            (zeros.clone(), zeros.clone()),
+        ];
+        for _ in 0..k_iter {
+            let v = self.v.fwd(&h)?;
+            let (q, k) = if attention {
+                (Some(self.q.fwd(&h)?), Some(self.k.fwd(&h)?))
+            } else {
+                (None, None)
+            };
+            let agg = self.aggregate(gb, s1, q.as_ref(), k.as_ref(), &v)?;
+            let delta = if use_lstm {
+                let mut inp = agg.reshape((b * n, HIDDEN))?;
+                for (layer, st) in self.lstm.iter().zip(state.iter_mut()) {
+                    let gates = inp
+                        .matmul(layer.wih.as_tensor())?
+                        .add(&st.0.matmul(layer.whh.as_tensor())?)?
+                        .broadcast_add(layer.b.as_tensor())?;
+                    let i = sigmoid(&gates.narrow(1, 0, HIDDEN)?)?;
+                    let f = sigmoid(&gates.narrow(1, HIDDEN, HIDDEN)?)?;
+                    let g = gates.narrow(1, 2 * HIDDEN, HIDDEN)?.tanh()?;
+                    let o = sigmoid(&gates.narrow(1, 3 * HIDDEN, HIDDEN)?)?;
+                    let c = ((f * &st.1)? + (i * g)?)?;
+                    let hh = (o * c.tanh()?)?;
+                    *st = (hh.clone(), c);
+                    inp = hh;
+                }
+                inp.reshape((b, n, HIDDEN))?
+            } else {
+                agg
+            };
+            h = (h + delta)?;
+        }
+        let logits = (self.dec.fwd(&h)?.squeeze(D::Minus1)? + choice_bias)?;
+        Ok(Forward { enc: h, logits })
+    }
+}
+
+/// Builds the −1e9 / 0 choice bias of selectable nodes from a (B × n) flag list.
+pub fn choice_bias(valid: &[bool], b: usize, n: usize, dtype: DType, dev: &Device) -> Result<Tensor> {
+    let v: Vec<f32> = valid
+        .iter()
+        .map(|&ok| if ok { 0.0 } else { NEG as f32 })
+        .collect();
+    Tensor::from_vec(v, (b, n), dev)
+        .and_then(|t| t.to_dtype(dtype))
+        .map_err(model_err)
+}

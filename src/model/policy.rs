@@ -1,0 +1,217 @@
+//! [`MarvinPolicy`]: the network as a fleet [`Policy`], greedy (argmax) or sampling.
+
+use super::{choice_bias, model_err, GraphBatch, GraphInput, Marvin, CHANNELS};
+use crate::env::{Env, NODE_FEATURES};
+use crate::error::Result;
+use crate::policy::Policy;
+use candle_core::Tensor;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Graphs above this size use the chunked pairwise step instead of a prepared n × n × 16 tensor.
+pub const CHUNK_ABOVE: usize = 256;
+
+/// How a trained network is run.
+#[derive(Debug, Clone)]
+pub struct PolicyOptions {
+    /// Name in reports.
+    pub name: String,
+    /// Value iterations (default: the trained K).
+    pub iterations: Option<usize>,
+    /// Sample the target from the softmax instead of taking the argmax.
+    pub sample: bool,
+    /// Seed of the sampling.
+    pub seed: u64,
+}
+
+impl Default for PolicyOptions {
+    fn default() -> Self {
+        PolicyOptions {
+            name: "marvin".into(),
+            iterations: None,
+            sample: false,
+            seed: 0,
+        }
+    }
+}
+
+/// Per-episode state: the graph tensors and every agent's latest message.
+#[derive(Debug)]
+struct Episode {
+    n: usize,
+    gb: GraphBatch,
+    s1: Option<Tensor>,
+    msgs: Vec<Vec<f32>>,
+    pending: Option<(usize, Vec<f32>)>,
+    obs: Vec<f32>,
+}
+
+/// The MARVIN network deciding for every agent of the fleet (each agent runs its own copy; they
+/// share only the broadcast messages).
+#[derive(Debug)]
+pub struct MarvinPolicy {
+    model: Marvin,
+    opts: PolicyOptions,
+    rng: ChaCha8Rng,
+    ep: Option<Episode>,
+}
+
+impl MarvinPolicy {
+    /// Wraps a network (its parameters are shared, not copied).
+    pub fn new(model: Marvin, opts: PolicyOptions) -> Self {
+        let rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        MarvinPolicy {
+            model,
+            opts,
+            rng,
+            ep: None,
+        }
+    }
+
+    /// The network.
+    pub fn model(&self) -> &Marvin {
+        &self.model
+    }
+
+    /// Scores of every segment for `agent` (masked logits; −1e9 where mapped) and the message it
+    /// would broadcast.
+    pub fn scores(&mut self, env: &Env<'_>, agent: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        if self.ep.is_none() {
+            self.reset(env)?;
+        }
+        let m = &self.model;
+        let Some(ep) = self.ep.as_mut() else {
+            unreachable!("reset creates the episode")
+        };
+        let n = ep.n;
+        let dev = m.device().clone();
+        let dt = m.dtype();
+        env.observe_into(agent, &mut ep.obs);
+        let x = Tensor::from_slice(&ep.obs, (1, n, NODE_FEATURES), &dev)
+            .and_then(|t| t.to_dtype(dt))
+            .map_err(model_err)?;
+        let l = ep.msgs.len();
+        let flat: Vec<f32> = ep.msgs.iter().flatten().copied().collect();
+        let msgs = Tensor::from_vec(flat, (1, l, n, CHANNELS), &dev)
+            .and_then(|t| t.to_dtype(dt))
+            .map_err(model_err)?;
+        let mut hot = vec![0.0f32; l];
+        hot[agent] = 1.0;
+        let own = Tensor::from_vec(hot, (1, l), &dev)
+            .and_then(|t| t.to_dtype(dt))
+            .map_err(model_err)?;
+        let u = m.receive(&msgs, &own).map_err(model_err)?;
+        let valid: Vec<bool> = (0..n).map(|v| !env.is_mapped(v)).collect();
+        let bias = choice_bias(&valid, 1, n, dt, &dev)?;
+        let out = m.forward(&ep.gb, ep.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
+        let logits: Vec<f32> = out
+            .logits
+            .flatten_all()
+            .and_then(|t| t.to_dtype(candle_core::DType::F32))
+            .and_then(|t| t.to_vec1())
+            .map_err(model_err)?;
+        let msg: Vec<f32> = m
+            .message(&out.enc)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_dtype(candle_core::DType::F32))
+            .and_then(|t| t.to_vec1())
+            .map_err(model_err)?;
+        Ok((logits, msg))
+    }
+}
+
+/// Index of the largest score among `valid` ones (ties: lowest index).
+pub(crate) fn argmax_valid(scores: &[f32], valid: impl Fn(usize) -> bool) -> Option<usize> {
+    let mut best: Option<(usize, f32)> = None;
+    for (v, &s) in scores.iter().enumerate() {
+        if valid(v) && best.is_none_or(|(_, b)| s > b) {
+            best = Some((v, s));
+        }
+    }
+    best.map(|(v, _)| v)
+}
+
+/// Draws an index from softmax(scores) restricted to `valid` ones.
+pub(crate) fn sample_valid(
+    scores: &[f32],
+    valid: impl Fn(usize) -> bool,
+    rng: &mut ChaCha8Rng,
+) -> Option<usize> {
+    let mx = scores
+        .iter()
+        .enumerate()
+        .filter(|&(v, _)| valid(v))
+        .map(|(_, &s)| s)
+        .fold(f32::NEG_INFINITY, f32::max);
+    if !mx.is_finite() {
+        return None;
+    }
+    let w: Vec<f64> = scores
+        .iter()
+        .enumerate()
+        .map(|(v, &s)| if valid(v) { f64::from(s - mx).exp() } else { 0.0 })
+        .collect();
+    let total: f64 = w.iter().sum();
+    let mut r = rng.random::<f64>() * total;
+    let mut last = None;
+    for (v, &p) in w.iter().enumerate() {
+        if p > 0.0 {
+            last = Some(v);
+            if r < p {
+                return Some(v);
+            }
+            r -= p;
+        }
+    }
+    last
+}
+
+impl Policy for MarvinPolicy {
+    fn name(&self) -> &str {
+        &self.opts.name
+    }
+
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        let g = env.graph();
+        let input = GraphInput::from_env_graph(g);
+        let gb = self.model.batch(&[&input])?;
+        let s1 = if g.n <= CHUNK_ABOVE {
+            Some(self.model.prepare(&gb)?)
+        } else {
+            None
+        };
+        self.ep = Some(Episode {
+            n: g.n,
+            gb,
+            s1,
+            msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
+            pending: None,
+            obs: vec![0.0; g.n * NODE_FEATURES],
+        });
+        Ok(())
+    }
+
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        let (scores, msg) = self.scores(env, agent)?;
+        let pick = if self.opts.sample {
+            sample_valid(&scores, |v| !env.is_mapped(v), &mut self.rng)
+        } else {
+            argmax_valid(&scores, |v| !env.is_mapped(v))
+        };
+        if let Some(ep) = self.ep.as_mut() {
+            ep.pending = Some((agent, msg));
+        }
+        Ok(pick)
+    }
+
+    fn observe(&mut self, _env: &Env<'_>, agent: usize) {
+        if let Some(ep) = self.ep.as_mut() {
+            if let Some((a, m)) = ep.pending.take() {
+                if a == agent {
+                    ep.msgs[a] = m;
+                }
+            }
+        }
+    }
+}
+

@@ -1,0 +1,148 @@
+//! Weights files: safetensors with the [`ModelConfig`] as JSON in the header's metadata, so one
+//! file is enough to rebuild the network.
+
+use super::{model_err, Marvin, ModelConfig};
+use crate::error::{Error, Result};
+use crate::fsutil::write_atomic;
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Metadata key of the network configuration.
+pub const CONFIG_KEY: &str = "marvin_config";
+/// Metadata key naming the file kind.
+pub const FORMAT_KEY: &str = "format";
+/// Value of [`FORMAT_KEY`] in weights files.
+pub const FORMAT: &str = "marvin-weights-v1";
+
+/// Serialises named tensors (as f32) with string metadata.
+pub fn to_bytes(tensors: Vec<(String, Tensor)>, meta: HashMap<String, String>) -> Result<Vec<u8>> {
+    let mut f32s = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        f32s.push((name, t.to_dtype(DType::F32).map_err(model_err)?));
+    }
+    f32s.sort_by(|a, b| a.0.cmp(&b.0));
+    safetensors::tensor::serialize(f32s.iter().map(|(n, t)| (n.as_str(), t)), Some(meta)).map_err(
+        |e| Error::Model {
+            message: format!("cannot serialise tensors: {e}"),
+        },
+    )
+}
+
+/// Parses safetensors bytes into tensors of `dtype` and the metadata.
+pub(crate) fn from_bytes(
+    path: &Path,
+    bytes: &[u8],
+    dtype: DType,
+    device: &Device,
+) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let bad = |message: String| Error::Dataset {
+        path: path.to_path_buf(),
+        message,
+    };
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let meta = meta.metadata().clone().unwrap_or_default();
+    let raw = candle_core::safetensors::load_buffer(bytes, device)
+        .map_err(|e| bad(format!("cannot read tensors: {e}")))?;
+    let mut out = HashMap::with_capacity(raw.len());
+    for (k, t) in raw {
+        out.insert(k, t.to_dtype(dtype).map_err(model_err)?);
+    }
+    Ok((out, meta))
+}
+
+/// The weights of a model as safetensors bytes (parameters under `prefix`).
+pub(crate) fn model_tensors(model: &Marvin, prefix: &str) -> Vec<(String, Tensor)> {
+    model
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (format!("{prefix}{n}"), v.as_detached_tensor()))
+        .collect()
+}
+
+/// Copies the parameters found under `prefix` into `model`, checking every shape.
+pub(crate) fn assign(
+    path: &Path,
+    model: &Marvin,
+    tensors: &HashMap<String, Tensor>,
+    prefix: &str,
+) -> Result<()> {
+    for (name, var) in model.named_vars() {
+        let key = format!("{prefix}{name}");
+        let t = tensors.get(&key).ok_or_else(|| Error::Dataset {
+            path: path.to_path_buf(),
+            message: format!("tensor {key} is missing"),
+        })?;
+        if t.dims() != var.dims() {
+            return Err(Error::Dataset {
+                path: path.to_path_buf(),
+                message: format!(
+                    "tensor {key} has shape {:?}, the network expects {:?}",
+                    t.dims(),
+                    var.dims()
+                ),
+            });
+        }
+        var.set(t).map_err(model_err)?;
+    }
+    Ok(())
+}
+
+/// Reads the network configuration from metadata.
+pub(crate) fn config_from_meta(path: &Path, meta: &HashMap<String, String>) -> Result<ModelConfig> {
+    let raw = meta.get(CONFIG_KEY).ok_or_else(|| Error::Dataset {
+        path: path.to_path_buf(),
+        message: format!("no {CONFIG_KEY} in the safetensors metadata: not a marvin weights file"),
+    })?;
+    serde_json::from_str(raw).map_err(|e| Error::Dataset {
+        path: path.to_path_buf(),
+        message: format!("bad {CONFIG_KEY}: {e}"),
+    })
+}
+
+/// The metadata every weights file carries, plus `extra`.
+pub(crate) fn base_meta(model: &Marvin, extra: &[(&str, String)]) -> Result<HashMap<String, String>> {
+    let mut meta = HashMap::new();
+    meta.insert(FORMAT_KEY.into(), FORMAT.into());
+    meta.insert(
+        CONFIG_KEY.into(),
+        serde_json::to_string(&model.config).map_err(|e| Error::Model {
+            message: e.to_string(),
+        })?,
+    );
+    for (k, v) in extra {
+        meta.insert((*k).into(), v.clone());
+    }
+    Ok(meta)
+}
+
+/// A weights file as bytes.
+pub fn save_bytes(model: &Marvin, extra: &[(&str, String)]) -> Result<Vec<u8>> {
+    to_bytes(model_tensors(model, ""), base_meta(model, extra)?)
+}
+
+/// Writes a weights file atomically; `extra` metadata (e.g. the training command) rides along.
+pub fn save(model: &Marvin, path: &Path, extra: &[(&str, String)]) -> Result<()> {
+    write_atomic(path, &save_bytes(model, extra)?)
+}
+
+/// Rebuilds a network from weights-file bytes; returns it with the file's metadata.
+pub fn load_bytes(
+    path: &Path,
+    bytes: &[u8],
+    dtype: DType,
+    device: &Device,
+) -> Result<(Marvin, HashMap<String, String>)> {
+    let (tensors, meta) = from_bytes(path, bytes, dtype, device)?;
+    let config = config_from_meta(path, &meta)?;
+    let model = Marvin::new(config, dtype, device)?;
+    assign(path, &model, &tensors, "")?;
+    Ok((model, meta))
+}
+
+/// Reads a weights file (f32, CPU).
+pub fn load(path: &Path) -> Result<(Marvin, HashMap<String, String>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    load_bytes(path, &bytes, DType::F32, &Device::Cpu)
+}

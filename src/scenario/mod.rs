@@ -1,0 +1,618 @@
+//! Scenario files (SPEC §10): one TOML file per city run, and the region of the city it covers.
+//!
+//! Paths inside a scenario are relative to the scenario file's folder, so a scenario and its
+//! network can be moved together. Every table rejects unknown keys; errors name the file, the key
+//! and its line.
+
+use crate::dataset::sampler::{self, Buffers, CityIndex};
+use crate::dataset::Edge;
+use crate::env::graph::EnvGraph;
+use crate::env::passes::PassDist;
+use crate::error::{Error, Result};
+use crate::graph::geo::Projection;
+use crate::graph::road::RoadOptions;
+use crate::graph::{self, RoadGraph, Segment};
+use petgraph::graph::NodeIndex;
+use petgraph::visit::EdgeRef;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+/// A parsed scenario file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Name in reports (defaults to the file stem).
+    #[serde(default)]
+    pub name: String,
+    /// OSM extract, relative to the scenario file.
+    pub network: PathBuf,
+    /// Master seed: pass counts and anything not seeded more specifically.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Pass distribution (`uniform:3`, `only:2`, ...; see `env::passes`).
+    #[serde(default = "default_passes")]
+    pub passes: String,
+    /// Which part of the city.
+    #[serde(default)]
+    pub region: RegionSpec,
+    /// The mapping fleet.
+    pub fleet: FleetSpec,
+    /// Where congestion comes from.
+    #[serde(default)]
+    pub traffic: TrafficSpec,
+    /// How vehicles choose targets.
+    #[serde(default)]
+    pub policy: PolicySpec,
+    /// Where results go.
+    #[serde(default)]
+    pub output: OutputSpec,
+    /// Folder of the scenario file (paths are resolved against it); not part of the file.
+    #[serde(skip)]
+    pub base: PathBuf,
+    /// The file itself; not part of the file.
+    #[serde(skip)]
+    pub file: PathBuf,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+fn default_passes() -> String {
+    "uniform:3".into()
+}
+
+/// The region of the city: the whole SCC, a bounding box, or a grown compact region.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegionSpec {
+    /// `[lon_min, lat_min, lon_max, lat_max]`: segments whose midpoint lies inside.
+    pub bbox: Option<[f64; 4]>,
+    /// Grow a compact region of about this many segments breadth-first from a seed segment.
+    pub segments: Option<usize>,
+    /// Seed of the growth (which segment it starts from).
+    pub seed: Option<u64>,
+}
+
+/// The fleet.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FleetSpec {
+    /// Number of vehicles.
+    pub size: usize,
+    /// Start segments by key (`<way>_<piece><f|b>`); random distinct segments if empty.
+    #[serde(default)]
+    pub starts: Vec<String>,
+    /// Seed of the random starts.
+    pub seed: Option<u64>,
+}
+
+/// Which traffic model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TrafficKind {
+    /// SUMO microscopic co-simulation.
+    #[default]
+    Sumo,
+    /// The built-in macroscopic model.
+    Macro,
+}
+
+impl std::str::FromStr for TrafficKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "sumo" => Ok(TrafficKind::Sumo),
+            "macro" => Ok(TrafficKind::Macro),
+            o => Err(Error::Invalid(format!(
+                "unknown traffic model {o:?}; known: sumo, macro"
+            ))),
+        }
+    }
+}
+
+/// Background demand: a level or vehicles per hour.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Demand {
+    /// `light`, `medium`, `heavy` or `none`.
+    Level(String),
+    /// Vehicles inserted per hour over the whole region.
+    PerHour(f64),
+}
+
+impl Default for Demand {
+    fn default() -> Self {
+        Demand::Level("medium".into())
+    }
+}
+
+/// Vehicles per hour per lane-kilometre of the region at each named level.
+///
+/// Chosen so that "heavy" produces queues at signals and priority junctions of a city centre
+/// (measured fleet travel times well above free flow) and "light" barely any.
+pub const DEMAND_LEVELS: [(&str, f64); 4] =
+    [("none", 0.0), ("light", 20.0), ("medium", 60.0), ("heavy", 150.0)];
+
+impl Demand {
+    /// Vehicles per hour for a region with `lane_km` lane-kilometres.
+    pub fn per_hour(&self, lane_km: f64) -> Result<f64> {
+        match self {
+            Demand::PerHour(q) if q.is_finite() && *q >= 0.0 => Ok(*q),
+            Demand::PerHour(q) => Err(Error::Invalid(format!(
+                "traffic.demand must be a non-negative number of vehicles per hour, got {q}"
+            ))),
+            Demand::Level(l) => DEMAND_LEVELS
+                .iter()
+                .find(|(n, _)| n == l)
+                .map(|(_, k)| k * lane_km)
+                .ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "unknown traffic.demand {l:?}; known: none, light, medium, heavy, or vehicles per hour"
+                    ))
+                }),
+        }
+    }
+}
+
+/// Traffic parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrafficSpec {
+    /// `sumo` or `macro`.
+    #[serde(default)]
+    pub model: TrafficKind,
+    /// Background demand.
+    #[serde(default)]
+    pub demand: Demand,
+    /// Seed of the background trips and of SUMO.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Seconds of background traffic before the fleet is inserted.
+    #[serde(default = "default_warmup")]
+    pub warmup_s: f64,
+    /// SUMO step length, seconds.
+    #[serde(default = "default_step")]
+    pub step_s: f64,
+    /// SUMO's `--time-to-teleport` (seconds a vehicle may wait before SUMO teleports it).
+    #[serde(default = "default_teleport")]
+    pub time_to_teleport_s: f64,
+    /// A fleet vehicle that does not advance along its route for this long is re-inserted.
+    #[serde(default = "default_stuck")]
+    pub stuck_limit_s: f64,
+    /// Simulated seconds after which the run stops, whatever is left.
+    #[serde(default = "default_max_time")]
+    pub max_time_s: f64,
+}
+
+fn default_warmup() -> f64 {
+    300.0
+}
+fn default_step() -> f64 {
+    1.0
+}
+fn default_teleport() -> f64 {
+    300.0
+}
+fn default_stuck() -> f64 {
+    900.0
+}
+fn default_max_time() -> f64 {
+    6.0 * 3600.0
+}
+
+impl Default for TrafficSpec {
+    fn default() -> Self {
+        TrafficSpec {
+            model: TrafficKind::Sumo,
+            demand: Demand::default(),
+            seed: 1,
+            warmup_s: default_warmup(),
+            step_s: default_step(),
+            time_to_teleport_s: default_teleport(),
+            stuck_limit_s: default_stuck(),
+            max_time_s: default_max_time(),
+        }
+    }
+}
+
+/// Policy and its weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySpec {
+    /// `greedy` (or another baseline name).
+    #[serde(default = "default_policy")]
+    pub name: String,
+    /// Trained weights (for learned policies), relative to the scenario file.
+    pub weights: Option<PathBuf>,
+}
+
+fn default_policy() -> String {
+    "greedy".into()
+}
+
+impl Default for PolicySpec {
+    fn default() -> Self {
+        PolicySpec {
+            name: default_policy(),
+            weights: None,
+        }
+    }
+}
+
+/// Output folder.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSpec {
+    /// Result folder, relative to the current directory (default `runs/<name>`).
+    pub dir: Option<PathBuf>,
+}
+
+fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].matches('\n').count() + 1
+}
+
+impl Scenario {
+    /// Reads and checks a scenario file.
+    pub fn load(path: &Path) -> Result<Scenario> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses scenario text; `path` names the file in errors and anchors relative paths.
+    pub fn parse(text: &str, path: &Path) -> Result<Scenario> {
+        let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Scenario {
+            path: path.to_path_buf(),
+            line: e.span().map(|r| line_of(text, r.start)).unwrap_or(0),
+            message: e.message().trim().to_string(),
+        })?;
+        s.file = path.to_path_buf();
+        s.base = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        if s.name.is_empty() {
+            s.name = path
+                .file_stem()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "scenario".into());
+        }
+        let bad = |key: &str, message: String| {
+            // Point at the key's line when it can be found in the text.
+            let line = text
+                .lines()
+                .position(|l| l.trim_start().starts_with(key))
+                .map(|i| i + 1)
+                .unwrap_or(0);
+            Error::Scenario {
+                path: path.to_path_buf(),
+                line,
+                message: format!("{key}: {message}"),
+            }
+        };
+        s.pass_dist().map_err(|e| bad("passes", e.to_string()))?;
+        if s.fleet.size == 0 {
+            return Err(bad("size", "the fleet needs at least one vehicle".into()));
+        }
+        if !s.fleet.starts.is_empty() && s.fleet.starts.len() != s.fleet.size {
+            return Err(bad(
+                "starts",
+                format!(
+                    "{} start segments for a fleet of {}",
+                    s.fleet.starts.len(),
+                    s.fleet.size
+                ),
+            ));
+        }
+        if s.region.bbox.is_some() && s.region.segments.is_some() {
+            return Err(bad("bbox", "give either bbox or segments, not both".into()));
+        }
+        if let Some(b) = s.region.bbox {
+            if !(b[0] < b[2] && b[1] < b[3]) {
+                return Err(bad(
+                    "bbox",
+                    "must be [lon_min, lat_min, lon_max, lat_max]".into(),
+                ));
+            }
+        }
+        if s.region.segments == Some(0) {
+            return Err(bad("segments", "must be at least 1".into()));
+        }
+        s.traffic
+            .demand
+            .per_hour(1.0)
+            .map_err(|e| bad("demand", e.to_string()))?;
+        let t = &s.traffic;
+        if !(t.step_s > 0.0 && t.step_s <= 10.0) {
+            return Err(bad("step_s", "must be in (0, 10] seconds".into()));
+        }
+        if !(t.warmup_s >= 0.0 && t.max_time_s > 0.0 && t.stuck_limit_s > 0.0) {
+            return Err(bad(
+                "warmup_s",
+                "warmup_s must be >= 0, max_time_s and stuck_limit_s > 0".into(),
+            ));
+        }
+        crate::policy::check_methods(std::slice::from_ref(&s.policy.name))
+            .map_err(|e| bad("name", e.to_string()))?;
+        Ok(s)
+    }
+
+    /// The network file, resolved against the scenario's folder.
+    pub fn network_path(&self) -> PathBuf {
+        self.base.join(&self.network)
+    }
+
+    /// The pass distribution.
+    pub fn pass_dist(&self) -> Result<PassDist> {
+        self.passes.parse::<PassDist>()
+    }
+
+    /// The result folder: `--out`, the scenario's `output.dir`, or `runs/<name>`.
+    pub fn output_dir(&self, over: Option<&Path>) -> PathBuf {
+        match (over, &self.output.dir) {
+            (Some(o), _) => o.to_path_buf(),
+            (None, Some(d)) => d.clone(),
+            (None, None) => PathBuf::from("runs").join(&self.name),
+        }
+    }
+
+    /// Imports the network and cuts the scenario's region out of it.
+    pub fn region(&self) -> Result<Region> {
+        let path = self.network_path();
+        let g = graph::import(&path, RoadOptions::default())?;
+        Region::from_spec(&g, &self.region, &path)
+    }
+}
+
+/// A strongly connected part of a city: what one run maps. Indices are local (0..n).
+#[derive(Debug, Clone)]
+pub struct Region {
+    /// Segments of the region.
+    pub segments: Vec<Segment>,
+    /// Transitions (local indices).
+    pub transitions: Vec<(usize, usize)>,
+    /// Signalised junctions inside the region.
+    pub signal_nodes: HashSet<i64>,
+    /// Projection for SUMO coordinates and maps.
+    pub projection: Projection,
+    /// Local index of each segment key.
+    pub by_key: HashMap<String, usize>,
+    /// Segments of the whole city not in the region (for drawing).
+    pub outside: Vec<Segment>,
+    /// Network file it came from.
+    pub source: PathBuf,
+}
+
+impl Region {
+    /// Cuts the region a spec asks for out of a city graph, keeping its largest SCC.
+    pub fn from_spec(g: &RoadGraph, spec: &RegionSpec, path: &Path) -> Result<Region> {
+        let n = g.graph.node_count();
+        let chosen: Vec<u32> = if let Some(b) = spec.bbox {
+            let mut keep = Vec::new();
+            for i in g.graph.node_indices() {
+                let s = &g.graph[i];
+                let inside = s
+                    .geometry
+                    .iter()
+                    .all(|p| p[0] >= b[0] && p[0] <= b[2] && p[1] >= b[1] && p[1] <= b[3]);
+                if inside {
+                    keep.push(i.index() as u32);
+                }
+            }
+            keep
+        } else if let Some(k) = spec.segments {
+            if k >= n {
+                (0..n as u32).collect()
+            } else {
+                let city = CityIndex::new(&g.graph);
+                let mut buf = Buffers::new(n);
+                let mut rng = ChaCha8Rng::seed_from_u64(spec.seed.unwrap_or(1));
+                let lo = (k * 9 / 10).max(1);
+                let hi = (k * 11 / 10).max(lo);
+                let mut found = None;
+                for _ in 0..200 {
+                    if let Some(d) = sampler::draw(&city, lo, hi, &mut rng, &mut buf) {
+                        found = Some(d.nodes);
+                        break;
+                    }
+                }
+                found.ok_or_else(|| Error::NoRoads {
+                    path: path.to_path_buf(),
+                    detail: format!(
+                        "no strongly connected region of {lo}..{hi} segments found in 200 tries"
+                    ),
+                })?
+            }
+        } else {
+            (0..n as u32).collect()
+        };
+        let region = Self::induced(g, &chosen, path)?;
+        if region.segments.is_empty() {
+            return Err(Error::NoRoads {
+                path: path.to_path_buf(),
+                detail: "the scenario's region holds no drivable, strongly connected roads".into(),
+            });
+        }
+        Ok(region)
+    }
+
+    /// The largest SCC of the subgraph induced by `nodes` (petgraph indices).
+    fn induced(g: &RoadGraph, nodes: &[u32], path: &Path) -> Result<Region> {
+        let set: HashSet<u32> = nodes.iter().copied().collect();
+        let mut sub = petgraph::graph::DiGraph::<u32, ()>::new();
+        let mut local = HashMap::new();
+        for &v in nodes {
+            local.insert(v, sub.add_node(v));
+        }
+        for e in g.graph.edge_references() {
+            let (a, b) = (e.source().index() as u32, e.target().index() as u32);
+            if set.contains(&a) && set.contains(&b) {
+                sub.add_edge(local[&a], local[&b], ());
+            }
+        }
+        let mut comps = petgraph::algo::kosaraju_scc(&sub);
+        comps.sort_by_key(|c| std::cmp::Reverse(c.len()));
+        let Some(best) = comps.into_iter().next() else {
+            return Err(Error::NoRoads {
+                path: path.to_path_buf(),
+                detail: "the scenario's region is empty".into(),
+            });
+        };
+        let mut keep: Vec<u32> = best.iter().map(|&i| sub[i]).collect();
+        keep.sort_unstable();
+        let index: HashMap<u32, usize> = keep.iter().enumerate().map(|(i, &v)| (v, i)).collect();
+        let segments: Vec<Segment> = keep
+            .iter()
+            .map(|&v| g.graph[NodeIndex::new(v as usize)].clone())
+            .collect();
+        let mut transitions = Vec::new();
+        for e in g.graph.edge_references() {
+            let (a, b) = (e.source().index() as u32, e.target().index() as u32);
+            if let (Some(&x), Some(&y)) = (index.get(&a), index.get(&b)) {
+                transitions.push((x, y));
+            }
+        }
+        transitions.sort_unstable();
+        let junctions: HashSet<i64> = segments
+            .iter()
+            .flat_map(|s| [s.from_node, s.to_node])
+            .collect();
+        let signal_nodes = g
+            .signal_nodes
+            .iter()
+            .copied()
+            .filter(|n| junctions.contains(n))
+            .collect();
+        let projection = Projection::centred_on(segments.iter().flat_map(|s| s.geometry.iter()));
+        let by_key = segments
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.key(), i))
+            .collect();
+        let outside = g
+            .graph
+            .node_indices()
+            .filter(|i| !index.contains_key(&(i.index() as u32)))
+            .map(|i| g.graph[i].clone())
+            .chain(g.dropped.iter().cloned())
+            .collect();
+        Ok(Region {
+            segments,
+            transitions,
+            signal_nodes,
+            projection,
+            by_key,
+            outside,
+            source: path.to_path_buf(),
+        })
+    }
+
+    /// Number of segments.
+    pub fn len(&self) -> usize {
+        self.segments.len()
+    }
+
+    /// True if the region has no segments.
+    pub fn is_empty(&self) -> bool {
+        self.segments.is_empty()
+    }
+
+    /// Lane-kilometres of the region (demand levels scale with it).
+    pub fn lane_km(&self) -> f64 {
+        self.segments
+            .iter()
+            .map(|s| s.length_m * f64::from(s.lanes.max(1)))
+            .sum::<f64>()
+            / 1000.0
+    }
+
+    /// The environment graph of the region (all-pairs free-flow times included).
+    pub fn env_graph(&self) -> EnvGraph {
+        let ff: Vec<f64> = self.segments.iter().map(Segment::free_flow_s).collect();
+        let edges: Vec<Edge> = self
+            .transitions
+            .iter()
+            .map(|&(a, b)| Edge {
+                from: a as u32,
+                to: b as u32,
+                weight_s: ff[b],
+            })
+            .collect();
+        EnvGraph::from_parts(
+            self.len(),
+            &edges,
+            ff,
+            self.segments.iter().map(|s| s.length_m).collect(),
+            self.segments.iter().map(|s| s.speed_mps).collect(),
+            self.segments.iter().map(|s| s.lanes).collect(),
+            None,
+        )
+    }
+
+    /// Start segments: the given keys, or distinct random ones drawn with `seed`.
+    pub fn starts(&self, keys: &[String], size: usize, seed: u64) -> Result<Vec<usize>> {
+        crate::env::check_agents(self.len(), size)?;
+        if keys.is_empty() {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            return Ok(rand::seq::index::sample(&mut rng, self.len(), size).into_vec());
+        }
+        let mut out = Vec::with_capacity(keys.len());
+        for k in keys {
+            let &i = self.by_key.get(k).ok_or_else(|| {
+                Error::Invalid(format!(
+                    "start segment {k:?} is not in the scenario's region ({} segments)",
+                    self.len()
+                ))
+            })?;
+            if out.contains(&i) {
+                return Err(Error::Invalid(format!("start segment {k:?} is given twice")));
+            }
+            out.push(i);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const OK: &str = r#"
+network = "../networks/bautzen.osm.pbf"
+[fleet]
+size = 2
+"#;
+
+    #[test]
+    fn minimal_file_parses_with_defaults() {
+        let s = Scenario::parse(OK, Path::new("scenarios/x.toml")).expect("parses");
+        assert_eq!(s.name, "x");
+        assert_eq!(s.traffic.model, TrafficKind::Sumo);
+        assert_eq!(s.policy.name, "greedy");
+        assert_eq!(
+            s.network_path(),
+            Path::new("scenarios/../networks/bautzen.osm.pbf")
+        );
+    }
+
+    #[test]
+    fn unknown_key_names_key_and_line() {
+        let text = format!("{OK}colour = \"red\"\n");
+        let e = Scenario::parse(&text, Path::new("s.toml")).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("colour"), "{msg}");
+        assert!(msg.starts_with("s.toml:5:"), "{msg}");
+    }
+
+    #[test]
+    fn bad_values_are_rejected() {
+        let text = OK.replace("size = 2", "size = 0");
+        assert!(Scenario::parse(&text, Path::new("s.toml")).is_err());
+        let text = format!("{OK}[traffic]\ndemand = \"insane\"\n");
+        let e = Scenario::parse(&text, Path::new("s.toml")).unwrap_err();
+        assert!(e.to_string().contains("demand"), "{e}");
+    }
+}

@@ -1,0 +1,164 @@
+//! Batched rollouts: every episode of a batch runs [`Env::run`] in its own thread with a policy
+//! that forwards each decision to the trainer; the trainer answers all waiting agents with one
+//! batched forward pass. The environment stays the only place that knows how to drive.
+
+use crate::env::graph::EnvGraph;
+use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution, NODE_FEATURES};
+use crate::error::{Error, Result};
+use crate::policy::Policy;
+use std::collections::VecDeque;
+use std::sync::mpsc::{channel, Receiver, Sender};
+
+/// One episode of a batch.
+#[derive(Debug, Clone)]
+pub struct Slot<'a> {
+    /// Its graph.
+    pub graph: &'a EnvGraph,
+    /// Its hidden draws.
+    pub setup: EpisodeSetup,
+    /// Teacher queues (IL): each agent's oracle tour as target segments.
+    pub teacher: Option<Vec<Vec<usize>>>,
+}
+
+/// A decision request from one episode.
+#[derive(Debug, Clone)]
+pub struct Ask {
+    /// Slot index.
+    pub idx: usize,
+    /// Deciding agent.
+    pub agent: usize,
+    /// Its observation, n × 10.
+    pub obs: Vec<f32>,
+    /// Selectable segments (not yet mapped).
+    pub valid: Vec<bool>,
+    /// The teacher's target, if teacher-forced.
+    pub target: Option<usize>,
+}
+
+enum Event {
+    Ask(Ask),
+    Done(usize, Result<EpisodeResult>),
+}
+
+struct Remote {
+    idx: usize,
+    tx: Sender<Event>,
+    rx: Receiver<usize>,
+    teacher: Option<Vec<VecDeque<usize>>>,
+}
+
+impl Policy for Remote {
+    fn name(&self) -> &str {
+        "trainee"
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        let target = match self.teacher.as_mut() {
+            Some(t) => {
+                let q = &mut t[agent];
+                let mut next = None;
+                while let Some(v) = q.pop_front() {
+                    if !env.is_mapped(v) {
+                        next = Some(v);
+                        break;
+                    }
+                }
+                match next {
+                    Some(v) => Some(v),
+                    // The teacher retires this agent: its tour is done.
+                    None => return Ok(None),
+                }
+            }
+            None => None,
+        };
+        let n = env.graph().n;
+        let mut obs = vec![0.0f32; n * NODE_FEATURES];
+        env.observe_into(agent, &mut obs);
+        let valid = (0..n).map(|v| !env.is_mapped(v)).collect();
+        let gone = || Error::Model {
+            message: "the trainer stopped answering".into(),
+        };
+        self.tx
+            .send(Event::Ask(Ask {
+                idx: self.idx,
+                agent,
+                obs,
+                valid,
+                target,
+            }))
+            .map_err(|_| gone())?;
+        let a = self.rx.recv().map_err(|_| gone())?;
+        Ok(Some(a))
+    }
+}
+
+/// Runs every slot to the end (synchronous round-robin execution); `decide` gets all requests
+/// of one round, sorted by slot, and returns one target per request.
+pub fn rollout(
+    slots: &[Slot<'_>],
+    mut decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
+) -> Result<Vec<EpisodeResult>> {
+    std::thread::scope(|s| {
+        let (tx, rx) = channel::<Event>();
+        let mut replies = Vec::with_capacity(slots.len());
+        for (idx, slot) in slots.iter().enumerate() {
+            let (rtx, rrx) = channel::<usize>();
+            replies.push(rtx);
+            let tx = tx.clone();
+            let mut remote = Remote {
+                idx,
+                tx: tx.clone(),
+                rx: rrx,
+                teacher: slot
+                    .teacher
+                    .as_ref()
+                    .map(|t| t.iter().map(|q| q.iter().copied().collect()).collect()),
+            };
+            let g = slot.graph;
+            let setup = slot.setup.clone();
+            s.spawn(move || {
+                let r = Env::new(g, setup).and_then(|env| env.run(&mut remote, Execution::Sync));
+                // The trainer may have stopped on an error; nothing is left to tell then.
+                let _ = tx.send(Event::Done(idx, r));
+            });
+        }
+        drop(tx);
+        let mut results: Vec<Option<EpisodeResult>> = vec![None; slots.len()];
+        let mut live = slots.len();
+        while live > 0 {
+            let mut asks = Vec::with_capacity(live);
+            let expected = live;
+            for _ in 0..expected {
+                match rx.recv() {
+                    Ok(Event::Ask(a)) => asks.push(a),
+                    Ok(Event::Done(i, r)) => {
+                        results[i] = Some(r?);
+                        live -= 1;
+                    }
+                    Err(_) => {
+                        return Err(Error::Model {
+                            message: "an episode thread ended without reporting".into(),
+                        })
+                    }
+                }
+            }
+            if asks.is_empty() {
+                continue;
+            }
+            asks.sort_by_key(|a| a.idx);
+            let actions = decide(&asks)?;
+            for (a, &t) in asks.iter().zip(&actions) {
+                replies[a.idx].send(t).map_err(|_| Error::Model {
+                    message: format!("episode {} stopped waiting", a.idx),
+                })?;
+            }
+        }
+        results
+            .into_iter()
+            .map(|r| {
+                r.ok_or_else(|| Error::Model {
+                    message: "an episode has no result".into(),
+                })
+            })
+            .collect()
+    })
+}
