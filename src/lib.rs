@@ -9,10 +9,14 @@ pub mod error;
 pub mod eval;
 pub mod fsutil;
 pub mod graph;
+pub mod model;
 pub mod osm;
 pub mod policy;
+pub mod scenario;
 pub mod solver;
+pub mod sumo;
 pub mod traffic;
+pub mod train;
 pub mod viz;
 
 pub use error::{Error, Result};

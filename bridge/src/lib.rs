@@ -99,7 +99,10 @@ impl Install {
         let lib = venv.join("lib");
         let entries = std::fs::read_dir(&lib).map_err(|e| BridgeError::Venv {
             path: venv.to_path_buf(),
-            message: format!("cannot read {}: {e} (run `marvin sumo setup`)", lib.display()),
+            message: format!(
+                "cannot read {}: {e} (run `marvin sumo setup`)",
+                lib.display()
+            ),
         })?;
         let mut site = None;
         for e in entries.flatten() {
@@ -223,8 +226,13 @@ fn load_helper(py: Python<'_>) -> Result<Py<PyModule>> {
         call: "load helper".into(),
         message: e.to_string(),
     })?;
-    let m = PyModule::from_code(py, &code, c"marvin_bridge_helper.py", c"marvin_bridge_helper")
-        .map_err(|e| sumo_err("load helper", py, e))?;
+    let m = PyModule::from_code(
+        py,
+        &code,
+        c"marvin_bridge_helper.py",
+        c"marvin_bridge_helper",
+    )
+    .map_err(|e| sumo_err("load helper", py, e))?;
     Ok(m.unbind())
 }
 
@@ -411,12 +419,10 @@ impl Sumo {
         T: for<'a, 'py> FromPyObject<'a, 'py>,
     {
         Python::attach(|py| {
-            v.bind(py)
-                .extract::<T>()
-                .map_err(|e| BridgeError::Sumo {
-                    call: what.to_string(),
-                    message: e.into().to_string(),
-                })
+            v.bind(py).extract::<T>().map_err(|e| BridgeError::Sumo {
+                call: what.to_string(),
+                message: e.into().to_string(),
+            })
         })
     }
 

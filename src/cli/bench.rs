@@ -42,6 +42,8 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// MARVIN network: inference ms per decision by graph size, and training graphs per second.
+    Model(super::train::BenchModelArgs),
 }
 
 /// Every OSM extract in a folder and its direct subfolders, sorted.
@@ -71,6 +73,7 @@ pub fn extracts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
 
 pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
     match cmd {
+        BenchCmd::Model(a) => super::train::bench_model(a),
         BenchCmd::Solver {
             network,
             instances,

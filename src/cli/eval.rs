@@ -23,7 +23,8 @@ pub struct EvalArgs {
     /// Fleet size.
     #[arg(long, default_value_t = 2)]
     agents: usize,
-    /// Methods, comma-separated: oracle, random, greedy, replan.
+    /// Methods, comma-separated: oracle, random, greedy, replan, marvin-il, marvin-rl, gvin,
+    /// gat (weights from models/<name>.safetensors), marvin (weights from --weights).
     #[arg(
         long,
         value_delimiter = ',',
@@ -48,15 +49,37 @@ pub struct EvalArgs {
     /// Also write the table as Markdown.
     #[arg(long)]
     markdown: Option<PathBuf>,
+    /// Weights file for the method `marvin` (added to the methods if absent).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Value iterations K of the learned methods (default: as trained).
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Learned methods drive the best of N sampled rollouts instead of greedy decoding.
+    #[arg(long, default_value_t = 0)]
+    sample: usize,
+    /// Folder of the default weights of the learned methods.
+    #[arg(long, default_value = marvin::model::learned::MODELS_DIR)]
+    models: PathBuf,
 }
 
-pub fn run(a: EvalArgs) -> anyhow::Result<()> {
+pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
+    if a.weights.is_some() && !a.methods.iter().any(|m| m == "marvin") {
+        a.methods.push("marvin".into());
+    }
     // Cheap checks first: a typo should not cost a dataset load.
     a.passes.parse::<PassDist>()?;
     marvin::policy::check_methods(&a.methods)?;
     if a.agents == 0 {
         anyhow::bail!("--agents must be at least 1");
     }
+    let learned = marvin::model::Learned::load(
+        &a.methods,
+        a.weights.as_deref(),
+        &a.models,
+        a.iterations,
+        a.sample,
+    )?;
     let ds = dataset::read(&a.dataset)?;
     let setting = Setting {
         dataset: a.dataset.display().to_string(),
@@ -73,7 +96,11 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let report = eval::run(&ds, &setting, &bar)?;
+    let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
+        Some(p) => Ok(p),
+        None => marvin::policy::baseline(name, seed),
+    };
+    let report = eval::run_with(&ds, &setting, &factory, &bar)?;
     let md = report.markdown();
     print!("{md}");
     if let Some(p) = &a.json {

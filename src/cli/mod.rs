@@ -4,6 +4,9 @@ mod bench;
 mod dataset;
 mod eval;
 mod graph;
+mod run;
+mod sumo;
+pub(crate) mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -28,6 +31,13 @@ enum Command {
     /// Measure the speed targets (import, ...).
     #[command(subcommand)]
     Bench(bench::BenchCmd),
+    /// Train the MARVIN network by imitation (il) or reinforcement (rl).
+    Train(train::TrainArgs),
+    /// SUMO co-simulation setup: create the Python venv, check versions and paths.
+    #[command(subcommand)]
+    Sumo(sumo::SumoCmd),
+    /// Run scenario files (SUMO co-simulation or the macroscopic model) into result folders.
+    Run(run::RunArgs),
 }
 
 /// Runs one parsed command line.
@@ -37,5 +47,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(c) => bench::run(c),
         Command::Dataset(c) => dataset::run(c),
         Command::Eval(a) => eval::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Sumo(c) => sumo::run(c),
+        Command::Run(a) => run::run(a),
     }
 }

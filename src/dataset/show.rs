@@ -3,6 +3,7 @@
 use super::GraphRecord;
 use crate::error::{Error, Result};
 use crate::graph::RoadGraph;
+use crate::graph::road::HighwayClass;
 use crate::viz::map::{class_color, Line, MapSpec, Marker};
 use plotters::style::RGBColor;
 use std::collections::HashMap;
@@ -78,11 +79,29 @@ pub fn graph_map(
         .collect();
     lines.extend(sub_lines);
     let label = g.len() <= 30;
+    // The two directions of a street share a midpoint: push each marker to the right of its
+    // driving direction (as traffic drives on the right) so that both dots and labels show.
+    let offset = 0.012 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0);
     let mut markers: Vec<Marker> = g
         .positions
         .iter()
         .enumerate()
-        .map(|(i, &at)| Marker {
+        .map(|(i, &mid)| {
+            let at = match by_id.get(&g.segment_ids[i]) {
+                Some(seg) if seg.twin.is_some() => {
+                    let (a, b) = (
+                        city.projection.project(seg.geometry[0]),
+                        city.projection.project(seg.geometry[seg.geometry.len() - 1]),
+                    );
+                    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                    let len = dx.hypot(dy).max(1e-9);
+                    [mid[0] + offset * dy / len, mid[1] - offset * dx / len]
+                }
+                _ => mid,
+            };
+            (i, at)
+        })
+        .map(|(i, at)| Marker {
             at,
             color: if g.segment_ids[i] == g.seed_segment {
                 SEED
@@ -118,14 +137,18 @@ pub fn graph_map(
         ),
         lines,
         markers,
-        legend: vec![
-            (
-                format!("graph ({} segments)", g.len()),
-                segs.first().map_or(NODE, |s| class_color(s.class)),
-            ),
-            ("seed segment".into(), SEED),
-            ("rest of the city".into(), CONTEXT),
-        ],
+        legend: {
+            let mut legend: Vec<(String, RGBColor)> = Vec::new();
+            for c in HighwayClass::ALL {
+                let k = segs.iter().filter(|s| s.class == c).count();
+                if k > 0 {
+                    legend.push((format!("{} ({k})", c.as_str()), class_color(c)));
+                }
+            }
+            legend.push(("seed segment".into(), SEED));
+            legend.push(("rest of the city".into(), CONTEXT));
+            legend
+        },
         width,
     })
 }

@@ -446,6 +446,46 @@ impl<'g> Env<'g> {
         })
     }
 
+    /// Externally driven episodes (SUMO co-simulation): `agent` entered `v` with its clock at
+    /// `clock_s`; counts as one pass, like a segment entered by [`Env::run`]'s driving.
+    pub fn record_pass(&mut self, agent: usize, v: usize, clock_s: f64) {
+        self.clock[agent] = clock_s;
+        self.routes[agent].push(v);
+        self.pos[agent] = v;
+        self.pass(agent, v);
+    }
+
+    /// Externally driven episodes: congestion of `v` as measured outside (rho in [0, 1]); the
+    /// fleet believes it from now on.
+    pub fn record_congestion(&mut self, v: usize, rho: f64) {
+        let rho = rho.clamp(0.0, 1.0);
+        self.setup.congestion.rho[v] = rho;
+        self.factor[v] = crate::traffic::slowdown(rho);
+        self.observed[v] = true;
+    }
+
+    /// Externally driven episodes: moves `agent` to `v` without a pass (a teleport or a
+    /// re-insertion drove nothing).
+    pub fn set_position(&mut self, agent: usize, v: usize, clock_s: f64) {
+        self.clock[agent] = clock_s;
+        self.pos[agent] = v;
+    }
+
+    /// Externally driven episodes: takes `agent` out of the fleet (it will make no more passes).
+    pub fn retire(&mut self, agent: usize) {
+        self.retired[agent] = true;
+    }
+
+    /// Whether `agent` was retired.
+    pub fn is_retired(&self, agent: usize) -> bool {
+        self.retired[agent]
+    }
+
+    /// Segments entered by each agent so far, starting with its start segment.
+    pub fn routes(&self) -> &[Vec<usize>] {
+        &self.routes
+    }
+
     /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
     /// `out` as n rows of [`NODE_FEATURES`], row-major; nothing is allocated.
     pub fn observe_into(&self, agent: usize, out: &mut [f32]) {

@@ -17,9 +17,13 @@
 //!   softmax restricted to neighbours. `Gvin`: no attention (Q Kᵀ replaced by 0), binary
 //!   adjacency, neighbour-restricted softmax, plain residual update without LSTM.
 
+mod fast;
+pub mod learned;
 mod policy;
-mod weights;
+pub mod weights;
 
+pub use fast::{FastGraph, FastModel};
+pub use learned::Learned;
 pub use policy::{MarvinPolicy, PolicyOptions};
 pub use weights::{load, load_bytes, save, save_bytes, to_bytes};
 
@@ -494,10 +498,8 @@ impl Marvin {
         while r0 < gb.n {
             let len = rows.min(gb.n - r0);
             let att = att_rows(r0, len)?;
-            let s1 = self.static_pairs(
-                &gb.weight.narrow(1, r0, len)?,
-                &gb.adj.narrow(1, r0, len)?,
-            )?;
+            let s1 =
+                self.static_pairs(&gb.weight.narrow(1, r0, len)?, &gb.adj.narrow(1, r0, len)?)?;
             let fused = self.fuse(&att, &s1, &gb.pair_bias.narrow(1, r0, len)?)?;
             parts.push(fused.matmul(v)?);
             r0 += len;
@@ -514,9 +516,7 @@ impl Marvin {
             Comm::Mean => msgs.mean(1),
             Comm::Max => msgs.max(1),
             Comm::Att => {
-                let mine = msgs
-                    .broadcast_mul(&own.reshape((b, l, 1, 1))?)?
-                    .sum(1)?; // (B, n, C)
+                let mine = msgs.broadcast_mul(&own.reshape((b, l, 1, 1))?)?.sum(1)?; // (B, n, C)
                 let key = self.ck.fwd(&mine)?; // (B, n, C)
                 let qs = self.cq.fwd(msgs)?; // (B, L, n, C)
                 let vs = self.cv.fwd(msgs)?;
@@ -607,7 +607,13 @@ impl Marvin {
 }
 
 /// Builds the −1e9 / 0 choice bias of selectable nodes from a (B × n) flag list.
-pub fn choice_bias(valid: &[bool], b: usize, n: usize, dtype: DType, dev: &Device) -> Result<Tensor> {
+pub fn choice_bias(
+    valid: &[bool],
+    b: usize,
+    n: usize,
+    dtype: DType,
+    dev: &Device,
+) -> Result<Tensor> {
     let v: Vec<f32> = valid
         .iter()
         .map(|&ok| if ok { 0.0 } else { NEG as f32 })

@@ -1,5 +1,6 @@
 //! [`MarvinPolicy`]: the network as a fleet [`Policy`], greedy (argmax) or sampling.
 
+use super::fast::{FastGraph, FastModel};
 use super::{choice_bias, model_err, GraphBatch, GraphInput, Marvin, CHANNELS};
 use crate::env::{Env, NODE_FEATURES};
 use crate::error::Result;
@@ -22,6 +23,8 @@ pub struct PolicyOptions {
     pub sample: bool,
     /// Seed of the sampling.
     pub seed: u64,
+    /// Use the hand-written f32 path ([`FastModel`]) instead of candle.
+    pub fast: bool,
 }
 
 impl Default for PolicyOptions {
@@ -31,6 +34,7 @@ impl Default for PolicyOptions {
             iterations: None,
             sample: false,
             seed: 0,
+            fast: true,
         }
     }
 }
@@ -39,8 +43,9 @@ impl Default for PolicyOptions {
 #[derive(Debug)]
 struct Episode {
     n: usize,
-    gb: GraphBatch,
+    gb: Option<GraphBatch>,
     s1: Option<Tensor>,
+    fg: Option<FastGraph>,
     msgs: Vec<Vec<f32>>,
     pending: Option<(usize, Vec<f32>)>,
     obs: Vec<f32>,
@@ -51,6 +56,7 @@ struct Episode {
 #[derive(Debug)]
 pub struct MarvinPolicy {
     model: Marvin,
+    fast: Option<FastModel>,
     opts: PolicyOptions,
     rng: ChaCha8Rng,
     ep: Option<Episode>,
@@ -60,8 +66,15 @@ impl MarvinPolicy {
     /// Wraps a network (its parameters are shared, not copied).
     pub fn new(model: Marvin, opts: PolicyOptions) -> Self {
         let rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        // An f64 network (gradient checks) stays on the candle path.
+        let fast = if opts.fast && model.dtype() == candle_core::DType::F32 {
+            FastModel::new(&model).ok()
+        } else {
+            None
+        };
         MarvinPolicy {
             model,
+            fast,
             opts,
             rng,
             ep: None,
@@ -84,6 +97,16 @@ impl MarvinPolicy {
             unreachable!("reset creates the episode")
         };
         let n = ep.n;
+        if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
+            env.observe_into(agent, &mut ep.obs);
+            let u = fm.receive(&ep.msgs, agent, n);
+            let valid: Vec<bool> = (0..n).map(|v| !env.is_mapped(v)).collect();
+            let (logits, enc) = fm.forward(fg, &ep.obs, &u, &valid, self.opts.iterations);
+            return Ok((logits, fm.message(&enc, n)));
+        }
+        let Some(gb) = ep.gb.as_ref() else {
+            unreachable!("the candle path prepares its batch")
+        };
         let dev = m.device().clone();
         let dt = m.dtype();
         env.observe_into(agent, &mut ep.obs);
@@ -103,7 +126,7 @@ impl MarvinPolicy {
         let u = m.receive(&msgs, &own).map_err(model_err)?;
         let valid: Vec<bool> = (0..n).map(|v| !env.is_mapped(v)).collect();
         let bias = choice_bias(&valid, 1, n, dt, &dev)?;
-        let out = m.forward(&ep.gb, ep.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
+        let out = m.forward(gb, ep.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
         let logits: Vec<f32> = out
             .logits
             .flatten_all()
@@ -149,7 +172,13 @@ pub(crate) fn sample_valid(
     let w: Vec<f64> = scores
         .iter()
         .enumerate()
-        .map(|(v, &s)| if valid(v) { f64::from(s - mx).exp() } else { 0.0 })
+        .map(|(v, &s)| {
+            if valid(v) {
+                f64::from(s - mx).exp()
+            } else {
+                0.0
+            }
+        })
         .collect();
     let total: f64 = w.iter().sum();
     let mut r = rng.random::<f64>() * total;
@@ -174,16 +203,23 @@ impl Policy for MarvinPolicy {
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
         let g = env.graph();
         let input = GraphInput::from_env_graph(g);
-        let gb = self.model.batch(&[&input])?;
-        let s1 = if g.n <= CHUNK_ABOVE {
-            Some(self.model.prepare(&gb)?)
-        } else {
-            None
+        let (gb, s1, fg) = match &self.fast {
+            Some(fm) => (None, None, Some(fm.graph(&input))),
+            None => {
+                let gb = self.model.batch(&[&input])?;
+                let s1 = if g.n <= CHUNK_ABOVE {
+                    Some(self.model.prepare(&gb)?)
+                } else {
+                    None
+                };
+                (Some(gb), s1, None)
+            }
         };
         self.ep = Some(Episode {
             n: g.n,
             gb,
             s1,
+            fg,
             msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
             pending: None,
             obs: vec![0.0; g.n * NODE_FEATURES],
@@ -214,4 +250,3 @@ impl Policy for MarvinPolicy {
         }
     }
 }
-

@@ -102,7 +102,10 @@ pub(crate) fn config_from_meta(path: &Path, meta: &HashMap<String, String>) -> R
 }
 
 /// The metadata every weights file carries, plus `extra`.
-pub(crate) fn base_meta(model: &Marvin, extra: &[(&str, String)]) -> Result<HashMap<String, String>> {
+pub(crate) fn base_meta(
+    model: &Marvin,
+    extra: &[(&str, String)],
+) -> Result<HashMap<String, String>> {
     let mut meta = HashMap::new();
     meta.insert(FORMAT_KEY.into(), FORMAT.into());
     meta.insert(
@@ -145,4 +148,13 @@ pub fn load_bytes(
 pub fn load(path: &Path) -> Result<(Marvin, HashMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     load_bytes(path, &bytes, DType::F32, &Device::Cpu)
+}
+
+/// The parameter called `name` (shares storage with the network), if there is one.
+pub fn named(model: &Marvin, name: &str) -> Option<candle_core::Var> {
+    model
+        .named_vars()
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .map(|(_, v)| v.clone())
 }

@@ -39,16 +39,20 @@ pub trait Policy {
 /// The methods `marvin eval` knows without trained weights.
 pub const BASELINES: [&str; 4] = ["oracle", "random", "greedy", "replan"];
 
+/// The learned methods (weights in `models/<name>.safetensors`; `marvin` takes `--weights`).
+pub const LEARNED: [&str; 5] = ["marvin-il", "marvin-rl", "gvin", "gat", "marvin"];
+
 /// Checks a list of method names before any work starts.
 pub fn check_methods(methods: &[String]) -> Result<()> {
     if methods.is_empty() {
         return Err(Error::Invalid("no methods given".into()));
     }
     for m in methods {
-        if !BASELINES.contains(&m.as_str()) {
+        if !BASELINES.contains(&m.as_str()) && !LEARNED.contains(&m.as_str()) {
             return Err(Error::Invalid(format!(
-                "unknown method {m:?}; known: {}",
-                BASELINES.join(", ")
+                "unknown method {m:?}; known: {}, {}",
+                BASELINES.join(", "),
+                LEARNED.join(", ")
             )));
         }
     }

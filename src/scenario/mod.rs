@@ -4,6 +4,10 @@
 //! network can be moved together. Every table rejects unknown keys; errors name the file, the key
 //! and its line.
 
+mod macro_run;
+
+pub use macro_run::run_macro;
+
 use crate::dataset::sampler::{self, Buffers, CityIndex};
 use crate::dataset::Edge;
 use crate::env::graph::EnvGraph;
@@ -131,10 +135,15 @@ impl Default for Demand {
 
 /// Vehicles per hour per lane-kilometre of the region at each named level.
 ///
-/// Chosen so that "heavy" produces queues at signals and priority junctions of a city centre
-/// (measured fleet travel times well above free flow) and "light" barely any.
-pub const DEMAND_LEVELS: [(&str, f64); 4] =
-    [("none", 0.0), ("light", 20.0), ("medium", 60.0), ("heavy", 150.0)];
+/// Measured on Manhattan (new-york.toml): 150 gridlocked the grid (fleet at 4.4x free flow,
+/// 1,800 background teleports), so "heavy" is set below that, where queues form at junctions but
+/// traffic still flows; "light" barely slows the fleet.
+pub const DEMAND_LEVELS: [(&str, f64); 4] = [
+    ("none", 0.0),
+    ("light", 15.0),
+    ("medium", 40.0),
+    ("heavy", 80.0),
+];
 
 impl Demand {
     /// Vehicles per hour for a region with `lane_km` lane-kilometres.
@@ -510,6 +519,62 @@ impl Region {
         })
     }
 
+    /// The largest SCC of the region without the segments `drop` rejects; the rejected and
+    /// cut-off segments move to `outside`. Returns the new region and the keys it lost.
+    pub fn without(&self, drop: impl Fn(&Segment) -> bool) -> (Region, Vec<String>) {
+        let mut g = petgraph::graph::DiGraph::<usize, ()>::new();
+        let nodes: Vec<_> = (0..self.len()).map(|i| g.add_node(i)).collect();
+        for &(a, b) in &self.transitions {
+            if !drop(&self.segments[a]) && !drop(&self.segments[b]) {
+                g.add_edge(nodes[a], nodes[b], ());
+            }
+        }
+        let mut comps = petgraph::algo::kosaraju_scc(&g);
+        comps.sort_by_key(|c| std::cmp::Reverse(c.len()));
+        let mut keep = vec![false; self.len()];
+        if let Some(best) = comps.first() {
+            for &n in best {
+                if !drop(&self.segments[g[n]]) {
+                    keep[g[n]] = true;
+                }
+            }
+        }
+        let mut index = vec![usize::MAX; self.len()];
+        let mut segments = Vec::new();
+        let mut lost = Vec::new();
+        let mut outside = self.outside.clone();
+        for (i, s) in self.segments.iter().enumerate() {
+            if keep[i] {
+                index[i] = segments.len();
+                segments.push(s.clone());
+            } else {
+                lost.push(s.key());
+                outside.push(s.clone());
+            }
+        }
+        let transitions = self
+            .transitions
+            .iter()
+            .filter(|&&(a, b)| keep[a] && keep[b])
+            .map(|&(a, b)| (index[a], index[b]))
+            .collect();
+        let by_key = segments
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.key(), i))
+            .collect();
+        let region = Region {
+            segments,
+            transitions,
+            signal_nodes: self.signal_nodes.clone(),
+            projection: self.projection,
+            by_key,
+            outside,
+            source: self.source.clone(),
+        };
+        (region, lost)
+    }
+
     /// Number of segments.
     pub fn len(&self) -> usize {
         self.segments.len()
@@ -568,7 +633,9 @@ impl Region {
                 ))
             })?;
             if out.contains(&i) {
-                return Err(Error::Invalid(format!("start segment {k:?} is given twice")));
+                return Err(Error::Invalid(format!(
+                    "start segment {k:?} is given twice"
+                )));
             }
             out.push(i);
         }

@@ -166,13 +166,13 @@ impl SolverOptions {
     /// and 200 sites under 2 s on a laptop-class core (see `marvin bench solver`).
     pub fn for_size(n_sites: usize) -> Self {
         let n = n_sites.max(1);
-        // Small instances converge within a few thousand iterations; larger ones need more
-        // iterations, each also dearer (insertion is linear in the number of sites).
-        let max_iterations = (2_000 + 150 * n).min(60_000);
+        // Iterations grow with the size (more to rearrange) while each also gets dearer
+        // (insertion is linear in the sites); three restarts cover the stickiest decision, which
+        // vehicles serve the sites (see `search`).
         SolverOptions {
             seed: 0,
-            max_iterations,
-            restarts: 1,
+            max_iterations: (700 + 50 * n).min(50_000),
+            restarts: 3,
             time_limit: Duration::from_secs(10),
         }
     }
@@ -184,7 +184,9 @@ impl SolverOptions {
     }
 }
 
-/// Tour time of vehicle `vehicle` driving `route` (site indices) and returning home.
+/// Tour time of vehicle `vehicle` driving `route` (site indices) and returning home: the legs
+/// start -> first site -> ... -> last site -> start, each [`Instance::leg`], except that a last
+/// site at the start location needs no way home (the vehicle is already there).
 ///
 /// # Panics
 /// If `vehicle` or a site index is out of range; [`check_routes`] checks that first.
@@ -192,15 +194,16 @@ pub fn route_cost(inst: &Instance, vehicle: usize, route: &[usize]) -> f64 {
     let start = inst.starts[vehicle];
     let mut total = 0.0;
     let mut at = start;
-    if route.is_empty() {
-        return 0.0;
-    }
     for &s in route {
         let loc = inst.sites[s];
         total += inst.leg(at, loc);
         at = loc;
     }
-    total + inst.leg(at, start)
+    if at == start {
+        total
+    } else {
+        total + inst.cost[(at, start)]
+    }
 }
 
 /// The objective: sum over vehicles of [`route_cost`]; an empty route costs 0.
@@ -348,8 +351,9 @@ impl Model {
                     } else {
                         inst.cycle[a]
                     }
-                } else if i >= u && j >= u {
-                    // Depot-to-depot legs never occur in a route.
+                } else if j >= u && (i >= u || a == b) {
+                    // Depot-to-depot legs never occur in a route, and a vehicle whose last
+                    // site is its start is home already (see `route_cost`).
                     0.0
                 } else {
                     inst.leg(a, b)

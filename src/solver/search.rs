@@ -134,6 +134,7 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
         // vehicle serving everything, the most promising vehicles first.
         let only = (r > 0 && model.v > 1).then(|| ctx.solo[(r - 1) % model.v]);
         let sol = anneal(&ctx, only, opts.max_iterations, deadline, &mut rng, &mut ls);
+        if std::env::var("DBG").is_ok() { eprintln!("restart {r} only {only:?} -> {:.2} lens {:?} solo {:?}", sol.total, sol.routes.iter().map(|r| r.len()-2).collect::<Vec<_>>(), ctx.solo); }
         if best.as_ref().is_none_or(|b| sol.total < b.total) {
             best = Some(sol);
         }

@@ -46,6 +46,7 @@ impl Adam {
         for (_, var) in model.named_vars() {
             if let Some(g) = grads.get(var.as_tensor()) {
                 let s: f64 = g
+                    .detach()
                     .sqr()
                     .and_then(|t| t.sum_all())
                     .and_then(|t| t.to_dtype(candle_core::DType::F64))
@@ -68,7 +69,9 @@ impl Adam {
                 continue;
             };
             let upd = (|| -> candle_core::Result<Tensor> {
-                let g = (g * scale)?;
+                // Detached: a gradient built from forward values would otherwise keep the
+                // whole rollout's graph alive through the moments, epoch after epoch.
+                let g = (g.detach() * scale)?;
                 let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
                 let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
                 let mhat = (&m / c1)?;

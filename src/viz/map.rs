@@ -16,7 +16,8 @@ use std::sync::Once;
 static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 static FONT_ONCE: Once = Once::new();
 
-fn ensure_font() {
+/// Registers the bundled font with plotters once per process.
+pub(crate) fn ensure_font() {
     FONT_ONCE.call_once(|| {
         // The bundled font is known-good; failing here would only lose the labels.
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);

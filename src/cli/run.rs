@@ -1,0 +1,170 @@
+//! `marvin run`: run scenario files (SUMO co-simulation or the macroscopic model) into result
+//! folders. Several scenarios run as separate processes, since libsumo allows one simulation per
+//! process.
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use marvin::scenario::{Scenario, TrafficKind};
+use marvin::sumo::{self, cosim::RunOptions, ReadMode};
+use std::path::PathBuf;
+use std::process::Command;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Traffic {
+    /// SUMO microscopic co-simulation.
+    Sumo,
+    /// The built-in macroscopic model.
+    Macro,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Read {
+    /// One getter per vehicle inside the per-step bridge call.
+    Poll,
+    /// libsumo subscriptions.
+    Subscribe,
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Scenario files (`scenarios/<city>.toml`).
+    #[arg(required = true)]
+    scenarios: Vec<PathBuf>,
+    /// Traffic model (default: the scenario's).
+    #[arg(long, value_enum)]
+    traffic: Option<Traffic>,
+    /// Result folder (default: the scenario's `output.dir`, else `runs/<name>`); with several
+    /// scenarios, one sub-folder per scenario.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Also print the summary JSON to stdout.
+    #[arg(long)]
+    json: bool,
+    /// Scenarios run at once (separate processes).
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Override the scenario's seed (pass counts, starts, background traffic).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// How fleet vehicles are read from SUMO each step.
+    #[arg(long, value_enum, default_value = "poll")]
+    read: Read,
+    /// Override SUMO's time-to-teleport, seconds.
+    #[arg(long)]
+    time_to_teleport: Option<f64>,
+    /// No progress lines on stderr.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn run(a: RunArgs) -> anyhow::Result<()> {
+    if a.scenarios.len() > 1 {
+        return run_many(&a);
+    }
+    let path = &a.scenarios[0];
+    let mut sc = Scenario::load(path)?;
+    if let Some(s) = a.seed {
+        sc.seed = s;
+        sc.traffic.seed = s;
+        sc.fleet.seed = Some(s);
+    }
+    let kind = match a.traffic {
+        Some(Traffic::Sumo) => TrafficKind::Sumo,
+        Some(Traffic::Macro) => TrafficKind::Macro,
+        None => sc.traffic.model,
+    };
+    let out = sc.output_dir(a.out.as_deref());
+    let mut policy = marvin::policy::baseline(&sc.policy.name, sc.seed)?;
+    let summary = match kind {
+        TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), &out)?,
+        TrafficKind::Sumo => {
+            let root = sumo::project_root();
+            let venv = sumo::venv_path(&root);
+            if !sumo::venv_ready(&venv) {
+                eprintln!(
+                    "SUMO is not set up yet ({} is missing): running `marvin sumo setup` first",
+                    venv.display()
+                );
+                sumo::setup(&venv, "python3").context("setting up SUMO")?;
+            }
+            let mut opts = RunOptions::new(&out);
+            opts.venv = venv;
+            opts.read = match a.read {
+                Read::Poll => ReadMode::Poll,
+                Read::Subscribe => ReadMode::Subscribe,
+            };
+            opts.time_to_teleport_s = a.time_to_teleport;
+            opts.progress = !a.quiet;
+            sumo::cosim::run(&sc, policy.as_mut(), &opts)
+                .with_context(|| format!("running {}", path.display()))?
+        }
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{}: {} — coverage {:.1}%, fleet {:.3} h, {} teleports, real-time factor {:.0}x; results in {}",
+            sc.name,
+            summary.statement,
+            100.0 * summary.coverage,
+            summary.fleet_cost_h,
+            summary.teleports,
+            summary.real_time_factor,
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+fn run_many(a: &RunArgs) -> anyhow::Result<()> {
+    let exe = std::env::current_exe().context("finding the marvin binary")?;
+    let jobs = a.jobs.max(1);
+    let mut queue: Vec<&PathBuf> = a.scenarios.iter().collect();
+    queue.reverse();
+    let mut running: Vec<(PathBuf, std::process::Child)> = Vec::new();
+    let mut failed = Vec::new();
+    while !queue.is_empty() || !running.is_empty() {
+        while running.len() < jobs {
+            let Some(p) = queue.pop() else { break };
+            let mut cmd = Command::new(&exe);
+            cmd.arg("run").arg(p).arg("--quiet");
+            if let Some(t) = a.traffic {
+                cmd.arg("--traffic")
+                    .arg(if t == Traffic::Sumo { "sumo" } else { "macro" });
+            }
+            if let Some(o) = &a.out {
+                let name = p.file_stem().map(PathBuf::from).unwrap_or_default();
+                cmd.arg("--out").arg(o.join(name));
+            }
+            if let Some(s) = a.seed {
+                cmd.arg("--seed").arg(s.to_string());
+            }
+            if let Some(t) = a.time_to_teleport {
+                cmd.arg("--time-to-teleport").arg(t.to_string());
+            }
+            if a.json {
+                cmd.arg("--json");
+            }
+            let child = cmd
+                .spawn()
+                .with_context(|| format!("starting a run of {}", p.display()))?;
+            running.push((p.clone(), child));
+        }
+        let mut i = 0;
+        while i < running.len() {
+            if let Some(status) = running[i].1.try_wait()? {
+                let (p, _) = running.swap_remove(i);
+                if !status.success() {
+                    failed.push(p.display().to_string());
+                }
+            } else {
+                i += 1;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    if !failed.is_empty() {
+        anyhow::bail!("{} scenario(s) failed: {}", failed.len(), failed.join(", "));
+    }
+    Ok(())
+}

@@ -1,0 +1,304 @@
+//! `marvin train`: imitation or reinforcement training of the MARVIN network (SPEC §6).
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use marvin::eval::TrafficKind;
+use marvin::model::{Comm, ModelConfig, Variant};
+use marvin::train::{self, Mode, TrainConfig};
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// il: imitate the oracle; rl: REINFORCE.
+    #[arg(long, value_enum)]
+    mode: Mode,
+    /// Dataset folder (from `marvin dataset generate`); the IL cache is written there.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Run folder: checkpoints, best weights, metrics.csv, curves.
+    #[arg(long)]
+    out: PathBuf,
+    /// Epochs (one epoch = one batch of graphs).
+    #[arg(long, default_value_t = 5000)]
+    epochs: usize,
+    /// Graphs per batch.
+    #[arg(long, default_value_t = 50)]
+    batch: usize,
+    /// Fleet size in training.
+    #[arg(long, default_value_t = 2)]
+    agents: usize,
+    /// Network variant.
+    #[arg(long, value_enum, default_value = "marvin")]
+    variant: Variant,
+    /// Communication module.
+    #[arg(long, value_enum, default_value = "att")]
+    comm: Comm,
+    /// Value iterations K.
+    #[arg(long, default_value_t = 5)]
+    iterations: usize,
+    /// Seed of everything (weights, batches, draws, sampling).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Initial learning rate (Adam).
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Epochs between ×--lr-decay decays of the learning rate.
+    #[arg(long, default_value_t = 2000)]
+    lr_decay_every: usize,
+    /// Learning-rate decay factor.
+    #[arg(long, default_value_t = 0.1)]
+    lr_decay: f64,
+    /// Gradient-norm clip (0 = none).
+    #[arg(long, default_value_t = 1.0)]
+    clip: f64,
+    /// Epochs between validations.
+    #[arg(long, default_value_t = 100)]
+    val_every: usize,
+    /// Validation episodes (0 = no validation).
+    #[arg(long, default_value_t = 50)]
+    val_episodes: usize,
+    /// Epochs between checkpoints.
+    #[arg(long, default_value_t = 50)]
+    checkpoint_every: usize,
+    /// Use only the first N training graphs (IL solves only these with the oracle).
+    #[arg(long)]
+    train_graphs: Option<usize>,
+    /// Pass distribution of the draws.
+    #[arg(long, default_value = "uniform:3")]
+    passes: String,
+    /// Traffic model of the draws.
+    #[arg(long, value_enum, default_value = "macro")]
+    traffic: TrafficKind,
+    /// Start from these weights (e.g. RL fine-tuning of IL weights).
+    #[arg(long)]
+    init: Option<PathBuf>,
+}
+
+pub fn run(a: TrainArgs) -> anyhow::Result<()> {
+    let cfg = TrainConfig {
+        mode: a.mode,
+        dataset: a.dataset,
+        out: a.out,
+        epochs: a.epochs,
+        batch: a.batch,
+        agents: a.agents,
+        model: ModelConfig {
+            variant: a.variant,
+            comm: a.comm,
+            iterations: a.iterations,
+            seed: a.seed,
+            ..ModelConfig::default()
+        },
+        seed: a.seed,
+        lr: a.lr,
+        lr_decay_every: a.lr_decay_every,
+        lr_decay: a.lr_decay,
+        clip: a.clip,
+        val_every: a.val_every,
+        val_episodes: a.val_episodes,
+        checkpoint_every: a.checkpoint_every,
+        train_graphs: a.train_graphs,
+        passes: a.passes,
+        traffic: a.traffic,
+        init: a.init,
+    };
+    cfg.passes.parse::<marvin::env::passes::PassDist>()?;
+    let bar = ProgressBar::new(cfg.epochs as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} epochs {elapsed} (eta {eta}) {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let s = train::train(&cfg, a.resume, &bar)?;
+    println!(
+        "trained {} epochs in {:.0} s; best validation cost {} (oracle {:.3} h); weights in {}",
+        s.epochs,
+        s.seconds,
+        s.best_val_cost_h.map_or("–".into(), |v| format!(
+            "{v:.3} h ({:+.1}%)",
+            (v / s.oracle_val_cost_h - 1.0) * 100.0
+        )),
+        s.oracle_val_cost_h,
+        cfg.out.join("best.safetensors").display()
+    );
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct BenchModelArgs {
+    /// Graph sizes for the inference timing.
+    #[arg(long, value_delimiter = ',', default_value = "25,100,1000")]
+    sizes: Vec<usize>,
+    /// Weights to time (default: a fresh network; the speed does not depend on the values).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Decisions timed per size (at least).
+    #[arg(long, default_value_t = 20)]
+    decisions: usize,
+    /// Training batches timed (batch of --batch graphs of --train-size segments, 2 agents).
+    #[arg(long, default_value_t = 3)]
+    train_batches: usize,
+    /// Graphs per training batch.
+    #[arg(long, default_value_t = 50)]
+    batch: usize,
+    /// Segments per training graph.
+    #[arg(long, default_value_t = 20)]
+    train_size: usize,
+    /// Also time the candle path (slow at large n).
+    #[arg(long)]
+    candle: bool,
+}
+
+/// A strongly connected synthetic street grid of about `n` segments (two-way ring with chords).
+fn synthetic(n: usize, seed: u64) -> marvin::env::graph::EnvGraph {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let t: Vec<f64> = (0..n).map(|_| rng.random_range(5.0..60.0)).collect();
+    let mut edges = Vec::new();
+    for i in 0..n {
+        let mut succ = vec![(i + 1) % n, (i + n - 1) % n];
+        succ.push(rng.random_range(0..n));
+        succ.sort_unstable();
+        succ.dedup();
+        for j in succ.into_iter().filter(|&j| j != i) {
+            edges.push(marvin::dataset::Edge {
+                from: i as u32,
+                to: j as u32,
+                weight_s: t[j],
+            });
+        }
+    }
+    marvin::env::graph::EnvGraph::from_parts(
+        n,
+        &edges,
+        t,
+        vec![100.0; n],
+        vec![10.0; n],
+        vec![1; n],
+        None,
+    )
+}
+
+pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
+    use marvin::env::{Env, EpisodeSetup};
+    use marvin::model::{Marvin, MarvinPolicy, PolicyOptions};
+    use marvin::policy::Policy;
+    use marvin::traffic::Congestion;
+    use std::time::Instant;
+    let model = match &a.weights {
+        Some(p) => marvin::model::load(p)?.0,
+        None => Marvin::new(
+            ModelConfig::default(),
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        )?,
+    };
+    println!(
+        "parameters: {} ({:.3} MB as f32)",
+        model.parameter_count(),
+        model.parameter_count() as f64 * 4e-6
+    );
+    let setup = |g: &marvin::env::graph::EnvGraph| EpisodeSetup {
+        starts: vec![0, g.n / 2],
+        passes: vec![2; g.n],
+        congestion: Congestion::free_flow(g.n),
+    };
+    println!("| n | path | ms / decision | reset ms |");
+    println!("|---|---|---|---|");
+    for &n in &a.sizes {
+        let g = synthetic(n, n as u64);
+        for fast in [true, false] {
+            if !fast && !a.candle {
+                continue;
+            }
+            let mut p = MarvinPolicy::new(
+                model.clone(),
+                PolicyOptions {
+                    fast,
+                    ..PolicyOptions::default()
+                },
+            );
+            let env = Env::new(&g, setup(&g))?;
+            let t = Instant::now();
+            p.reset(&env)?;
+            let reset_ms = t.elapsed().as_secs_f64() * 1e3;
+            p.act(&env, 0)?; // warm-up
+            let t = Instant::now();
+            let mut k = 0;
+            while k < a.decisions || t.elapsed().as_secs_f64() < 0.5 {
+                p.act(&env, k % 2)?;
+                p.observe(&env, k % 2);
+                k += 1;
+                if t.elapsed().as_secs_f64() > 20.0 {
+                    break;
+                }
+            }
+            let ms = t.elapsed().as_secs_f64() * 1e3 / k as f64;
+            println!(
+                "| {n} | {} | {ms:.3} | {reset_ms:.1} |",
+                if fast { "hand-written f32" } else { "candle" }
+            );
+        }
+    }
+    if a.train_batches > 0 {
+        let graphs: Vec<_> = (0..a.batch)
+            .map(|i| synthetic(a.train_size, 1000 + i as u64))
+            .collect();
+        let inputs: Vec<_> = graphs
+            .iter()
+            .map(marvin::model::GraphInput::from_env_graph)
+            .collect();
+        let mut rngs = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+        for mode in [Mode::Il, Mode::Rl] {
+            let cfg = TrainConfig {
+                mode: Mode::Rl,
+                ..TrainConfig::default()
+            };
+            let mut st = marvin::train::State {
+                adam: marvin::train::adam::Adam::new(&model)?,
+                model: Marvin::new(
+                    ModelConfig::default(),
+                    candle_core::DType::F32,
+                    &candle_core::Device::Cpu,
+                )?,
+                epoch: 0,
+                best_val: None,
+            };
+            // IL timing uses greedy-nearest teacher tours: same shapes of work as oracle tours.
+            let slots: Vec<_> = graphs
+                .iter()
+                .map(|g| marvin::train::rollout::Slot {
+                    graph: g,
+                    setup: setup(g),
+                    teacher: (mode == Mode::Il).then(|| {
+                        (0..2)
+                            .map(|a| {
+                                (0..g.n)
+                                    .filter(|v| v % 2 == a)
+                                    .flat_map(|v| [v, v])
+                                    .collect()
+                            })
+                            .collect()
+                    }),
+                })
+                .collect();
+            let refs: Vec<_> = inputs.iter().collect();
+            let cfg = TrainConfig { mode, ..cfg };
+            let t = Instant::now();
+            for _ in 0..a.train_batches {
+                marvin::train::train_step(&cfg, &mut st, &slots, &refs, &mut rngs)?;
+            }
+            let s = t.elapsed().as_secs_f64();
+            println!(
+                "training ({mode:?}): {:.1} graphs/s ({} batches of {} graphs, n = {}, 2 agents, {:.2} s per batch)",
+                (a.train_batches * a.batch) as f64 / s,
+                a.train_batches,
+                a.batch,
+                a.train_size,
+                s / a.train_batches as f64
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,169 @@
+//! The learned methods of `marvin eval`: names, default weights files, and the policies built
+//! from them (greedy, or best of N sampled rollouts).
+
+use super::{MarvinPolicy, PolicyOptions};
+use crate::env::{Env, Execution};
+use crate::error::{Error, Result};
+use crate::policy::Policy;
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+
+/// Folder of the shipped weights, relative to the repository root.
+pub const MODELS_DIR: &str = "models";
+
+/// Default weights file of a learned method: `models/<name>.safetensors` (`marvin` has none;
+/// it is the method name for `--weights FILE`).
+pub fn default_weights(models_dir: &Path, name: &str) -> PathBuf {
+    models_dir.join(format!("{name}.safetensors"))
+}
+
+/// Networks loaded once for an evaluation, with how to run them.
+#[derive(Debug, Clone)]
+pub struct Learned {
+    models: HashMap<String, super::Marvin>,
+    /// Value iterations override.
+    pub iterations: Option<usize>,
+    /// Best of this many sampled rollouts instead of greedy decoding (0 or 1: greedy).
+    pub samples: usize,
+}
+
+impl Learned {
+    /// Loads the weights of every learned method in `methods`: `weights` for `marvin`, the
+    /// default file in `models_dir` for the others.
+    pub fn load(
+        methods: &[String],
+        weights: Option<&Path>,
+        models_dir: &Path,
+        iterations: Option<usize>,
+        samples: usize,
+    ) -> Result<Self> {
+        let mut models = HashMap::new();
+        for m in methods {
+            if !crate::policy::LEARNED.contains(&m.as_str()) {
+                continue;
+            }
+            let path = match (m.as_str(), weights) {
+                ("marvin", Some(p)) => p.to_path_buf(),
+                ("marvin", None) => {
+                    return Err(Error::Invalid("method marvin needs --weights FILE".into()))
+                }
+                (name, _) => default_weights(models_dir, name),
+            };
+            let (model, _) = super::load(&path)?;
+            models.insert(m.clone(), model);
+        }
+        if iterations == Some(0) {
+            return Err(Error::Invalid("--iterations must be at least 1".into()));
+        }
+        Ok(Learned {
+            models,
+            iterations,
+            samples,
+        })
+    }
+
+    /// The policy of a learned method for one episode, or `None` if `name` is not one.
+    pub fn policy(&self, name: &str, seed: u64) -> Option<Box<dyn Policy>> {
+        let model = self.models.get(name)?;
+        let opts = PolicyOptions {
+            name: name.to_string(),
+            iterations: self.iterations,
+            sample: false,
+            seed,
+            ..PolicyOptions::default()
+        };
+        if self.samples > 1 {
+            Some(Box::new(BestOfSamples::new(
+                MarvinPolicy::new(
+                    model.clone(),
+                    PolicyOptions {
+                        sample: true,
+                        ..opts
+                    },
+                ),
+                self.samples,
+            )))
+        } else {
+            Some(Box::new(MarvinPolicy::new(model.clone(), opts)))
+        }
+    }
+}
+
+/// Records the decisions of a policy.
+struct Recorder<'p> {
+    inner: &'p mut MarvinPolicy,
+    log: Vec<VecDeque<usize>>,
+}
+
+impl Policy for Recorder<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        self.log = vec![VecDeque::new(); env.agents()];
+        self.inner.reset(env)
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        let a = self.inner.act(env, agent)?;
+        if let Some(v) = a {
+            self.log[agent].push_back(v);
+        }
+        Ok(a)
+    }
+    fn observe(&mut self, env: &Env<'_>, agent: usize) {
+        self.inner.observe(env, agent);
+    }
+}
+
+/// The sampling variant: N sampled rollouts are simulated on copies of the episode and the
+/// cheapest one is driven. The copies carry the hidden state, so like the paper's sampling
+/// variant (its TSP table) this is a best-of-N bound, not a deployable partial-information policy.
+pub struct BestOfSamples {
+    inner: MarvinPolicy,
+    samples: usize,
+    plan: Vec<VecDeque<usize>>,
+}
+
+impl BestOfSamples {
+    /// Best of `samples` rollouts of a sampling policy.
+    pub fn new(inner: MarvinPolicy, samples: usize) -> Self {
+        BestOfSamples {
+            inner,
+            samples,
+            plan: Vec::new(),
+        }
+    }
+}
+
+impl Policy for BestOfSamples {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        let mut best: Option<(f64, Vec<VecDeque<usize>>)> = None;
+        for _ in 0..self.samples.max(1) {
+            let mut rec = Recorder {
+                inner: &mut self.inner,
+                log: Vec::new(),
+            };
+            let r = env.clone().run(&mut rec, Execution::Async)?;
+            if best.as_ref().is_none_or(|(c, _)| r.cost_h < *c) {
+                best = Some((r.cost_h, rec.log));
+            }
+        }
+        self.plan = best.map(|b| b.1).unwrap_or_default();
+        self.inner.reset(env)
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        while let Some(v) = self.plan.get_mut(agent).and_then(VecDeque::pop_front) {
+            if !env.is_mapped(v) {
+                return Ok(Some(v));
+            }
+        }
+        // The replay ran out (it cannot on the same draws): finish greedily by the network.
+        self.inner.act(env, agent)
+    }
+    fn observe(&mut self, env: &Env<'_>, agent: usize) {
+        self.inner.observe(env, agent);
+    }
+}

@@ -1,0 +1,136 @@
+//! A scenario under the built-in macroscopic traffic model: the same region, starts and pass
+//! counts as the SUMO run of the same seed, so the two summaries are comparable.
+
+use super::Scenario;
+use crate::env::{Env, EpisodeSetup, Execution};
+use crate::error::Result;
+use crate::policy::Policy;
+use crate::sumo::report::{self, AgentSummary, CoveragePoint, Summary};
+use crate::traffic::{MacroModel, TrafficModel};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+use std::time::Instant;
+
+/// Runs a scenario in the macroscopic model and writes the same result folder as a SUMO run.
+pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Result<Summary> {
+    let wall = Instant::now();
+    let region = scenario.region()?;
+    let g = region.env_graph();
+    let starts = region.starts(
+        &scenario.fleet.starts,
+        scenario.fleet.size,
+        scenario.fleet.seed.unwrap_or(scenario.seed),
+    )?;
+    let dist = scenario.pass_dist()?;
+    // Same stream as the SUMO run: pass counts first, from the scenario seed.
+    let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
+    let passes: Vec<u32> = (0..g.n).map(|_| dist.sample(&mut rng)).collect();
+    let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
+    let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
+    let congestion = MacroModel::default().congestion(&g, &mut trng)?;
+    let setup = EpisodeSetup {
+        starts: starts.clone(),
+        passes,
+        congestion,
+    };
+    let env = Env::new(&g, setup)?;
+    let t0 = Instant::now();
+    let res = env.clone().run(policy, Execution::Async)?;
+    let policy_s = t0.elapsed().as_secs_f64();
+    let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
+    let agents: Vec<AgentSummary> = res
+        .routes
+        .iter()
+        .enumerate()
+        .map(|(a, r)| AgentSummary {
+            agent: a,
+            start: keys[starts[a]].clone(),
+            status: "home".into(),
+            time_s: res.agent_times_s[a],
+            distance_m: r[1..].iter().map(|&v| region.segments[v].length_m).sum(),
+            passes: r.len(),
+            teleports: 0,
+            reinserts: 0,
+            route: r.iter().map(|&v| keys[v].clone()).collect(),
+            route_times_s: Vec::new(),
+        })
+        .collect();
+    let coverage = vec![
+        CoveragePoint {
+            time_s: 0.0,
+            mapped: 0,
+            coverage: 0.0,
+            passes: 0,
+        },
+        CoveragePoint {
+            time_s: res.agent_times_s.iter().copied().fold(0.0, f64::max),
+            mapped: g.n,
+            coverage: 1.0,
+            passes: res.segments_driven as u64,
+        },
+    ];
+    let mut env_done = env;
+    for (a, r) in res.routes.iter().enumerate() {
+        for &v in &r[1..] {
+            env_done.record_pass(a, v, 0.0);
+        }
+    }
+    let summary = Summary {
+        scenario: scenario.name.clone(),
+        traffic: "macro".into(),
+        policy: policy.name().to_string(),
+        seed: scenario.seed,
+        status: "complete".into(),
+        statement: format!(
+            "all {} segments mapped; every vehicle back at its start",
+            g.n
+        ),
+        segments: g.n,
+        transitions: g.edge_count(),
+        coverage: 1.0,
+        unmapped: Vec::new(),
+        not_in_sumo: Vec::new(),
+        passes_needed,
+        passes_made: (res.segments_driven + starts.len()) as u64,
+        fleet_cost_h: res.cost_h,
+        gini: res.gini,
+        agents,
+        teleports: 0,
+        background_teleports: 0,
+        collisions: 0,
+        incidents: Vec::new(),
+        sim_time_s: 0.0,
+        warmup_s: 0.0,
+        wall_s: wall.elapsed().as_secs_f64(),
+        sim_wall_s: policy_s,
+        real_time_factor: 0.0,
+        bridge_s: 0.0,
+        sumo_step_s: 0.0,
+        bridge_share_of_sumo: 0.0,
+        policy_s,
+        read_mode: String::new(),
+        observed_over_free_flow: {
+            let f = env_done.hidden().congestion.factors();
+            let ff = &g.free_flow_s;
+            let (mut o, mut t) = (0.0, 0.0);
+            for r in &res.routes {
+                for &v in &r[1..] {
+                    o += ff[v] * f[v];
+                    t += ff[v];
+                }
+            }
+            if t > 0.0 {
+                o / t
+            } else {
+                1.0
+            }
+        },
+        demand: Default::default(),
+        network: Default::default(),
+        versions: None,
+    };
+    std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
+    report::write_all(out, &summary, &coverage, &region, &env_done, scenario)?;
+    Ok(summary)
+}

@@ -1,0 +1,190 @@
+//! Background traffic: random origin-destination routes over the region's verified transitions,
+//! each a SUMO `<flow>` with exponential headways.
+//!
+//! Our own generator instead of randomTrips.py + duarouter: routes are shortest free-flow paths
+//! over exactly the transitions netconvert was checked to have built, so no trip can be
+//! unroutable, the file stays small however long the run (flows, not one entry per vehicle), and
+//! the same seed gives the same file without a Python process.
+
+use crate::error::Result;
+use crate::graph::Segment;
+use crate::scenario::Region;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// What was generated.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct DemandReport {
+    /// Vehicles per hour over the region.
+    pub vehicles_per_hour: f64,
+    /// Distinct routes (one flow each).
+    pub routes: usize,
+    /// Mean route length, metres.
+    pub mean_route_m: f64,
+}
+
+#[derive(PartialEq)]
+struct Item(f64, usize);
+impl Eq for Item {}
+impl Ord for Item {
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then_with(|| o.1.cmp(&self.1))
+    }
+}
+impl PartialOrd for Item {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+/// Shortest path `from` -> `to` (both included) by `cost(v)` of entering v; `None` if unreachable.
+pub fn shortest_path(
+    out: &[Vec<usize>],
+    from: usize,
+    to: usize,
+    leave: bool,
+    cost: impl Fn(usize) -> f64,
+) -> Option<Vec<usize>> {
+    if from == to && !leave {
+        return Some(vec![from]);
+    }
+    let n = out.len();
+    let mut dist = vec![f64::INFINITY; n];
+    let mut prev = vec![usize::MAX; n];
+    let mut heap = BinaryHeap::new();
+    // Seed with the successors so that `from == to` is reached by a cycle.
+    for &u in &out[from] {
+        let d = cost(u);
+        if d < dist[u] {
+            dist[u] = d;
+            prev[u] = from;
+            heap.push(Item(d, u));
+        }
+    }
+    while let Some(Item(d, v)) = heap.pop() {
+        if d > dist[v] {
+            continue;
+        }
+        if v == to {
+            break;
+        }
+        for &u in &out[v] {
+            let nd = d + cost(u);
+            if nd < dist[u] {
+                dist[u] = nd;
+                prev[u] = v;
+                heap.push(Item(nd, u));
+            }
+        }
+    }
+    if !dist[to].is_finite() {
+        return None;
+    }
+    let mut path = vec![to];
+    let mut v = to;
+    loop {
+        let p = prev[v];
+        if p == usize::MAX {
+            return None;
+        }
+        if p == from {
+            break;
+        }
+        path.push(p);
+        v = p;
+        if path.len() > n + 1 {
+            return None;
+        }
+    }
+    path.push(from);
+    path.reverse();
+    Some(path)
+}
+
+/// Successor lists of a region.
+pub fn successors(region: &Region) -> Vec<Vec<usize>> {
+    let mut out = vec![Vec::new(); region.len()];
+    for &(a, b) in &region.transitions {
+        out[a].push(b);
+    }
+    out
+}
+
+/// Writes `background.rou.xml`: `vehicles_per_hour` spread over random OD routes from `begin`
+/// to `end` seconds.
+pub fn write(
+    region: &Region,
+    vehicles_per_hour: f64,
+    seed: u64,
+    end_s: f64,
+    path: &Path,
+) -> Result<DemandReport> {
+    let mut xml = String::from(
+        "<routes>\n  <vType id=\"background\" vClass=\"passenger\" color=\"0.6,0.6,0.6\"/>\n",
+    );
+    let mut rep = DemandReport {
+        vehicles_per_hour,
+        ..DemandReport::default()
+    };
+    if vehicles_per_hour > 0.0 && region.len() > 1 {
+        let out = successors(region);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fb6);
+        // Origins and destinations weighted by lane length, as trips start and end along streets.
+        let weights: Vec<f64> = region
+            .segments
+            .iter()
+            .map(|s| s.length_m * f64::from(s.lanes.max(1)))
+            .collect();
+        let total: f64 = weights.iter().sum();
+        let pick = |rng: &mut ChaCha8Rng| {
+            let mut x = rng.random::<f64>() * total;
+            for (i, w) in weights.iter().enumerate() {
+                x -= w;
+                if x <= 0.0 {
+                    return i;
+                }
+            }
+            weights.len() - 1
+        };
+        let routes = (region.len() * 2).clamp(20, 600);
+        let rate = vehicles_per_hour / 3600.0 / routes as f64;
+        let mut total_len = 0.0;
+        let ff: Vec<f64> = region.segments.iter().map(Segment::free_flow_s).collect();
+        for r in 0..routes {
+            let (a, b) = loop {
+                let a = pick(&mut rng);
+                let b = pick(&mut rng);
+                if a != b {
+                    break (a, b);
+                }
+            };
+            // The region is strongly connected, so a path always exists.
+            let Some(path) = shortest_path(&out, a, b, false, |v| ff[v]) else {
+                continue;
+            };
+            total_len += path
+                .iter()
+                .map(|&v| region.segments[v].length_m)
+                .sum::<f64>();
+            let edges: Vec<String> = path.iter().map(|&v| region.segments[v].key()).collect();
+            let _ = writeln!(
+                xml,
+                "  <flow id=\"bg{r}\" type=\"background\" begin=\"0\" end=\"{end_s:.0}\" period=\"exp({rate:.8})\" departLane=\"best\" departPos=\"random_free\" departSpeed=\"max\">\n    <route edges=\"{}\"/>\n  </flow>",
+                edges.join(" ")
+            );
+            rep.routes += 1;
+        }
+        rep.mean_route_m = if rep.routes > 0 {
+            total_len / rep.routes as f64
+        } else {
+            0.0
+        };
+    }
+    xml.push_str("</routes>\n");
+    crate::fsutil::write_atomic(path, xml.as_bytes())?;
+    Ok(rep)
+}

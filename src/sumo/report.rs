@@ -1,0 +1,347 @@
+//! The result folder of a run: `summary.json`, `routes.csv`, `coverage.csv` and
+//! `coverage.png`, `map.png`; SUMO's own `tripinfo.xml` and `sumo-summary.xml` sit beside them.
+//! Every file is written atomically, and the coverage CSV is rewritten as the run goes, so an
+//! aborted run still leaves what it had simulated.
+
+use super::demand::DemandReport;
+use super::net::NetReport;
+use crate::env::Env;
+use crate::error::{Error, Result};
+use crate::fsutil::write_atomic;
+use crate::scenario::{Region, Scenario};
+use crate::viz::map::{self, ImageFormat, Line, MapSpec, Marker};
+use plotters::prelude::*;
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Once;
+
+/// One fleet vehicle in the summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct AgentSummary {
+    /// Agent index.
+    pub agent: usize,
+    /// Start segment key.
+    pub start: String,
+    /// `home`, `lost`, `driving`, ... at the end of the run.
+    pub status: String,
+    /// Travel time from insertion to the return to its start (or to the end of the run), s.
+    pub time_s: f64,
+    /// Distance driven, metres (lengths of our segments).
+    pub distance_m: f64,
+    /// Segments entered, the start included.
+    pub passes: usize,
+    /// SUMO teleports of this vehicle.
+    pub teleports: usize,
+    /// Times it was put back into the network.
+    pub reinserts: usize,
+    /// Segment keys in the order entered.
+    pub route: Vec<String>,
+    /// SUMO time of each entry, s.
+    pub route_times_s: Vec<f64>,
+}
+
+/// One noteworthy event.
+#[derive(Debug, Clone, Serialize)]
+pub struct Incident {
+    /// SUMO time, s.
+    pub time_s: f64,
+    /// Agent concerned, if any.
+    pub agent: Option<usize>,
+    /// `teleport`, `collision`, `removed`, `stuck`, `insertion`, `lost`, `time_limit`.
+    pub kind: String,
+    /// What happened and what was done.
+    pub detail: String,
+}
+
+/// Coverage at one moment.
+#[derive(Debug, Clone, Serialize)]
+pub struct CoveragePoint {
+    /// SUMO time, s.
+    pub time_s: f64,
+    /// Segments fully mapped.
+    pub mapped: usize,
+    /// Fraction mapped.
+    pub coverage: f64,
+    /// Passes made so far.
+    pub passes: u64,
+}
+
+/// Versions of the SUMO side, for the record.
+#[derive(Debug, Clone, Serialize)]
+pub struct VersionInfo {
+    /// libsumo package version.
+    pub libsumo: String,
+    /// SUMO's version string.
+    pub sumo: String,
+    /// Embedded Python.
+    pub python: String,
+}
+
+impl From<marvin_bridge::Versions> for VersionInfo {
+    fn from(v: marvin_bridge::Versions) -> Self {
+        VersionInfo {
+            libsumo: v.libsumo,
+            sumo: v.sumo,
+            python: v.python,
+        }
+    }
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// Scenario name.
+    pub scenario: String,
+    /// `sumo` or `macro`.
+    pub traffic: String,
+    /// Policy name.
+    pub policy: String,
+    /// Scenario seed.
+    pub seed: u64,
+    /// `complete`, `mapped`, `incomplete`, `aborted`.
+    pub status: String,
+    /// One sentence: what was achieved, and what is left and why.
+    pub statement: String,
+    /// Segments in the region.
+    pub segments: usize,
+    /// Transitions in the region.
+    pub transitions: usize,
+    /// Fraction of segments fully mapped.
+    pub coverage: f64,
+    /// Keys of the segments left unmapped.
+    pub unmapped: Vec<String>,
+    /// Segments of the scenario's region left out because SUMO cannot represent them
+    /// (self-loops) or because removing those cut them off.
+    pub not_in_sumo: Vec<String>,
+    /// Passes the hidden pass counts required.
+    pub passes_needed: u64,
+    /// Passes made.
+    pub passes_made: u64,
+    /// Sum of the agents' travel times, hours.
+    pub fleet_cost_h: f64,
+    /// Gini coefficient of the agents' times.
+    pub gini: f64,
+    /// Per-agent results.
+    pub agents: Vec<AgentSummary>,
+    /// Teleports of fleet vehicles.
+    pub teleports: usize,
+    /// Teleports of background vehicles.
+    pub background_teleports: usize,
+    /// Vehicles involved in collisions (all).
+    pub collisions: usize,
+    /// Incidents in time order.
+    pub incidents: Vec<Incident>,
+    /// SUMO time at the end, s (warm-up included).
+    pub sim_time_s: f64,
+    /// Warm-up, s.
+    pub warmup_s: f64,
+    /// Wall time of the whole run, s.
+    pub wall_s: f64,
+    /// Wall time of the simulation loop, s.
+    pub sim_wall_s: f64,
+    /// Simulated seconds per wall second of the loop.
+    pub real_time_factor: f64,
+    /// Seconds spent in the bridge beyond SUMO's own stepping.
+    pub bridge_s: f64,
+    /// Seconds SUMO spent stepping.
+    pub sumo_step_s: f64,
+    /// `bridge_s / sumo_step_s`.
+    pub bridge_share_of_sumo: f64,
+    /// Seconds spent in the policy.
+    pub policy_s: f64,
+    /// How fleet vehicles were read (`poll` or `subscribe`).
+    pub read_mode: String,
+    /// Fleet's observed traversal time over free-flow time (1 = no congestion).
+    pub observed_over_free_flow: f64,
+    /// Background demand.
+    pub demand: DemandReport,
+    /// What netconvert built.
+    pub network: NetReport,
+    /// SUMO versions.
+    pub versions: Option<VersionInfo>,
+}
+
+static FONT_ONCE: Once = Once::new();
+
+fn ensure_font() {
+    FONT_ONCE.call_once(|| {
+        // The bundled font is known-good; failing here would only lose the labels.
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            include_bytes!("../../assets/DejaVuSans.ttf"),
+        );
+    });
+}
+
+/// Rewrites `coverage.csv`.
+pub fn write_coverage(dir: &Path, pts: &[CoveragePoint]) -> Result<()> {
+    let mut csv = String::from("time_s,mapped,coverage,passes\n");
+    for p in pts {
+        let _ = writeln!(
+            csv,
+            "{:.1},{},{:.6},{}",
+            p.time_s, p.mapped, p.coverage, p.passes
+        );
+    }
+    write_atomic(&dir.join("coverage.csv"), csv.as_bytes())
+}
+
+/// Draws coverage over time as a PNG.
+pub fn plot_coverage(path: &Path, pts: &[CoveragePoint], title: &str) -> Result<()> {
+    ensure_font();
+    let (w, h) = (900u32, 500u32);
+    let err = |e: String| Error::Draw {
+        path: path.to_path_buf(),
+        message: e,
+    };
+    let t0 = pts.first().map(|p| p.time_s).unwrap_or(0.0);
+    let t1 = pts.last().map(|p| p.time_s).unwrap_or(1.0).max(t0 + 1.0);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 20))
+            .margin(15)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..(t1 - t0) / 60.0, 0.0..100.0)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("minutes since the fleet started")
+            .y_desc("segments mapped, %")
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter()
+                    .map(|p| ((p.time_s - t0) / 60.0, 100.0 * p.coverage)),
+                RGBColor(30, 90, 200).stroke_width(2),
+            ))
+            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).ok_or_else(|| err("bad image buffer".into()))?;
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| err(e.to_string()))?;
+    write_atomic(path, &png)
+}
+
+/// A distinct colour per vehicle.
+pub fn vehicle_color(i: usize) -> RGBColor {
+    const P: [RGBColor; 10] = [
+        RGBColor(228, 26, 28),
+        RGBColor(55, 126, 184),
+        RGBColor(77, 175, 74),
+        RGBColor(152, 78, 163),
+        RGBColor(255, 127, 0),
+        RGBColor(166, 86, 40),
+        RGBColor(247, 129, 191),
+        RGBColor(0, 160, 160),
+        RGBColor(200, 200, 0),
+        RGBColor(20, 20, 20),
+    ];
+    P[i % P.len()]
+}
+
+/// The map of the routes: the region in light grey, each vehicle's driven segments in its colour.
+pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpec {
+    let p = &region.projection;
+    let proj = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
+        s.geometry.iter().map(|&q| p.project(q)).collect()
+    };
+    let mut lines: Vec<Line> = region
+        .segments
+        .iter()
+        .map(|s| Line {
+            points: proj(s),
+            color: RGBColor(205, 205, 205),
+            width: 5,
+        })
+        .collect();
+    let mut markers = Vec::new();
+    let mut legend = Vec::new();
+    // Later vehicles are drawn thinner on top so that shared streets show both colours.
+    for (i, r) in routes.iter().enumerate() {
+        let width = (4u32).saturating_sub((i as u32).min(2)).max(2);
+        let mut seen = std::collections::HashSet::new();
+        for &v in r {
+            if seen.insert(v) {
+                lines.push(Line {
+                    points: proj(&region.segments[v]),
+                    color: vehicle_color(i),
+                    width,
+                });
+            }
+        }
+        if let Some(&s) = r.first() {
+            markers.push(Marker {
+                at: p.project(region.segments[s].geometry[0]),
+                color: vehicle_color(i),
+                radius: 6,
+                label: Some(format!("{i}")),
+            });
+        }
+        legend.push((
+            format!("vehicle {i} ({} segments entered)", r.len()),
+            vehicle_color(i),
+        ));
+    }
+    MapSpec {
+        title: title.to_string(),
+        subtitle: format!("{} segments; dots mark the starts", region.len()),
+        lines,
+        markers,
+        legend,
+        width: 1400,
+    }
+}
+
+/// Writes the summary JSON alone (also used mid-run).
+pub fn write_summary(dir: &Path, s: &Summary) -> Result<()> {
+    let path = dir.join("summary.json");
+    let json = serde_json::to_vec_pretty(s).map_err(|e| Error::Json {
+        path: path.clone(),
+        source: e,
+    })?;
+    write_atomic(&path, &json)
+}
+
+/// Writes every file of the result folder.
+pub fn write_all(
+    dir: &Path,
+    s: &Summary,
+    coverage: &[CoveragePoint],
+    region: &Region,
+    env: &Env<'_>,
+    scenario: &Scenario,
+) -> Result<()> {
+    write_summary(dir, s)?;
+    write_coverage(dir, coverage)?;
+    let mut csv = String::from("agent,order,time_s,segment\n");
+    for a in &s.agents {
+        for (k, (seg, t)) in a.route.iter().zip(&a.route_times_s).enumerate() {
+            let _ = writeln!(csv, "{},{k},{t:.1},{seg}", a.agent);
+        }
+    }
+    write_atomic(&dir.join("routes.csv"), csv.as_bytes())?;
+    let title = format!(
+        "{} ({} traffic, {}): coverage {:.1}%",
+        scenario.name,
+        s.traffic,
+        s.policy,
+        100.0 * s.coverage
+    );
+    plot_coverage(&dir.join("coverage.png"), coverage, &title)?;
+    let mut spec = routes_map(region, env.routes(), &title);
+    spec.subtitle = format!(
+        "{} segments, fleet {:.2} h, {} teleports; dots mark the starts",
+        region.len(),
+        s.fleet_cost_h,
+        s.teleports
+    );
+    map::render(&spec, &dir.join("map.png"), ImageFormat::Png)
+}

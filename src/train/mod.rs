@@ -1,0 +1,798 @@
+//! Training of SPEC §6: imitation of the oracle (teacher forcing, cross-entropy of the oracle's
+//! next target summed over the rollout, averaged over the batch) and REINFORCE (reward = −total
+//! cost normalised across the mini-batch, gradients through the messages, gradient-norm
+//! clipping). Adam, lr decayed ×0.1 every 2000 epochs by default.
+//!
+//! An epoch is one batch of `batch` training graphs, as in the paper. The graphs of epoch e and
+//! every random choice in it come from generators seeded by (seed, e), so a run resumed from a
+//! checkpoint (parameters, Adam moments, epoch) continues exactly as if it had not stopped.
+//!
+//! Files in the run folder: `checkpoint.safetensors` (parameters, Adam state, epoch, configs in
+//! the metadata), `last.safetensors` and `best.safetensors` (weights, best validation cost),
+//! `metrics.csv`, `loss.png`, `validation.png`, `train.json` (the configuration).
+
+pub mod adam;
+pub mod cache;
+mod plot;
+pub mod rollout;
+
+use crate::dataset::{self, Dataset, GraphRecord, Split};
+use crate::env::graph::EnvGraph;
+use crate::env::passes::PassDist;
+use crate::env::{EpisodeSetup, NODE_FEATURES};
+use crate::error::{Error, Result};
+use crate::eval::{self, Setting, TrafficKind};
+use crate::fsutil::write_atomic;
+use crate::model::{
+    self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Marvin, MarvinPolicy,
+    ModelConfig, PolicyOptions, CHANNELS,
+};
+use crate::policy::Policy;
+use adam::Adam;
+use candle_core::{DType, Device, Tensor};
+use indicatif::ProgressBar;
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rollout::{rollout, Ask, Slot};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Imitation or reinforcement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Imitation of the oracle.
+    Il,
+    /// REINFORCE.
+    Rl,
+}
+
+/// Everything that defines a training run; stored in `train.json` and in every checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// IL or RL.
+    pub mode: Mode,
+    /// Dataset folder.
+    pub dataset: PathBuf,
+    /// Run folder.
+    pub out: PathBuf,
+    /// Epochs (batches) in total.
+    pub epochs: usize,
+    /// Graphs per batch.
+    pub batch: usize,
+    /// Fleet size.
+    pub agents: usize,
+    /// The network.
+    pub model: ModelConfig,
+    /// Master seed (weights, batches, draws, sampling).
+    pub seed: u64,
+    /// Initial learning rate.
+    pub lr: f64,
+    /// Epochs between learning-rate decays.
+    pub lr_decay_every: usize,
+    /// Decay factor.
+    pub lr_decay: f64,
+    /// Gradient-norm clip (0 = none).
+    pub clip: f64,
+    /// Epochs between validations.
+    pub val_every: usize,
+    /// Validation episodes.
+    pub val_episodes: usize,
+    /// Epochs between checkpoints.
+    pub checkpoint_every: usize,
+    /// Use only the first N training graphs (the IL cache solves only these).
+    pub train_graphs: Option<usize>,
+    /// Pass distribution of the training and validation draws.
+    pub passes: String,
+    /// Traffic model of the draws.
+    pub traffic: TrafficKind,
+    /// Start from these weights instead of a fresh initialisation.
+    pub init: Option<PathBuf>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            mode: Mode::Il,
+            dataset: PathBuf::new(),
+            out: PathBuf::new(),
+            epochs: 5000,
+            batch: 50,
+            agents: 2,
+            model: ModelConfig::default(),
+            seed: 0,
+            lr: 1e-3,
+            lr_decay_every: 2000,
+            lr_decay: 0.1,
+            clip: 1.0,
+            val_every: 100,
+            val_episodes: 50,
+            checkpoint_every: 50,
+            train_graphs: None,
+            passes: "uniform:3".into(),
+            traffic: TrafficKind::Macro,
+            init: None,
+        }
+    }
+}
+
+/// One row of `metrics.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Metrics {
+    /// Epochs completed.
+    pub epoch: usize,
+    /// Loss of the batch (IL: cross-entropy summed over the rollout, averaged over graphs).
+    pub loss: f64,
+    /// Mean loss per decision (IL) or mean log-probability of a decision (RL).
+    pub per_decision: f64,
+    /// Mean fleet cost of the batch's rollouts, hours.
+    pub train_cost_h: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Validation mean cost, hours (validation epochs only).
+    pub val_cost_h: Option<f64>,
+    /// Validation gap to the oracle.
+    pub val_gap: Option<f64>,
+    /// Training graphs per second of this epoch.
+    pub graphs_per_s: f64,
+}
+
+const CSV_HEADER: &str =
+    "epoch,loss,per_decision,train_cost_h,lr,grad_norm,val_cost_h,val_gap,graphs_per_s";
+
+impl Metrics {
+    fn csv(&self) -> String {
+        let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.6}"));
+        format!(
+            "{},{:.6},{:.6},{:.6},{:e},{:.6},{},{},{:.3}",
+            self.epoch,
+            self.loss,
+            self.per_decision,
+            self.train_cost_h,
+            self.lr,
+            self.grad_norm,
+            opt(self.val_cost_h),
+            opt(self.val_gap),
+            self.graphs_per_s
+        )
+    }
+
+    fn parse(line: &str) -> Option<Metrics> {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 9 {
+            return None;
+        }
+        let opt = |s: &str| {
+            if s.is_empty() {
+                Some(None)
+            } else {
+                s.parse().ok().map(Some)
+            }
+        };
+        Some(Metrics {
+            epoch: f[0].parse().ok()?,
+            loss: f[1].parse().ok()?,
+            per_decision: f[2].parse().ok()?,
+            train_cost_h: f[3].parse().ok()?,
+            lr: f[4].parse().ok()?,
+            grad_norm: f[5].parse().ok()?,
+            val_cost_h: opt(f[6])?,
+            val_gap: opt(f[7])?,
+            graphs_per_s: f[8].parse().ok()?,
+        })
+    }
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    /// Epochs completed.
+    pub epochs: usize,
+    /// Best validation cost, hours.
+    pub best_val_cost_h: Option<f64>,
+    /// Oracle's validation cost, hours.
+    pub oracle_val_cost_h: f64,
+    /// Every metrics row of the run.
+    pub metrics: Vec<Metrics>,
+    /// Wall-clock seconds of this invocation.
+    pub seconds: f64,
+}
+
+/// SplitMix64 of (seed, a, b): independent seeds for every epoch and slot.
+pub fn mix(seed: u64, a: u64, b: u64) -> u64 {
+    let mut z = seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.rotate_left(29);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Learning rate after `epoch` completed epochs.
+pub fn learning_rate(c: &TrainConfig, epoch: usize) -> f64 {
+    let k = if c.lr_decay_every == 0 {
+        0
+    } else {
+        epoch / c.lr_decay_every
+    };
+    c.lr * c.lr_decay.powi(k as i32)
+}
+
+/// Checkpoint metadata keys.
+const CKPT_FORMAT: &str = "marvin-checkpoint-v1";
+
+/// The training state a checkpoint holds.
+#[derive(Debug, Clone)]
+pub struct State {
+    /// The network.
+    pub model: Marvin,
+    /// Adam moments.
+    pub adam: Adam,
+    /// Epochs completed.
+    pub epoch: usize,
+    /// Best validation cost so far.
+    pub best_val: Option<f64>,
+}
+
+/// Writes a checkpoint atomically.
+pub fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<()> {
+    let mut tensors = model::weights::model_tensors(&st.model, "param.");
+    for (i, (name, _)) in st.model.named_vars().iter().enumerate() {
+        tensors.push((format!("adam.m.{name}"), st.adam.m[i].clone()));
+        tensors.push((format!("adam.v.{name}"), st.adam.v[i].clone()));
+    }
+    let cfg_json = serde_json::to_string(cfg).map_err(|e| Error::Model {
+        message: e.to_string(),
+    })?;
+    let meta = model::weights::base_meta(
+        &st.model,
+        &[
+            ("kind", CKPT_FORMAT.to_string()),
+            ("train_config", cfg_json),
+            ("epoch", st.epoch.to_string()),
+            ("adam_step", st.adam.step.to_string()),
+            (
+                "best_val",
+                st.best_val.map_or(String::new(), |v| format!("{v:e}")),
+            ),
+        ],
+    )?;
+    write_atomic(path, &model::weights::to_bytes(tensors, meta)?)
+}
+
+/// Reads a checkpoint with its training configuration.
+pub fn load_checkpoint(path: &Path) -> Result<(TrainConfig, State)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let (tensors, meta) = model::weights::from_bytes(path, &bytes, DType::F32, &Device::Cpu)?;
+    let bad = |m: String| Error::Dataset {
+        path: path.to_path_buf(),
+        message: m,
+    };
+    if meta.get("kind").map(String::as_str) != Some(CKPT_FORMAT) {
+        return Err(bad("not a marvin training checkpoint".into()));
+    }
+    let cfg: TrainConfig = meta
+        .get("train_config")
+        .and_then(|s| serde_json::from_str(s).ok())
+        .ok_or_else(|| bad("bad train_config".into()))?;
+    let config = model::weights::config_from_meta(path, &meta)?;
+    let model = Marvin::new(config, DType::F32, &Device::Cpu)?;
+    model::weights::assign(path, &model, &tensors, "param.")?;
+    let mut adam = Adam::new(&model)?;
+    for (i, (name, _)) in model.named_vars().iter().enumerate() {
+        for (prefix, slot) in [("adam.m.", &mut adam.m[i]), ("adam.v.", &mut adam.v[i])] {
+            *slot = tensors
+                .get(&format!("{prefix}{name}"))
+                .cloned()
+                .ok_or_else(|| bad(format!("missing {prefix}{name}")))?;
+        }
+    }
+    let num = |k: &str| -> Result<u64> {
+        meta.get(k)
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad(format!("bad {k}")))
+    };
+    adam.step = num("adam_step")?;
+    let epoch = num("epoch")? as usize;
+    let best_val = meta.get("best_val").and_then(|s| s.parse().ok());
+    Ok((
+        cfg,
+        State {
+            model,
+            adam,
+            epoch,
+            best_val,
+        },
+    ))
+}
+
+/// Everything prepared once per run.
+struct Prepared<'d> {
+    train: &'d [GraphRecord],
+    graphs: Vec<EnvGraph>,
+    inputs: Vec<GraphInput>,
+    solved: Vec<cache::Solved>,
+}
+
+/// The result of one training batch.
+#[derive(Debug, Clone)]
+pub struct StepOutcome {
+    /// Loss value.
+    pub loss: f64,
+    /// Per-decision loss (IL) or mean log-probability (RL).
+    pub per_decision: f64,
+    /// Mean fleet cost of the rollouts, hours.
+    pub cost_h: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+/// Runs one batch of episodes through the network. IL: teacher-forced, returns the summed
+/// cross-entropy per slot; RL: sampled, returns the summed log-probability per slot. Both as a
+/// (B,) tensor, with the episodes' results.
+pub fn batch_rollout(
+    model: &Marvin,
+    slots: &[Slot<'_>],
+    inputs: &[&GraphInput],
+    rng: &mut ChaCha8Rng,
+    sample_actions: bool,
+) -> Result<(Tensor, Vec<crate::env::EpisodeResult>, usize)> {
+    let dev = model.device().clone();
+    let dt = model.dtype();
+    let gb = model.batch(inputs)?;
+    let s1 = model.prepare(&gb)?;
+    let (b, n) = (gb.b, gb.n);
+    let agents = slots.first().map_or(1, |s| s.setup.starts.len());
+    let mut msgs = Tensor::zeros((b, agents, n, CHANNELS), dt, &dev).map_err(model_err)?;
+    let mut acc = Tensor::zeros(b, dt, &dev).map_err(model_err)?;
+    let mut decisions = 0usize;
+    let results = rollout(slots, |asks: &[Ask]| {
+        decisions += asks.len();
+        let mut x = vec![0.0f32; b * n * NODE_FEATURES];
+        let mut valid = vec![false; b * n];
+        let mut hot = vec![0.0f32; b * agents];
+        let mut live = vec![0.0f32; b];
+        for a in asks {
+            let m = inputs[a.idx].n;
+            x[a.idx * n * NODE_FEATURES..a.idx * n * NODE_FEATURES + m * NODE_FEATURES]
+                .copy_from_slice(&a.obs);
+            valid[a.idx * n..a.idx * n + m].copy_from_slice(&a.valid);
+            hot[a.idx * agents + a.agent] = 1.0;
+            live[a.idx] = 1.0;
+        }
+        let t = |v: Vec<f32>, shape: &[usize]| {
+            Tensor::from_vec(v, shape, &dev)
+                .and_then(|t| t.to_dtype(dt))
+                .map_err(model_err)
+        };
+        let xt = t(x, &[b, n, NODE_FEATURES])?;
+        let own = t(hot.clone(), &[b, agents])?;
+        let u = model.receive(&msgs, &own).map_err(model_err)?;
+        let bias = choice_bias(&valid, b, n, dt, &dev)?;
+        let out = model.forward(&gb, Some(&s1), &xt, &u, &bias, None)?;
+        let logp = log_softmax_last(&out.logits).map_err(model_err)?;
+        let mut chosen = vec![0u32; b];
+        let mut actions = Vec::with_capacity(asks.len());
+        if sample_actions {
+            let probs: Vec<Vec<f32>> = softmax_last(&out.logits)
+                .and_then(|p| p.to_dtype(DType::F32))
+                .and_then(|p| p.to_vec2())
+                .map_err(model_err)?;
+            for a in asks {
+                let row = &probs[a.idx];
+                let total: f64 = (0..n)
+                    .filter(|&v| valid[a.idx * n + v])
+                    .map(|v| f64::from(row[v]))
+                    .sum();
+                let mut r = rng.random::<f64>() * total;
+                let mut pick = None;
+                for v in (0..n).filter(|&v| valid[a.idx * n + v]) {
+                    pick = Some(v);
+                    r -= f64::from(row[v]);
+                    if r < 0.0 {
+                        break;
+                    }
+                }
+                let v = pick.ok_or_else(|| Error::Model {
+                    message: "no selectable segment".into(),
+                })?;
+                chosen[a.idx] = v as u32;
+                actions.push(v);
+            }
+        } else {
+            for a in asks {
+                let v = a.target.ok_or_else(|| Error::Model {
+                    message: "teacher forcing without a teacher target".into(),
+                })?;
+                chosen[a.idx] = v as u32;
+                actions.push(v);
+            }
+        }
+        let idx = Tensor::from_vec(chosen, (b, 1), &dev).map_err(model_err)?;
+        let picked = logp
+            .gather(&idx, 1)
+            .and_then(|p| p.squeeze(1))
+            .map_err(model_err)?;
+        let livet = t(live, &[b])?;
+        let term = (picked * &livet).map_err(model_err)?;
+        acc = if sample_actions {
+            (&acc + term).map_err(model_err)?
+        } else {
+            (&acc - term).map_err(model_err)?
+        };
+        // The acting agents broadcast their new messages.
+        let c = model.message(&out.enc).map_err(model_err)?;
+        let hot4 = t(hot, &[b, agents, 1, 1])?;
+        msgs = (|| -> candle_core::Result<Tensor> {
+            let keep = (hot4.ones_like()? - &hot4)?;
+            msgs.broadcast_mul(&keep)?
+                .add(&c.unsqueeze(1)?.broadcast_mul(&hot4)?)
+        })()
+        .map_err(model_err)?;
+        Ok(actions)
+    })?;
+    Ok((acc, results, decisions))
+}
+
+/// One optimisation step on one batch.
+pub fn train_step(
+    cfg: &TrainConfig,
+    st: &mut State,
+    slots: &[Slot<'_>],
+    inputs: &[&GraphInput],
+    rng: &mut ChaCha8Rng,
+) -> Result<StepOutcome> {
+    let b = slots.len() as f64;
+    let (acc, results, decisions) =
+        batch_rollout(&st.model, slots, inputs, rng, cfg.mode == Mode::Rl)?;
+    let costs: Vec<f64> = results.iter().map(|r| r.cost_h).collect();
+    let cost_h = costs.iter().sum::<f64>() / b;
+    let (loss, report) = match cfg.mode {
+        Mode::Il => {
+            let loss = (acc.sum_all().map_err(model_err)? / b).map_err(model_err)?;
+            let v = scalar(&loss)?;
+            (loss, v)
+        }
+        Mode::Rl => {
+            let var = costs.iter().map(|c| (c - cost_h).powi(2)).sum::<f64>() / b;
+            let sd = var.sqrt().max(1e-9);
+            // Reward −cost, normalised: advantage = (mean − cost) / sd.
+            let adv: Vec<f32> = costs.iter().map(|c| ((cost_h - c) / sd) as f32).collect();
+            let advt = Tensor::from_vec(adv, slots.len(), st.model.device())
+                .and_then(|t| t.to_dtype(st.model.dtype()))
+                .map_err(model_err)?;
+            let loss = ((acc.clone() * advt)
+                .and_then(|t| t.sum_all())
+                .map_err(model_err)?
+                / (-b))
+                .map_err(model_err)?;
+            let lp = scalar(&acc.sum_all().map_err(model_err)?)?;
+            (loss, lp)
+        }
+    };
+    let grads = loss.backward().map_err(model_err)?;
+    let norm = Adam::grad_norm(&st.model, &grads)?;
+    let scale = if cfg.clip > 0.0 && norm > cfg.clip {
+        cfg.clip / norm
+    } else {
+        1.0
+    };
+    let lr = learning_rate(cfg, st.epoch);
+    st.adam.step(&st.model, &grads, lr, scale)?;
+    let loss_v = scalar(&loss)?;
+    Ok(StepOutcome {
+        loss: loss_v,
+        per_decision: match cfg.mode {
+            Mode::Il => report * b / decisions.max(1) as f64,
+            Mode::Rl => report / decisions.max(1) as f64,
+        },
+        cost_h,
+        grad_norm: norm,
+    })
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64)
+        .and_then(|t| t.to_scalar::<f64>())
+        .map_err(model_err)
+}
+
+/// The slots of epoch `epoch`: which graphs, and their draws (IL: the cached oracle instances;
+/// RL: fresh draws seeded by (seed, epoch, slot)).
+fn epoch_slots<'p>(
+    cfg: &TrainConfig,
+    p: &'p Prepared<'_>,
+    epoch: usize,
+    passes: PassDist,
+) -> Result<(Vec<Slot<'p>>, Vec<usize>)> {
+    let pool = p.graphs.len();
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 1));
+    let b = cfg.batch.min(pool);
+    let picks = sample(&mut rng, pool, b).into_vec();
+    let traffic = cfg.traffic.model();
+    let mut slots = Vec::with_capacity(b);
+    for (k, &i) in picks.iter().enumerate() {
+        let g = &p.graphs[i];
+        let slot = match cfg.mode {
+            Mode::Il => Slot {
+                graph: g,
+                setup: p.solved[i].setup(),
+                teacher: Some(p.solved[i].teacher()),
+            },
+            Mode::Rl => {
+                let mut r = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 100 + k as u64));
+                Slot {
+                    graph: g,
+                    setup: EpisodeSetup::draw(g, cfg.agents, passes, traffic.as_ref(), &mut r)?,
+                    teacher: None,
+                }
+            }
+        };
+        slots.push(slot);
+    }
+    Ok((slots, picks))
+}
+
+/// Validation setting: greedy decoding, asynchronous, on the validation split.
+fn val_setting(cfg: &TrainConfig, max_size: usize, method: &str) -> Setting {
+    Setting {
+        dataset: cfg.dataset.display().to_string(),
+        split: Split::Val,
+        max_size,
+        agents: cfg.agents,
+        methods: vec![method.into()],
+        passes: cfg.passes.clone(),
+        traffic: cfg.traffic,
+        episodes: Some(cfg.val_episodes),
+        seed: mix(cfg.seed, 7, 7),
+    }
+}
+
+/// Mean validation cost of a network, hours.
+pub fn validate(cfg: &TrainConfig, ds: &Dataset, model: &Marvin) -> Result<f64> {
+    let max_size = ds.val.iter().map(GraphRecord::len).max().unwrap_or(0);
+    let setting = val_setting(cfg, max_size, "model");
+    let factory = |_: &str, seed: u64| -> Result<Box<dyn Policy>> {
+        Ok(Box::new(MarvinPolicy::new(
+            model.clone(),
+            PolicyOptions {
+                name: "model".into(),
+                seed,
+                ..PolicyOptions::default()
+            },
+        )))
+    };
+    let r = eval::run_with(ds, &setting, &factory, &ProgressBar::hidden())?;
+    Ok(r.methods[0].mean_cost_h)
+}
+
+fn read_metrics(path: &Path, upto: usize) -> Vec<Metrics> {
+    std::fs::read_to_string(path)
+        .map(|s| {
+            s.lines()
+                .skip(1)
+                .filter_map(Metrics::parse)
+                .filter(|m| m.epoch <= upto)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn write_metrics(path: &Path, rows: &[Metrics]) -> Result<()> {
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        s.push_str(&r.csv());
+        s.push('\n');
+    }
+    write_atomic(path, s.as_bytes())
+}
+
+/// Checks that a resumed run matches the stored one in everything but its length.
+fn check_resume(stored: &TrainConfig, cfg: &TrainConfig) -> Result<()> {
+    let mut a = stored.clone();
+    let mut b = cfg.clone();
+    for c in [&mut a, &mut b] {
+        c.epochs = 0;
+        c.out = PathBuf::new();
+        c.dataset = PathBuf::new();
+        c.init = None;
+    }
+    if a != b {
+        return Err(Error::Invalid(format!(
+            "--resume: the run in {} was started with other settings ({}); use the same ones",
+            cfg.out.display(),
+            serde_json::to_string(stored).unwrap_or_default()
+        )));
+    }
+    Ok(())
+}
+
+/// Trains as configured; `resume` continues from `out/checkpoint.safetensors`.
+pub fn train(cfg: &TrainConfig, resume: bool, progress: &ProgressBar) -> Result<Summary> {
+    let start = Instant::now();
+    if cfg.batch == 0 || cfg.epochs == 0 || cfg.agents == 0 {
+        return Err(Error::Invalid(
+            "--batch, --epochs and --agents must be at least 1".into(),
+        ));
+    }
+    let passes: PassDist = cfg.passes.parse()?;
+    let ckpt_path = cfg.out.join("checkpoint.safetensors");
+    let mut st = if resume && ckpt_path.exists() {
+        let (stored, st) = load_checkpoint(&ckpt_path)?;
+        check_resume(&stored, cfg)?;
+        st
+    } else {
+        let model = match &cfg.init {
+            Some(p) => {
+                let (m, _) = model::load(p)?;
+                if m.config.variant != cfg.model.variant || m.config.comm != cfg.model.comm {
+                    return Err(Error::Invalid(format!(
+                        "--init {}: its variant/communication differ from the requested ones",
+                        p.display()
+                    )));
+                }
+                m
+            }
+            None => Marvin::new(cfg.model.clone(), DType::F32, &Device::Cpu)?,
+        };
+        let adam = Adam::new(&model)?;
+        State {
+            model,
+            adam,
+            epoch: 0,
+            best_val: None,
+        }
+    };
+    std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, e))?;
+    let cfg_json = serde_json::to_vec_pretty(cfg).map_err(|e| Error::Json {
+        path: cfg.out.join("train.json"),
+        source: e,
+    })?;
+    write_atomic(&cfg.out.join("train.json"), &cfg_json)?;
+
+    let ds = dataset::read(&cfg.dataset)?;
+    let all_train = ds.split(Split::Train);
+    let count = cfg
+        .train_graphs
+        .unwrap_or(all_train.len())
+        .min(all_train.len());
+    if count == 0 {
+        return Err(Error::Invalid("the dataset has no training graphs".into()));
+    }
+    let train = &all_train[..count];
+    let solved = if cfg.mode == Mode::Il {
+        let key = cache::CacheKey {
+            version: cache::CACHE_VERSION,
+            seed: cfg.seed,
+            agents: cfg.agents,
+            passes: cfg.passes.clone(),
+            traffic: cfg.traffic,
+            train_ids: (all_train[0].id, all_train[all_train.len() - 1].id),
+        };
+        cache::load_or_build(&cfg.dataset, all_train, count, key, progress)?
+    } else {
+        Vec::new()
+    };
+    for g in train {
+        crate::env::check_agents(g.len(), cfg.agents)?;
+    }
+    let graphs: Vec<EnvGraph> = train.iter().map(EnvGraph::from_record).collect();
+    let inputs: Vec<GraphInput> = graphs.iter().map(GraphInput::from_env_graph).collect();
+    let prep = Prepared {
+        train,
+        graphs,
+        inputs,
+        solved,
+    };
+    let _ = prep.train;
+
+    let val_max = ds.val.iter().map(GraphRecord::len).max().unwrap_or(0);
+    let do_val = cfg.val_episodes > 0 && !ds.val.is_empty();
+    let oracle_val = if do_val {
+        let setting = val_setting(cfg, val_max, "oracle");
+        eval::run(&ds, &setting, &ProgressBar::hidden())?.methods[0].mean_cost_h
+    } else {
+        0.0
+    };
+
+    let metrics_path = cfg.out.join("metrics.csv");
+    let mut metrics = read_metrics(&metrics_path, st.epoch);
+    progress.set_length(cfg.epochs as u64);
+    progress.set_position(st.epoch as u64);
+    progress.reset_eta();
+    while st.epoch < cfg.epochs {
+        let t0 = Instant::now();
+        let (slots, picks) = epoch_slots(cfg, &prep, st.epoch, passes)?;
+        let ins: Vec<&GraphInput> = picks.iter().map(|&i| &prep.inputs[i]).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, st.epoch as u64, 2));
+        let out = train_step(cfg, &mut st, &slots, &ins, &mut rng)?;
+        let lr = learning_rate(cfg, st.epoch);
+        st.epoch += 1;
+        let secs = t0.elapsed().as_secs_f64();
+        let mut row = Metrics {
+            epoch: st.epoch,
+            loss: out.loss,
+            per_decision: out.per_decision,
+            train_cost_h: out.cost_h,
+            lr,
+            grad_norm: out.grad_norm,
+            val_cost_h: None,
+            val_gap: None,
+            graphs_per_s: slots.len() as f64 / secs.max(1e-9),
+        };
+        let last = st.epoch == cfg.epochs;
+        if do_val && (st.epoch % cfg.val_every.max(1) == 0 || last) {
+            let v = validate(cfg, &ds, &st.model)?;
+            row.val_cost_h = Some(v);
+            row.val_gap = Some(v / oracle_val - 1.0);
+            if st.best_val.is_none_or(|b| v < b) {
+                st.best_val = Some(v);
+                model::save(
+                    &st.model,
+                    &cfg.out.join("best.safetensors"),
+                    &provenance(cfg, st.epoch, Some(v), oracle_val),
+                )?;
+            }
+        }
+        progress.set_message(format!(
+            "loss {:.3} ({:.3}/decision), cost {:.3} h{}",
+            out.loss,
+            out.per_decision,
+            out.cost_h,
+            st.best_val
+                .map_or(String::new(), |b| format!(", best val {b:.3} h"))
+        ));
+        progress.inc(1);
+        metrics.push(row);
+        if st.epoch % cfg.checkpoint_every.max(1) == 0 || last {
+            save_checkpoint(&ckpt_path, cfg, &st)?;
+            model::save(
+                &st.model,
+                &cfg.out.join("last.safetensors"),
+                &provenance(cfg, st.epoch, st.best_val, oracle_val),
+            )?;
+            write_metrics(&metrics_path, &metrics)?;
+            plot::curves(&cfg.out, &metrics)?;
+        }
+    }
+    if !do_val {
+        // Without validation the last weights are the best we know.
+        model::save(
+            &st.model,
+            &cfg.out.join("best.safetensors"),
+            &provenance(cfg, st.epoch, None, oracle_val),
+        )?;
+    }
+    progress.finish();
+    Ok(Summary {
+        epochs: st.epoch,
+        best_val_cost_h: st.best_val,
+        oracle_val_cost_h: oracle_val,
+        metrics,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Metadata written into weights files: how they were trained.
+fn provenance(
+    cfg: &TrainConfig,
+    epoch: usize,
+    val: Option<f64>,
+    oracle: f64,
+) -> Vec<(&'static str, String)> {
+    let mut v = vec![
+        ("mode", format!("{:?}", cfg.mode).to_lowercase()),
+        ("epoch", epoch.to_string()),
+        ("seed", cfg.seed.to_string()),
+        ("batch", cfg.batch.to_string()),
+        ("agents", cfg.agents.to_string()),
+        ("oracle_val_cost_h", format!("{oracle:.6}")),
+    ];
+    if let Some(x) = val {
+        v.push(("val_cost_h", format!("{x:.6}")));
+    }
+    v
+}

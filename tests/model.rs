@@ -1,0 +1,390 @@
+//! The MARVIN network: gradients of the custom parts against finite differences (f64), masking,
+//! batching with padding, chunked pairwise step, weights round trip, shipped weights.
+
+use candle_core::{DType, Device, Tensor, Var};
+use marvin::dataset::Edge;
+use marvin::env::graph::EnvGraph;
+use marvin::env::{Env, EpisodeSetup, Execution, NODE_FEATURES};
+use marvin::model::{
+    self, choice_bias, Comm, GraphInput, Marvin, MarvinPolicy, ModelConfig, PolicyOptions, Variant,
+    CHANNELS,
+};
+use marvin::policy::Policy;
+use marvin::traffic::Congestion;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+
+/// A small strongly connected graph: a ring with chords.
+fn ring(n: usize, seed: u64) -> EnvGraph {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let t: Vec<f64> = (0..n).map(|_| rng.random_range(5.0..60.0)).collect();
+    let mut edges = Vec::new();
+    for i in 0..n {
+        for j in [(i + 1) % n, (i + 3) % n] {
+            if j != i
+                && !edges
+                    .iter()
+                    .any(|e: &Edge| e.from as usize == i && e.to as usize == j)
+            {
+                edges.push(Edge {
+                    from: i as u32,
+                    to: j as u32,
+                    weight_s: t[j],
+                });
+            }
+        }
+    }
+    EnvGraph::from_parts(
+        n,
+        &edges,
+        t,
+        vec![100.0; n],
+        vec![10.0; n],
+        vec![1; n],
+        None,
+    )
+}
+
+fn rand_tensor(shape: &[usize], rng: &mut ChaCha8Rng, dev: &Device) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    Tensor::from_vec(v, shape, dev).expect("tensor")
+}
+
+/// Compares d f / d x from autograd with central differences on a few coordinates.
+fn check_grad(x: &Var, f: &dyn Fn() -> Tensor, coords: usize, rng: &mut ChaCha8Rng) {
+    let y = f();
+    let grads = y.backward().expect("backward");
+    let g = grads.get(x.as_tensor()).expect("gradient");
+    let gv: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+    let base: Vec<f64> = x.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    let shape = x.dims().to_vec();
+    let h = 1e-6;
+    for _ in 0..coords {
+        let i = rng.random_range(0..base.len());
+        let eval = |d: f64| {
+            let mut v = base.clone();
+            v[i] += d;
+            x.set(&Tensor::from_vec(v, shape.as_slice(), &Device::Cpu).unwrap())
+                .unwrap();
+            f().to_scalar::<f64>().unwrap()
+        };
+        let num = (eval(h) - eval(-h)) / (2.0 * h);
+        x.set(&Tensor::from_vec(base.clone(), shape.as_slice(), &Device::Cpu).unwrap())
+            .unwrap();
+        let err = (num - gv[i]).abs() / (1e-6 + num.abs().max(gv[i].abs()));
+        assert!(
+            err < 1e-4 || (num - gv[i]).abs() < 1e-8,
+            "coordinate {i}: autograd {} vs finite difference {num}",
+            gv[i]
+        );
+    }
+}
+
+fn model64(comm: Comm) -> Marvin {
+    let cfg = ModelConfig {
+        comm,
+        seed: 3,
+        ..ModelConfig::default()
+    };
+    Marvin::new(cfg, DType::F64, &Device::Cpu).expect("model")
+}
+
+#[test]
+fn pairwise_fusion_gradients_match_finite_differences() {
+    let dev = Device::Cpu;
+    let m = model64(Comm::Att);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (r, n) = (3, 5);
+    let att = Var::from_tensor(&rand_tensor(&[r, n], &mut rng, &dev)).unwrap();
+    let s1 = rand_tensor(&[r, n, 16], &mut rng, &dev);
+    // Column 4 is forbidden (padding): it must get no weight and no gradient trouble.
+    let bias: Vec<f64> = (0..r * n)
+        .map(|k| if k % n == 4 { -1e9 } else { 0.0 })
+        .collect();
+    let bias = Tensor::from_vec(bias, (r, n), &dev).unwrap();
+    let w = rand_tensor(&[r, n], &mut rng, &dev);
+    let f = || {
+        m.fuse(att.as_tensor(), &s1, &bias)
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let fused: Vec<Vec<f64>> = m
+        .fuse(att.as_tensor(), &s1, &bias)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    for row in &fused {
+        assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert_eq!(row[4], 0.0);
+    }
+    check_grad(&att, &f, 10, &mut rng);
+    // And through g's own weights.
+    let f2 = || f();
+    let g2w = model::weights::named(&m, "g2.w").expect("g2.w");
+    check_grad(&g2w, &f2, 10, &mut rng);
+    let g1w = model::weights::named(&m, "g1.w").expect("g1.w");
+    check_grad(&g1w, &f2, 10, &mut rng);
+}
+
+#[test]
+fn communication_attention_gradients_match_finite_differences() {
+    let dev = Device::Cpu;
+    let m = model64(Comm::Att);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let (b, l, n) = (2, 3, 4);
+    let msgs = Var::from_tensor(&rand_tensor(&[b, l, n, CHANNELS], &mut rng, &dev)).unwrap();
+    let own = Tensor::from_vec(vec![0.0f64, 1.0, 0.0, 1.0, 0.0, 0.0], (b, l), &dev).unwrap();
+    let w = rand_tensor(&[b, n, CHANNELS], &mut rng, &dev);
+    let f = || {
+        m.receive(msgs.as_tensor(), &own)
+            .unwrap()
+            .mul(&w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    check_grad(&msgs, &f, 12, &mut rng);
+    for name in ["cq.w", "ck.w", "cv.w", "ck.b"] {
+        let v = model::weights::named(&m, name).expect("param");
+        check_grad(&v, &f, 6, &mut rng);
+    }
+}
+
+#[test]
+fn whole_forward_gradient_matches_finite_differences() {
+    // The LSTM, encoder and decoder are candle primitives; one end-to-end check covers the glue.
+    let dev = Device::Cpu;
+    let m = model64(Comm::Att);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let g = ring(6, 1);
+    let input = GraphInput::from_env_graph(&g);
+    let gb = m.batch(&[&input]).unwrap();
+    let s1 = m.prepare(&gb).unwrap();
+    let x = rand_tensor(&[1, 6, NODE_FEATURES], &mut rng, &dev);
+    let u = rand_tensor(&[1, 6, CHANNELS], &mut rng, &dev);
+    let bias = choice_bias(
+        &[true, false, true, true, true, true],
+        1,
+        6,
+        DType::F64,
+        &dev,
+    )
+    .unwrap();
+    let f = || {
+        let out = m.forward(&gb, Some(&s1), &x, &u, &bias, Some(2)).unwrap();
+        let lp = model::log_softmax_last(&out.logits).unwrap();
+        lp.narrow(1, 2, 1).unwrap().sum_all().unwrap()
+    };
+    for name in ["lstm0.wih", "lstm1.whh", "enc.w", "q.w", "dec.w"] {
+        let v = model::weights::named(&m, name).expect("param");
+        check_grad(&v, &f, 5, &mut rng);
+    }
+}
+
+fn setup(g: &EnvGraph, agents: usize, seed: u64) -> EpisodeSetup {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    EpisodeSetup {
+        starts: (0..agents).collect(),
+        passes: (0..g.n).map(|_| rng.random_range(1..=3)).collect(),
+        congestion: Congestion {
+            rho: (0..g.n).map(|_| rng.random_range(0.0..1.0)).collect(),
+            step_flows: Vec::new(),
+        },
+    }
+}
+
+#[test]
+fn masking_never_selects_a_mapped_segment() {
+    for variant in [
+        Variant::Marvin,
+        Variant::Nolstm,
+        Variant::Gat,
+        Variant::Gvin,
+    ] {
+        for comm in [Comm::Att, Comm::Mean, Comm::Max, Comm::None] {
+            let cfg = ModelConfig {
+                variant,
+                comm,
+                seed: 9,
+                ..ModelConfig::default()
+            };
+            let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
+            let g = ring(12, 5);
+            for sample in [false, true] {
+                let mut p = MarvinPolicy::new(
+                    m.clone(),
+                    PolicyOptions {
+                        sample,
+                        seed: 1,
+                        ..PolicyOptions::default()
+                    },
+                );
+                let env = Env::new(&g, setup(&g, 2, 3)).unwrap();
+                p.reset(&env).unwrap();
+                let (scores, _) = p.scores(&env, 0).unwrap();
+                for v in 0..g.n {
+                    if env.is_mapped(v) {
+                        assert!(
+                            scores[v] < -1e8,
+                            "mapped segment {v} has score {}",
+                            scores[v]
+                        );
+                    }
+                }
+                // Env::run fails if a mapped segment is ever chosen.
+                let r = Env::new(&g, setup(&g, 2, 3))
+                    .unwrap()
+                    .run(&mut p, Execution::Async)
+                    .unwrap();
+                assert!(r.cost_h > 0.0);
+            }
+        }
+    }
+}
+
+#[test]
+fn padded_batch_equals_single_graphs_and_chunked_equals_prepared() {
+    let m = Marvin::new(ModelConfig::default(), DType::F64, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let ga = ring(5, 1);
+    let gb_ = ring(8, 2);
+    let ia = GraphInput::from_env_graph(&ga);
+    let ib = GraphInput::from_env_graph(&gb_);
+    let xa = rand_tensor(&[1, 5, NODE_FEATURES], &mut rng, &dev);
+    let xb = rand_tensor(&[1, 8, NODE_FEATURES], &mut rng, &dev);
+    let ua = rand_tensor(&[1, 5, CHANNELS], &mut rng, &dev);
+    let ub = rand_tensor(&[1, 8, CHANNELS], &mut rng, &dev);
+    let single = |i: &GraphInput, x: &Tensor, u: &Tensor, n: usize, chunked: bool| {
+        let gb = m.batch(&[i]).unwrap();
+        let s1 = m.prepare(&gb).unwrap();
+        let bias = choice_bias(&vec![true; n], 1, n, DType::F64, &dev).unwrap();
+        let s = if chunked { None } else { Some(&s1) };
+        let o = m.forward(&gb, s, x, u, &bias, None).unwrap();
+        o.logits.flatten_all().unwrap().to_vec1::<f64>().unwrap()
+    };
+    let la = single(&ia, &xa, &ua, 5, false);
+    let lb = single(&ib, &xb, &ub, 8, false);
+    let lb_chunk = single(&ib, &xb, &ub, 8, true);
+    for (p, q) in lb.iter().zip(&lb_chunk) {
+        assert!((p - q).abs() < 1e-9, "chunked {q} vs prepared {p}");
+    }
+    // Batch of both, the first padded from 5 to 8 nodes.
+    let gbatch = m.batch(&[&ia, &ib]).unwrap();
+    let s1 = m.prepare(&gbatch).unwrap();
+    let x = Tensor::cat(&[&xa.pad_with_zeros(1, 0, 3).unwrap(), &xb], 0).unwrap();
+    let u = Tensor::cat(&[&ua.pad_with_zeros(1, 0, 3).unwrap(), &ub], 0).unwrap();
+    let mut valid = vec![true; 16];
+    for v in &mut valid[5..8] {
+        *v = false;
+    }
+    let bias = choice_bias(&valid, 2, 8, DType::F64, &dev).unwrap();
+    let o = m.forward(&gbatch, Some(&s1), &x, &u, &bias, None).unwrap();
+    let rows: Vec<Vec<f64>> = o.logits.to_vec2().unwrap();
+    for v in 0..5 {
+        assert!((rows[0][v] - la[v]).abs() < 1e-9);
+    }
+    for v in 0..8 {
+        assert!((rows[1][v] - lb[v]).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn weights_round_trip_and_parameter_budget() {
+    let m = Marvin::new(ModelConfig::default(), DType::F32, &Device::Cpu).unwrap();
+    let kb = m.parameter_count() as f64 * 4.0 / 1e6;
+    assert!(kb > 0.02 && kb < 0.06, "{kb} MB of parameters");
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("w.safetensors");
+    model::save(&m, &p, &[("note", "test".into())]).unwrap();
+    let (back, meta) = model::load(&p).unwrap();
+    assert_eq!(meta.get("note").map(String::as_str), Some("test"));
+    assert_eq!(back.config, m.config);
+    for ((n1, a), (_, b)) in m.named_vars().iter().zip(back.named_vars().iter()) {
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b, "{n1}");
+    }
+    std::fs::write(&p, b"garbage").unwrap();
+    assert!(model::load(&p).is_err());
+}
+
+#[test]
+fn shipped_weights_load_and_run() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let g = ring(20, 11);
+    let mut found = 0;
+    for name in ["marvin-il", "marvin-rl", "gvin", "gat"] {
+        let p = dir.join(format!("{name}.safetensors"));
+        if !p.exists() {
+            continue;
+        }
+        found += 1;
+        let (m, meta) = model::load(&p).expect("shipped weights load");
+        assert!(meta.contains_key("mode"), "{name}: no provenance metadata");
+        let mut pol = MarvinPolicy::new(m, PolicyOptions::default());
+        let r = Env::new(&g, setup(&g, 2, 1))
+            .unwrap()
+            .run(&mut pol, Execution::Async)
+            .expect("runs");
+        assert!(r.cost_h.is_finite() && r.cost_h > 0.0);
+    }
+    eprintln!("{found} shipped weights files checked");
+}
+
+#[test]
+fn fast_path_matches_candle() {
+    for (variant, comm) in [
+        (Variant::Marvin, Comm::Att),
+        (Variant::Gat, Comm::Mean),
+        (Variant::Gvin, Comm::Max),
+        (Variant::Nolstm, Comm::None),
+    ] {
+        let cfg = ModelConfig {
+            variant,
+            comm,
+            seed: 21,
+            ..ModelConfig::default()
+        };
+        let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
+        let g = ring(30, 8);
+        let mk = |fast| {
+            MarvinPolicy::new(
+                m.clone(),
+                PolicyOptions {
+                    fast,
+                    ..PolicyOptions::default()
+                },
+            )
+        };
+        let (mut a, mut b) = (mk(true), mk(false));
+        let mut env = Env::new(&g, setup(&g, 3, 2)).unwrap();
+        a.reset(&env).unwrap();
+        b.reset(&env).unwrap();
+        // Give agent 1 a message first, so the communication path carries data.
+        a.act(&env, 1).unwrap();
+        b.act(&env, 1).unwrap();
+        a.observe(&env, 1);
+        b.observe(&env, 1);
+        let (sa, ma) = a.scores(&env, 0).unwrap();
+        let (sb, mb) = b.scores(&env, 0).unwrap();
+        for (x, y) in sa.iter().zip(&sb).chain(ma.iter().zip(&mb)) {
+            assert!(
+                (x - y).abs() < 1e-4 * (1.0 + x.abs()),
+                "{variant:?}/{comm:?}: fast {x} vs candle {y}"
+            );
+        }
+        env = Env::new(&g, setup(&g, 3, 2)).unwrap();
+        let ra = env.clone().run(&mut a, Execution::Async).unwrap();
+        let rb = env.run(&mut b, Execution::Async).unwrap();
+        assert_eq!(
+            ra.routes, rb.routes,
+            "{variant:?}/{comm:?}: different decisions"
+        );
+    }
+}

@@ -1,0 +1,227 @@
+//! SUMO co-simulation with real SUMO (the venv at `<repo>/.venv`, made by
+//! `scripts/setup-sumo.sh` or `marvin sumo setup`).
+//!
+//! libsumo allows one simulation per process and the test harness runs tests on threads, so the
+//! tests that start SUMO take a lock; the end-to-end runs go through the binary (one process
+//! each), which also exercises the CLI.
+
+use marvin::scenario::Scenario;
+use marvin::sumo::{self, net};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn venv() -> PathBuf {
+    sumo::venv_path(&root())
+}
+
+fn require_venv() {
+    assert!(
+        sumo::venv_ready(&venv()),
+        "SUMO venv missing at {}: run scripts/setup-sumo.sh (CI does)",
+        venv().display()
+    );
+}
+
+/// A small aberdeen region: about 60 segments, light traffic, two vehicles.
+fn small_scenario(dir: &Path, extra_traffic: &str) -> PathBuf {
+    let net = root().join("networks/aberdeen.osm.pbf");
+    let text = format!(
+        r#"name = "aberdeen-small"
+network = "{}"
+seed = 4
+passes = "uniform:2"
+
+[region]
+segments = 60
+seed = 5
+
+[fleet]
+size = 2
+
+[traffic]
+demand = "light"
+warmup_s = 60
+{extra_traffic}
+"#,
+        net.display()
+    );
+    let p = dir.join("small.toml");
+    std::fs::write(&p, text).expect("write scenario");
+    p
+}
+
+fn marvin(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(args)
+        .env("MARVIN_VENV", venv())
+        .output()
+        .expect("run marvin")
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
+    serde_json::from_str(&text).expect("summary parses")
+}
+
+#[test]
+fn unknown_key_is_rejected_with_key_and_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let p = dir.path().join("bad.toml");
+    std::fs::write(
+        &p,
+        "network = \"x.osm.pbf\"\n[fleet]\nsize = 2\n[traffic]\ndemand = \"light\"\nwarmup = 10\n",
+    )
+    .expect("write");
+    let e = Scenario::load(&p).expect_err("unknown key must fail");
+    let msg = e.to_string();
+    assert!(msg.contains("warmup"), "{msg}");
+    assert!(msg.contains(":6:"), "line 6 expected: {msg}");
+    let out = marvin(&["run", p.to_str().expect("utf8")]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("warmup") && err.contains(":6:"), "{err}");
+}
+
+#[test]
+fn every_shipped_scenario_parses() {
+    let mut n = 0;
+    for e in std::fs::read_dir(root().join("scenarios")).expect("scenarios/") {
+        let p = e.expect("entry").path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let s = Scenario::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            assert!(s.network_path().is_file(), "{}", s.network_path().display());
+            n += 1;
+        }
+    }
+    assert!(n >= 6, "only {n} scenarios shipped");
+}
+
+#[test]
+fn segment_edge_mapping_round_trips() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = Scenario::load(&small_scenario(dir.path(), "")).expect("scenario");
+    let region = sc.region().expect("region");
+    let install = sumo::Install::locate(&venv()).expect("install");
+    let rep = net::build(&region, &install, dir.path()).expect("netconvert");
+    rep.check(&region).expect("nothing lost");
+    assert!(rep.missing_edges.is_empty(), "{:?}", rep.missing_edges);
+    assert!(
+        rep.missing_connections.is_empty(),
+        "{:?}",
+        rep.missing_connections
+    );
+    let built = net::read_net(&rep.net_file).expect("read back");
+    for s in &region.segments {
+        let e = built.edges.get(&s.key()).expect("edge per segment");
+        assert_eq!(e.lanes, usize::from(s.lanes.max(1)), "{}", s.key());
+        assert!(
+            e.length > 0.0 && e.length <= s.length_m + 1.0,
+            "{}",
+            s.key()
+        );
+    }
+    for &(a, b) in &region.transitions {
+        let pair = (region.segments[a].key(), region.segments[b].key());
+        assert!(built.connections.contains(&pair), "{pair:?}");
+    }
+}
+
+#[test]
+fn small_city_runs_to_full_coverage_under_sumo() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let out = dir.path().join("res");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--json",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
+    assert_eq!(s["status"], "complete", "{}", s["statement"]);
+    assert!(s["fleet_cost_h"].as_f64().expect("cost") > 0.0);
+    assert!(s["real_time_factor"].as_f64().expect("rtf") > 1.0);
+    for a in s["agents"].as_array().expect("agents") {
+        assert!(a["time_s"].as_f64().expect("time") > 0.0);
+        assert!(a["distance_m"].as_f64().expect("dist") > 0.0);
+    }
+    for f in [
+        "summary.json",
+        "coverage.csv",
+        "coverage.png",
+        "map.png",
+        "routes.csv",
+        "tripinfo.xml",
+        "sumo-summary.xml",
+    ] {
+        let p = out.join(f);
+        assert!(
+            p.is_file() && std::fs::metadata(&p).expect("meta").len() > 0,
+            "{f}"
+        );
+    }
+    // Atomic writes leave no temporary siblings behind.
+    for e in std::fs::read_dir(&out).expect("out") {
+        let name = e.expect("entry").file_name().to_string_lossy().into_owned();
+        assert!(!name.contains(".tmp"), "{name}");
+    }
+    // The JSON on stdout is the summary.
+    let printed: serde_json::Value = serde_json::from_slice(&o.stdout).expect("stdout is JSON");
+    assert_eq!(printed["coverage"], s["coverage"]);
+    // Same seed, same result.
+    let out2 = dir.path().join("res2");
+    let o2 = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--out",
+        out2.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o2.status.success());
+    assert_eq!(summary(&out2)["fleet_cost_h"], s["fleet_cost_h"]);
+}
+
+#[test]
+fn forced_teleports_are_handled() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Heavy traffic and a 1-second teleport limit: vehicles waiting at junctions teleport.
+    let sc = small_scenario(dir.path(), "time_to_teleport_s = 1\n");
+    let text = std::fs::read_to_string(&sc)
+        .expect("read")
+        .replace("demand = \"light\"", "demand = \"heavy\"");
+    std::fs::write(&sc, text).expect("write");
+    let out = dir.path().join("res");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    assert!(
+        s["teleports"].as_u64().expect("teleports") > 0,
+        "no fleet teleport was forced"
+    );
+    assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
+    assert_eq!(s["status"], "complete", "{}", s["statement"]);
+    let kinds: Vec<&str> = s["incidents"]
+        .as_array()
+        .expect("incidents")
+        .iter()
+        .filter_map(|i| i["kind"].as_str())
+        .collect();
+    assert!(kinds.contains(&"teleport"), "{kinds:?}");
+}

@@ -1,0 +1,147 @@
+//! Training on a tiny generated dataset: IL lowers the loss, RL changes the policy, and a
+//! resumed run is bit-identical to an uninterrupted one.
+
+use indicatif::ProgressBar;
+use marvin::dataset::{self, GenerateParams};
+use marvin::model::{self, Marvin};
+use marvin::train::{self, Mode, TrainConfig};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// One tiny dataset on disk for every test of this file.
+fn dataset_dir() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let nets = tempfile::tempdir().expect("tempdir");
+        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
+        for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
+            std::fs::copy(
+                src.join(format!("{c}.osm.pbf")),
+                nets.path().join(format!("{c}.osm.pbf")),
+            )
+            .expect("copy");
+        }
+        let params = GenerateParams {
+            networks: nets.path().to_path_buf(),
+            train_graphs: 16,
+            max_size: 14,
+            test_cities: vec!["aberdeen".into()],
+            test_graphs: 4,
+            test_buckets: vec![25],
+            seed: 5,
+            ..GenerateParams::default()
+        };
+        let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
+        let out = tempfile::tempdir().expect("tempdir");
+        dataset::write(out.path(), &ds).expect("writes");
+        out
+    })
+    .path()
+}
+
+fn config(mode: Mode, out: PathBuf, epochs: usize) -> TrainConfig {
+    TrainConfig {
+        mode,
+        dataset: dataset_dir().to_path_buf(),
+        out,
+        epochs,
+        batch: 6,
+        val_every: 1000,
+        val_episodes: 2,
+        checkpoint_every: 2,
+        lr: 3e-3,
+        ..TrainConfig::default()
+    }
+}
+
+fn params(m: &Marvin) -> Vec<f32> {
+    m.named_vars()
+        .iter()
+        .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        .collect()
+}
+
+#[test]
+fn imitation_lowers_the_loss() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = config(Mode::Il, run.path().to_path_buf(), 24);
+    let s = train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+    let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
+    let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
+    assert!(last < first * 0.9, "loss per decision {first} -> {last}");
+    for f in [
+        "checkpoint.safetensors",
+        "best.safetensors",
+        "last.safetensors",
+        "metrics.csv",
+        "loss.png",
+        "validation.png",
+        "train.json",
+    ] {
+        assert!(run.path().join(f).exists(), "{f} missing");
+    }
+    assert!(dataset_dir().join("il-cache-0.bin").exists());
+    let csv = std::fs::read_to_string(run.path().join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 25);
+}
+
+#[test]
+fn reinforcement_changes_the_policy() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = config(Mode::Rl, run.path().to_path_buf(), 3);
+    let init = Marvin::new(
+        cfg.model.clone(),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+    let (after, _) = model::load(&run.path().join("last.safetensors")).unwrap();
+    let (a, b) = (params(&init), params(&after));
+    let moved = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+    assert!(
+        moved > a.len() / 2,
+        "only {moved} of {} parameters moved",
+        a.len()
+    );
+}
+
+#[test]
+fn resume_is_identical_to_an_uninterrupted_run() {
+    for mode in [Mode::Il, Mode::Rl] {
+        let straight = tempfile::tempdir().unwrap();
+        train::train(
+            &config(mode, straight.path().to_path_buf(), 4),
+            false,
+            &ProgressBar::hidden(),
+        )
+        .unwrap();
+        let split = tempfile::tempdir().unwrap();
+        train::train(
+            &config(mode, split.path().to_path_buf(), 2),
+            false,
+            &ProgressBar::hidden(),
+        )
+        .unwrap();
+        let s = train::train(
+            &config(mode, split.path().to_path_buf(), 4),
+            true,
+            &ProgressBar::hidden(),
+        )
+        .unwrap();
+        assert_eq!(s.epochs, 4);
+        let (a, _) = model::load(&straight.path().join("last.safetensors")).unwrap();
+        let (b, _) = model::load(&split.path().join("last.safetensors")).unwrap();
+        assert_eq!(params(&a), params(&b), "{mode:?}: resumed run differs");
+        let (_, sa) =
+            train::load_checkpoint(&straight.path().join("checkpoint.safetensors")).unwrap();
+        let (_, sb) = train::load_checkpoint(&split.path().join("checkpoint.safetensors")).unwrap();
+        assert_eq!(sa.adam.step, sb.adam.step);
+        let csv = std::fs::read_to_string(split.path().join("metrics.csv")).unwrap();
+        assert_eq!(
+            csv.lines().count(),
+            5,
+            "metrics rows are not duplicated on resume"
+        );
+    }
+}
