@@ -227,13 +227,9 @@ fn masking_never_selects_a_mapped_segment() {
                 let env = Env::new(&g, setup(&g, 2, 3)).unwrap();
                 p.reset(&env).unwrap();
                 let (scores, _) = p.scores(&env, 0).unwrap();
-                for v in 0..g.n {
+                for (v, &score) in scores.iter().enumerate().take(g.n) {
                     if env.is_mapped(v) {
-                        assert!(
-                            scores[v] < -1e8,
-                            "mapped segment {v} has score {}",
-                            scores[v]
-                        );
+                        assert!(score < -1e8, "mapped segment {v} has score {score}");
                     }
                 }
                 // Env::run fails if a mapped segment is ever chosen.

@@ -6,8 +6,8 @@ use marvin::dataset::sampler::{draw, Buffers, CityIndex};
 use marvin::dataset::Edge;
 use marvin::graph::{import, road::RoadOptions};
 use marvin::solver::{
-    check_routes, route_cost, shortest_cycles, solve, solve_exact, tour_cost, Instance, SolverOptions, Tours,
-    EXACT_MAX_SITES,
+    check_routes, route_cost, shortest_cycles, solve, solve_exact, tour_cost, Instance,
+    SolverOptions, Tours, EXACT_MAX_SITES,
 };
 use marvin::Error;
 use nalgebra::DMatrix;
@@ -18,14 +18,21 @@ use std::path::Path;
 use std::time::Duration;
 
 fn city(name: &str) -> CityIndex {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks").join(name);
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("networks")
+        .join(name);
     let g = import(&path, RoadOptions::default()).expect("shipped extract imports");
     CityIndex::new(&g.graph)
 }
 
 /// Travel times of a strongly connected region of `min..=max` segments, with random congestion
 /// (1x to 4x) so that costs are asymmetric beyond what one-way streets give.
-fn region(city: &CityIndex, min: usize, max: usize, rng: &mut ChaCha8Rng) -> (DMatrix<f64>, Vec<f64>) {
+fn region(
+    city: &CityIndex,
+    min: usize,
+    max: usize,
+    rng: &mut ChaCha8Rng,
+) -> (DMatrix<f64>, Vec<f64>) {
     let mut buf = Buffers::new(city.len());
     let d = (0..1000)
         .find_map(|_| draw(city, min, max, rng, &mut buf))
@@ -55,7 +62,7 @@ fn region(city: &CityIndex, min: usize, max: usize, rng: &mut ChaCha8Rng) -> (DM
 /// A random small instance: some segments of the region with 1–3 passes each (at most
 /// `max_sites` sites), starts drawn among the region's segments, often on a site.
 fn small_instance(city: &CityIndex, max_sites: usize, rng: &mut ChaCha8Rng) -> Instance {
-    let (cost, cycle) = region(city, 3, 9, rng);
+    let (cost, cycle) = region(city, 3, 12, rng);
     let n = cycle.len();
     let vehicles = rng.random_range(1..=3.min(n));
     let mut locs: Vec<usize> = (0..n).collect();
@@ -83,7 +90,10 @@ fn close(a: f64, b: f64) -> bool {
 
 fn check(inst: &Instance, t: &Tours) {
     check_routes(inst, &t.routes).expect("every site visited exactly once");
-    assert!(close(tour_cost(inst, &t.routes), t.cost), "reported cost is the objective");
+    assert!(
+        close(tour_cost(inst, &t.routes), t.cost),
+        "reported cost is the objective"
+    );
 }
 
 #[test]
@@ -95,7 +105,7 @@ fn heuristic_matches_exact_optimum_on_real_regions() {
     for name in ["bautzen.osm.pbf", "aberdeen.osm.pbf"] {
         let c = city(name);
         for _ in 0..120 {
-            let max_sites = rng.random_range(1..=9);
+            let max_sites = rng.random_range(1..=EXACT_MAX_SITES);
             let inst = small_instance(&c, max_sites, &mut rng);
             let mut seen = inst.sites.clone();
             seen.sort_unstable();
@@ -118,8 +128,14 @@ fn heuristic_matches_exact_optimum_on_real_regions() {
         }
     }
     assert!(count >= 200);
-    assert!(repeated >= 50, "only {repeated} instances with repeated sites");
-    assert!(at_start >= 50, "only {at_start} instances with a site at a start");
+    assert!(
+        repeated >= 50,
+        "only {repeated} instances with repeated sites"
+    );
+    assert!(
+        at_start >= 50,
+        "only {at_start} instances with a site at a start"
+    );
 }
 
 /// Every assignment of sites to vehicles and every visiting order, for a handful of sites.
@@ -145,7 +161,12 @@ fn brute_force(inst: &Instance) -> f64 {
     }
     let mut best = f64::INFINITY;
     let mut left: Vec<usize> = (0..inst.sites.len()).collect();
-    rec(inst, &mut left, &mut vec![Vec::new(); inst.starts.len()], &mut best);
+    rec(
+        inst,
+        &mut left,
+        &mut vec![Vec::new(); inst.starts.len()],
+        &mut best,
+    );
     best
 }
 
@@ -158,7 +179,11 @@ fn exact_solver_matches_brute_force() {
         let exact = solve_exact(&inst).expect("valid").expect("small");
         check(&inst, &exact);
         let brute = brute_force(&inst);
-        assert!(close(exact.cost, brute), "instance {i}: {} vs {brute}", exact.cost);
+        assert!(
+            close(exact.cost, brute),
+            "instance {i}: {} vs {brute}",
+            exact.cost
+        );
     }
 }
 
@@ -172,7 +197,9 @@ fn larger_instances_are_covered_and_deterministic() {
         let mut starts: Vec<usize> = (0..n).collect();
         starts.shuffle(&mut rng);
         starts.truncate(vehicles);
-        let sites: Vec<usize> = (0..n).flat_map(|v| std::iter::repeat_n(v, 1 + v % 3)).collect();
+        let sites: Vec<usize> = (0..n)
+            .flat_map(|v| std::iter::repeat_n(v, 1 + v % 3))
+            .collect();
         let inst = Instance::new(cost, cycle, starts, sites).expect("valid");
         let opts = SolverOptions::for_size(inst.sites.len()).with_seed(5);
         let a = solve(&inst, &opts).expect("valid");
@@ -199,7 +226,10 @@ fn trivial_instances() {
     let t = solve(&none, &SolverOptions::default()).expect("valid");
     assert_eq!(t.routes, vec![Vec::<usize>::new(), Vec::new()]);
     assert_eq!(t.cost, 0.0);
-    assert_eq!(solve_exact(&none).expect("valid").map(|t| t.cost), Some(0.0));
+    assert_eq!(
+        solve_exact(&none).expect("valid").map(|t| t.cost),
+        Some(0.0)
+    );
     // Two passes of the start: leave and come back in twice, then the vehicle is home already.
     let own = Instance::new(cost.clone(), cycle.clone(), vec![2], vec![2, 2]).expect("valid");
     let t = solve(&own, &SolverOptions::default()).expect("valid");
@@ -211,7 +241,7 @@ fn trivial_instances() {
     check(&ring, &t);
     let exact = solve_exact(&ring).expect("valid").expect("small");
     assert!(close(t.cost, exact.cost));
-    assert!(EXACT_MAX_SITES >= 9);
+    const { assert!(EXACT_MAX_SITES >= 9) };
 }
 
 #[test]
@@ -221,7 +251,10 @@ fn shortest_cycles_take_the_best_way_back() {
     let cost = DMatrix::from_row_slice(3, 3, &[0.0, 1.0, 2.0, 5.0, 0.0, 1.0, 5.0, 6.0, 0.0]);
     let c = shortest_cycles(&cost, &out).expect("shapes match");
     assert_eq!(c, vec![6.0, 6.0, 7.0]);
-    assert!(matches!(shortest_cycles(&cost, &out[..2]), Err(Error::Invalid(_))));
+    assert!(matches!(
+        shortest_cycles(&cost, &out[..2]),
+        Err(Error::Invalid(_))
+    ));
     assert!(matches!(
         shortest_cycles(&cost, &[vec![(7, 1.0)], vec![], vec![]]),
         Err(Error::Invalid(_))

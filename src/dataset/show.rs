@@ -2,8 +2,8 @@
 
 use super::GraphRecord;
 use crate::error::{Error, Result};
-use crate::graph::RoadGraph;
 use crate::graph::road::HighwayClass;
+use crate::graph::RoadGraph;
 use crate::viz::map::{class_color, Line, MapSpec, Marker};
 use plotters::style::RGBColor;
 use std::collections::HashMap;
@@ -91,7 +91,8 @@ pub fn graph_map(
                 Some(seg) if seg.twin.is_some() => {
                     let (a, b) = (
                         city.projection.project(seg.geometry[0]),
-                        city.projection.project(seg.geometry[seg.geometry.len() - 1]),
+                        city.projection
+                            .project(seg.geometry[seg.geometry.len() - 1]),
                     );
                     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
                     let len = dx.hypot(dy).max(1e-9);

@@ -287,8 +287,8 @@ impl FastModel {
                                 }
                             }
                             let mut s = self.g3.b[0];
-                            for c in 0..G_HIDDEN {
-                                s += h2[c].max(0.0) * self.g3.w[c];
+                            for (&h, &w) in h2.iter().zip(&self.g3.w[..G_HIDDEN]) {
+                                s += h.max(0.0) * w;
                             }
                             e[j] = s;
                             mx = mx.max(s);

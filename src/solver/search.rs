@@ -101,11 +101,22 @@ impl<'a> Context<'a> {
             })
             .collect();
         let mut far_first: Vec<u32> = (0..s as u32).collect();
-        far_first.sort_by(|a, b| home[*b as usize].total_cmp(&home[*a as usize]).then(a.cmp(b)));
+        far_first.sort_by(|a, b| {
+            home[*b as usize]
+                .total_cmp(&home[*a as usize])
+                .then(a.cmp(b))
+        });
         let mut solo: Vec<(f64, usize)> = (0..model.v)
             .map(|k| {
                 let mut sol = Sol::empty(model);
-                recreate(model, &mut sol, &far_first, Some(k), &mut Blink::never(), None);
+                recreate(
+                    model,
+                    &mut sol,
+                    &far_first,
+                    Some(k),
+                    &mut Blink::never(),
+                    None,
+                );
                 (sol.total, k)
             })
             .collect();
@@ -134,7 +145,6 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
         // vehicle serving everything, the most promising vehicles first.
         let only = (r > 0 && model.v > 1).then(|| ctx.solo[(r - 1) % model.v]);
         let sol = anneal(&ctx, only, opts.max_iterations, deadline, &mut rng, &mut ls);
-        if std::env::var("DBG").is_ok() { eprintln!("restart {r} only {only:?} -> {:.2} lens {:?} solo {:?}", sol.total, sol.routes.iter().map(|r| r.len()-2).collect::<Vec<_>>(), ctx.solo); }
         if best.as_ref().is_none_or(|b| sol.total < b.total) {
             best = Some(sol);
         }
@@ -173,8 +183,7 @@ fn anneal(
     local_search::improve(model, &mut cur, ls);
 
     let avg_leg = (cur.total / (model.s + 1) as f64).max(f64::MIN_POSITIVE);
-    let tp = tune();
-    let (t0, t1) = (tp.0 * avg_leg, tp.1 * avg_leg);
+    let (t0, t1) = (T_START * avg_leg, T_END * avg_leg);
     let mut best = cur.clone();
     let mut cand = cur.clone();
     let mut place = Vec::new();
@@ -379,18 +388,4 @@ fn recreate(
         sol.cost[k] += delta;
         sol.total += delta;
     }
-}
-
-/// TEMPORARY tuning knobs.
-fn tune() -> (f64, f64, f64) {
-    static T: std::sync::OnceLock<(f64, f64, f64)> = std::sync::OnceLock::new();
-    *T.get_or_init(|| {
-        let g = |k: &str, d: f64| {
-            std::env::var(k)
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(d)
-        };
-        (g("T0", T_START), g("T1", T_END), g("ITF", 1.0))
-    })
 }

@@ -212,11 +212,7 @@ pub fn mix(seed: u64, a: u64, b: u64) -> u64 {
 
 /// Learning rate after `epoch` completed epochs.
 pub fn learning_rate(c: &TrainConfig, epoch: usize) -> f64 {
-    let k = if c.lr_decay_every == 0 {
-        0
-    } else {
-        epoch / c.lr_decay_every
-    };
+    let k = epoch.checked_div(c.lr_decay_every).unwrap_or(0);
     c.lr * c.lr_decay.powi(k as i32)
 }
 

@@ -35,11 +35,14 @@ fn png(
     write_atomic(path, &out)
 }
 
+/// One curve: label, colour and (x, y) points.
+type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+
 fn series(
     root: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     title: &str,
     ylabel: &str,
-    lines: &[(&str, RGBColor, Vec<(f64, f64)>)],
+    lines: &[Series<'_>],
 ) -> std::result::Result<(), String> {
     let e = |x: &dyn std::fmt::Display| x.to_string();
     root.fill(&WHITE).map_err(|x| e(&x))?;
