@@ -76,6 +76,17 @@ fn tour_costs(env: &Env<'_>, time: impl Fn(usize) -> f64) -> Result<(DMatrix<f64
     Ok((cost, cycle))
 }
 
+/// The oracle's closed-tour problem for an episode: every segment repeated as often as it still
+/// needs passes, true congestion-adjusted times, the agents' current positions as depots.
+pub fn oracle_instance(env: &Env<'_>) -> Result<Instance> {
+    let (cost, cycle) = tour_costs(env, |v| env.true_time(v))?;
+    let sites: Vec<usize> = (0..env.graph().n)
+        .flat_map(|v| std::iter::repeat_n(v, env.remaining_passes(v) as usize))
+        .collect();
+    let starts: Vec<usize> = (0..env.agents()).map(|a| env.position(a)).collect();
+    Instance::new(cost, cycle, starts, sites)
+}
+
 /// Turns solved tours into one queue of target locations per vehicle.
 fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
     tours
@@ -125,13 +136,7 @@ impl Policy for Oracle {
         true
     }
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
-        let (cost, cycle) = tour_costs(env, |v| env.true_time(v))?;
-        let n = env.graph().n;
-        let sites: Vec<usize> = (0..n)
-            .flat_map(|v| std::iter::repeat_n(v, env.remaining_passes(v) as usize))
-            .collect();
-        let starts: Vec<usize> = (0..env.agents()).map(|a| env.position(a)).collect();
-        let inst = Instance::new(cost, cycle, starts, sites)?;
+        let inst = oracle_instance(env)?;
         let opts = SolverOptions::for_size(inst.sites.len()).with_seed(self.seed);
         let tours = solver::solve(&inst, &opts)?;
         self.planned_s = tours.cost;

@@ -3,14 +3,14 @@
 //! Solving is the dear part of imitation (tens of milliseconds per graph), so a second run with
 //! the same seed and settings starts training at once.
 
-use crate::dataset::{apsp, Edge, GraphRecord};
+use crate::dataset::GraphRecord;
 use crate::env::graph::EnvGraph;
 use crate::env::passes::PassDist;
 use crate::env::{Env, EpisodeSetup};
 use crate::error::{Error, Result};
 use crate::eval::TrafficKind;
 use crate::fsutil::write_atomic;
-use crate::solver::{self, Instance, SolverOptions};
+use crate::solver::{self, SolverOptions};
 use crate::traffic::Congestion;
 use indicatif::ProgressBar;
 use rand::SeedableRng;
@@ -108,26 +108,7 @@ pub fn solve_instance(
     let model = traffic.model();
     let setup = EpisodeSetup::draw(&g, agents, passes, model.as_ref(), &mut rng)?;
     let env = Env::new(&g, setup.clone())?;
-    let mut edges = Vec::with_capacity(g.edge_count());
-    let mut out = vec![Vec::new(); g.n];
-    for (u, succ) in g.out_edges.iter().enumerate() {
-        for &(v, _) in succ {
-            let w = env.true_time(v);
-            edges.push(Edge {
-                from: u as u32,
-                to: v as u32,
-                weight_s: w,
-            });
-            out[u].push((v, w));
-        }
-    }
-    let cost = apsp::all_pairs(g.n, &edges, apsp::Method::Auto).dist;
-    let cycle = solver::shortest_cycles(&cost, &out)?;
-    let sites: Vec<usize> = (0..g.n)
-        .flat_map(|v| std::iter::repeat_n(v, env.remaining_passes(v) as usize))
-        .collect();
-    let starts: Vec<usize> = (0..agents).map(|a| env.position(a)).collect();
-    let inst = Instance::new(cost, cycle, starts, sites)?;
+    let inst = crate::policy::oracle_instance(&env)?;
     let opts = SolverOptions::for_size(inst.sites.len()).with_seed(instance_seed(seed, i) ^ 1);
     let tours = solver::solve(&inst, &opts)?;
     Ok(Solved {
