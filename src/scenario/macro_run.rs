@@ -17,15 +17,7 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
     let wall = Instant::now();
     let region = scenario.region()?;
     let g = region.env_graph();
-    let starts = region.starts(
-        &scenario.fleet.starts,
-        scenario.fleet.size,
-        scenario.fleet.seed.unwrap_or(scenario.seed),
-    )?;
-    let dist = scenario.pass_dist()?;
-    // Same stream as the SUMO run: pass counts first, from the scenario seed.
-    let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
-    let passes: Vec<u32> = (0..g.n).map(|_| dist.sample(&mut rng)).collect();
+    let (starts, passes) = scenario.fleet_draws(&region, &g)?;
     let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
     let congestion = MacroModel::default().congestion(&g, &mut trng)?;

@@ -359,6 +359,20 @@ impl Scenario {
         self.passes.parse::<PassDist>()
     }
 
+    /// The fleet's start segments and every segment's hidden pass count, drawn the same way for
+    /// a SUMO and a macro run so that the two are comparable.
+    pub fn fleet_draws(&self, region: &Region, g: &EnvGraph) -> Result<(Vec<usize>, Vec<u32>)> {
+        let starts = region.starts(
+            &self.fleet.starts,
+            self.fleet.size,
+            self.fleet.seed.unwrap_or(self.seed),
+        )?;
+        let dist = self.pass_dist()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        let passes = (0..g.n).map(|_| dist.sample(&mut rng)).collect();
+        Ok((starts, passes))
+    }
+
     /// The result folder: `--out`, the scenario's `output.dir`, or `runs/<name>`.
     pub fn output_dir(&self, over: Option<&Path>) -> PathBuf {
         match (over, &self.output.dir) {

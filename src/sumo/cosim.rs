@@ -18,8 +18,6 @@ use crate::policy::Policy;
 use crate::scenario::{Region, Scenario};
 use crate::traffic::{Congestion, MIN_SPEED_FRACTION};
 use marvin_bridge::Sumo;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -176,14 +174,7 @@ pub fn run(scenario: &Scenario, policy: &mut dyn Policy, opts: &RunOptions) -> R
         demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
 
     let g = region.env_graph();
-    let starts = region.starts(
-        &scenario.fleet.starts,
-        scenario.fleet.size,
-        scenario.fleet.seed.unwrap_or(scenario.seed),
-    )?;
-    let dist = scenario.pass_dist()?;
-    let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
-    let passes: Vec<u32> = (0..g.n).map(|_| dist.sample(&mut rng)).collect();
+    let (starts, passes) = scenario.fleet_draws(&region, &g)?;
     let total_passes: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let setup = EpisodeSetup {
         starts: starts.clone(),
