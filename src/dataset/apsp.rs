@@ -113,19 +113,20 @@ fn floyd_warshall(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
     (d, nx)
 }
 
-/// Heap entry ordered so that the smallest time (then the smallest node) pops first.
+/// Dijkstra heap entry (time, node) ordered so that the smallest time, then the smallest node,
+/// pops first from a `BinaryHeap`; shared by every shortest-path search in marvin.
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Entry(f64, u32);
+pub struct HeapEntry<N>(pub f64, pub N);
 
-impl Eq for Entry {}
+impl<N: Ord> Eq for HeapEntry<N> {}
 
-impl Ord for Entry {
+impl<N: Ord> Ord for HeapEntry<N> {
     fn cmp(&self, other: &Self) -> Ordering {
         other.0.total_cmp(&self.0).then(other.1.cmp(&self.1))
     }
 }
 
-impl PartialOrd for Entry {
+impl<N: Ord> PartialOrd for HeapEntry<N> {
     fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
         Some(self.cmp(other))
     }
@@ -156,8 +157,8 @@ fn dijkstra_all(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
             let mut heap = BinaryHeap::new();
             dist[s] = 0.0;
             first[s] = s as u32;
-            heap.push(Entry(0.0, s as u32));
-            while let Some(Entry(du, u)) = heap.pop() {
+            heap.push(HeapEntry(0.0, s as u32));
+            while let Some(HeapEntry(du, u)) = heap.pop() {
                 let u = u as usize;
                 if done[u] {
                     continue;
@@ -169,7 +170,7 @@ fn dijkstra_all(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
                     if nd < dist[v] {
                         dist[v] = nd;
                         first[v] = if u == s { v as u32 } else { first[u] };
-                        heap.push(Entry(nd, v as u32));
+                        heap.push(HeapEntry(nd, v as u32));
                     }
                 }
             }

@@ -11,6 +11,7 @@
 pub mod graph;
 pub mod passes;
 
+use crate::dataset::apsp::HeapEntry;
 use crate::error::{Error, Result};
 use crate::policy::Policy;
 use crate::traffic::{Congestion, TrafficModel};
@@ -18,7 +19,6 @@ use graph::EnvGraph;
 use passes::PassDist;
 use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;
-use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
 /// Number of node features per agent without the communication channels (SPEC §4).
@@ -124,19 +124,7 @@ pub fn gini(x: &[f64]) -> f64 {
     diff / (2.0 * x.len() as f64 * total)
 }
 
-#[derive(Debug, Copy, Clone, PartialEq)]
-struct HeapItem(f64, usize);
-impl Eq for HeapItem {}
-impl Ord for HeapItem {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.0.total_cmp(&self.0).then_with(|| o.1.cmp(&self.1))
-    }
-}
-impl PartialOrd for HeapItem {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
+type HeapItem = HeapEntry<usize>;
 
 /// Reusable Dijkstra buffers, so that driving allocates nothing per decision.
 #[derive(Debug, Clone, Default)]
@@ -540,7 +528,7 @@ fn seed_successors(
             if let Some(p) = prev.as_deref_mut() {
                 p[u] = from;
             }
-            heap.push(HeapItem(d, u));
+            heap.push(HeapEntry(d, u));
         }
     }
 }
@@ -553,7 +541,7 @@ fn run_dijkstra(
     mut prev: Option<&mut Vec<usize>>,
     target: Option<usize>,
 ) {
-    while let Some(HeapItem(d, v)) = heap.pop() {
+    while let Some(HeapEntry(d, v)) = heap.pop() {
         if d > dist[v] {
             continue;
         }
@@ -567,7 +555,7 @@ fn run_dijkstra(
                 if let Some(p) = prev.as_deref_mut() {
                     p[u] = v;
                 }
-                heap.push(HeapItem(nd, u));
+                heap.push(HeapEntry(nd, u));
             }
         }
     }

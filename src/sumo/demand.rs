@@ -11,7 +11,6 @@ use crate::graph::Segment;
 use crate::scenario::Region;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -27,19 +26,7 @@ pub struct DemandReport {
     pub mean_route_m: f64,
 }
 
-#[derive(PartialEq)]
-struct Item(f64, usize);
-impl Eq for Item {}
-impl Ord for Item {
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.0.total_cmp(&self.0).then_with(|| o.1.cmp(&self.1))
-    }
-}
-impl PartialOrd for Item {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
+use crate::dataset::apsp::HeapEntry as Item;
 
 /// Shortest path `from` -> `to` (both included) by `cost(v)` of entering v; `None` if unreachable.
 pub fn shortest_path(
