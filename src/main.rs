@@ -12,6 +12,13 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    // candle asks for its thread count on every matrix product and, without RAYON_NUM_THREADS,
+    // answers by parsing /proc/cpuinfo each time (6% of a training step). Fixing the variable
+    // once keeps the same count and makes the question free.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
     let args = cli::Cli::parse();
     if let Err(e) = cli::run(args) {
         eprintln!("error: {}", one_line(&e));

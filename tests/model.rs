@@ -176,7 +176,7 @@ fn whole_forward_gradient_matches_finite_differences() {
     )
     .unwrap();
     let f = || {
-        let out = m.forward(&gb, Some(&s1), &x, &u, &bias, Some(2)).unwrap();
+        let out = m.forward(&gb, s1.as_ref(), &x, &u, &bias, Some(2)).unwrap();
         let lp = model::log_softmax_last(&out.logits).unwrap();
         lp.narrow(1, 2, 1).unwrap().sum_all().unwrap()
     };
@@ -260,7 +260,7 @@ fn padded_batch_equals_single_graphs_and_chunked_equals_prepared() {
         let gb = m.batch(&[i]).unwrap();
         let s1 = m.prepare(&gb).unwrap();
         let bias = choice_bias(&vec![true; n], 1, n, DType::F64, &dev).unwrap();
-        let s = if chunked { None } else { Some(&s1) };
+        let s = if chunked { None } else { s1.as_ref() };
         let o = m.forward(&gb, s, x, u, &bias, None).unwrap();
         o.logits.flatten_all().unwrap().to_vec1::<f64>().unwrap()
     };
@@ -280,7 +280,9 @@ fn padded_batch_equals_single_graphs_and_chunked_equals_prepared() {
         *v = false;
     }
     let bias = choice_bias(&valid, 2, 8, DType::F64, &dev).unwrap();
-    let o = m.forward(&gbatch, Some(&s1), &x, &u, &bias, None).unwrap();
+    let o = m
+        .forward(&gbatch, s1.as_ref(), &x, &u, &bias, None)
+        .unwrap();
     let rows: Vec<Vec<f64>> = o.logits.to_vec2().unwrap();
     for v in 0..5 {
         assert!((rows[0][v] - la[v]).abs() < 1e-9);
@@ -381,6 +383,145 @@ fn fast_path_matches_candle() {
         assert_eq!(
             ra.routes, rb.routes,
             "{variant:?}/{comm:?}: different decisions"
+        );
+    }
+}
+
+#[test]
+fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
+    // f32 networks run g as one fused kernel with a hand-written backward pass; f64 networks
+    // run it as candle operations (checked against finite differences above). Same weights,
+    // padded batch of two graphs: logits and every parameter gradient must agree.
+    let dev = Device::Cpu;
+    for variant in [Variant::Marvin, Variant::Gvin] {
+        let cfg = ModelConfig {
+            variant,
+            seed: 5,
+            ..ModelConfig::default()
+        };
+        let m64 = Marvin::new(cfg, DType::F64, &dev).unwrap();
+        let bytes = model::save_bytes(&m64, &[]).unwrap();
+        let m32 = model::load_bytes(std::path::Path::new("mem"), &bytes, DType::F32, &dev)
+            .unwrap()
+            .0;
+        let ga = ring(5, 3);
+        let gbg = ring(9, 4);
+        let ia = GraphInput::from_env_graph(&ga);
+        let ib = GraphInput::from_env_graph(&gbg);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let x = rand_tensor(&[2, 9, NODE_FEATURES], &mut rng, &dev);
+        let u = rand_tensor(&[2, 9, CHANNELS], &mut rng, &dev);
+        let mut valid = vec![true; 18];
+        for v in &mut valid[5..9] {
+            *v = false;
+        }
+        valid[11] = false;
+        let run = |m: &Marvin, dt: DType| {
+            let gb = m.batch(&[&ia, &ib]).unwrap();
+            let s1 = m.prepare(&gb).unwrap();
+            let bias = choice_bias(&valid, 2, 9, dt, &dev).unwrap();
+            let out = m
+                .forward(
+                    &gb,
+                    s1.as_ref(),
+                    &x.to_dtype(dt).unwrap(),
+                    &u.to_dtype(dt).unwrap(),
+                    &bias,
+                    Some(3),
+                )
+                .unwrap();
+            let lp = model::log_softmax_last(&out.logits).unwrap();
+            let loss = (lp.narrow(1, 2, 1).unwrap().sum_all().unwrap()
+                + lp.narrow(1, 7, 1).unwrap().sum_all().unwrap())
+            .unwrap();
+            let grads = loss.backward().unwrap();
+            let logits: Vec<f64> = out
+                .logits
+                .to_dtype(DType::F64)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let g: Vec<(String, Vec<f64>)> = m
+                .named_vars()
+                .into_iter()
+                .map(|(name, v)| {
+                    // Parameters the loss does not reach (message head, unused variant parts)
+                    // have no gradient: an empty list, compared like the others.
+                    let g = grads.get(v.as_tensor()).map_or_else(Vec::new, |t| {
+                        t.to_dtype(DType::F64)
+                            .unwrap()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1()
+                            .unwrap()
+                    });
+                    (name, g)
+                })
+                .collect();
+            (logits, g)
+        };
+        let (l64, g64) = run(&m64, DType::F64);
+        let (l32, g32) = run(&m32, DType::F32);
+        let (lref, gref) = run(&m32.clone().without_fused_kernel(), DType::F32);
+        // Fused against candle, both f32: only summation order differs.
+        for ((name, a), (_, b)) in gref.iter().zip(&g32) {
+            assert_eq!(
+                a.len(),
+                b.len(),
+                "{variant:?} {name}: gradient present in only one"
+            );
+            let norm = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let diff = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                diff <= 1e-4 * norm + 1e-6,
+                "{variant:?} {name}: fused vs candle f32 |d| = {diff:e}, |g| = {norm:e}"
+            );
+        }
+        for (a, b) in lref.iter().zip(&l32) {
+            assert!((a - b).abs() < 1e-5 * (1.0 + a.abs()), "logit: {a} vs {b}");
+        }
+        for (k, (a, b)) in l64.iter().zip(&l32).enumerate() {
+            if valid[k] {
+                assert!(
+                    (a - b).abs() < 1e-4 * (1.0 + a.abs()),
+                    "logit {k}: {a} vs {b}"
+                );
+            }
+        }
+        let mut nonzero = 0;
+        for ((name, a), (_, b)) in g64.iter().zip(&g32) {
+            assert_eq!(
+                a.len(),
+                b.len(),
+                "{variant:?} {name}: gradient present in only one"
+            );
+            // f32 against f64 through K iterations: compare each parameter's gradient as a
+            // vector; candle's own f32 path is as far from f64 (checked when this was written).
+            let norm = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let diff = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                diff <= 1e-2 * norm + 1e-6,
+                "{variant:?} {name}: |f64 - f32| = {diff:e}, |f64| = {norm:e}"
+            );
+            if a.iter().any(|x| x.abs() > 1e-6) {
+                nonzero += 1;
+            }
+        }
+        assert!(
+            nonzero >= 8,
+            "{variant:?}: only {nonzero} parameters got a gradient"
         );
     }
 }

@@ -6,7 +6,8 @@
 //! O(n·16) beyond the n × n inputs), rows in parallel with rayon. The math is the same as
 //! [`Marvin::forward`]; a test holds the two to 1e-4.
 
-use super::{Comm, Marvin, Variant, CHANNELS, G_HIDDEN, HIDDEN};
+use super::pairs::{self, fast_sigmoid, fast_tanh, PairParams, RowBuf};
+use super::{Comm, Marvin, Variant, CHANNELS, HIDDEN};
 use crate::env::NODE_FEATURES;
 use crate::error::Result;
 use rayon::prelude::*;
@@ -43,19 +44,46 @@ impl FLin {
         })
     }
 
-    /// y = x W + b for one row.
-    #[inline]
-    fn row(&self, x: &[f32], y: &mut [f32]) {
-        y.copy_from_slice(&self.b);
+    /// acc += x W for an output width known at compile time: the accumulator lives in vector
+    /// registers for the whole row instead of being reloaded for every input.
+    #[inline(always)]
+    fn row_acc<const O: usize>(&self, x: &[f32], acc: &mut [f32; O]) {
         for (k, &xk) in x.iter().enumerate().take(self.i) {
-            let w = &self.w[k * self.o..(k + 1) * self.o];
-            for (yo, &wo) in y.iter_mut().zip(w) {
-                *yo += xk * wo;
+            let w = &self.w[k * O..(k + 1) * O];
+            for (a, &wo) in acc.iter_mut().zip(w) {
+                *a += xk * wo;
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn row_fixed<const O: usize>(&self, x: &[f32], y: &mut [f32]) {
+        let mut acc = [0.0f32; O];
+        acc.copy_from_slice(&self.b[..O]);
+        self.row_acc(x, &mut acc);
+        y[..O].copy_from_slice(&acc);
+    }
+
+    /// y = x W + b for one row.
+    #[inline(always)]
+    fn row(&self, x: &[f32], y: &mut [f32]) {
+        match self.o {
+            16 => self.row_fixed::<16>(x, y),
+            1 => self.row_fixed::<1>(x, y),
+            _ => {
+                y.copy_from_slice(&self.b);
+                for (k, &xk) in x.iter().enumerate().take(self.i) {
+                    let w = &self.w[k * self.o..(k + 1) * self.o];
+                    for (yo, &wo) in y.iter_mut().zip(w) {
+                        *yo += xk * wo;
+                    }
+                }
             }
         }
     }
 
     /// Row-wise over a (rows, in) matrix.
+    #[inline(always)]
     fn rows(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let mut y = vec![0.0f32; rows * self.o];
         for r in 0..rows {
@@ -78,9 +106,7 @@ pub struct FastModel {
     q: FLin,
     k: FLin,
     v: FLin,
-    g1: FLin,
-    g2: FLin,
-    g3: FLin,
+    pair: PairParams,
     lstm: [(FLin, FLin); 2],
     dec: FLin,
     msg: FLin,
@@ -89,18 +115,19 @@ pub struct FastModel {
     cv: FLin,
 }
 
-/// Static per-graph inputs: W / max W, A (or binary adjacency), and the allowed pairs.
+/// Static per-graph inputs: W / max W, A (or binary adjacency), and which pairs attend.
 #[derive(Debug, Clone)]
 pub struct FastGraph {
     n: usize,
     weight: Vec<f32>,
     adj: Vec<f32>,
-    allowed: Vec<bool>,
+    /// Neighbours (self included) of each node for the binary-adjacency variants; `None`: all.
+    nbrs: Option<Vec<Vec<u32>>>,
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
+/// Below this many nodes one decision runs on the calling thread: rayon's hand-off would cost
+/// more than the rows it spreads.
+const PARALLEL_FROM: usize = 160;
 
 impl FastModel {
     /// Copies the weights out of a network.
@@ -126,9 +153,7 @@ impl FastModel {
             q: mk(&m.q)?,
             k: mk(&m.k)?,
             v: mk(&m.v)?,
-            g1: mk(&m.g1)?,
-            g2: mk(&m.g2)?,
-            g3: mk(&m.g3)?,
+            pair: pairs::params(m).map_err(super::model_err)?,
             lstm: [lstm_layer(&m.lstm[0])?, lstm_layer(&m.lstm[1])?],
             dec: mk(&m.dec)?,
             msg: mk(&m.msg)?,
@@ -149,11 +174,15 @@ impl FastModel {
             } else {
                 input.dense.clone()
             },
-            allowed: if binary {
-                input.binary.iter().map(|&b| b > 0.0).collect()
-            } else {
-                vec![true; input.n * input.n]
-            },
+            nbrs: binary.then(|| {
+                (0..input.n)
+                    .map(|i| {
+                        (0..input.n as u32)
+                            .filter(|&j| input.binary[i * input.n + j as usize] > 0.0)
+                            .collect()
+                    })
+                    .collect()
+            }),
         }
     }
 
@@ -221,6 +250,38 @@ impl FastModel {
         valid: &[bool],
         iterations: Option<usize>,
     ) -> (Vec<f32>, Vec<f32>) {
+        #[cfg(target_arch = "x86_64")]
+        if pairs::has_fma() {
+            // SAFETY: the CPU was just checked to support AVX2 and FMA.
+            return unsafe { self.forward_fma(g, x, u, valid, iterations) };
+        }
+        self.forward_impl(g, x, u, valid, iterations)
+    }
+
+    /// [`Self::forward`] compiled with AVX2 + FMA, so that the small dense layers and the LSTM
+    /// vectorise too.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_fma(
+        &self,
+        g: &FastGraph,
+        x: &[f32],
+        u: &[f32],
+        valid: &[bool],
+        iterations: Option<usize>,
+    ) -> (Vec<f32>, Vec<f32>) {
+        self.forward_impl(g, x, u, valid, iterations)
+    }
+
+    #[inline(always)]
+    fn forward_impl(
+        &self,
+        g: &FastGraph,
+        x: &[f32],
+        u: &[f32],
+        valid: &[bool],
+        iterations: Option<usize>,
+    ) -> (Vec<f32>, Vec<f32>) {
         let n = g.n;
         let h_ = HIDDEN;
         let mut inp = vec![0.0f32; n * (NODE_FEATURES + CHANNELS)];
@@ -237,99 +298,64 @@ impl FastModel {
         ];
         let attention = self.variant != Variant::Gvin;
         let scale = 1.0 / (h_ as f32).sqrt();
-        let w1t: Vec<f32> = self.g1.w[0..G_HIDDEN].to_vec();
-        let w1w: Vec<f32> = self.g1.w[G_HIDDEN..2 * G_HIDDEN].to_vec();
-        let w1a: Vec<f32> = self.g1.w[2 * G_HIDDEN..3 * G_HIDDEN].to_vec();
         for _ in 0..iterations.unwrap_or(self.iterations).max(1) {
             let q = self.q.rows(&h, n);
             let k = self.k.rows(&h, n);
             let v = self.v.rows(&h, n);
             let mut agg = vec![0.0f32; n * h_];
-            let block = 8usize;
-            agg.par_chunks_mut(h_ * block)
-                .enumerate()
-                .for_each(|(bi, out)| {
-                    let mut e = vec![0.0f32; n];
-                    let mut h1 = [0.0f32; G_HIDDEN];
-                    let mut h2 = [0.0f32; G_HIDDEN];
-                    for (r, orow) in out.chunks_mut(h_).enumerate() {
-                        let i = bi * block + r;
-                        let qi = &q[i * h_..(i + 1) * h_];
-                        let mut mx = f32::NEG_INFINITY;
-                        for j in 0..n {
-                            if !g.allowed[i * n + j] {
-                                e[j] = f32::NEG_INFINITY;
-                                continue;
-                            }
-                            let att = if attention {
-                                qi.iter()
-                                    .zip(&k[j * h_..(j + 1) * h_])
-                                    .map(|(a, b)| a * b)
-                                    .sum::<f32>()
-                                    * scale
-                            } else {
-                                0.0
-                            };
-                            let w = g.weight[i * n + j];
-                            let a = g.adj[i * n + j];
-                            for c in 0..G_HIDDEN {
-                                h1[c] = (att * w1t[c] + w * w1w[c] + a * w1a[c] + self.g1.b[c])
-                                    .max(0.0);
-                            }
-                            h2.copy_from_slice(&self.g2.b);
-                            for (c, &x1) in h1.iter().enumerate() {
-                                if x1 == 0.0 {
-                                    continue;
-                                }
-                                let wr = &self.g2.w[c * G_HIDDEN..(c + 1) * G_HIDDEN];
-                                for (o, &wv) in h2.iter_mut().zip(wr) {
-                                    *o += x1 * wv;
-                                }
-                            }
-                            let mut s = self.g3.b[0];
-                            for (&h, &w) in h2.iter().zip(&self.g3.w[..G_HIDDEN]) {
-                                s += h.max(0.0) * w;
-                            }
-                            e[j] = s;
-                            mx = mx.max(s);
+            let mut kt = vec![0.0f32; h_ * n];
+            for j in 0..n {
+                for c in 0..h_ {
+                    kt[c * n + j] = k[j * h_ + c];
+                }
+            }
+            let row = |i: usize, orow: &mut [f32], buf: &mut RowBuf| {
+                let r = pairs::Row {
+                    q: &q[i * h_..(i + 1) * h_],
+                    kt: attention.then_some(&kt[..]),
+                    v: &v,
+                    w: &g.weight[i * n..(i + 1) * n],
+                    a: &g.adj[i * n..(i + 1) * n],
+                    cols: g.nbrs.as_ref().map(|nb| &nb[i][..]),
+                    scale,
+                };
+                pairs::attend_row(&self.pair, &r, buf, orow);
+            };
+            if n < PARALLEL_FROM {
+                let mut buf = RowBuf::default();
+                for (i, orow) in agg.chunks_mut(h_).enumerate() {
+                    row(i, orow, &mut buf);
+                }
+            } else {
+                let block = (16384 / n).clamp(1, 64);
+                agg.par_chunks_mut(h_ * block).enumerate().for_each_init(
+                    RowBuf::default,
+                    |buf, (bi, out)| {
+                        for (r, orow) in out.chunks_mut(h_).enumerate() {
+                            row(bi * block + r, orow, buf);
                         }
-                        let mut tot = 0.0f32;
-                        for ej in e.iter_mut() {
-                            *ej = if ej.is_finite() {
-                                (*ej - mx).exp()
-                            } else {
-                                0.0
-                            };
-                            tot += *ej;
-                        }
-                        orow.iter_mut().for_each(|x| *x = 0.0);
-                        for j in 0..n {
-                            let p = e[j] / tot;
-                            if p == 0.0 {
-                                continue;
-                            }
-                            for (o, &vv) in orow.iter_mut().zip(&v[j * h_..(j + 1) * h_]) {
-                                *o += p * vv;
-                            }
-                        }
-                    }
-                });
+                    },
+                );
+            }
             if self.variant == Variant::Marvin {
                 let mut inp = agg;
                 for (layer, (hs, cs)) in self.lstm.iter().zip(st.iter_mut()) {
-                    let gi = layer.0.rows(&inp, n);
-                    let gh = layer.1.rows(hs, n);
                     for node in 0..n {
-                        let gi = &gi[node * 4 * h_..(node + 1) * 4 * h_];
-                        let gh = &gh[node * 4 * h_..(node + 1) * 4 * h_];
-                        for c in 0..h_ {
-                            let ig = sigmoid(gi[c] + gh[c]);
-                            let fg = sigmoid(gi[h_ + c] + gh[h_ + c]);
-                            let gg = (gi[2 * h_ + c] + gh[2 * h_ + c]).tanh();
-                            let og = sigmoid(gi[3 * h_ + c] + gh[3 * h_ + c]);
-                            let cc = fg * cs[node * h_ + c] + ig * gg;
-                            cs[node * h_ + c] = cc;
-                            hs[node * h_ + c] = og * cc.tanh();
+                        // Gates = b + x W_ih + h W_hh in one register-resident accumulator.
+                        let mut z = [0.0f32; 4 * HIDDEN];
+                        z.copy_from_slice(&layer.0.b);
+                        layer.0.row_acc(&inp[node * h_..(node + 1) * h_], &mut z);
+                        layer.1.row_acc(&hs[node * h_..(node + 1) * h_], &mut z);
+                        let cs = &mut cs[node * h_..(node + 1) * h_];
+                        let hs = &mut hs[node * h_..(node + 1) * h_];
+                        for c in 0..HIDDEN {
+                            let ig = fast_sigmoid(z[c]);
+                            let fg = fast_sigmoid(z[HIDDEN + c]);
+                            let gg = fast_tanh(z[2 * HIDDEN + c]);
+                            let og = fast_sigmoid(z[3 * HIDDEN + c]);
+                            let cc = fg * cs[c] + ig * gg;
+                            cs[c] = cc;
+                            hs[c] = og * fast_tanh(cc);
                         }
                     }
                     inp = hs.clone();
@@ -355,7 +381,7 @@ impl FastModel {
     /// The broadcast message tanh(X W_c + b), n × C.
     pub fn message(&self, enc: &[f32], n: usize) -> Vec<f32> {
         let mut m = self.msg.rows(enc, n);
-        m.iter_mut().for_each(|x| *x = x.tanh());
+        m.iter_mut().for_each(|x| *x = fast_tanh(*x));
         m
     }
 }

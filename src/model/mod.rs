@@ -19,6 +19,7 @@
 
 mod fast;
 pub mod learned;
+mod pairs;
 mod policy;
 pub mod weights;
 
@@ -149,6 +150,8 @@ pub struct Marvin {
     pub(crate) cv: Lin,
     dtype: DType,
     device: Device,
+    /// Whether f32 batches use the fused kernel for g (off only to test it against candle).
+    fused: bool,
 }
 
 /// One LSTM layer: gates = x W_ih + h W_hh + b, gate order i, f, g, o.
@@ -174,6 +177,8 @@ pub struct GraphBatch {
     pub adj: Tensor,
     /// 0 where node i may attend to j, −1e9 elsewhere, (B, n, n).
     pub pair_bias: Tensor,
+    /// W and A stacked as (B, 2, n, n) for the fused f32 kernel; `None` for other dtypes.
+    statics: Option<Tensor>,
 }
 
 /// Per-graph model inputs computed once from the static graph (row-major n × n).
@@ -343,7 +348,15 @@ impl Marvin {
             cv,
             dtype,
             device: device.clone(),
+            fused: true,
         })
+    }
+
+    /// The same network computing g with candle operations even in f32 (the reference the
+    /// fused kernel is tested against).
+    pub fn without_fused_kernel(mut self) -> Self {
+        self.fused = false;
+        self
     }
 
     /// Element type of the parameters.
@@ -426,6 +439,17 @@ impl Marvin {
                 .and_then(|t| t.to_dtype(self.dtype))
                 .map_err(model_err)
         };
+        let statics = if self.dtype == DType::F32 && self.fused {
+            let mut st = vec![0.0f32; 2 * b * n * n];
+            for k in 0..b {
+                let nn = n * n;
+                st[2 * k * nn..(2 * k + 1) * nn].copy_from_slice(&weight[k * nn..(k + 1) * nn]);
+                st[(2 * k + 1) * nn..(2 * k + 2) * nn].copy_from_slice(&adj[k * nn..(k + 1) * nn]);
+            }
+            Some(Tensor::from_vec(st, (b, 2, n, n), &self.device).map_err(model_err)?)
+        } else {
+            None
+        };
         Ok(GraphBatch {
             b,
             n,
@@ -433,13 +457,20 @@ impl Marvin {
             weight: mk(weight)?,
             adj: mk(adj)?,
             pair_bias: mk(bias)?,
+            statics,
         })
     }
 
-    /// The static part of g's first layer, W w₁ + A w₂ + b₁, (B, n, n, 16): computed once per
-    /// batch of episodes since neither W nor A changes during one.
-    pub fn prepare(&self, gb: &GraphBatch) -> Result<Tensor> {
-        self.static_pairs(&gb.weight, &gb.adj).map_err(model_err)
+    /// The static part of g's first layer, W w₁ + A w₂ + b₁, (B, n, n, 16), computed once per
+    /// batch of episodes since neither W nor A changes during one. `None` for f32 networks:
+    /// their fused kernel needs only W and A, which the batch holds.
+    pub fn prepare(&self, gb: &GraphBatch) -> Result<Option<Tensor>> {
+        if gb.statics.is_some() {
+            return Ok(None);
+        }
+        self.static_pairs(&gb.weight, &gb.adj)
+            .map(Some)
+            .map_err(model_err)
     }
 
     fn static_pairs(&self, weight: &Tensor, adj: &Tensor) -> candle_core::Result<Tensor> {
@@ -467,8 +498,10 @@ impl Marvin {
         softmax_last(&(e + bias)?)
     }
 
-    /// fused · V for all rows, in blocks of rows when `s1` is not given (large graphs), so that
-    /// no (n, n, 16) tensor is ever held whole.
+    /// fused · V for all rows. f32: g is the fused kernel of [`pairs`], which never builds a
+    /// 16-wide pair tensor. Otherwise (f64 gradient checks) g is a chain of candle operations,
+    /// in blocks of rows when `s1` is not given (large graphs), so that no (n, n, 16) tensor is
+    /// ever held whole.
     fn aggregate(
         &self,
         gb: &GraphBatch,
@@ -476,6 +509,7 @@ impl Marvin {
         q: Option<&Tensor>,
         k: Option<&Tensor>,
         v: &Tensor,
+        packed: Option<&Tensor>,
     ) -> candle_core::Result<Tensor> {
         let scale = 1.0 / (HIDDEN as f64).sqrt();
         let att_rows = |r0: usize, len: usize| -> candle_core::Result<Tensor> {
@@ -487,6 +521,11 @@ impl Marvin {
                 _ => Tensor::zeros((gb.b, len, gb.n), self.dtype, &self.device),
             }
         };
+        if let (Some(st), Some(packed)) = (&gb.statics, packed) {
+            let att = att_rows(0, gb.n)?.contiguous()?;
+            let e = att.apply_op3(st, packed, pairs::PairMlp)?;
+            return softmax_last(&(e + &gb.pair_bias)?)?.matmul(v);
+        }
         if let Some(s1) = s1 {
             let att = att_rows(0, gb.n)?;
             let fused = self.fuse(&att, s1, &gb.pair_bias)?;
@@ -571,6 +610,10 @@ impl Marvin {
             (zeros.clone(), zeros.clone()),
             (zeros.clone(), zeros.clone()),
         ];
+        let packed = match gb.statics {
+            Some(_) => Some(pairs::pack(self)?),
+            None => None,
+        };
         for _ in 0..k_iter {
             let v = self.v.fwd(&h)?;
             let (q, k) = if attention {
@@ -578,7 +621,7 @@ impl Marvin {
             } else {
                 (None, None)
             };
-            let agg = self.aggregate(gb, s1, q.as_ref(), k.as_ref(), &v)?;
+            let agg = self.aggregate(gb, s1, q.as_ref(), k.as_ref(), &v, packed.as_ref())?;
             let delta = if use_lstm {
                 let mut inp = agg.reshape((b * n, HIDDEN))?;
                 for (layer, st) in self.lstm.iter().zip(state.iter_mut()) {

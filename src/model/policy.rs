@@ -208,7 +208,7 @@ impl Policy for MarvinPolicy {
             None => {
                 let gb = self.model.batch(&[&input])?;
                 let s1 = if g.n <= CHUNK_ABOVE {
-                    Some(self.model.prepare(&gb)?)
+                    self.model.prepare(&gb)?
                 } else {
                     None
                 };

@@ -367,7 +367,7 @@ pub fn batch_rollout(
         let own = t(hot.clone(), &[b, agents])?;
         let u = model.receive(&msgs, &own).map_err(model_err)?;
         let bias = choice_bias(&valid, b, n, dt, &dev)?;
-        let out = model.forward(&gb, Some(&s1), &xt, &u, &bias, None)?;
+        let out = model.forward(&gb, s1.as_ref(), &xt, &u, &bias, None)?;
         let logp = log_softmax_last(&out.logits).map_err(model_err)?;
         let mut chosen = vec![0u32; b];
         let mut actions = Vec::with_capacity(asks.len());
