@@ -12,6 +12,7 @@ pub mod graph;
 pub mod model;
 pub mod osm;
 pub mod policy;
+pub mod report;
 pub mod scenario;
 pub mod solver;
 pub mod sumo;

@@ -4,6 +4,7 @@ mod bench;
 mod dataset;
 mod eval;
 mod graph;
+mod report;
 mod run;
 mod sumo;
 pub(crate) mod train;
@@ -38,6 +39,10 @@ enum Command {
     Sumo(sumo::SumoCmd),
     /// Run scenario files (SUMO co-simulation or the macroscopic model) into result folders.
     Run(run::RunArgs),
+    /// Compare two result folders of a scenario (e.g. `--traffic macro` against `sumo`).
+    Compare(run::CompareArgs),
+    /// The paper's evaluation suite on the test city: report.md, report.html, JSON, plots.
+    Report(report::ReportArgs),
 }
 
 /// Runs one parsed command line.
@@ -50,5 +55,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Sumo(c) => sumo::run(c),
         Command::Run(a) => run::run(a),
+        Command::Report(a) => report::run(a),
+        Command::Compare(a) => run::compare(a),
     }
 }

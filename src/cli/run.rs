@@ -74,7 +74,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         None => sc.traffic.model,
     };
     let out = sc.output_dir(a.out.as_deref());
-    let mut policy = marvin::policy::baseline(&sc.policy.name, sc.seed)?;
+    let mut policy = sc.policy()?;
     let summary = match kind {
         TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), &out)?,
         TrafficKind::Sumo => {
@@ -165,6 +165,36 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
     }
     if !failed.is_empty() {
         anyhow::bail!("{} scenario(s) failed: {}", failed.len(), failed.join(", "));
+    }
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    /// First result folder (or its summary.json), e.g. the `--traffic macro` run.
+    a: PathBuf,
+    /// Second result folder, e.g. the `--traffic sumo` run of the same scenario.
+    b: PathBuf,
+    /// Also write the table as Markdown to this file (and FILE with .json as JSON).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print JSON instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn compare(a: CompareArgs) -> anyhow::Result<()> {
+    let c = marvin::scenario::compare::compare(&a.a, &a.b)?;
+    let md = c.markdown();
+    let json = serde_json::to_string_pretty(&c)?;
+    if let Some(out) = &a.out {
+        marvin::fsutil::write_atomic(out, md.as_bytes())?;
+        marvin::fsutil::write_atomic(&out.with_extension("json"), json.as_bytes())?;
+    }
+    if a.json {
+        println!("{json}");
+    } else {
+        print!("{md}");
     }
     Ok(())
 }

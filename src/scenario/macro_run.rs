@@ -68,6 +68,9 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
             env_done.record_pass(a, v, 0.0);
         }
     }
+    // The fleet works in parallel, so the simulated span is the longest agent's time.
+    let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
+    let wall_s = wall.elapsed().as_secs_f64();
     let summary = Summary {
         scenario: scenario.name.clone(),
         traffic: "macro".into(),
@@ -92,11 +95,11 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         background_teleports: 0,
         collisions: 0,
         incidents: Vec::new(),
-        sim_time_s: 0.0,
+        sim_time_s: span_s,
         warmup_s: 0.0,
-        wall_s: wall.elapsed().as_secs_f64(),
-        sim_wall_s: policy_s,
-        real_time_factor: 0.0,
+        wall_s,
+        sim_wall_s: wall_s,
+        real_time_factor: span_s / wall_s.max(1e-9),
         bridge_s: 0.0,
         sumo_step_s: 0.0,
         bridge_share_of_sumo: 0.0,

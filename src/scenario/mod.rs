@@ -4,6 +4,7 @@
 //! network can be moved together. Every table rejects unknown keys; errors name the file, the key
 //! and its line.
 
+pub mod compare;
 mod macro_run;
 
 pub use macro_run::run_macro;
@@ -347,6 +348,39 @@ impl Scenario {
         crate::policy::check_methods(std::slice::from_ref(&s.policy.name))
             .map_err(|e| bad("name", e.to_string()))?;
         Ok(s)
+    }
+
+    /// The fleet policy the scenario names: a baseline, or a learned method with its weights
+    /// (`policy.weights`, relative to the scenario file, else `models/<name>.safetensors`
+    /// relative to the current folder, like `marvin eval`).
+    pub fn policy(&self) -> Result<Box<dyn crate::policy::Policy>> {
+        let name = self.policy.name.as_str();
+        if !crate::policy::LEARNED.contains(&name) {
+            return crate::policy::baseline(name, self.seed);
+        }
+        let path = match (&self.policy.weights, name) {
+            (Some(w), _) => self.base.join(w),
+            (None, "marvin") => {
+                return Err(Error::Scenario {
+                    path: self.file.clone(),
+                    line: 0,
+                    message: "policy \"marvin\" needs `weights = \"FILE\"` in [policy]".into(),
+                })
+            }
+            (None, _) => crate::model::learned::default_weights(
+                Path::new(crate::model::learned::MODELS_DIR),
+                name,
+            ),
+        };
+        let (model, _) = crate::model::load(&path)?;
+        Ok(Box::new(crate::model::MarvinPolicy::new(
+            model,
+            crate::model::PolicyOptions {
+                name: name.to_string(),
+                seed: self.seed,
+                ..crate::model::PolicyOptions::default()
+            },
+        )))
     }
 
     /// The network file, resolved against the scenario's folder.

@@ -15,6 +15,10 @@ use std::collections::BinaryHeap;
 use std::fmt::Write as _;
 use std::path::Path;
 
+/// Longest free-flow trip of a background vehicle, seconds: about 3 km of city driving, the
+/// length of a typical urban car trip.
+pub const MAX_TRIP_S: f64 = 240.0;
+
 /// What was generated.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct DemandReport {
@@ -28,22 +32,18 @@ pub struct DemandReport {
 
 use crate::dataset::apsp::HeapEntry as Item;
 
-/// Shortest path `from` -> `to` (both included) by `cost(v)` of entering v; `None` if unreachable.
-pub fn shortest_path(
+/// Dijkstra over segments from the end of `from` (the cost of a segment is paid on entering
+/// it): distances and predecessors, stopping once `stop` is settled.
+fn tree(
     out: &[Vec<usize>],
     from: usize,
-    to: usize,
-    leave: bool,
+    stop: Option<usize>,
     cost: impl Fn(usize) -> f64,
-) -> Option<Vec<usize>> {
-    if from == to && !leave {
-        return Some(vec![from]);
-    }
+) -> (Vec<f64>, Vec<usize>) {
     let n = out.len();
     let mut dist = vec![f64::INFINITY; n];
     let mut prev = vec![usize::MAX; n];
     let mut heap = BinaryHeap::new();
-    // Seed with the successors so that `from == to` is reached by a cycle.
     for &u in &out[from] {
         let d = cost(u);
         if d < dist[u] {
@@ -56,7 +56,7 @@ pub fn shortest_path(
         if d > dist[v] {
             continue;
         }
-        if v == to {
+        if Some(v) == stop {
             break;
         }
         for &u in &out[v] {
@@ -68,6 +68,28 @@ pub fn shortest_path(
             }
         }
     }
+    (dist, prev)
+}
+
+/// Shortest path from segment `from` to segment `to` (both included) by the entry costs;
+/// `leave`: a path from a segment to itself must leave it and come back.
+pub fn shortest_path(
+    out: &[Vec<usize>],
+    from: usize,
+    to: usize,
+    leave: bool,
+    cost: impl Fn(usize) -> f64,
+) -> Option<Vec<usize>> {
+    if from == to && !leave {
+        return Some(vec![from]);
+    }
+    let (dist, prev) = tree(out, from, Some(to), cost);
+    path_to(&dist, &prev, from, to)
+}
+
+/// The path from the root of a [`tree`] to `to`.
+fn path_to(dist: &[f64], prev: &[usize], from: usize, to: usize) -> Option<Vec<usize>> {
+    let n = dist.len();
     if !dist[to].is_finite() {
         return None;
     }
@@ -142,15 +164,38 @@ pub fn write(
         let mut total_len = 0.0;
         let ff: Vec<f64> = region.segments.iter().map(Segment::free_flow_s).collect();
         for r in 0..routes {
-            let (a, b) = loop {
-                let a = pick(&mut rng);
-                let b = pick(&mut rng);
-                if a != b {
-                    break (a, b);
+            // Destinations within MAX_TRIP_S of free-flow driving: trips between random
+            // points of a whole large region would be region-wide, so the same rate per
+            // lane-km would put far more vehicles on the road at once in a big region than in
+            // a small one (a 2,000-segment Monaco region gridlocked at "medium").
+            let a = pick(&mut rng);
+            let (dist, prev) = tree(&out, a, None, |v| ff[v]);
+            let near = |v: usize| v != a && dist[v] <= MAX_TRIP_S;
+            let total_near: f64 = (0..region.len())
+                .filter(|&v| near(v))
+                .map(|v| weights[v])
+                .sum();
+            let b = if total_near > 0.0 {
+                let mut x = rng.random::<f64>() * total_near;
+                let mut pick_b = a;
+                for v in (0..region.len()).filter(|&v| near(v)) {
+                    pick_b = v;
+                    x -= weights[v];
+                    if x <= 0.0 {
+                        break;
+                    }
+                }
+                pick_b
+            } else {
+                loop {
+                    let b = pick(&mut rng);
+                    if b != a {
+                        break b;
+                    }
                 }
             };
             // The region is strongly connected, so a path always exists.
-            let Some(path) = shortest_path(&out, a, b, false, |v| ff[v]) else {
+            let Some(path) = path_to(&dist, &prev, a, b) else {
                 continue;
             };
             total_len += path

@@ -14,7 +14,6 @@ use plotters::prelude::*;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::Path;
-use std::sync::Once;
 
 /// One fleet vehicle in the summary.
 #[derive(Debug, Clone, Serialize)]
@@ -162,19 +161,6 @@ pub struct Summary {
     pub versions: Option<VersionInfo>,
 }
 
-static FONT_ONCE: Once = Once::new();
-
-fn ensure_font() {
-    FONT_ONCE.call_once(|| {
-        // The bundled font is known-good; failing here would only lose the labels.
-        let _ = plotters::style::register_font(
-            "sans-serif",
-            FontStyle::Normal,
-            include_bytes!("../../assets/DejaVuSans.ttf"),
-        );
-    });
-}
-
 /// Rewrites `coverage.csv`.
 pub fn write_coverage(dir: &Path, pts: &[CoveragePoint]) -> Result<()> {
     let mut csv = String::from("time_s,mapped,coverage,passes\n");
@@ -190,7 +176,7 @@ pub fn write_coverage(dir: &Path, pts: &[CoveragePoint]) -> Result<()> {
 
 /// Draws coverage over time as a PNG.
 pub fn plot_coverage(path: &Path, pts: &[CoveragePoint], title: &str) -> Result<()> {
-    ensure_font();
+    crate::viz::map::ensure_font();
     let (w, h) = (900u32, 500u32);
     let err = |e: String| Error::Draw {
         path: path.to_path_buf(),

@@ -1,0 +1,496 @@
+//! `marvin report`: the paper's evaluation suite (SPEC §8) on our test city in one command.
+//!
+//! Each experiment is a [`Section`] written to `OUT/<id>.json` as soon as it is finished; a
+//! rerun with the same settings (and the same weights files available) loads it instead of
+//! running it again, so an interrupted report resumes where it stopped. `OUT/report.md` and
+//! `OUT/report.html` (images inline) are assembled from the sections at the end of every run.
+//!
+//! Learned methods use the shipped weights (`models/<name>.safetensors`); a method without its
+//! file is listed as such in every table, never dropped and never replaced. The ablation and
+//! accuracy experiments need variants the project does not ship; with `--train-epochs N` (the
+//! default under `--quick`) the report trains the missing ones itself by imitation into
+//! `OUT/trained/` and labels them as report-trained.
+
+pub mod chart;
+mod city;
+mod experiments;
+pub mod paper;
+pub mod tsp;
+mod variants;
+
+use crate::dataset::{Dataset, Split};
+use crate::error::{Error, Result};
+use crate::fsutil::write_atomic;
+use crate::model::{self, Marvin, MarvinPolicy, PolicyOptions};
+use crate::policy::{self, Policy};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Everything `marvin report` is asked for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReportConfig {
+    /// Dataset folder (its test split is the test city).
+    pub dataset: PathBuf,
+    /// Folder of the shipped weights.
+    pub models: PathBuf,
+    /// Report folder.
+    pub out: PathBuf,
+    /// Reduced suite for CI.
+    pub quick: bool,
+    /// Master seed of every draw.
+    pub seed: u64,
+    /// Epochs of imitation for variants without weights (0: do not train, report them missing).
+    pub train_epochs: usize,
+    /// Folder of the city extracts (the whole-city picture).
+    pub networks: PathBuf,
+    /// City of the whole-city picture (file stem in `networks`).
+    pub city: String,
+    /// Segments of the whole-city region (`None`: the mode's default).
+    pub city_segments: Option<usize>,
+    /// Run only these experiments (ids); empty: all.
+    pub only: Vec<String>,
+}
+
+/// How large each experiment is: the full suite or the CI one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sizes {
+    /// Episodes per Table 1 setting (`None`: one per test graph of the bucket).
+    pub episodes: Option<usize>,
+    /// Episodes of the other dataset experiments.
+    pub sweep_episodes: usize,
+    /// Pass distributions of Table 3.
+    pub passes: Vec<String>,
+    /// Fleet sizes of the agents sweep.
+    pub agents: Vec<usize>,
+    /// Value iterations of the K sweep.
+    pub iterations: Vec<usize>,
+    /// Toy TSP instances.
+    pub tsp_instances: usize,
+    /// Samples of the sampling variant.
+    pub tsp_samples: usize,
+    /// Graph sizes of the runtime sweep.
+    pub runtime_sizes: Vec<usize>,
+    /// Episodes per size of the runtime sweep.
+    pub runtime_episodes: usize,
+    /// Validation graphs of the accuracy experiment.
+    pub accuracy_graphs: usize,
+    /// Vehicles of the whole-city picture.
+    pub city_vehicles: usize,
+    /// Segments of the whole-city region.
+    pub city_segments: usize,
+}
+
+impl Sizes {
+    /// The full suite, or the reduced one for CI.
+    pub fn new(quick: bool) -> Self {
+        if quick {
+            Sizes {
+                episodes: Some(3),
+                sweep_episodes: 2,
+                passes: vec!["uniform:3".into(), "2or4".into(), "exp:2".into()],
+                agents: vec![1, 2, 3],
+                iterations: vec![1, 5],
+                tsp_instances: 2,
+                tsp_samples: 16,
+                runtime_sizes: vec![10, 20, 40],
+                runtime_episodes: 1,
+                accuracy_graphs: 3,
+                city_vehicles: 5,
+                city_segments: 120,
+            }
+        } else {
+            Sizes {
+                episodes: None,
+                sweep_episodes: 100,
+                passes: [
+                    "uniform:3",
+                    "uniform:5",
+                    "uniform:10",
+                    "tgauss",
+                    "2or4",
+                    "only:3",
+                    "exp:2",
+                ]
+                .map(String::from)
+                .to_vec(),
+                agents: (1..=9).collect(),
+                iterations: vec![1, 2, 3, 5, 7, 10],
+                tsp_instances: 20,
+                tsp_samples: 1280,
+                runtime_sizes: vec![25, 50, 100, 200],
+                runtime_episodes: 3,
+                accuracy_graphs: 50,
+                city_vehicles: 20,
+                city_segments: 1000,
+            }
+        }
+    }
+}
+
+/// The experiments, in report order: (id, title).
+pub const EXPERIMENTS: [(&str, &str); 10] = [
+    ("table1", "1. Table 1: methods in the four settings"),
+    ("table3", "2. Table 3: pass distributions"),
+    ("agents", "3. Cost against the number of agents"),
+    ("iterations", "4. Cost against value iterations K"),
+    ("comm", "5. Communication ablation"),
+    ("accuracy", "6. Action-prediction accuracy (Table 6)"),
+    ("tsp", "7. Toy TSP (Table 5)"),
+    ("gini", "8. Load balance (Gini)"),
+    ("runtime", "9. Runtime against graph size"),
+    ("city", "10. A whole city under MARVIN"),
+];
+
+/// One finished (or deliberately skipped) experiment, as stored in `OUT/<id>.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Section {
+    /// Experiment id.
+    pub id: String,
+    /// Heading.
+    pub title: String,
+    /// What produced it (settings, weights available); a mismatch means run again.
+    pub fingerprint: String,
+    /// `None` if it ran; otherwise why it did not.
+    pub not_run: Option<String>,
+    /// Body in Markdown (images referenced by file name in `OUT`).
+    pub markdown: String,
+    /// Image files in `OUT`.
+    pub images: Vec<String>,
+    /// The numbers behind the body.
+    pub data: serde_json::Value,
+    /// Wall-clock seconds it took.
+    pub seconds: f64,
+}
+
+/// A learned network available to the report, with where it came from.
+#[derive(Debug, Clone)]
+pub struct Net {
+    /// The network.
+    pub model: Marvin,
+    /// Weights file.
+    pub path: PathBuf,
+    /// True if the report trained it (`--train-epochs`), false for shipped weights.
+    pub report_trained: bool,
+}
+
+/// The learned methods of the report: what was loaded, and what is missing.
+#[derive(Debug, Clone, Default)]
+pub struct Pool {
+    /// Loaded networks by method name.
+    pub nets: BTreeMap<String, Net>,
+    /// Methods without weights, with the file that was looked for.
+    pub missing: BTreeMap<String, PathBuf>,
+}
+
+impl Pool {
+    /// Loads `name` from `path` if the file exists, else records it as missing.
+    pub fn add(&mut self, name: &str, path: &Path, report_trained: bool) -> Result<()> {
+        if path.exists() {
+            let (model, _) = model::load(path)?;
+            self.nets.insert(
+                name.to_string(),
+                Net {
+                    model,
+                    path: path.to_path_buf(),
+                    report_trained,
+                },
+            );
+            self.missing.remove(name);
+        } else if !self.nets.contains_key(name) {
+            self.missing.insert(name.to_string(), path.to_path_buf());
+        }
+        Ok(())
+    }
+
+    /// The policy of a method (baseline or loaded network) for one episode.
+    pub fn policy(
+        &self,
+        name: &str,
+        seed: u64,
+        iterations: Option<usize>,
+    ) -> Result<Box<dyn Policy>> {
+        match self.nets.get(name) {
+            Some(n) => Ok(Box::new(MarvinPolicy::new(
+                n.model.clone(),
+                PolicyOptions {
+                    name: name.to_string(),
+                    iterations,
+                    seed,
+                    ..PolicyOptions::default()
+                },
+            ))),
+            None => policy::baseline(name, seed),
+        }
+    }
+
+    /// Why a method has no row, if it has none: "no weights file (models/x.safetensors)".
+    pub fn why_missing(&self, name: &str) -> Option<String> {
+        self.missing
+            .get(name)
+            .map(|p| format!("no weights file ({})", p.display()))
+    }
+
+    /// The best MARVIN network there is: RL, IL, then the report-trained one.
+    pub fn best_marvin(&self) -> Option<(&str, &Net)> {
+        ["marvin-rl", "marvin-il", "trained-marvin"]
+            .into_iter()
+            .find_map(|n| self.nets.get_key_value(n).map(|(k, v)| (k.as_str(), v)))
+    }
+
+    /// A short description of a network's origin for table captions.
+    pub fn origin(&self, name: &str) -> String {
+        match self.nets.get(name) {
+            Some(n) if n.report_trained => {
+                format!("**report-trained** ({})", n.path.display())
+            }
+            Some(n) => format!("shipped weights ({})", n.path.display()),
+            None => self.why_missing(name).unwrap_or_else(|| "baseline".into()),
+        }
+    }
+}
+
+/// Shared state of one report run.
+pub struct Ctx<'a> {
+    /// The configuration.
+    pub cfg: &'a ReportConfig,
+    /// Experiment sizes.
+    pub sizes: Sizes,
+    /// The dataset.
+    pub ds: &'a Dataset,
+    /// Test cities of the dataset.
+    pub test_cities: String,
+    /// Learned methods.
+    pub pool: Pool,
+}
+
+impl Ctx<'_> {
+    /// The line every table starts with: city, episodes, seed, mode.
+    pub fn caption(&self, episodes: &str) -> String {
+        format!(
+            "Test city: **{}** · episodes: {} · seed {} · {} suite",
+            self.test_cities,
+            episodes,
+            self.cfg.seed,
+            if self.cfg.quick { "quick (CI)" } else { "full" }
+        )
+    }
+
+    /// A progress bar for one experiment.
+    pub fn bar(&self, what: &str) -> ProgressBar {
+        let bar = ProgressBar::new(0).with_style(
+            ProgressStyle::with_template("{prefix:>12} {bar:30} {pos}/{len} {msg} ({elapsed})")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_prefix(what.to_string());
+        bar
+    }
+}
+
+/// What a finished run did, for the CLI to print.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// Experiments run this time.
+    pub ran: Vec<String>,
+    /// Experiments loaded from an earlier run.
+    pub resumed: Vec<String>,
+    /// Path of report.md.
+    pub markdown: PathBuf,
+    /// Path of report.html.
+    pub html: PathBuf,
+    /// Seconds in total.
+    pub seconds: f64,
+}
+
+/// The learned methods of Table 1 and their shipped files.
+pub const TABLE1_LEARNED: [&str; 4] = ["gvin", "gat", "marvin-il", "marvin-rl"];
+
+fn json_err(path: &Path, e: serde_json::Error) -> Error {
+    Error::Json {
+        path: path.to_path_buf(),
+        source: e,
+    }
+}
+
+/// Runs (or resumes) the report and writes `report.md`, `report.html` and one JSON per
+/// experiment into `cfg.out`.
+pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
+    let start = Instant::now();
+    for id in &cfg.only {
+        if !EXPERIMENTS.iter().any(|(e, _)| e == id) {
+            return Err(Error::Invalid(format!(
+                "unknown experiment {id:?}; known: {}",
+                EXPERIMENTS.map(|e| e.0).join(", ")
+            )));
+        }
+    }
+    std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, e))?;
+    let ds = crate::dataset::read(&cfg.dataset)?;
+    if ds.split(Split::Test).is_empty() {
+        return Err(Error::Invalid(format!(
+            "the dataset {} has no test graphs",
+            cfg.dataset.display()
+        )));
+    }
+    let mut sizes = Sizes::new(cfg.quick);
+    if let Some(s) = cfg.city_segments {
+        sizes.city_segments = s;
+    }
+    let mut cities: Vec<String> = ds
+        .split(Split::Test)
+        .iter()
+        .map(|g| g.city.clone())
+        .collect();
+    cities.sort();
+    cities.dedup();
+    let mut pool = Pool::default();
+    for name in TABLE1_LEARNED {
+        pool.add(
+            name,
+            &model::learned::default_weights(&cfg.models, name),
+            false,
+        )?;
+    }
+    // Variants for the ablation and accuracy experiments: shipped, else report-trained.
+    variants::prepare(cfg, &mut pool, overall)?;
+    let ctx = Ctx {
+        cfg,
+        sizes,
+        ds: &ds,
+        test_cities: cities.join(", "),
+        pool,
+    };
+
+    let mut sections: Vec<Section> = Vec::new();
+    let (mut ran, mut resumed) = (Vec::new(), Vec::new());
+    overall.set_length(EXPERIMENTS.len() as u64);
+    for (id, title) in EXPERIMENTS {
+        overall.set_message(title.to_string());
+        let path = cfg.out.join(format!("{id}.json"));
+        let fingerprint = fingerprint(&ctx, id);
+        let stored: Option<Section> = std::fs::read(&path)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        let section = match stored {
+            Some(s) if s.fingerprint == fingerprint => {
+                resumed.push(id.to_string());
+                s
+            }
+            _ if !cfg.only.is_empty() && !cfg.only.iter().any(|o| o == id) => Section {
+                id: id.into(),
+                title: title.into(),
+                fingerprint: String::new(),
+                not_run: Some("not selected (--only)".into()),
+                markdown: String::new(),
+                images: Vec::new(),
+                data: serde_json::Value::Null,
+                seconds: 0.0,
+            },
+            _ => {
+                let t = Instant::now();
+                let mut s = experiments::run_one(&ctx, id, &sections)?;
+                s.id = id.into();
+                s.title = title.into();
+                s.fingerprint = fingerprint;
+                s.seconds = t.elapsed().as_secs_f64();
+                let bytes = serde_json::to_vec_pretty(&s).map_err(|e| json_err(&path, e))?;
+                write_atomic(&path, &bytes)?;
+                ran.push(id.to_string());
+                s
+            }
+        };
+        sections.push(section);
+        overall.inc(1);
+    }
+    overall.finish_and_clear();
+    let md = assemble(&ctx, &sections, start.elapsed().as_secs_f64());
+    let md_path = cfg.out.join("report.md");
+    write_atomic(&md_path, md.as_bytes())?;
+    let html_path = cfg.out.join("report.html");
+    let html = chart::html_page("marvin evaluation report", &md, &cfg.out);
+    write_atomic(&html_path, html.as_bytes())?;
+    Ok(Outcome {
+        ran,
+        resumed,
+        markdown: md_path,
+        html: html_path,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// What decides whether a stored section is still valid: the settings that matter and the
+/// weights files it could see (a weights file appearing later reruns the tables it feeds).
+fn fingerprint(ctx: &Ctx<'_>, id: &str) -> String {
+    let nets: Vec<String> = ctx
+        .pool
+        .nets
+        .iter()
+        .map(|(k, n)| {
+            let stamp = std::fs::metadata(&n.path)
+                .and_then(|m| m.modified())
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_secs());
+            format!("{k}@{}:{stamp}", n.path.display())
+        })
+        .collect();
+    let city = if id == "city" {
+        format!("{}:{}", ctx.cfg.city, ctx.sizes.city_segments)
+    } else {
+        String::new()
+    };
+    serde_json::json!({
+        "version": 1,
+        "id": id,
+        "dataset": ctx.cfg.dataset,
+        "quick": ctx.cfg.quick,
+        "seed": ctx.cfg.seed,
+        "sizes": ctx.sizes,
+        "nets": nets,
+        "city": city,
+    })
+    .to_string()
+}
+
+fn assemble(ctx: &Ctx<'_>, sections: &[Section], seconds: f64) -> String {
+    let mut md = String::from("# marvin evaluation report\n\n");
+    md.push_str(&format!(
+        "Dataset `{}` · test city **{}** · seed {} · {} suite · this run took {:.0} s \
+         (resumed experiments count with the time they took when they ran).\n\n",
+        ctx.cfg.dataset.display(),
+        ctx.test_cities,
+        ctx.cfg.seed,
+        if ctx.cfg.quick {
+            "quick (CI: few episodes, small sizes, report-trained tiny networks)"
+        } else {
+            "full"
+        },
+        seconds
+    ));
+    md.push_str(&format!(
+        "Columns marked **{}** are the numbers printed in the ICML 2020 paper, measured on the \
+         authors' cities, data and hardware: for orientation only, not comparable one to one.\n\n",
+        paper::LABEL
+    ));
+    md.push_str("Learned methods:\n\n");
+    for name in TABLE1_LEARNED {
+        md.push_str(&format!("- `{name}`: {}\n", ctx.pool.origin(name)));
+    }
+    md.push('\n');
+    for s in sections {
+        md.push_str(&format!("## {}\n\n", s.title));
+        if let Some(why) = &s.not_run {
+            md.push_str(&format!("**Not run:** {why}\n\n"));
+        }
+        md.push_str(&s.markdown);
+        if !s.markdown.ends_with('\n') {
+            md.push('\n');
+        }
+        if s.not_run.is_none() {
+            md.push_str(&format!("\n*({:.1} s)*\n\n", s.seconds));
+        }
+    }
+    md
+}

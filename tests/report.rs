@@ -1,0 +1,135 @@
+//! `marvin report --quick` on a tiny generated dataset: every experiment writes its JSON with
+//! finite numbers, the report and its HTML page are assembled, learned methods without weights
+//! are listed as such, and a second run resumes every experiment instead of running it again.
+
+use indicatif::ProgressBar;
+use marvin::dataset::{self, GenerateParams};
+use marvin::report::{self, ReportConfig, EXPERIMENTS};
+use serde_json::Value;
+use std::path::Path;
+
+fn tiny_dataset(nets: &Path, out: &Path) {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
+    for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
+        std::fs::copy(
+            src.join(format!("{c}.osm.pbf")),
+            nets.join(format!("{c}.osm.pbf")),
+        )
+        .expect("copy");
+    }
+    let params = GenerateParams {
+        networks: nets.to_path_buf(),
+        train_graphs: 16,
+        max_size: 14,
+        test_cities: vec!["aberdeen".into()],
+        test_graphs: 4,
+        test_buckets: vec![25],
+        seed: 5,
+        ..GenerateParams::default()
+    };
+    let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
+    dataset::write(out, &ds).expect("writes");
+}
+
+fn read_json(p: &Path) -> Value {
+    let bytes = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_slice(&bytes).expect("valid JSON")
+}
+
+/// Every number under `v` that is a float or integer.
+fn numbers(v: &Value, out: &mut Vec<f64>) {
+    match v {
+        Value::Number(n) => out.extend(n.as_f64()),
+        Value::Array(a) => a.iter().for_each(|x| numbers(x, out)),
+        Value::Object(o) => o.values().for_each(|x| numbers(x, out)),
+        _ => {}
+    }
+}
+
+#[test]
+fn quick_report_runs_every_experiment_and_resumes() {
+    let nets = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    let out = tempfile::tempdir().unwrap();
+    tiny_dataset(nets.path(), data.path());
+    let cfg = ReportConfig {
+        dataset: data.path().to_path_buf(),
+        models: models.path().to_path_buf(),
+        out: out.path().to_path_buf(),
+        quick: true,
+        seed: 1,
+        train_epochs: 2,
+        networks: nets.path().to_path_buf(),
+        city: "aberdeen".into(),
+        city_segments: Some(60),
+        only: Vec::new(),
+    };
+    let first = report::run(&cfg, &ProgressBar::hidden()).expect("report runs");
+    assert_eq!(first.ran.len(), EXPERIMENTS.len(), "ran {:?}", first.ran);
+
+    for (id, _) in EXPERIMENTS {
+        let s = read_json(&out.path().join(format!("{id}.json")));
+        assert_eq!(s["id"], id);
+        assert!(s["not_run"].is_null(), "{id} not run: {}", s["not_run"]);
+        let mut xs = Vec::new();
+        numbers(&s["data"], &mut xs);
+        assert!(!xs.is_empty(), "{id} has no numbers");
+        assert!(xs.iter().all(|x| x.is_finite()), "{id}: {xs:?}");
+        for img in s["images"].as_array().unwrap() {
+            let f = out.path().join(img.as_str().unwrap());
+            assert!(
+                std::fs::metadata(&f).unwrap().len() > 1000,
+                "{}",
+                f.display()
+            );
+        }
+    }
+
+    // Table 1, n <= 25 with 1 agent: every baseline has a row with a positive finite cost, the
+    // oracle has gap 0, and the learned methods are listed as missing, not dropped.
+    let t1 = read_json(&out.path().join("table1.json"));
+    let first_setting = &t1["data"][0];
+    let rows = first_setting["report"]["methods"].as_array().unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["oracle", "random", "greedy", "replan"]);
+    for r in rows {
+        let c = r["mean_cost_h"].as_f64().unwrap();
+        assert!(c.is_finite() && c > 0.0);
+        assert_eq!(r["episodes"], 3);
+    }
+    assert_eq!(rows[0]["gap"].as_f64(), Some(0.0));
+    let missing = first_setting["missing"].as_array().unwrap();
+    assert_eq!(missing.len(), 4);
+    // The dataset has only the n <= 25 bucket: the larger settings say why they did not run.
+    assert!(t1["data"][2]["skipped"]
+        .as_str()
+        .unwrap()
+        .contains("bucket"));
+
+    let md = std::fs::read_to_string(&first.markdown).unwrap();
+    assert!(md.contains("Test city: **aberdeen**"));
+    assert!(md.contains("paper (their data)"));
+    assert!(md.contains("no weights file"));
+    assert!(md.contains("report-trained"));
+    assert!(md.contains("| oracle | "));
+    let html = std::fs::read_to_string(&first.html).unwrap();
+    assert!(html.contains("<table>") && html.contains("data:image/png;base64,"));
+
+    // The toy TSP: the heuristics are no better than the reference optimum.
+    let tsp = read_json(&out.path().join("tsp.json"));
+    let rows = tsp["data"].as_array().unwrap();
+    let opt = rows[0]["cost"].as_f64().unwrap();
+    assert!(rows
+        .iter()
+        .all(|r| r["cost"].as_f64().unwrap() >= opt - 1e-9));
+    assert!(rows.iter().any(|r| r["method"] == "MARVIN"));
+
+    // A second run finds every experiment finished and runs none of them again.
+    let second = report::run(&cfg, &ProgressBar::hidden()).expect("resumes");
+    assert!(second.ran.is_empty(), "ran again: {:?}", second.ran);
+    assert_eq!(second.resumed.len(), EXPERIMENTS.len());
+    assert!(std::fs::read_to_string(&second.markdown)
+        .unwrap()
+        .contains("Table 1"));
+}
