@@ -54,6 +54,10 @@ pub struct TrainArgs {
     /// Gradient-norm clip (0 = none).
     #[arg(long, default_value_t = 1.0)]
     clip: f64,
+    /// RL: advantage against the batch mean (SPEC §6) or against the network's own greedy
+    /// rollout on the same instance (self-critical).
+    #[arg(long, value_enum, default_value = "batch")]
+    baseline: marvin::train::Baseline,
     /// Epochs between validations.
     #[arg(long, default_value_t = 100)]
     val_every: usize,
@@ -104,6 +108,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         passes: a.passes,
         traffic: a.traffic,
         init: a.init,
+        baseline: a.baseline,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
     let bar = ProgressBar::new(cfg.epochs as u64).with_style(

@@ -808,10 +808,14 @@ impl CustomOp3 for PairMlp {
         let p = PairParams::from_packed(&packed.to_vec1::<f32>()?);
         let mut gatt = vec![0.0f32; b * n * n];
         let rows = rows_per_task(n);
-        let acc = gatt
+        // One partial sum per fixed chunk of rows, added up in chunk order: rayon's fold and
+        // reduce would split the work by what the threads steal, and float sums in a
+        // different order would make training (and resuming it) differ from run to run.
+        let parts: Vec<PairParams> = gatt
             .par_chunks_mut(n * rows)
             .enumerate()
-            .fold(GradScratch::new, |mut acc, (t, chunk)| {
+            .map(|(t, chunk)| {
+                let mut acc = GradScratch::new();
                 for (r, grow) in chunk.chunks_mut(n).enumerate() {
                     let row = t * rows + r;
                     let (g, i) = (row / n, row % n);
@@ -820,13 +824,13 @@ impl CustomOp3 for PairMlp {
                     let lo = row * n;
                     grad_row(&p, &attv[lo..lo + n], w, a, &gr[lo..lo + n], grow, &mut acc);
                 }
-                acc
+                acc.acc.into_params()
             })
-            .map(|s| s.acc.into_params())
-            .reduce(PairParams::zero, |mut x, y| {
-                x.add(&y);
-                x
-            });
+            .collect();
+        let mut acc = PairParams::zero();
+        for part in &parts {
+            acc.add(part);
+        }
         let dev = att.device();
         let gatt = Tensor::from_vec(gatt, (b, n, n), dev)?;
         let gp = Tensor::from_vec(acc.to_packed(), PACKED_LEN, dev)?;

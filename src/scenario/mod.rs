@@ -134,16 +134,19 @@ impl Default for Demand {
     }
 }
 
-/// Vehicles per hour per lane-kilometre of the region at each named level.
+/// Vehicles per hour per lane-kilometre of the region at each named level (trips of at most
+/// [`crate::sumo::demand::MAX_TRIP_S`] free-flow seconds).
 ///
-/// Measured on Manhattan (new-york.toml): 150 gridlocked the grid (fleet at 4.4x free flow,
-/// 1,800 background teleports), so "heavy" is set below that, where queues form at junctions but
-/// traffic still flows; "light" barely slows the fleet.
+/// Measured on the 2,000-segment Monaco region (monaco.toml): 40 slowly gridlocks it (vehicles
+/// in the network 650 → 2,000 and mean speed 10 → 3.7 m/s within 3,000 s), 20 stays stable
+/// (about 700 vehicles at 6–7 m/s for hours). So "medium" is 20 and "heavy" 40, where queues
+/// grow at junctions but traffic still moves for the length of a run; "light" barely slows
+/// the fleet. Earlier, on Manhattan with region-wide trips, 150 gridlocked the grid.
 pub const DEMAND_LEVELS: [(&str, f64); 4] = [
     ("none", 0.0),
-    ("light", 15.0),
-    ("medium", 40.0),
-    ("heavy", 80.0),
+    ("light", 10.0),
+    ("medium", 20.0),
+    ("heavy", 40.0),
 ];
 
 impl Demand {

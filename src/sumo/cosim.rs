@@ -93,10 +93,13 @@ struct Agent {
     passes: usize,
     teleports: usize,
     reinserts: usize,
+    /// Re-insertions since the agent last entered an edge by driving.
+    failures: usize,
     driven: Vec<(f64, usize)>,
 }
 
-/// Re-insertions after which an agent is given up.
+/// Re-insertions in a row (without driving onto an edge in between) after which an agent is
+/// given up.
 const MAX_REINSERTS: usize = 10;
 /// An added fleet vehicle SUMO has not inserted after this long is added again.
 const INSERT_PATIENCE_S: f64 = 200.0;
@@ -425,6 +428,7 @@ impl Loop<'_> {
                 passes: 1,
                 teleports: 0,
                 reinserts: 0,
+                failures: 0,
                 driven: vec![(now, s)],
             });
             self.done_passes += 1;
@@ -546,9 +550,11 @@ impl Loop<'_> {
                         now,
                         Some(a),
                         "insertion",
-                        format!("{vid} not inserted after {waited:.0}s; added again"),
+                        format!("{vid} not inserted after {waited:.0}s; added again one edge on"),
                     );
-                    self.reinsert(env, policy, a, now, 0)?;
+                    // The edge is full (a jam): retrying there would fail the same way, so
+                    // the vehicle moves on along its route, as a SUMO teleport would.
+                    self.reinsert(env, policy, a, now, 1)?;
                 } else if matches!(ag.state, State::Driving | State::Homing)
                     && now - ag.last_progress > t.stuck_limit_s
                 {
@@ -678,6 +684,7 @@ impl Loop<'_> {
         ag.idx = ri;
         ag.entered_at = now;
         ag.last_progress = now;
+        ag.failures = 0;
         if ag.state == State::Driving && ri >= ag.target_idx {
             policy.observe(env, a);
             let prefix = self.prefix(a, &st.road);
@@ -786,12 +793,13 @@ impl Loop<'_> {
     ) -> Result<()> {
         let ag = &mut self.agents[a];
         ag.reinserts += 1;
-        if ag.reinserts > MAX_REINSERTS {
+        ag.failures += 1;
+        if ag.failures > MAX_REINSERTS {
             ag.state = State::Lost;
             ag.end_time = Some(now);
             env.retire(a);
             let vid = ag.vid.clone();
-            self.now_incident(now, Some(a), "lost", format!("{vid} given up after {MAX_REINSERTS} re-insertions; the fleet continues without it"));
+            self.now_incident(now, Some(a), "lost", format!("{vid} given up after {MAX_REINSERTS} re-insertions in a row; the fleet continues without it"));
             return Ok(());
         }
         let k = (ag.idx + skip).min(ag.route.len() - 1);

@@ -49,6 +49,22 @@ pub enum Mode {
     Rl,
 }
 
+/// What REINFORCE's advantage is measured against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Baseline {
+    /// The batch's mean cost (SPEC §6: reward normalised across the mini-batch).
+    Batch,
+    /// The cost of the current network's greedy rollout on the same instance (self-critical
+    /// REINFORCE), then normalised across the mini-batch: graphs of a batch differ in size,
+    /// so against the batch mean the advantage mostly says "small graph", not "good route".
+    Greedy,
+}
+
+fn default_baseline() -> Baseline {
+    Baseline::Batch
+}
+
 /// Everything that defines a training run; stored in `train.json` and in every checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -90,6 +106,9 @@ pub struct TrainConfig {
     pub traffic: TrafficKind,
     /// Start from these weights instead of a fresh initialisation.
     pub init: Option<PathBuf>,
+    /// RL baseline.
+    #[serde(default = "default_baseline")]
+    pub baseline: Baseline,
 }
 
 impl Default for TrainConfig {
@@ -114,6 +133,7 @@ impl Default for TrainConfig {
             passes: "uniform:3".into(),
             traffic: TrafficKind::Macro,
             init: None,
+            baseline: Baseline::Batch,
         }
     }
 }
@@ -452,10 +472,20 @@ pub fn train_step(
             (loss, v)
         }
         Mode::Rl => {
-            let var = costs.iter().map(|c| (c - cost_h).powi(2)).sum::<f64>() / b;
+            // Reward −cost; advantage = (baseline − cost), normalised by its spread over the
+            // batch.
+            let base: Vec<f64> = match cfg.baseline {
+                Baseline::Batch => vec![cost_h; costs.len()],
+                Baseline::Greedy => greedy_costs(&st.model, slots)?,
+            };
+            let diff: Vec<f64> = base.iter().zip(&costs).map(|(b, c)| b - c).collect();
+            let mean = match cfg.baseline {
+                Baseline::Batch => 0.0,
+                Baseline::Greedy => diff.iter().sum::<f64>() / b,
+            };
+            let var = diff.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / b;
             let sd = var.sqrt().max(1e-9);
-            // Reward −cost, normalised: advantage = (mean − cost) / sd.
-            let adv: Vec<f32> = costs.iter().map(|c| ((cost_h - c) / sd) as f32).collect();
+            let adv: Vec<f32> = diff.iter().map(|d| (d / sd) as f32).collect();
             let advt = Tensor::from_vec(adv, slots.len(), st.model.device())
                 .and_then(|t| t.to_dtype(st.model.dtype()))
                 .map_err(model_err)?;
@@ -487,6 +517,19 @@ pub fn train_step(
         cost_h,
         grad_norm: norm,
     })
+}
+
+/// Costs of the network's greedy rollouts on the slots' instances (no gradient), in parallel.
+fn greedy_costs(model: &Marvin, slots: &[Slot<'_>]) -> Result<Vec<f64>> {
+    use rayon::prelude::*;
+    slots
+        .par_iter()
+        .map(|slot| {
+            let mut p = MarvinPolicy::new(model.clone(), PolicyOptions::default());
+            let env = crate::env::Env::new(slot.graph, slot.setup.clone())?;
+            Ok(env.run(&mut p, crate::env::Execution::Sync)?.cost_h)
+        })
+        .collect()
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
