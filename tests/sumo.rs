@@ -225,3 +225,80 @@ fn forced_teleports_are_handled() {
         .collect();
     assert!(kinds.contains(&"teleport"), "{kinds:?}");
 }
+
+#[test]
+fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Any weights file works as `name = "marvin"`; a seeded fresh network keeps the test
+    // independent of what models/ ships.
+    let w = dir.path().join("w.safetensors");
+    let m = marvin::model::Marvin::new(
+        marvin::model::ModelConfig::default(),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .expect("network");
+    marvin::model::save(&m, &w, &[]).expect("save weights");
+    let sc = small_scenario(dir.path(), "");
+    let mut text = std::fs::read_to_string(&sc).expect("read");
+    text.push_str("\n[policy]\nname = \"marvin\"\nweights = \"w.safetensors\"\n");
+    std::fs::write(&sc, text).expect("write");
+    let mut outs = Vec::new();
+    for traffic in ["macro", "sumo"] {
+        let out = dir.path().join(traffic);
+        let o = marvin(&[
+            "run",
+            sc.to_str().expect("utf8"),
+            "--traffic",
+            traffic,
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s = summary(&out);
+        assert_eq!(s["policy"], "marvin");
+        assert_eq!(s["traffic"], traffic);
+        assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
+        outs.push(out);
+    }
+    let md = dir.path().join("cmp.md");
+    let o = marvin(&[
+        "compare",
+        outs[0].to_str().expect("utf8"),
+        outs[1].to_str().expect("utf8"),
+        "--out",
+        md.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = std::fs::read_to_string(&md).expect("compare wrote its table");
+    assert!(table.contains("| fleet cost (h) |"), "{table}");
+    assert!(table.contains("macro vs sumo"), "{table}");
+    assert!(!table.contains("Not like for like"), "{table}");
+    let cmp: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(md.with_extension("json")).expect("json"))
+            .expect("compare JSON");
+    let row = cmp["rows"]
+        .as_array()
+        .expect("rows")
+        .iter()
+        .find(|r| r["key"] == "fleet_cost_h")
+        .expect("cost row");
+    assert!(row["a"].as_f64().expect("a") > 0.0 && row["b"].as_f64().expect("b") > 0.0);
+    // A missing weights file is a clear error naming it.
+    let bad = std::fs::read_to_string(&sc)
+        .expect("read")
+        .replace("w.safetensors", "missing.safetensors");
+    std::fs::write(&sc, bad).expect("write");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--traffic",
+        "macro",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("missing.safetensors"), "{err}");
+}
