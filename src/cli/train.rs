@@ -155,36 +155,6 @@ pub struct BenchModelArgs {
     candle: bool,
 }
 
-/// A strongly connected synthetic street grid of about `n` segments (two-way ring with chords).
-fn synthetic(n: usize, seed: u64) -> marvin::env::graph::EnvGraph {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let t: Vec<f64> = (0..n).map(|_| rng.random_range(5.0..60.0)).collect();
-    let mut edges = Vec::new();
-    for i in 0..n {
-        let mut succ = vec![(i + 1) % n, (i + n - 1) % n];
-        succ.push(rng.random_range(0..n));
-        succ.sort_unstable();
-        succ.dedup();
-        for j in succ.into_iter().filter(|&j| j != i) {
-            edges.push(marvin::dataset::Edge {
-                from: i as u32,
-                to: j as u32,
-                weight_s: t[j],
-            });
-        }
-    }
-    marvin::env::graph::EnvGraph::from_parts(
-        n,
-        &edges,
-        t,
-        vec![100.0; n],
-        vec![10.0; n],
-        vec![1; n],
-        None,
-    )
-}
-
 pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
     use marvin::env::{Env, EpisodeSetup};
     use marvin::model::{Marvin, MarvinPolicy, PolicyOptions};
@@ -212,7 +182,7 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
     println!("| n | path | ms / decision | reset ms |");
     println!("|---|---|---|---|");
     for &n in &a.sizes {
-        let g = synthetic(n, n as u64);
+        let g = marvin::env::graph::synthetic(n, n as u64);
         for fast in [true, false] {
             if !fast && !a.candle {
                 continue;
@@ -248,7 +218,7 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
     }
     if a.train_batches > 0 {
         let graphs: Vec<_> = (0..a.batch)
-            .map(|i| synthetic(a.train_size, 1000 + i as u64))
+            .map(|i| marvin::env::graph::synthetic(a.train_size, 1000 + i as u64))
             .collect();
         let inputs: Vec<_> = graphs
             .iter()

@@ -86,3 +86,33 @@ impl EnvGraph {
         self.out_edges.iter().map(Vec::len).sum()
     }
 }
+
+/// A strongly connected synthetic street graph of `n` segments: a two-way ring with one random
+/// chord per segment, free-flow times 5–60 s (the shape the speed benchmarks time).
+pub fn synthetic(n: usize, seed: u64) -> EnvGraph {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let t: Vec<f64> = (0..n).map(|_| rng.random_range(5.0..60.0)).collect();
+    let mut edges = Vec::new();
+    for i in 0..n {
+        let mut succ = vec![(i + 1) % n, (i + n - 1) % n, rng.random_range(0..n)];
+        succ.sort_unstable();
+        succ.dedup();
+        for j in succ.into_iter().filter(|&j| j != i) {
+            edges.push(crate::dataset::Edge {
+                from: i as u32,
+                to: j as u32,
+                weight_s: t[j],
+            });
+        }
+    }
+    EnvGraph::from_parts(
+        n,
+        &edges,
+        t,
+        vec![100.0; n],
+        vec![10.0; n],
+        vec![1; n],
+        None,
+    )
+}

@@ -3,14 +3,13 @@
 
 use super::chart::{self, Curve};
 use super::{paper, Ctx, Section};
-use crate::dataset::{Edge, Split};
-use crate::env::graph::EnvGraph;
+use crate::dataset::Split;
 use crate::env::{Env, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::eval::{self, MethodRow, Setting, TrafficKind};
 use crate::model::{Marvin, ModelConfig};
 use indicatif::ProgressBar;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -509,35 +508,6 @@ fn gini(ctx: &Ctx<'_>, done: &[Section]) -> Result<Section> {
     Ok(section(md, Vec::new(), to_json(&rows)))
 }
 
-/// A strongly connected synthetic street graph of `n` segments: a two-way ring with one random
-/// chord per segment (the shape `marvin bench model` times).
-pub fn synthetic(n: usize, seed: u64) -> EnvGraph {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let t: Vec<f64> = (0..n).map(|_| rng.random_range(5.0..60.0)).collect();
-    let mut edges = Vec::new();
-    for i in 0..n {
-        let mut succ = vec![(i + 1) % n, (i + n - 1) % n, rng.random_range(0..n)];
-        succ.sort_unstable();
-        succ.dedup();
-        for j in succ.into_iter().filter(|&j| j != i) {
-            edges.push(Edge {
-                from: i as u32,
-                to: j as u32,
-                weight_s: t[j],
-            });
-        }
-    }
-    EnvGraph::from_parts(
-        n,
-        &edges,
-        t,
-        vec![100.0; n],
-        vec![10.0; n],
-        vec![1; n],
-        None,
-    )
-}
-
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct RuntimePoint {
     n: usize,
@@ -572,7 +542,7 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
         let mut acc = [(0.0, 0.0); 2];
         for e in 0..ctx.sizes.runtime_episodes {
             let seed = ctx.cfg.seed ^ ((n as u64) << 20) ^ e as u64;
-            let g = synthetic(n, seed);
+            let g = crate::env::graph::synthetic(n, seed);
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
             let setup = EpisodeSetup::draw(&g, 2, passes, traffic.as_ref(), &mut rng)?;
             for (k, acc) in acc.iter_mut().enumerate() {
