@@ -87,8 +87,17 @@ fn imitation_lowers_the_loss() {
 
 #[test]
 fn reinforcement_changes_the_policy() {
+    for baseline in [train::Baseline::Batch, train::Baseline::Greedy] {
+        reinforcement_moves(baseline);
+    }
+}
+
+fn reinforcement_moves(baseline: train::Baseline) {
     let run = tempfile::tempdir().unwrap();
-    let cfg = config(Mode::Rl, run.path().to_path_buf(), 3);
+    let cfg = TrainConfig {
+        baseline,
+        ..config(Mode::Rl, run.path().to_path_buf(), 3)
+    };
     let init = Marvin::new(
         cfg.model.clone(),
         candle_core::DType::F32,
@@ -101,7 +110,7 @@ fn reinforcement_changes_the_policy() {
     let moved = a.iter().zip(&b).filter(|(x, y)| x != y).count();
     assert!(
         moved > a.len() / 2,
-        "only {moved} of {} parameters moved",
+        "{baseline:?}: only {moved} of {} parameters moved",
         a.len()
     );
 }
