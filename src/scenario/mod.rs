@@ -141,7 +141,10 @@ impl Default for Demand {
 /// in the network 650 → 2,000 and mean speed 10 → 3.7 m/s within 3,000 s), 20 stays stable
 /// (about 700 vehicles at 6–7 m/s for hours). So "medium" is 20 and "heavy" 40, where queues
 /// grow at junctions but traffic still moves for the length of a run; "light" barely slows
-/// the fleet. Earlier, on Manhattan with region-wide trips, 150 gridlocked the grid.
+/// the fleet. Manhattan (new-york.toml, 175 segments) takes more before it locks: fleet travel
+/// time over SUMO's own no-traffic run +4% at 40, +6% at 80, gridlock (3,800 teleports) at 120.
+/// The onset is sharp and city-dependent, so the levels are set by the densest shipped network;
+/// give vehicles per hour for more.
 pub const DEMAND_LEVELS: [(&str, f64); 4] = [
     ("none", 0.0),
     ("light", 10.0),
