@@ -377,6 +377,59 @@ pub(crate) fn has_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
+/// relu(z1) of 8 pairs (att, W, A in `va`, `vw`, `vv`) into `h1`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn layer1_fma(
+    p: &PairParams,
+    va: std::arch::x86_64::__m256,
+    vw: std::arch::x86_64::__m256,
+    vv: std::arch::x86_64::__m256,
+    h1: &mut [Lanes; H],
+) {
+    use std::arch::x86_64::*;
+    let zero = _mm256_setzero_ps();
+    for c in 0..H {
+        let z = _mm256_fmadd_ps(
+            va,
+            _mm256_set1_ps(p.t[c]),
+            _mm256_fmadd_ps(
+                vw,
+                _mm256_set1_ps(p.w[c]),
+                _mm256_fmadd_ps(vv, _mm256_set1_ps(p.a[c]), _mm256_set1_ps(p.b1[c])),
+            ),
+        );
+        // SAFETY: h1[c] is a [f32; 8], exactly one register wide.
+        unsafe { _mm256_storeu_ps(h1[c].as_mut_ptr(), _mm256_max_ps(z, zero)) };
+    }
+}
+
+/// z2 (pre-activation) of outputs o0..o0 + 8 for 8 pairs from their relu(z1).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn layer2_half_fma(
+    p: &PairParams,
+    h1: &[Lanes; H],
+    o0: usize,
+) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm256_setzero_ps(); 8];
+    for (k, r) in acc.iter_mut().enumerate() {
+        *r = _mm256_set1_ps(p.b2[o0 + k]);
+    }
+    for c in 0..H {
+        // SAFETY: h1[c] is a [f32; 8], exactly one register wide.
+        let h = unsafe { _mm256_loadu_ps(h1[c].as_ptr()) };
+        let row = &p.w2[c];
+        for (k, r) in acc.iter_mut().enumerate() {
+            *r = _mm256_fmadd_ps(h, _mm256_set1_ps(row[o0 + k]), *r);
+        }
+    }
+    acc
+}
+
 /// g over one row with AVX2 + FMA intrinsics: 8 pairs per register, weights broadcast from
 /// memory (load ports, not shuffles), the 16 second-layer outputs in two halves of 8
 /// accumulators so that everything stays in the 16 vector registers.
@@ -397,32 +450,11 @@ fn score_row_fma(p: &PairParams, att: &[f32], w: &[f32], a: &[f32], out: &mut [f
             let vw = _mm256_loadu_ps(tw.as_ptr());
             let vv = _mm256_loadu_ps(tv.as_ptr());
             let zero = _mm256_setzero_ps();
-            for c in 0..H {
-                let z = _mm256_fmadd_ps(
-                    va,
-                    _mm256_set1_ps(p.t[c]),
-                    _mm256_fmadd_ps(
-                        vw,
-                        _mm256_set1_ps(p.w[c]),
-                        _mm256_fmadd_ps(vv, _mm256_set1_ps(p.a[c]), _mm256_set1_ps(p.b1[c])),
-                    ),
-                );
-                _mm256_storeu_ps(h1[c].as_mut_ptr(), _mm256_max_ps(z, zero));
-            }
+            layer1_fma(p, va, vw, vv, &mut h1);
             let mut s = _mm256_set1_ps(p.b3);
             for half in 0..2 {
                 let o0 = half * 8;
-                let mut acc = [zero; 8];
-                for (k, r) in acc.iter_mut().enumerate() {
-                    *r = _mm256_set1_ps(p.b2[o0 + k]);
-                }
-                for c in 0..H {
-                    let h = _mm256_loadu_ps(h1[c].as_ptr());
-                    let row = &p.w2[c];
-                    for (k, r) in acc.iter_mut().enumerate() {
-                        *r = _mm256_fmadd_ps(h, _mm256_set1_ps(row[o0 + k]), *r);
-                    }
-                }
+                let acc = layer2_half_fma(p, &h1, o0);
                 for (k, r) in acc.iter().enumerate() {
                     s = _mm256_fmadd_ps(_mm256_max_ps(*r, zero), _mm256_set1_ps(p.w3[o0 + k]), s);
                 }
@@ -494,33 +526,12 @@ fn grad_row_fma(
             let (ta, tw, tv) = (load(att, j0), load(w, j0), load(a, j0));
             let (vg, va, vw, vv) = (ld(&g), ld(&ta), ld(&tw), ld(&tv));
             let h1 = &mut s.h1[active];
-            for c in 0..H {
-                let z = _mm256_fmadd_ps(
-                    va,
-                    _mm256_set1_ps(p.t[c]),
-                    _mm256_fmadd_ps(
-                        vw,
-                        _mm256_set1_ps(p.w[c]),
-                        _mm256_fmadd_ps(vv, _mm256_set1_ps(p.a[c]), _mm256_set1_ps(p.b1[c])),
-                    ),
-                );
-                _mm256_storeu_ps(h1[c].as_mut_ptr(), _mm256_max_ps(z, zero));
-            }
+            layer1_fma(p, va, vw, vv, h1);
             _mm256_storeu_ps(acc.b3.as_mut_ptr(), _mm256_add_ps(ld(&acc.b3), vg));
             let dz2 = &mut s.dz2[active];
             for half in 0..2 {
                 let o0 = half * 8;
-                let mut z2 = [zero; 8];
-                for (k, r) in z2.iter_mut().enumerate() {
-                    *r = _mm256_set1_ps(p.b2[o0 + k]);
-                }
-                for c in 0..H {
-                    let h = ld(&h1[c]);
-                    let row = &p.w2[c];
-                    for (k, r) in z2.iter_mut().enumerate() {
-                        *r = _mm256_fmadd_ps(h, _mm256_set1_ps(row[o0 + k]), *r);
-                    }
-                }
+                let z2 = layer2_half_fma(p, h1, o0);
                 for (k, &z) in z2.iter().enumerate() {
                     let o = o0 + k;
                     let h2 = _mm256_max_ps(z, zero);
