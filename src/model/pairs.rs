@@ -409,11 +409,7 @@ fn layer1_fma(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn layer2_half_fma(
-    p: &PairParams,
-    h1: &[Lanes; H],
-    o0: usize,
-) -> [std::arch::x86_64::__m256; 8] {
+fn layer2_half_fma(p: &PairParams, h1: &[Lanes; H], o0: usize) -> [std::arch::x86_64::__m256; 8] {
     use std::arch::x86_64::*;
     let mut acc = [_mm256_setzero_ps(); 8];
     for (k, r) in acc.iter_mut().enumerate() {

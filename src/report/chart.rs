@@ -1,9 +1,7 @@
 //! Line charts of the report (PNG, like the training curves) and the Markdown → HTML page with
 //! its images inline.
 
-use crate::error::{Error, Result};
-use crate::fsutil::write_atomic;
-use crate::viz::map::ensure_font;
+use crate::error::Result;
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -41,23 +39,9 @@ pub fn line_chart(
     curves: &[Curve],
     log_y: bool,
 ) -> Result<()> {
-    ensure_font();
-    let err = |m: String| Error::Draw {
-        path: path.to_path_buf(),
-        message: m,
-    };
-    let mut buf = vec![255u8; (W * H * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (W, H)).into_drawing_area();
-        draw(&root, title, xlabel, ylabel, curves, log_y).map_err(err)?;
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    let img = image::RgbImage::from_raw(W, H, buf)
-        .ok_or_else(|| err("image buffer has the wrong size".into()))?;
-    let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
-        .map_err(|e| err(e.to_string()))?;
-    write_atomic(path, &out)
+    crate::viz::png::write(path, (W, H), |root| {
+        draw(root, title, xlabel, ylabel, curves, log_y)
+    })
 }
 
 fn draw(

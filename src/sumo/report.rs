@@ -176,44 +176,32 @@ pub fn write_coverage(dir: &Path, pts: &[CoveragePoint]) -> Result<()> {
 
 /// Draws coverage over time as a PNG.
 pub fn plot_coverage(path: &Path, pts: &[CoveragePoint], title: &str) -> Result<()> {
-    crate::viz::map::ensure_font();
-    let (w, h) = (900u32, 500u32);
-    let err = |e: String| Error::Draw {
-        path: path.to_path_buf(),
-        message: e,
-    };
     let t0 = pts.first().map(|p| p.time_s).unwrap_or(0.0);
     let t1 = pts.last().map(|p| p.time_s).unwrap_or(1.0).max(t0 + 1.0);
-    let mut buf = vec![255u8; (w * h * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        let mut chart = ChartBuilder::on(&root)
+    crate::viz::png::write(path, (900, 500), |root| {
+        let e = |x: &dyn std::fmt::Display| x.to_string();
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 20))
             .margin(15)
             .x_label_area_size(40)
             .y_label_area_size(50)
             .build_cartesian_2d(0.0..(t1 - t0) / 60.0, 0.0..100.0)
-            .map_err(|e| err(e.to_string()))?;
+            .map_err(|x| e(&x))?;
         chart
             .configure_mesh()
             .x_desc("minutes since the fleet started")
             .y_desc("segments mapped, %")
             .draw()
-            .map_err(|e| err(e.to_string()))?;
+            .map_err(|x| e(&x))?;
         chart
             .draw_series(LineSeries::new(
                 pts.iter()
                     .map(|p| ((p.time_s - t0) / 60.0, 100.0 * p.coverage)),
                 RGBColor(30, 90, 200).stroke_width(2),
             ))
-            .map_err(|e| err(e.to_string()))?;
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    let img = image::RgbImage::from_raw(w, h, buf).ok_or_else(|| err("bad image buffer".into()))?;
-    let mut png = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-        .map_err(|e| err(e.to_string()))?;
-    write_atomic(path, &png)
+            .map_err(|x| e(&x))?;
+        Ok(())
+    })
 }
 
 /// A distinct colour per vehicle.

@@ -1,9 +1,7 @@
 //! PNG curves of a training run: loss per decision, and validation cost and gap.
 
 use super::Metrics;
-use crate::error::{Error, Result};
-use crate::fsutil::write_atomic;
-use crate::viz::map::ensure_font;
+use crate::error::Result;
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -12,27 +10,9 @@ const H: u32 = 500;
 
 fn png(
     path: &Path,
-    draw: impl FnOnce(
-        &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
-    ) -> std::result::Result<(), String>,
+    draw: impl FnOnce(&crate::viz::png::Area<'_>) -> std::result::Result<(), String>,
 ) -> Result<()> {
-    ensure_font();
-    let err = |m: String| Error::Draw {
-        path: path.to_path_buf(),
-        message: m,
-    };
-    let mut buf = vec![255u8; (W * H * 3) as usize];
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, (W, H)).into_drawing_area();
-        draw(&root).map_err(err)?;
-        root.present().map_err(|e| err(e.to_string()))?;
-    }
-    let img = image::RgbImage::from_raw(W, H, buf)
-        .ok_or_else(|| err("image buffer has the wrong size".into()))?;
-    let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
-        .map_err(|e| err(e.to_string()))?;
-    write_atomic(path, &out)
+    crate::viz::png::write(path, (W, H), draw)
 }
 
 /// One curve: label, colour and (x, y) points.

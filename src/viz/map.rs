@@ -168,21 +168,9 @@ pub fn render(spec: &MapSpec, path: &Path, format: ImageFormat) -> Result<()> {
         message: e,
     };
     match format {
-        ImageFormat::Png => {
-            let mut buf = vec![255u8; (width * height * 3) as usize];
-            {
-                let root =
-                    BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
-                draw(&root, spec, lo, hi, header).map_err(|e| draw_err(e.to_string()))?;
-                root.present().map_err(|e| draw_err(e.to_string()))?;
-            }
-            let img = image::RgbImage::from_raw(width, height, buf)
-                .ok_or_else(|| draw_err("image buffer has the wrong size".into()))?;
-            let mut png = Vec::new();
-            img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
-                .map_err(|e| draw_err(e.to_string()))?;
-            write_atomic(path, &png)
-        }
+        ImageFormat::Png => super::png::write(path, (width, height), |root| {
+            draw(root, spec, lo, hi, header).map_err(|e| e.to_string())
+        }),
         ImageFormat::Svg => {
             let mut svg = String::new();
             {

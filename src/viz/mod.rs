@@ -2,6 +2,7 @@
 
 pub mod geojson;
 pub mod map;
+pub mod png;
 
 use crate::error::{Error, Result};
 use std::path::Path;
