@@ -17,18 +17,6 @@ pub struct Curve {
     pub points: Vec<(f64, f64)>,
 }
 
-/// Distinct colours for up to eight curves (then they repeat).
-pub const PALETTE: [RGBColor; 8] = [
-    RGBColor(200, 40, 40),
-    RGBColor(40, 90, 200),
-    RGBColor(40, 150, 70),
-    RGBColor(230, 140, 20),
-    RGBColor(140, 60, 180),
-    RGBColor(20, 160, 170),
-    RGBColor(120, 120, 120),
-    RGBColor(190, 90, 140),
-];
-
 /// Writes a line chart with markers to `path`; `log_y` draws the y axis logarithmically
 /// (runtimes span orders of magnitude).
 pub fn line_chart(
@@ -97,7 +85,7 @@ fn draw(
                 .draw()
                 .map_err(|x| e(&x))?;
             for (i, c) in curves.iter().enumerate() {
-                let col = PALETTE[i % PALETTE.len()];
+                let col = crate::viz::map::distinct_color(i, curves.len());
                 let pts: Vec<(f64, f64)> =
                     c.points.iter().copied().filter(|&(_, y)| ok(y)).collect();
                 chart

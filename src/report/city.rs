@@ -64,23 +64,10 @@ impl Policy for Snapping {
     }
 }
 
-/// Distinct colours for `k` vehicles (hues around the wheel).
+/// Distinct colours for `k` vehicles.
 fn vehicle_colors(k: usize) -> Vec<RGBColor> {
     (0..k)
-        .map(|i| {
-            let h = i as f64 / k.max(1) as f64 * 6.0;
-            let x = 1.0 - (h % 2.0 - 1.0).abs();
-            let (r, g, b) = match h as usize {
-                0 => (1.0, x, 0.0),
-                1 => (x, 1.0, 0.0),
-                2 => (0.0, 1.0, x),
-                3 => (0.0, x, 1.0),
-                4 => (x, 0.0, 1.0),
-                _ => (1.0, 0.0, x),
-            };
-            // Darkened a little so that yellow and cyan stay visible on white.
-            RGBColor((r * 210.0) as u8, (g * 190.0) as u8, (b * 210.0) as u8)
-        })
+        .map(|i| crate::viz::map::distinct_color(i, k))
         .collect()
 }
 

@@ -204,21 +204,9 @@ pub fn plot_coverage(path: &Path, pts: &[CoveragePoint], title: &str) -> Result<
     })
 }
 
-/// A distinct colour per vehicle.
+/// A distinct colour per vehicle (the shared palette of every picture).
 pub fn vehicle_color(i: usize) -> RGBColor {
-    const P: [RGBColor; 10] = [
-        RGBColor(228, 26, 28),
-        RGBColor(55, 126, 184),
-        RGBColor(77, 175, 74),
-        RGBColor(152, 78, 163),
-        RGBColor(255, 127, 0),
-        RGBColor(166, 86, 40),
-        RGBColor(247, 129, 191),
-        RGBColor(0, 160, 160),
-        RGBColor(200, 200, 0),
-        RGBColor(20, 20, 20),
-    ];
-    P[i % P.len()]
+    crate::viz::map::distinct_color(i, 10)
 }
 
 /// The map of the routes: the region in light grey, each vehicle's driven segments in its colour.

@@ -24,6 +24,38 @@ pub(crate) fn ensure_font() {
     });
 }
 
+/// Colour `i` of `k` that should be told apart (vehicles, curves): a ten-colour qualitative
+/// palette up to ten (cycling), hues evenly around the wheel for more.
+pub fn distinct_color(i: usize, k: usize) -> RGBColor {
+    const P: [RGBColor; 10] = [
+        RGBColor(228, 26, 28),
+        RGBColor(55, 126, 184),
+        RGBColor(77, 175, 74),
+        RGBColor(152, 78, 163),
+        RGBColor(255, 127, 0),
+        RGBColor(166, 86, 40),
+        RGBColor(247, 129, 191),
+        RGBColor(0, 160, 160),
+        RGBColor(200, 200, 0),
+        RGBColor(20, 20, 20),
+    ];
+    if k <= P.len() {
+        return P[i % P.len()];
+    }
+    let h = (i % k) as f64 / k as f64 * 6.0;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as usize {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    // Darkened a little so that yellow and cyan stay visible on white.
+    RGBColor((r * 210.0) as u8, (g * 190.0) as u8, (b * 210.0) as u8)
+}
+
 /// One polyline to draw.
 #[derive(Debug, Clone)]
 pub struct Line {
