@@ -155,6 +155,15 @@ pub struct BenchModelArgs {
     candle: bool,
 }
 
+/// The process's peak resident memory (Linux `VmHWM`), megabytes: the graph, its all-pairs
+/// matrices and the network's buffers together, which is what the 5,000-segment target bounds.
+fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
 pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
     use marvin::env::{Env, EpisodeSetup};
     use marvin::model::{Marvin, MarvinPolicy, PolicyOptions};
@@ -179,8 +188,8 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
         passes: vec![2; g.n],
         congestion: Congestion::free_flow(g.n),
     };
-    println!("| n | path | ms / decision | reset ms |");
-    println!("|---|---|---|---|");
+    println!("| n | path | ms / decision | reset ms | peak memory so far (MB) |");
+    println!("|---|---|---|---|---|");
     for &n in &a.sizes {
         let g = marvin::env::graph::synthetic(n, n as u64);
         for fast in [true, false] {
@@ -211,8 +220,9 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
             }
             let ms = t.elapsed().as_secs_f64() * 1e3 / k as f64;
             println!(
-                "| {n} | {} | {ms:.3} | {reset_ms:.1} |",
-                if fast { "hand-written f32" } else { "candle" }
+                "| {n} | {} | {ms:.3} | {reset_ms:.1} | {} |",
+                if fast { "hand-written f32" } else { "candle" },
+                peak_rss_mb().map_or("n/a".into(), |m| format!("{m:.0}"))
             );
         }
     }
