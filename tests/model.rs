@@ -387,6 +387,18 @@ fn fast_path_matches_candle() {
     }
 }
 
+/// |a − b| and |a| of two gradient vectors (Euclidean).
+fn distance(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let norm = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let diff = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    (diff, norm)
+}
+
 #[test]
 fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
     // f32 networks run g as one fused kernel with a hand-written backward pass; f64 networks
@@ -472,13 +484,7 @@ fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
                 b.len(),
                 "{variant:?} {name}: gradient present in only one"
             );
-            let norm = a.iter().map(|x| x * x).sum::<f64>().sqrt();
-            let diff = a
-                .iter()
-                .zip(b)
-                .map(|(x, y)| (x - y).powi(2))
-                .sum::<f64>()
-                .sqrt();
+            let (diff, norm) = distance(a, b);
             assert!(
                 diff <= 1e-4 * norm + 1e-6,
                 "{variant:?} {name}: fused vs candle f32 |d| = {diff:e}, |g| = {norm:e}"
@@ -504,13 +510,7 @@ fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
             );
             // f32 against f64 through K iterations: compare each parameter's gradient as a
             // vector; candle's own f32 path is as far from f64 (checked when this was written).
-            let norm = a.iter().map(|x| x * x).sum::<f64>().sqrt();
-            let diff = a
-                .iter()
-                .zip(b)
-                .map(|(x, y)| (x - y).powi(2))
-                .sum::<f64>()
-                .sqrt();
+            let (diff, norm) = distance(a, b);
             assert!(
                 diff <= 1e-2 * norm + 1e-6,
                 "{variant:?} {name}: |f64 - f32| = {diff:e}, |f64| = {norm:e}"

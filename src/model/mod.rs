@@ -439,14 +439,9 @@ impl Marvin {
                 .and_then(|t| t.to_dtype(self.dtype))
                 .map_err(model_err)
         };
+        let (weight, adj) = (mk(weight)?, mk(adj)?);
         let statics = if self.dtype == DType::F32 && self.fused {
-            let mut st = vec![0.0f32; 2 * b * n * n];
-            for k in 0..b {
-                let nn = n * n;
-                st[2 * k * nn..(2 * k + 1) * nn].copy_from_slice(&weight[k * nn..(k + 1) * nn]);
-                st[(2 * k + 1) * nn..(2 * k + 2) * nn].copy_from_slice(&adj[k * nn..(k + 1) * nn]);
-            }
-            Some(Tensor::from_vec(st, (b, 2, n, n), &self.device).map_err(model_err)?)
+            Some(Tensor::stack(&[&weight, &adj], 1).map_err(model_err)?)
         } else {
             None
         };
@@ -454,8 +449,8 @@ impl Marvin {
             b,
             n,
             sizes: graphs.iter().map(|g| g.n).collect(),
-            weight: mk(weight)?,
-            adj: mk(adj)?,
+            weight,
+            adj,
             pair_bias: mk(bias)?,
             statics,
         })

@@ -12,7 +12,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::{Marvin, G_HIDDEN};
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
 const H: usize = G_HIDDEN;
@@ -753,6 +753,22 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Res
     Ok(&s.as_slice::<f32>()?[a..b])
 }
 
+/// Row `row` (graph row / n, node row % n) of W and of A in a (B, 2, n, n) statics buffer.
+fn statics_row(st: &[f32], n: usize, row: usize) -> (&[f32], &[f32]) {
+    let (g, i) = (row / n, row % n);
+    let base = g * 2 * n * n + i * n;
+    (&st[base..][..n], &st[base + n * n..][..n])
+}
+
+fn cpu_slice<'a>(s: &'a Storage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    match s {
+        Storage::Cpu(c) => contiguous(c, l, what),
+        _ => Err(candle_core::Error::Msg(
+            "pair-mlp: only the CPU backend is implemented".into(),
+        )),
+    }
+}
+
 fn rows_of(l: &Layout) -> candle_core::Result<(usize, usize)> {
     let dims = l.dims();
     match dims {
@@ -791,9 +807,7 @@ impl CustomOp3 for PairMlp {
             .for_each(|(t, chunk)| {
                 for (r, orow) in chunk.chunks_mut(n).enumerate() {
                     let row = t * rows + r;
-                    let (g, i) = (row / n, row % n);
-                    let w = &st[g * 2 * n * n + i * n..][..n];
-                    let a = &st[g * 2 * n * n + n * n + i * n..][..n];
+                    let (w, a) = statics_row(st, n, row);
                     score_row(&p, &att[row * n..][..n], w, a, orow);
                 }
             });
@@ -809,9 +823,15 @@ impl CustomOp3 for PairMlp {
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, n, _) = att.dims3()?;
-        let attv: Vec<f32> = att.flatten_all()?.to_vec1()?;
-        let st: Vec<f32> = statics.flatten_all()?.to_vec1()?;
-        let gr: Vec<f32> = grad_res.flatten_all()?.to_vec1()?;
+        // Read the inputs in place: the statics are the same for every iteration and decision
+        // of a batch, and copying them out for each backward step would be most of its I/O.
+        let grad_res = grad_res.contiguous()?;
+        let (sa, la) = att.storage_and_layout();
+        let (ss, ls) = statics.storage_and_layout();
+        let (sg, lg) = grad_res.storage_and_layout();
+        let attv = cpu_slice(&sa, la, "att")?;
+        let st = cpu_slice(&ss, ls, "statics")?;
+        let gr = cpu_slice(&sg, lg, "gradient")?;
         let p = PairParams::from_packed(&packed.to_vec1::<f32>()?);
         let mut gatt = vec![0.0f32; b * n * n];
         let rows = rows_per_task(n);
@@ -825,9 +845,7 @@ impl CustomOp3 for PairMlp {
                 let mut acc = GradScratch::new();
                 for (r, grow) in chunk.chunks_mut(n).enumerate() {
                     let row = t * rows + r;
-                    let (g, i) = (row / n, row % n);
-                    let w = &st[g * 2 * n * n + i * n..][..n];
-                    let a = &st[g * 2 * n * n + n * n + i * n..][..n];
+                    let (w, a) = statics_row(st, n, row);
                     let lo = row * n;
                     grad_row(&p, &attv[lo..lo + n], w, a, &gr[lo..lo + n], grow, &mut acc);
                 }

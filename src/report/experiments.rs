@@ -370,51 +370,72 @@ fn curves(s: &Sweep, methods: &[&str]) -> Vec<Curve> {
         .collect()
 }
 
+/// One sweep point per x (n ≤ 25, uniform:3 passes, the sweep's episode count), drawn to
+/// `plot` and tabulated: the shared body of the agents and K sweeps.
+#[allow(clippy::too_many_arguments)]
+fn sweep_section(
+    ctx: &Ctx<'_>,
+    bar: &ProgressBar,
+    (x_name, xs): (&'static str, &[usize]),
+    methods: &[&str],
+    point: impl Fn(usize) -> (String, usize, Option<usize>),
+    (plot, title, xlabel): (&str, &str, &str),
+    what: &str,
+) -> Result<Section> {
+    let mut s = Sweep {
+        x_name,
+        xs: xs.to_vec(),
+        evals: Vec::new(),
+    };
+    for &x in xs {
+        let (label, agents, iterations) = point(x);
+        s.evals.push(evaluate(
+            ctx,
+            &EvalSpec {
+                label,
+                max_size: 25,
+                agents,
+                methods,
+                passes: "uniform:3".into(),
+                episodes: Some(ctx.sizes.sweep_episodes),
+                iterations,
+            },
+            bar,
+        )?);
+    }
+    chart::line_chart(
+        &ctx.cfg.out.join(plot),
+        title,
+        xlabel,
+        "fleet cost (h)",
+        &curves(&s, methods),
+        false,
+    )?;
+    let md = sweep_markdown(ctx, &s, methods, plot, what);
+    Ok(section(md, vec![plot.into()], to_json(&s.evals)))
+}
+
 fn agents(ctx: &Ctx<'_>) -> Result<Section> {
     let bar = ctx.bar("agents");
     let mut methods = vec!["replan"];
     methods.extend(marvin_methods(ctx));
-    let mut s = Sweep {
-        x_name: "agents",
-        xs: ctx.sizes.agents.clone(),
-        evals: Vec::new(),
-    };
-    for &k in &ctx.sizes.agents {
-        s.evals.push(evaluate(
-            ctx,
-            &EvalSpec {
-                label: format!("{k} agents"),
-                max_size: 25,
-                agents: k,
-                methods: &methods,
-                passes: "uniform:3".into(),
-                episodes: Some(ctx.sizes.sweep_episodes),
-                iterations: None,
-            },
-            &bar,
-        )?);
-    }
-    let plot = "agents.png";
-    chart::line_chart(
-        &ctx.cfg.out.join(plot),
-        &format!(
-            "fleet cost against fleet size (n ≤ 25, {})",
-            ctx.test_cities
-        ),
-        "agents",
-        "fleet cost (h)",
-        &curves(&s, &methods),
-        false,
-    )?;
-    let md = sweep_markdown(
+    sweep_section(
         ctx,
-        &s,
+        &bar,
+        ("agents", &ctx.sizes.agents),
         &methods,
-        plot,
+        |k| (format!("{k} agents"), k, None),
+        (
+            "agents.png",
+            &format!(
+                "fleet cost against fleet size (n ≤ 25, {})",
+                ctx.test_cities
+            ),
+            "agents",
+        ),
         "n ≤ 25, uniform:3 passes, fleet cost in hours (± 95% CI). The paper (their data) \
          reports MARVIN RL's cost rising only marginally with the fleet and staying below LKH3.",
-    );
-    Ok(section(md, vec![plot.into()], to_json(&s.evals)))
+    )
 }
 
 fn iterations(ctx: &Ctx<'_>) -> Result<Section> {
@@ -424,44 +445,20 @@ fn iterations(ctx: &Ctx<'_>) -> Result<Section> {
     if !ctx.pool.nets.contains_key("gvin") && ctx.pool.nets.contains_key("trained-gvin") {
         methods.push("trained-gvin");
     }
-    let mut s = Sweep {
-        x_name: "K",
-        xs: ctx.sizes.iterations.clone(),
-        evals: Vec::new(),
-    };
-    for &k in &ctx.sizes.iterations {
-        s.evals.push(evaluate(
-            ctx,
-            &EvalSpec {
-                label: format!("K = {k}"),
-                max_size: 25,
-                agents: 2,
-                methods: &methods,
-                passes: "uniform:3".into(),
-                episodes: Some(ctx.sizes.sweep_episodes),
-                iterations: Some(k),
-            },
-            &bar,
-        )?);
-    }
-    let plot = "iterations.png";
-    chart::line_chart(
-        &ctx.cfg.out.join(plot),
-        "fleet cost against value iterations K at evaluation (n ≤ 25, 2 agents)",
-        "value iterations K",
-        "fleet cost (h)",
-        &curves(&s, &methods),
-        false,
-    )?;
-    let md = sweep_markdown(
+    sweep_section(
         ctx,
-        &s,
+        &bar,
+        ("K", &ctx.sizes.iterations),
         &methods,
-        plot,
+        |k| (format!("K = {k}"), 2, Some(k)),
+        (
+            "iterations.png",
+            "fleet cost against value iterations K at evaluation (n ≤ 25, 2 agents)",
+            "value iterations K",
+        ),
         "n ≤ 25, 2 agents; the networks were trained with K = 5. The paper (their data) finds \
          MARVIN improving up to K = 10.",
-    );
-    Ok(section(md, vec![plot.into()], to_json(&s.evals)))
+    )
 }
 
 fn gini(ctx: &Ctx<'_>, done: &[Section]) -> Result<Section> {

@@ -50,19 +50,16 @@ pub enum Mode {
 }
 
 /// What REINFORCE's advantage is measured against.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Baseline {
     /// The batch's mean cost (SPEC §6: reward normalised across the mini-batch).
+    #[default]
     Batch,
     /// The cost of the current network's greedy rollout on the same instance (self-critical
     /// REINFORCE), then normalised across the mini-batch: graphs of a batch differ in size,
     /// so against the batch mean the advantage mostly says "small graph", not "good route".
     Greedy,
-}
-
-fn default_baseline() -> Baseline {
-    Baseline::Batch
 }
 
 /// Everything that defines a training run; stored in `train.json` and in every checkpoint.
@@ -107,7 +104,7 @@ pub struct TrainConfig {
     /// Start from these weights instead of a fresh initialisation.
     pub init: Option<PathBuf>,
     /// RL baseline.
-    #[serde(default = "default_baseline")]
+    #[serde(default)]
     pub baseline: Baseline,
 }
 
@@ -133,7 +130,7 @@ impl Default for TrainConfig {
             passes: "uniform:3".into(),
             traffic: TrafficKind::Macro,
             init: None,
-            baseline: Baseline::Batch,
+            baseline: Baseline::default(),
         }
     }
 }
