@@ -186,6 +186,118 @@ fn whole_forward_gradient_matches_finite_differences() {
     }
 }
 
+#[test]
+fn retire_head_gradient_matches_finite_differences() {
+    // The retire logit is the mean of X^(K) over the real nodes only: a padded second graph
+    // must not change it, and its gradient reaches the head and the layers below.
+    let dev = Device::Cpu;
+    let cfg = ModelConfig {
+        seed: 5,
+        retire: true,
+        ..ModelConfig::default()
+    };
+    let m = Marvin::new(cfg, DType::F64, &Device::Cpu).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let (small, big) = (ring(5, 1), ring(7, 2));
+    let (a, b) = (
+        GraphInput::from_env_graph(&small),
+        GraphInput::from_env_graph(&big),
+    );
+    let x1 = rand_tensor(&[1, 5, NODE_FEATURES], &mut rng, &dev);
+    let u1 = rand_tensor(&[1, 5, CHANNELS], &mut rng, &dev);
+    let alone = {
+        let gb = m.batch(&[&a]).unwrap();
+        let s1 = m.prepare(&gb).unwrap();
+        let bias = choice_bias(&[true; 6], 1, 6, DType::F64, &dev).unwrap();
+        let o = m.forward(&gb, s1.as_ref(), &x1, &u1, &bias, None).unwrap();
+        assert_eq!(o.logits.dims(), &[1, 6]);
+        o.logits.to_vec2::<f64>().unwrap()[0][5]
+    };
+    let gb = m.batch(&[&a, &b]).unwrap();
+    let s1 = m.prepare(&gb).unwrap();
+    let pad = |t: &Tensor, c: usize| {
+        let junk = rand_tensor(&[1, 2, c], &mut ChaCha8Rng::seed_from_u64(9), &dev);
+        let second = rand_tensor(&[1, 7, c], &mut ChaCha8Rng::seed_from_u64(10), &dev);
+        Tensor::cat(&[&Tensor::cat(&[t, &junk], 1).unwrap(), &second], 0).unwrap()
+    };
+    let x = pad(&x1, NODE_FEATURES);
+    let u = pad(&u1, CHANNELS);
+    let mut flags = vec![true; 16];
+    flags[5] = false; // padding of graph 0
+    flags[6] = false;
+    let bias = choice_bias(&flags, 2, 8, DType::F64, &dev).unwrap();
+    let o = m.forward(&gb, s1.as_ref(), &x, &u, &bias, None).unwrap();
+    let batched = o.logits.to_vec2::<f64>().unwrap()[0][7];
+    assert!(
+        (batched - alone).abs() < 1e-9,
+        "retire logit {batched} batched vs {alone} alone"
+    );
+    let f = || {
+        let out = m.forward(&gb, s1.as_ref(), &x, &u, &bias, Some(2)).unwrap();
+        let lp = model::log_softmax_last(&out.logits).unwrap();
+        lp.narrow(1, 7, 1).unwrap().sum_all().unwrap()
+    };
+    for name in ["ret.w", "ret.b", "dec.w", "lstm1.wih", "enc.w"] {
+        let v = model::weights::named(&m, name).expect("param");
+        check_grad(&v, &f, 5, &mut rng);
+    }
+}
+
+#[test]
+fn retire_never_strands_the_fleet() {
+    // A head that always wants to retire: every agent leaves except the last one still
+    // working, which maps everything; retired agents never left their start.
+    let cfg = ModelConfig {
+        seed: 7,
+        retire: true,
+        ..ModelConfig::default()
+    };
+    let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
+    let b = model::weights::named(&m, "ret.b").expect("ret.b");
+    b.set(&Tensor::new(&[50.0f32], &Device::Cpu).unwrap())
+        .unwrap();
+    let g = ring(20, 3);
+    for agents in [2, 3] {
+        for fast in [true, false] {
+            let mut p = MarvinPolicy::new(
+                m.clone(),
+                PolicyOptions {
+                    fast,
+                    ..PolicyOptions::default()
+                },
+            );
+            let env = Env::new(&g, setup(&g, agents, 4)).unwrap();
+            let r = env.run(&mut p, Execution::Async).expect("completes");
+            let working: Vec<f64> = r
+                .agent_times_s
+                .iter()
+                .copied()
+                .filter(|&t| t > 0.0)
+                .collect();
+            assert_eq!(
+                working.len(),
+                1,
+                "{agents} agents, fast {fast}: {:?}",
+                r.agent_times_s
+            );
+            assert!((r.gini - (1.0 - 1.0 / agents as f64)).abs() < 1e-9);
+        }
+    }
+    // And one that never wants to: every agent works, as without the head.
+    b.set(&Tensor::new(&[-50.0f32], &Device::Cpu).unwrap())
+        .unwrap();
+    let mut p = MarvinPolicy::new(m.clone(), PolicyOptions::default());
+    let r = Env::new(&g, setup(&g, 3, 4))
+        .unwrap()
+        .run(&mut p, Execution::Async)
+        .unwrap();
+    assert!(
+        r.agent_times_s.iter().all(|&t| t > 0.0),
+        "{:?}",
+        r.agent_times_s
+    );
+}
+
 fn setup(g: &EnvGraph, agents: usize, seed: u64) -> EpisodeSetup {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     EpisodeSetup {
@@ -337,16 +449,18 @@ fn shipped_weights_load_and_run() {
 
 #[test]
 fn fast_path_matches_candle() {
-    for (variant, comm) in [
-        (Variant::Marvin, Comm::Att),
-        (Variant::Gat, Comm::Mean),
-        (Variant::Gvin, Comm::Max),
-        (Variant::Nolstm, Comm::None),
+    for (variant, comm, retire) in [
+        (Variant::Marvin, Comm::Att, false),
+        (Variant::Marvin, Comm::Att, true),
+        (Variant::Gat, Comm::Mean, false),
+        (Variant::Gvin, Comm::Max, true),
+        (Variant::Nolstm, Comm::None, false),
     ] {
         let cfg = ModelConfig {
             variant,
             comm,
             seed: 21,
+            retire,
             ..ModelConfig::default()
         };
         let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
@@ -371,6 +485,7 @@ fn fast_path_matches_candle() {
         b.observe(&env, 1);
         let (sa, ma) = a.scores(&env, 0).unwrap();
         let (sb, mb) = b.scores(&env, 0).unwrap();
+        assert_eq!(sa.len(), 30 + usize::from(retire));
         for (x, y) in sa.iter().zip(&sb).chain(ma.iter().zip(&mb)) {
             assert!(
                 (x - y).abs() < 1e-4 * (1.0 + x.abs()),

@@ -154,3 +154,54 @@ fn resume_is_identical_to_an_uninterrupted_run() {
         );
     }
 }
+
+#[test]
+fn retire_head_fine_tunes_from_weights_without_it() {
+    // Weights without the head (as shipped before it existed) + --retire: every shared
+    // parameter is the init's, the head is new, and IL (teacher retirements are decisions) and
+    // RL (sampled retirements) both move it.
+    let dir = tempfile::tempdir().unwrap();
+    let plain = Marvin::new(
+        model::ModelConfig {
+            seed: 11,
+            ..model::ModelConfig::default()
+        },
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let init = dir.path().join("plain.safetensors");
+    model::save(&plain, &init, &[]).unwrap();
+    let head = |m: &Marvin| {
+        let w = model::weights::named(m, "ret.w").expect("a retire head");
+        w.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    // One epoch at learning rate 0 writes the initial network.
+    let mut cfg = config(Mode::Il, dir.path().join("zero"), 1);
+    cfg.init = Some(init.clone());
+    cfg.model.retire = true;
+    cfg.lr = 0.0;
+    train::train(&cfg, false, &ProgressBar::hidden()).expect("one epoch");
+    let (start, _) = model::load(&dir.path().join("zero/last.safetensors")).unwrap();
+    assert!(start.has_retire());
+    let shared = |m: &Marvin| -> Vec<f32> {
+        m.named_vars()
+            .iter()
+            .filter(|(n, _)| !n.starts_with("ret."))
+            .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    };
+    assert_eq!(shared(&start), params(&plain));
+    for mode in [Mode::Il, Mode::Rl] {
+        let mut cfg = config(mode, dir.path().join(format!("{mode:?}")), 4);
+        cfg.init = Some(init.clone());
+        cfg.model.retire = true;
+        train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+        let (after, _) = model::load(&cfg.out.join("last.safetensors")).unwrap();
+        let (a, b) = (head(&start), head(&after));
+        assert!(
+            a.iter().zip(&b).any(|(x, y)| x != y),
+            "{mode:?}: the retire head did not move"
+        );
+    }
+}

@@ -36,6 +36,10 @@ pub struct TrainArgs {
     /// Value iterations K.
     #[arg(long, default_value_t = 5)]
     iterations: usize,
+    /// Give the network a retire action (stay home while the rest of the fleet works); with
+    /// --init from weights without one, the head is added and the rest copied.
+    #[arg(long)]
+    retire: bool,
     /// Seed of everything (weights, batches, draws, sampling).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -94,6 +98,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             comm: a.comm,
             iterations: a.iterations,
             seed: a.seed,
+            retire: a.retire,
             ..ModelConfig::default()
         },
         seed: a.seed,

@@ -113,6 +113,7 @@ pub struct FastModel {
     cq: FLin,
     ck: FLin,
     cv: FLin,
+    ret: Option<FLin>,
 }
 
 /// Static per-graph inputs: W / max W, A (or binary adjacency), and which pairs attend.
@@ -160,6 +161,7 @@ impl FastModel {
             cq: mk(&m.cq)?,
             ck: mk(&m.ck)?,
             cv: mk(&m.cv)?,
+            ret: m.ret.as_ref().map(mk).transpose()?,
         })
     }
 
@@ -242,6 +244,7 @@ impl FastModel {
     }
 
     /// One decision: masked logits (−1e9 where `valid` is false) and the final encodings X^(K).
+    /// With a retire head the logits (and `valid`) have n + 1 entries, the retire action last.
     pub fn forward(
         &self,
         g: &FastGraph,
@@ -370,6 +373,18 @@ impl FastModel {
             }
         }
         let mut logits = self.dec.rows(&h, n);
+        if let Some(ret) = &self.ret {
+            let mut mean = [0.0f32; HIDDEN];
+            for row in h.chunks_exact(h_) {
+                for (m, &x) in mean.iter_mut().zip(row) {
+                    *m += x;
+                }
+            }
+            mean.iter_mut().for_each(|m| *m /= n.max(1) as f32);
+            let mut r = [0.0f32];
+            ret.row(&mean, &mut r);
+            logits.push(r[0]);
+        }
         for (l, &ok) in logits.iter_mut().zip(valid) {
             if !ok {
                 *l = -1e9;

@@ -25,7 +25,7 @@ pub mod weights;
 
 pub use fast::{FastGraph, FastModel};
 pub use learned::Learned;
-pub use policy::{MarvinPolicy, PolicyOptions};
+pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
 pub use weights::{load, load_bytes, save, save_bytes, to_bytes};
 
 use crate::env::graph::EnvGraph;
@@ -90,6 +90,12 @@ pub struct ModelConfig {
     pub channels: usize,
     /// Seed of the initial weights.
     pub seed: u64,
+    /// A "retire" action beside the segments: a linear head on the mean of X^(K) whose logit is
+    /// appended to the node logits (index n of a padded batch), so that an agent can stay home
+    /// when the rest of the fleet covers the work more cheaply. Off in weights files from before
+    /// it existed.
+    #[serde(default)]
+    pub retire: bool,
 }
 
 impl Default for ModelConfig {
@@ -101,6 +107,7 @@ impl Default for ModelConfig {
             hidden: HIDDEN,
             channels: CHANNELS,
             seed: 0,
+            retire: false,
         }
     }
 }
@@ -148,6 +155,8 @@ pub struct Marvin {
     pub(crate) cq: Lin,
     pub(crate) ck: Lin,
     pub(crate) cv: Lin,
+    /// The retire head (16 -> 1) when `config.retire`.
+    pub(crate) ret: Option<Lin>,
     dtype: DType,
     device: Device,
     /// Whether f32 batches use the fused kernel for g (off only to test it against candle).
@@ -179,6 +188,9 @@ pub struct GraphBatch {
     pub pair_bias: Tensor,
     /// W and A stacked as (B, 2, n, n) for the fused f32 kernel; `None` for other dtypes.
     statics: Option<Tensor>,
+    /// 1 / (real node count) on each graph's real nodes, 0 on padding, (B, n, 1): the weights
+    /// of the mean over nodes that the retire head reads.
+    node_mean: Tensor,
 }
 
 /// Per-graph model inputs computed once from the static graph (row-major n × n).
@@ -238,7 +250,8 @@ impl GraphInput {
 pub struct Forward {
     /// Final encodings X^(K), (B, n, 16).
     pub enc: Tensor,
-    /// Masked values (logits), (B, n): −1e9 where the node may not be chosen.
+    /// Masked values (logits), (B, n) or (B, n + 1) with the retire action last: −1e9 where the
+    /// choice is not allowed.
     pub logits: Tensor,
 }
 
@@ -326,6 +339,12 @@ impl Marvin {
         let cq = lin(CHANNELS, CHANNELS)?;
         let ck = lin(CHANNELS, CHANNELS)?;
         let cv = lin(CHANNELS, CHANNELS)?;
+        // Drawn last so that the other parameters are the same with or without the head.
+        let ret = if config.retire {
+            Some(lin(h, 1)?)
+        } else {
+            None
+        };
         let l1 = layers.pop();
         let l0 = layers.pop();
         let (Some(l0), Some(l1)) = (l0, l1) else {
@@ -346,6 +365,7 @@ impl Marvin {
             cq,
             ck,
             cv,
+            ret,
             dtype,
             device: device.clone(),
             fused: true,
@@ -394,7 +414,39 @@ impl Marvin {
             out.push((format!("lstm{i}.whh"), &l.whh));
             out.push((format!("lstm{i}.b"), &l.b));
         }
+        if let Some(l) = &self.ret {
+            out.push(("ret.w".into(), &l.w));
+            out.push(("ret.b".into(), &l.b));
+        }
         out
+    }
+
+    /// Copies every parameter of `other` whose name and shape this network shares (fine-tuning
+    /// weights trained without the retire head into a network with one); returns how many.
+    pub fn copy_shared(&self, other: &Marvin) -> Result<usize> {
+        let theirs: std::collections::HashMap<String, &Var> =
+            other.named_vars().into_iter().collect();
+        let mut copied = 0;
+        for (name, var) in self.named_vars() {
+            if let Some(src) = theirs.get(&name) {
+                if src.dims() == var.dims() {
+                    var.set(&src.as_tensor().to_dtype(self.dtype).map_err(model_err)?)
+                        .map_err(model_err)?;
+                    copied += 1;
+                }
+            }
+        }
+        Ok(copied)
+    }
+
+    /// Whether the network has the retire action.
+    pub fn has_retire(&self) -> bool {
+        self.ret.is_some()
+    }
+
+    /// Width of the logits a forward pass returns for a padded node count `n`.
+    pub fn choices(&self, n: usize) -> usize {
+        n + usize::from(self.has_retire())
     }
 
     /// Number of scalar parameters.
@@ -445,6 +497,13 @@ impl Marvin {
         } else {
             None
         };
+        let mut mean = vec![0.0f32; b * n];
+        for (k, g) in graphs.iter().enumerate() {
+            mean[k * n..k * n + g.n].fill(1.0 / g.n as f32);
+        }
+        let node_mean = Tensor::from_vec(mean, (b, n, 1), &self.device)
+            .and_then(|t| t.to_dtype(self.dtype))
+            .map_err(model_err)?;
         Ok(GraphBatch {
             b,
             n,
@@ -453,6 +512,7 @@ impl Marvin {
             adj,
             pair_bias: mk(bias)?,
             statics,
+            node_mean,
         })
     }
 
@@ -571,7 +631,8 @@ impl Marvin {
     /// One decision for every graph of the batch.
     ///
     /// `x` holds the observations (B, n, 10), `u` the aggregated messages (B, n, 16),
-    /// `choice_bias` 0 for selectable nodes and −1e9 elsewhere (B, n); `s1` the prepared static
+    /// `choice_bias` 0 for selectable nodes and −1e9 elsewhere (B, [`Self::choices`]`(n)`: the
+    /// last column is the retire action when the network has one); `s1` the prepared static
     /// pairs, or `None` for the chunked computation. `iterations` overrides K.
     pub fn forward(
         &self,
@@ -639,12 +700,18 @@ impl Marvin {
             };
             h = (h + delta)?;
         }
-        let logits = (self.dec.fwd(&h)?.squeeze(D::Minus1)? + choice_bias)?;
+        let mut logits = self.dec.fwd(&h)?.squeeze(D::Minus1)?;
+        if let Some(ret) = &self.ret {
+            let pooled = h.broadcast_mul(&gb.node_mean)?.sum(1)?; // (B, 16)
+            logits = Tensor::cat(&[&logits, &ret.fwd(&pooled)?], 1)?;
+        }
+        let logits = (logits + choice_bias)?;
         Ok(Forward { enc: h, logits })
     }
 }
 
-/// Builds the −1e9 / 0 choice bias of selectable nodes from a (B × n) flag list.
+/// Builds the −1e9 / 0 choice bias from a (B × width) flag list (width = n, or n + 1 with the
+/// retire column last).
 pub fn choice_bias(
     valid: &[bool],
     b: usize,

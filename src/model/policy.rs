@@ -86,8 +86,8 @@ impl MarvinPolicy {
         &self.model
     }
 
-    /// Scores of every segment for `agent` (masked logits; −1e9 where mapped) and the message it
-    /// would broadcast.
+    /// Scores of every segment for `agent` (masked logits; −1e9 where mapped; with a retire head
+    /// one more, the retire action, last) and the message it would broadcast.
     pub fn scores(&mut self, env: &Env<'_>, agent: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         if self.ep.is_none() {
             self.reset(env)?;
@@ -97,10 +97,10 @@ impl MarvinPolicy {
             unreachable!("reset creates the episode")
         };
         let n = ep.n;
+        let valid = choice_flags(env, agent, m.has_retire());
         if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
             env.observe_into(agent, &mut ep.obs);
             let u = fm.receive(&ep.msgs, agent, n);
-            let valid: Vec<bool> = (0..n).map(|v| !env.is_mapped(v)).collect();
             let (logits, enc) = fm.forward(fg, &ep.obs, &u, &valid, self.opts.iterations);
             return Ok((logits, fm.message(&enc, n)));
         }
@@ -124,8 +124,7 @@ impl MarvinPolicy {
             .and_then(|t| t.to_dtype(dt))
             .map_err(model_err)?;
         let u = m.receive(&msgs, &own).map_err(model_err)?;
-        let valid: Vec<bool> = (0..n).map(|v| !env.is_mapped(v)).collect();
-        let bias = choice_bias(&valid, 1, n, dt, &dev)?;
+        let bias = choice_bias(&valid, 1, valid.len(), dt, &dev)?;
         let out = m.forward(gb, ep.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
         let logits: Vec<f32> = out
             .logits
@@ -141,6 +140,23 @@ impl MarvinPolicy {
             .map_err(model_err)?;
         Ok((logits, msg))
     }
+}
+
+/// Whether `agent` may retire: only while another agent is still working, so that the fleet
+/// never stops with segments unmapped.
+pub fn may_retire(env: &Env<'_>, agent: usize) -> bool {
+    (0..env.agents()).any(|a| a != agent && !env.is_retired(a))
+}
+
+/// Which choices are open to `agent`: the segments not yet mapped, then (with a retire head)
+/// the retire action.
+pub fn choice_flags(env: &Env<'_>, agent: usize, retire: bool) -> Vec<bool> {
+    let n = env.graph().n;
+    let mut flags: Vec<bool> = (0..n).map(|v| !env.is_mapped(v)).collect();
+    if retire {
+        flags.push(may_retire(env, agent));
+    }
+    flags
 }
 
 /// Index of the largest score among `valid` ones (ties: lowest index).
@@ -229,13 +245,22 @@ impl Policy for MarvinPolicy {
 
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         let (scores, msg) = self.scores(env, agent)?;
+        let open = choice_flags(env, agent, self.model.has_retire());
         let pick = if self.opts.sample {
-            sample_valid(&scores, |v| !env.is_mapped(v), &mut self.rng)
+            sample_valid(&scores, |v| open[v], &mut self.rng)
         } else {
-            argmax_valid(&scores, |v| !env.is_mapped(v))
+            argmax_valid(&scores, |v| open[v])
         };
+        let n = env.graph().n;
+        let pick = pick.filter(|&v| v < n);
         if let Some(ep) = self.ep.as_mut() {
-            ep.pending = Some((agent, msg));
+            if pick.is_none() {
+                // A retiring agent makes no pass, so observe() is not called for it; it
+                // broadcasts now, as in training, and the fleet sees that it left.
+                ep.msgs[agent] = msg;
+            } else {
+                ep.pending = Some((agent, msg));
+            }
         }
         Ok(pick)
     }

@@ -333,6 +333,11 @@ impl Loop<'_> {
             policy.act(env, a)?
         };
         self.policy_s += t0.elapsed().as_secs_f64();
+        if choice.is_none() && env.unmapped_count() > 0 {
+            // The policy retired this vehicle: the fleet's policies must know it is gone (a
+            // learned policy never lets the last active vehicle retire).
+            env.retire(a);
+        }
         let ag = &self.agents[a];
         let (route, target_idx, state) = match choice {
             Some(target) if !env.is_mapped(target) => {

@@ -34,7 +34,7 @@ use indicatif::ProgressBar;
 use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rollout::{rollout, Ask, Slot};
+use rollout::{rollout, Ask, Slot, RETIRE};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -361,17 +361,23 @@ pub fn batch_rollout(
     let mut msgs = Tensor::zeros((b, agents, n, CHANNELS), dt, &dev).map_err(model_err)?;
     let mut acc = Tensor::zeros(b, dt, &dev).map_err(model_err)?;
     let mut decisions = 0usize;
-    let results = rollout(slots, |asks: &[Ask]| {
+    let retire = model.has_retire();
+    // Logit columns: the padded nodes, then the retire action (column n) if the network has one.
+    let w = model.choices(n);
+    let results = rollout(slots, retire, |asks: &[Ask]| {
         decisions += asks.len();
         let mut x = vec![0.0f32; b * n * NODE_FEATURES];
-        let mut valid = vec![false; b * n];
+        let mut valid = vec![false; b * w];
         let mut hot = vec![0.0f32; b * agents];
         let mut live = vec![0.0f32; b];
         for a in asks {
             let m = inputs[a.idx].n;
             x[a.idx * n * NODE_FEATURES..a.idx * n * NODE_FEATURES + m * NODE_FEATURES]
                 .copy_from_slice(&a.obs);
-            valid[a.idx * n..a.idx * n + m].copy_from_slice(&a.valid);
+            valid[a.idx * w..a.idx * w + m].copy_from_slice(&a.valid[..m]);
+            if retire {
+                valid[a.idx * w + n] = a.valid[m];
+            }
             hot[a.idx * agents + a.agent] = 1.0;
             live[a.idx] = 1.0;
         }
@@ -383,8 +389,9 @@ pub fn batch_rollout(
         let xt = t(x, &[b, n, NODE_FEATURES])?;
         let own = t(hot.clone(), &[b, agents])?;
         let u = model.receive(&msgs, &own).map_err(model_err)?;
-        let bias = choice_bias(&valid, b, n, dt, &dev)?;
+        let bias = choice_bias(&valid, b, w, dt, &dev)?;
         let out = model.forward(&gb, s1.as_ref(), &xt, &u, &bias, None)?;
+        let action = |col: usize| if col == n { RETIRE } else { col };
         let logp = log_softmax_last(&out.logits).map_err(model_err)?;
         let mut chosen = vec![0u32; b];
         let mut actions = Vec::with_capacity(asks.len());
@@ -395,13 +402,13 @@ pub fn batch_rollout(
                 .map_err(model_err)?;
             for a in asks {
                 let row = &probs[a.idx];
-                let total: f64 = (0..n)
-                    .filter(|&v| valid[a.idx * n + v])
+                let total: f64 = (0..w)
+                    .filter(|&v| valid[a.idx * w + v])
                     .map(|v| f64::from(row[v]))
                     .sum();
                 let mut r = rng.random::<f64>() * total;
                 let mut pick = None;
-                for v in (0..n).filter(|&v| valid[a.idx * n + v]) {
+                for v in (0..w).filter(|&v| valid[a.idx * w + v]) {
                     pick = Some(v);
                     r -= f64::from(row[v]);
                     if r < 0.0 {
@@ -412,14 +419,15 @@ pub fn batch_rollout(
                     message: "no selectable segment".into(),
                 })?;
                 chosen[a.idx] = v as u32;
-                actions.push(v);
+                actions.push(action(v));
             }
         } else {
             for a in asks {
                 let v = a.target.ok_or_else(|| Error::Model {
                     message: "teacher forcing without a teacher target".into(),
                 })?;
-                chosen[a.idx] = v as u32;
+                let col = if v == RETIRE { n } else { v };
+                chosen[a.idx] = col as u32;
                 actions.push(v);
             }
         }
@@ -670,7 +678,18 @@ pub fn train(cfg: &TrainConfig, resume: bool, progress: &ProgressBar) -> Result<
                         p.display()
                     )));
                 }
-                m
+                if cfg.model.retire && !m.has_retire() {
+                    // Fine-tuning weights trained without the retire head: every shared
+                    // parameter is copied, the new head starts from its seeded initialisation.
+                    let mut c = m.config.clone();
+                    c.retire = true;
+                    c.seed = cfg.model.seed;
+                    let fresh = Marvin::new(c, DType::F32, &Device::Cpu)?;
+                    fresh.copy_shared(&m)?;
+                    fresh
+                } else {
+                    m
+                }
             }
             None => Marvin::new(cfg.model.clone(), DType::F32, &Device::Cpu)?,
         };

@@ -5,6 +5,7 @@
 use crate::env::graph::EnvGraph;
 use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution, NODE_FEATURES};
 use crate::error::{Error, Result};
+use crate::model::{choice_flags, may_retire};
 use crate::policy::Policy;
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
@@ -29,11 +30,15 @@ pub struct Ask {
     pub agent: usize,
     /// Its observation, n × 10.
     pub obs: Vec<f32>,
-    /// Selectable segments (not yet mapped).
+    /// Selectable segments (not yet mapped), then, when the network has a retire head, whether
+    /// this agent may retire.
     pub valid: Vec<bool>,
-    /// The teacher's target, if teacher-forced.
+    /// The teacher's target, if teacher-forced ([`RETIRE`] when the teacher retires the agent).
     pub target: Option<usize>,
 }
+
+/// The retire action in [`Ask::target`] and in the answers of `decide`.
+pub const RETIRE: usize = usize::MAX;
 
 enum Event {
     Ask(Ask),
@@ -45,6 +50,7 @@ struct Remote {
     tx: Sender<Event>,
     rx: Receiver<usize>,
     teacher: Option<Vec<VecDeque<usize>>>,
+    retire: bool,
 }
 
 impl Policy for Remote {
@@ -64,7 +70,9 @@ impl Policy for Remote {
                 }
                 match next {
                     Some(v) => Some(v),
-                    // The teacher retires this agent: its tour is done.
+                    // The teacher retires this agent (its tour is done); a network with a
+                    // retire head is taught to do the same.
+                    None if self.retire && may_retire(env, agent) => Some(RETIRE),
                     None => return Ok(None),
                 }
             }
@@ -73,7 +81,7 @@ impl Policy for Remote {
         let n = env.graph().n;
         let mut obs = vec![0.0f32; n * NODE_FEATURES];
         env.observe_into(agent, &mut obs);
-        let valid = (0..n).map(|v| !env.is_mapped(v)).collect();
+        let valid = choice_flags(env, agent, self.retire);
         let gone = || Error::Model {
             message: "the trainer stopped answering".into(),
         };
@@ -87,14 +95,17 @@ impl Policy for Remote {
             }))
             .map_err(|_| gone())?;
         let a = self.rx.recv().map_err(|_| gone())?;
-        Ok(Some(a))
+        Ok((a != RETIRE).then_some(a))
     }
 }
 
 /// Runs every slot to the end (synchronous round-robin execution); `decide` gets all requests
-/// of one round, sorted by slot, and returns one target per request.
+/// of one round, sorted by slot, and returns one target (or [`RETIRE`]) per request. `retire`:
+/// the network has a retire action (its requests carry the retire flag, and teacher retirements
+/// become decisions to learn).
 pub fn rollout(
     slots: &[Slot<'_>],
+    retire: bool,
     mut decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
 ) -> Result<Vec<EpisodeResult>> {
     std::thread::scope(|s| {
@@ -112,6 +123,7 @@ pub fn rollout(
                     .teacher
                     .as_ref()
                     .map(|t| t.iter().map(|q| q.iter().copied().collect()).collect()),
+                retire,
             };
             let g = slot.graph;
             let setup = slot.setup.clone();
