@@ -87,7 +87,11 @@ fn imitation_lowers_the_loss() {
 
 #[test]
 fn reinforcement_changes_the_policy() {
-    for baseline in [train::Baseline::Batch, train::Baseline::Greedy] {
+    for baseline in [
+        train::Baseline::Batch,
+        train::Baseline::Greedy,
+        train::Baseline::Samples,
+    ] {
         reinforcement_moves(baseline);
     }
 }

@@ -58,8 +58,9 @@ pub struct TrainArgs {
     /// Gradient-norm clip (0 = none).
     #[arg(long, default_value_t = 1.0)]
     clip: f64,
-    /// RL: advantage against the batch mean (SPEC §6) or against the network's own greedy
-    /// rollout on the same instance (self-critical).
+    /// RL: advantage against the batch mean (SPEC §6), against the network's own greedy
+    /// rollout on the same instance (self-critical), or against the mean of the other sampled
+    /// rollouts of the same instance (`samples`: 5 rollouts per instance in each batch).
     #[arg(long, value_enum, default_value = "batch")]
     baseline: marvin::train::Baseline,
     /// Epochs between validations.

@@ -126,6 +126,8 @@ pub fn prepare(cfg: &ReportConfig, pool: &mut Pool, bar: &ProgressBar) -> Result
                     variant: s.variant,
                     comm: s.comm,
                     seed: cfg.seed,
+                    // As the shipped MARVIN weights are trained (models/README.md).
+                    retire: true,
                     ..ModelConfig::default()
                 },
                 seed: cfg.seed,

@@ -60,7 +60,15 @@ pub enum Baseline {
     /// REINFORCE), then normalised across the mini-batch: graphs of a batch differ in size,
     /// so against the batch mean the advantage mostly says "small graph", not "good route".
     Greedy,
+    /// Several sampled rollouts of each instance ([`SAMPLE_GROUP`] per graph and draw, so a
+    /// batch holds batch / SAMPLE_GROUP instances); each rollout's baseline is the mean cost of
+    /// the others of its group (Kool et al.'s "buy 4 REINFORCE samples, get a baseline for
+    /// free"): no extra greedy rollouts, and the instance's difficulty cancels out exactly.
+    Samples,
 }
+
+/// Rollouts per instance with [`Baseline::Samples`].
+pub const SAMPLE_GROUP: usize = 5;
 
 /// Everything that defines a training run; stored in `train.json` and in every checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -482,10 +490,11 @@ pub fn train_step(
             let base: Vec<f64> = match cfg.baseline {
                 Baseline::Batch => vec![cost_h; costs.len()],
                 Baseline::Greedy => greedy_costs(&st.model, slots)?,
+                Baseline::Samples => leave_one_out(&costs, SAMPLE_GROUP),
             };
             let diff: Vec<f64> = base.iter().zip(&costs).map(|(b, c)| b - c).collect();
             let mean = match cfg.baseline {
-                Baseline::Batch => 0.0,
+                Baseline::Batch | Baseline::Samples => 0.0,
                 Baseline::Greedy => diff.iter().sum::<f64>() / b,
             };
             let var = diff.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / b;
@@ -524,6 +533,20 @@ pub fn train_step(
     })
 }
 
+/// For consecutive groups of `group` costs, each one's baseline: the mean of the others of its
+/// group (its own cost where the group has one member).
+fn leave_one_out(costs: &[f64], group: usize) -> Vec<f64> {
+    costs
+        .chunks(group.max(1))
+        .flat_map(|g| {
+            let sum: f64 = g.iter().sum();
+            let k = g.len();
+            g.iter()
+                .map(move |&c| if k > 1 { (sum - c) / (k - 1) as f64 } else { c })
+        })
+        .collect()
+}
+
 /// Costs of the network's greedy rollouts on the slots' instances (no gradient), in parallel.
 fn greedy_costs(model: &Marvin, slots: &[Slot<'_>]) -> Result<Vec<f64>> {
     use rayon::prelude::*;
@@ -554,10 +577,21 @@ fn epoch_slots<'p>(
     let pool = p.graphs.len();
     let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 1));
     let b = cfg.batch.min(pool);
-    let picks = sample(&mut rng, pool, b).into_vec();
+    // With the sampled baseline, each instance (graph and draw) is rolled out SAMPLE_GROUP
+    // times in consecutive slots.
+    let group = if cfg.mode == Mode::Rl && cfg.baseline == Baseline::Samples {
+        SAMPLE_GROUP
+    } else {
+        1
+    };
+    let picks: Vec<usize> = sample(&mut rng, pool, b.div_ceil(group).min(pool))
+        .into_iter()
+        .flat_map(|i| std::iter::repeat_n(i, group))
+        .collect();
     let traffic = cfg.traffic.model();
-    let mut slots = Vec::with_capacity(b);
-    for (k, &i) in picks.iter().enumerate() {
+    let mut slots = Vec::with_capacity(picks.len());
+    for (slot, &i) in picks.iter().enumerate() {
+        let k = slot / group;
         let g = &p.graphs[i];
         let slot = match cfg.mode {
             Mode::Il => Slot {
@@ -850,4 +884,25 @@ fn provenance(
         v.push(("val_cost_h", format!("{x:.6}")));
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::leave_one_out;
+
+    #[test]
+    fn leave_one_out_baselines_are_the_other_samples_mean() {
+        let b = leave_one_out(&[1.0, 2.0, 6.0, 10.0, 4.0], 3);
+        assert_eq!(b, vec![4.0, 3.5, 1.5, 4.0, 10.0]);
+        // Within a group the advantages sum to zero: the instance's difficulty cancels.
+        let c = [3.0, 5.0, 1.0, 7.0];
+        let adv: f64 = leave_one_out(&c, 4)
+            .iter()
+            .zip(&c)
+            .map(|(b, c)| b - c)
+            .sum();
+        assert!(adv.abs() < 1e-12);
+        // A single sample is its own baseline (no signal rather than a wrong one).
+        assert_eq!(leave_one_out(&[2.5], 5), vec![2.5]);
+    }
 }
