@@ -283,7 +283,24 @@ fn retire_never_strands_the_fleet() {
             assert!((r.gini - (1.0 - 1.0 / agents as f64)).abs() < 1e-9);
         }
     }
-    // And one that never wants to: every agent works, as without the head.
+    // Retiring switched off (scenario `[policy] retire = false`): every agent works.
+    let mut p = MarvinPolicy::new(
+        m.clone(),
+        PolicyOptions {
+            retire: false,
+            ..PolicyOptions::default()
+        },
+    );
+    let r = Env::new(&g, setup(&g, 3, 4))
+        .unwrap()
+        .run(&mut p, Execution::Async)
+        .unwrap();
+    assert!(
+        r.agent_times_s.iter().all(|&t| t > 0.0),
+        "{:?}",
+        r.agent_times_s
+    );
+    // And a head that never wants to: every agent works, as without the head.
     b.set(&Tensor::new(&[-50.0f32], &Device::Cpu).unwrap())
         .unwrap();
     let mut p = MarvinPolicy::new(m.clone(), PolicyOptions::default());

@@ -231,14 +231,23 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
     require_venv();
     let dir = tempfile::tempdir().expect("tempdir");
     // Any weights file works as `name = "marvin"`; a seeded fresh network keeps the test
-    // independent of what models/ ships.
+    // independent of what models/ ships. Its retire head always wants to retire: the first
+    // vehicle to decide stays home, the other (which may not retire) maps everything, under
+    // both traffic models.
     let w = dir.path().join("w.safetensors");
     let m = marvin::model::Marvin::new(
-        marvin::model::ModelConfig::default(),
+        marvin::model::ModelConfig {
+            retire: true,
+            ..marvin::model::ModelConfig::default()
+        },
         candle_core::DType::F32,
         &candle_core::Device::Cpu,
     )
     .expect("network");
+    marvin::model::weights::named(&m, "ret.b")
+        .expect("retire head")
+        .set(&candle_core::Tensor::new(&[50.0f32], &candle_core::Device::Cpu).expect("tensor"))
+        .expect("set");
     marvin::model::save(&m, &w, &[]).expect("save weights");
     let sc = small_scenario(dir.path(), "");
     let mut text = std::fs::read_to_string(&sc).expect("read");
@@ -261,6 +270,9 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
         assert_eq!(s["policy"], "marvin");
         assert_eq!(s["traffic"], traffic);
         assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
+        // Two vehicles, one of them home all along.
+        let gini = s["gini"].as_f64().expect("gini");
+        assert!((gini - 0.5).abs() < 1e-6, "{traffic}: gini {gini}");
         outs.push(out);
     }
     let md = dir.path().join("cmp.md");

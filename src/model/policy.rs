@@ -25,6 +25,9 @@ pub struct PolicyOptions {
     pub seed: u64,
     /// Use the hand-written f32 path ([`FastModel`]) instead of candle.
     pub fast: bool,
+    /// Let the network retire agents (when it has a retire head). Off keeps every vehicle
+    /// working: more fleet hours, an earlier finish.
+    pub retire: bool,
 }
 
 impl Default for PolicyOptions {
@@ -35,6 +38,7 @@ impl Default for PolicyOptions {
             sample: false,
             seed: 0,
             fast: true,
+            retire: true,
         }
     }
 }
@@ -86,18 +90,28 @@ impl MarvinPolicy {
         &self.model
     }
 
+    /// The open choices of `agent` in the network's logit layout (the retire column, if the
+    /// network has one, closed when retiring is switched off).
+    fn choices(&self, env: &Env<'_>, agent: usize) -> Vec<bool> {
+        let mut flags = choice_flags(env, agent, self.model.has_retire());
+        if self.model.has_retire() && !self.opts.retire {
+            flags[env.graph().n] = false;
+        }
+        flags
+    }
+
     /// Scores of every segment for `agent` (masked logits; −1e9 where mapped; with a retire head
     /// one more, the retire action, last) and the message it would broadcast.
     pub fn scores(&mut self, env: &Env<'_>, agent: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         if self.ep.is_none() {
             self.reset(env)?;
         }
+        let valid = self.choices(env, agent);
         let m = &self.model;
         let Some(ep) = self.ep.as_mut() else {
             unreachable!("reset creates the episode")
         };
         let n = ep.n;
-        let valid = choice_flags(env, agent, m.has_retire());
         if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
             env.observe_into(agent, &mut ep.obs);
             let u = fm.receive(&ep.msgs, agent, n);
@@ -245,7 +259,7 @@ impl Policy for MarvinPolicy {
 
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         let (scores, msg) = self.scores(env, agent)?;
-        let open = choice_flags(env, agent, self.model.has_retire());
+        let open = self.choices(env, agent);
         let pick = if self.opts.sample {
             sample_valid(&scores, |v| open[v], &mut self.rng)
         } else {

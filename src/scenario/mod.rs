@@ -243,6 +243,14 @@ pub struct PolicySpec {
     pub name: String,
     /// Trained weights (for learned policies), relative to the scenario file.
     pub weights: Option<PathBuf>,
+    /// Whether a learned policy may keep vehicles home (default true: the fleet-hours
+    /// objective); false makes every vehicle work, which finishes sooner.
+    #[serde(default = "default_retire")]
+    pub retire: bool,
+}
+
+fn default_retire() -> bool {
+    true
 }
 
 fn default_policy() -> String {
@@ -254,6 +262,7 @@ impl Default for PolicySpec {
         PolicySpec {
             name: default_policy(),
             weights: None,
+            retire: true,
         }
     }
 }
@@ -384,6 +393,7 @@ impl Scenario {
             crate::model::PolicyOptions {
                 name: name.to_string(),
                 seed: self.seed,
+                retire: self.policy.retire,
                 ..crate::model::PolicyOptions::default()
             },
         )))

@@ -438,6 +438,14 @@ impl Loop<'_> {
             });
             self.done_passes += 1;
             let route = self.decide(env, policy, a, vec![s], now)?;
+            if self.agents[a].heading_home && route.len() == 1 {
+                // Retired before it left: it stays parked at its start and is never inserted,
+                // so it costs nothing, as in the environment.
+                let ag = &mut self.agents[a];
+                ag.state = State::Home;
+                ag.end_time = Some(now);
+                continue;
+            }
             self.insert(a, route, now)?;
         }
         self.record_coverage(env, now);
