@@ -175,14 +175,30 @@ fn whole_forward_gradient_matches_finite_differences() {
         &dev,
     )
     .unwrap();
+    let names = ["lstm0.wih", "lstm1.whh", "enc.w", "q.w", "dec.w"];
+    check_choice_grads(&m, &gb, &s1, [&x, &u, &bias], 2, &names, &mut rng);
+}
+
+/// Finite-difference checks of the log-probability of choice `col` (K = 2) with respect to the
+/// named parameters; `inputs` are the observations, the messages and the choice bias.
+fn check_choice_grads(
+    m: &Marvin,
+    gb: &model::GraphBatch,
+    s1: &Option<Tensor>,
+    inputs: [&Tensor; 3],
+    col: usize,
+    names: &[&str],
+    rng: &mut ChaCha8Rng,
+) {
+    let [x, u, bias] = inputs;
     let f = || {
-        let out = m.forward(&gb, s1.as_ref(), &x, &u, &bias, Some(2)).unwrap();
+        let out = m.forward(gb, s1.as_ref(), x, u, bias, Some(2)).unwrap();
         let lp = model::log_softmax_last(&out.logits).unwrap();
-        lp.narrow(1, 2, 1).unwrap().sum_all().unwrap()
+        lp.narrow(1, col, 1).unwrap().sum_all().unwrap()
     };
-    for name in ["lstm0.wih", "lstm1.whh", "enc.w", "q.w", "dec.w"] {
-        let v = model::weights::named(&m, name).expect("param");
-        check_grad(&v, &f, 5, &mut rng);
+    for name in names {
+        let v = model::weights::named(m, name).expect("param");
+        check_grad(&v, &f, 5, rng);
     }
 }
 
@@ -232,15 +248,8 @@ fn retire_head_gradient_matches_finite_differences() {
         (batched - alone).abs() < 1e-9,
         "retire logit {batched} batched vs {alone} alone"
     );
-    let f = || {
-        let out = m.forward(&gb, s1.as_ref(), &x, &u, &bias, Some(2)).unwrap();
-        let lp = model::log_softmax_last(&out.logits).unwrap();
-        lp.narrow(1, 7, 1).unwrap().sum_all().unwrap()
-    };
-    for name in ["ret.w", "ret.b", "dec.w", "lstm1.wih", "enc.w"] {
-        let v = model::weights::named(&m, name).expect("param");
-        check_grad(&v, &f, 5, &mut rng);
-    }
+    let names = ["ret.w", "ret.b", "dec.w", "lstm1.wih", "enc.w"];
+    check_choice_grads(&m, &gb, &s1, [&x, &u, &bias], 7, &names, &mut rng);
 }
 
 #[test]
