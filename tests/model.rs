@@ -292,36 +292,27 @@ fn retire_never_strands_the_fleet() {
             assert!((r.gini - (1.0 - 1.0 / agents as f64)).abs() < 1e-9);
         }
     }
-    // Retiring switched off (scenario `[policy] retire = false`): every agent works.
-    let mut p = MarvinPolicy::new(
-        m.clone(),
-        PolicyOptions {
-            retire: false,
-            ..PolicyOptions::default()
-        },
-    );
-    let r = Env::new(&g, setup(&g, 3, 4))
-        .unwrap()
-        .run(&mut p, Execution::Async)
-        .unwrap();
-    assert!(
-        r.agent_times_s.iter().all(|&t| t > 0.0),
-        "{:?}",
-        r.agent_times_s
-    );
-    // And a head that never wants to: every agent works, as without the head.
+    // Every agent works with retiring switched off (scenario `[policy] retire = false`), and
+    // with a head that never wants to retire, as without the head.
+    let all_work = |opts: PolicyOptions| {
+        let mut p = MarvinPolicy::new(m.clone(), opts);
+        let r = Env::new(&g, setup(&g, 3, 4))
+            .unwrap()
+            .run(&mut p, Execution::Async)
+            .unwrap();
+        assert!(
+            r.agent_times_s.iter().all(|&t| t > 0.0),
+            "{:?}",
+            r.agent_times_s
+        );
+    };
+    all_work(PolicyOptions {
+        retire: false,
+        ..PolicyOptions::default()
+    });
     b.set(&Tensor::new(&[-50.0f32], &Device::Cpu).unwrap())
         .unwrap();
-    let mut p = MarvinPolicy::new(m.clone(), PolicyOptions::default());
-    let r = Env::new(&g, setup(&g, 3, 4))
-        .unwrap()
-        .run(&mut p, Execution::Async)
-        .unwrap();
-    assert!(
-        r.agent_times_s.iter().all(|&t| t > 0.0),
-        "{:?}",
-        r.agent_times_s
-    );
+    all_work(PolicyOptions::default());
 }
 
 fn setup(g: &EnvGraph, agents: usize, seed: u64) -> EpisodeSetup {
