@@ -2,34 +2,13 @@
 //! finite numbers, the report and its HTML page are assembled, learned methods without weights
 //! are listed as such, and a second run resumes every experiment instead of running it again.
 
+mod common;
+
+use common::tiny_dataset;
 use indicatif::ProgressBar;
-use marvin::dataset::{self, GenerateParams};
 use marvin::report::{self, ReportConfig, EXPERIMENTS};
 use serde_json::Value;
 use std::path::Path;
-
-fn tiny_dataset(nets: &Path, out: &Path) {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
-    for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
-        std::fs::copy(
-            src.join(format!("{c}.osm.pbf")),
-            nets.join(format!("{c}.osm.pbf")),
-        )
-        .expect("copy");
-    }
-    let params = GenerateParams {
-        networks: nets.to_path_buf(),
-        train_graphs: 16,
-        max_size: 14,
-        test_cities: vec!["aberdeen".into()],
-        test_graphs: 4,
-        test_buckets: vec![25],
-        seed: 5,
-        ..GenerateParams::default()
-    };
-    let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
-    dataset::write(out, &ds).expect("writes");
-}
 
 fn read_json(p: &Path) -> Value {
     let bytes = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));

@@ -1,8 +1,9 @@
 //! Training on a tiny generated dataset: IL lowers the loss, RL changes the policy, and a
 //! resumed run is bit-identical to an uninterrupted one.
 
+mod common;
+
 use indicatif::ProgressBar;
-use marvin::dataset::{self, GenerateParams};
 use marvin::model::{self, Marvin};
 use marvin::train::{self, Mode, TrainConfig};
 use std::path::{Path, PathBuf};
@@ -13,27 +14,8 @@ fn dataset_dir() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let nets = tempfile::tempdir().expect("tempdir");
-        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
-        for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
-            std::fs::copy(
-                src.join(format!("{c}.osm.pbf")),
-                nets.path().join(format!("{c}.osm.pbf")),
-            )
-            .expect("copy");
-        }
-        let params = GenerateParams {
-            networks: nets.path().to_path_buf(),
-            train_graphs: 16,
-            max_size: 14,
-            test_cities: vec!["aberdeen".into()],
-            test_graphs: 4,
-            test_buckets: vec![25],
-            seed: 5,
-            ..GenerateParams::default()
-        };
-        let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
         let out = tempfile::tempdir().expect("tempdir");
-        dataset::write(out.path(), &ds).expect("writes");
+        common::tiny_dataset(nets.path(), out.path());
         out
     })
     .path()

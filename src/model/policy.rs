@@ -103,10 +103,20 @@ impl MarvinPolicy {
     /// Scores of every segment for `agent` (masked logits; −1e9 where mapped; with a retire head
     /// one more, the retire action, last) and the message it would broadcast.
     pub fn scores(&mut self, env: &Env<'_>, agent: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let valid = self.choices(env, agent);
+        self.scores_for(env, agent, &valid)
+    }
+
+    /// [`Self::scores`] with the open choices already known.
+    fn scores_for(
+        &mut self,
+        env: &Env<'_>,
+        agent: usize,
+        valid: &[bool],
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
         if self.ep.is_none() {
             self.reset(env)?;
         }
-        let valid = self.choices(env, agent);
         let m = &self.model;
         let Some(ep) = self.ep.as_mut() else {
             unreachable!("reset creates the episode")
@@ -115,7 +125,7 @@ impl MarvinPolicy {
         if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
             env.observe_into(agent, &mut ep.obs);
             let u = fm.receive(&ep.msgs, agent, n);
-            let (logits, enc) = fm.forward(fg, &ep.obs, &u, &valid, self.opts.iterations);
+            let (logits, enc) = fm.forward(fg, &ep.obs, &u, valid, self.opts.iterations);
             return Ok((logits, fm.message(&enc, n)));
         }
         let Some(gb) = ep.gb.as_ref() else {
@@ -138,7 +148,7 @@ impl MarvinPolicy {
             .and_then(|t| t.to_dtype(dt))
             .map_err(model_err)?;
         let u = m.receive(&msgs, &own).map_err(model_err)?;
-        let bias = choice_bias(&valid, 1, valid.len(), dt, &dev)?;
+        let bias = choice_bias(valid, 1, valid.len(), dt, &dev)?;
         let out = m.forward(gb, ep.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
         let logits: Vec<f32> = out
             .logits
@@ -258,8 +268,8 @@ impl Policy for MarvinPolicy {
     }
 
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
-        let (scores, msg) = self.scores(env, agent)?;
         let open = self.choices(env, agent);
+        let (scores, msg) = self.scores_for(env, agent, &open)?;
         let pick = if self.opts.sample {
             sample_valid(&scores, |v| open[v], &mut self.rng)
         } else {

@@ -1,0 +1,30 @@
+//! Helpers shared by several test binaries.
+
+use indicatif::ProgressBar;
+use marvin::dataset::{self, GenerateParams};
+use std::path::Path;
+
+/// A tiny dataset in `out` from three shipped extracts copied into `nets`: 16 training graphs
+/// of at most 14 segments, 4 test graphs of the held-out Aberdeen.
+pub fn tiny_dataset(nets: &Path, out: &Path) {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
+    for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
+        std::fs::copy(
+            src.join(format!("{c}.osm.pbf")),
+            nets.join(format!("{c}.osm.pbf")),
+        )
+        .expect("copy");
+    }
+    let params = GenerateParams {
+        networks: nets.to_path_buf(),
+        train_graphs: 16,
+        max_size: 14,
+        test_cities: vec!["aberdeen".into()],
+        test_graphs: 4,
+        test_buckets: vec![25],
+        seed: 5,
+        ..GenerateParams::default()
+    };
+    let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
+    dataset::write(out, &ds).expect("writes");
+}
