@@ -97,7 +97,7 @@ fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
 }
 
 /// Pops the next target of a queue that is not yet mapped.
-fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
+pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
     while let Some(v) = q.pop_front() {
         if !env.is_mapped(v) {
             return Some(v);

@@ -7,7 +7,7 @@
 
 mod baselines;
 
-pub use baselines::{oracle_instance, Greedy, Oracle, RandomPolicy, Replan};
+pub use baselines::{next_unmapped, oracle_instance, Greedy, Oracle, RandomPolicy, Replan};
 
 use crate::env::Env;
 use crate::error::{Error, Result};

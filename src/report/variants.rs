@@ -259,13 +259,10 @@ impl Policy for Forced {
         self.inner.reset(env)
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
-        let mut target = None;
-        while let Some(v) = self.teacher.get_mut(agent).and_then(VecDeque::pop_front) {
-            if !env.is_mapped(v) {
-                target = Some(v);
-                break;
-            }
-        }
+        let target = self
+            .teacher
+            .get_mut(agent)
+            .and_then(|q| crate::policy::next_unmapped(env, q));
         let Some(t) = target else {
             // The teacher's tour is done: the agent retires, as in imitation training.
             return Ok(None);

@@ -6,7 +6,7 @@ use crate::env::graph::EnvGraph;
 use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution, NODE_FEATURES};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
-use crate::policy::Policy;
+use crate::policy::{next_unmapped, Policy};
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
 
@@ -60,15 +60,7 @@ impl Policy for Remote {
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         let target = match self.teacher.as_mut() {
             Some(t) => {
-                let q = &mut t[agent];
-                let mut next = None;
-                while let Some(v) = q.pop_front() {
-                    if !env.is_mapped(v) {
-                        next = Some(v);
-                        break;
-                    }
-                }
-                match next {
+                match next_unmapped(env, &mut t[agent]) {
                     Some(v) => Some(v),
                     // The teacher retires this agent (its tour is done); a network with a
                     // retire head is taught to do the same.
