@@ -315,6 +315,75 @@ fn retire_never_strands_the_fleet() {
     all_work(PolicyOptions::default());
 }
 
+/// Counts the retirements a policy decides.
+struct Retirements {
+    inner: MarvinPolicy,
+    count: usize,
+}
+
+impl Policy for Retirements {
+    fn name(&self) -> &str {
+        "retirements"
+    }
+    fn reset(&mut self, env: &Env<'_>) -> marvin::error::Result<()> {
+        self.inner.reset(env)
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> marvin::error::Result<Option<usize>> {
+        let a = self.inner.act(env, agent)?;
+        self.count += usize::from(a.is_none());
+        Ok(a)
+    }
+    fn observe(&mut self, env: &Env<'_>, agent: usize) {
+        self.inner.observe(env, agent);
+    }
+}
+
+#[test]
+fn best_of_samples_drives_its_cheapest_sample_retirements_included() {
+    // A retire head that often retires: the replay must retire where the sample did, so the
+    // driven cost is exactly the cheapest of the same sampled rollouts.
+    let cfg = ModelConfig {
+        seed: 13,
+        retire: true,
+        ..ModelConfig::default()
+    };
+    let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
+    model::weights::named(&m, "ret.b")
+        .expect("ret.b")
+        .set(&Tensor::new(&[1.0f32], &Device::Cpu).unwrap())
+        .unwrap();
+    let g = ring(20, 5);
+    let mut retired = 0;
+    for seed in 0..6 {
+        let env = Env::new(&g, setup(&g, 3, seed)).unwrap();
+        let opts = PolicyOptions {
+            sample: true,
+            seed,
+            ..PolicyOptions::default()
+        };
+        let mut p = Retirements {
+            inner: MarvinPolicy::new(m.clone(), opts.clone()),
+            count: 0,
+        };
+        let runs: Vec<_> = (0..8)
+            .map(|_| {
+                p.count = 0;
+                let r = env.clone().run(&mut p, Execution::Async).unwrap();
+                (r.cost_h, p.count)
+            })
+            .collect();
+        let best = runs.iter().min_by(|a, b| a.0.total_cmp(&b.0)).unwrap();
+        retired += best.1;
+        let mut b = model::learned::BestOfSamples::new(MarvinPolicy::new(m.clone(), opts), 8);
+        let r = env.run(&mut b, Execution::Async).unwrap();
+        assert_eq!(r.cost_h, best.0, "seed {seed}");
+    }
+    assert!(
+        retired > 0,
+        "no best sample retired an agent: retirements are not covered"
+    );
+}
+
 fn setup(g: &EnvGraph, agents: usize, seed: u64) -> EpisodeSetup {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     EpisodeSetup {

@@ -89,10 +89,10 @@ impl Learned {
     }
 }
 
-/// Records the decisions of a policy.
+/// Records the decisions of a policy (`None`: the agent retired).
 struct Recorder<'p> {
     inner: &'p mut MarvinPolicy,
-    log: Vec<VecDeque<usize>>,
+    log: Vec<VecDeque<Option<usize>>>,
 }
 
 impl Policy for Recorder<'_> {
@@ -105,9 +105,7 @@ impl Policy for Recorder<'_> {
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         let a = self.inner.act(env, agent)?;
-        if let Some(v) = a {
-            self.log[agent].push_back(v);
-        }
+        self.log[agent].push_back(a);
         Ok(a)
     }
     fn observe(&mut self, env: &Env<'_>, agent: usize) {
@@ -121,7 +119,7 @@ impl Policy for Recorder<'_> {
 pub struct BestOfSamples {
     inner: MarvinPolicy,
     samples: usize,
-    plan: Vec<VecDeque<usize>>,
+    plan: Vec<VecDeque<Option<usize>>>,
 }
 
 impl BestOfSamples {
@@ -140,7 +138,7 @@ impl Policy for BestOfSamples {
         self.inner.name()
     }
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
-        let mut best: Option<(f64, Vec<VecDeque<usize>>)> = None;
+        let mut best: Option<(f64, Vec<VecDeque<Option<usize>>>)> = None;
         for _ in 0..self.samples.max(1) {
             let mut rec = Recorder {
                 inner: &mut self.inner,
@@ -155,9 +153,11 @@ impl Policy for BestOfSamples {
         self.inner.reset(env)
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
-        while let Some(v) = self.plan.get_mut(agent).and_then(VecDeque::pop_front) {
-            if !env.is_mapped(v) {
-                return Ok(Some(v));
+        while let Some(d) = self.plan.get_mut(agent).and_then(VecDeque::pop_front) {
+            match d {
+                Some(v) if env.is_mapped(v) => {}
+                // A retirement is replayed too: the network would otherwise be asked again.
+                d => return Ok(d),
             }
         }
         // The replay ran out (it cannot on the same draws): finish greedily by the network.
