@@ -103,7 +103,7 @@ fn reinforcement_moves(baseline: train::Baseline) {
 
 #[test]
 fn resume_is_identical_to_an_uninterrupted_run() {
-    for mode in [Mode::Il, Mode::Rl] {
+    for mode in [Mode::Il, Mode::Rl, Mode::Dagger] {
         let straight = tempfile::tempdir().unwrap();
         train::train(
             &config(mode, straight.path().to_path_buf(), 4),
@@ -190,4 +190,63 @@ fn retire_head_fine_tunes_from_weights_without_it() {
             "{mode:?}: the retire head did not move"
         );
     }
+}
+
+#[test]
+fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
+    // A trainee that always does what the DAgger expert says drives exactly the re-planning
+    // solver's episode: the expert keeps its plan while followed (retirements included).
+    use marvin::env::{graph::EnvGraph, passes::PassDist, EpisodeSetup, Execution};
+    use marvin::policy::Replan;
+    use marvin::train::rollout::{rollout, Slot, Teacher, RETIRE};
+    use rand::SeedableRng;
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let traffic = marvin::traffic::MacroModel::default();
+    let graphs: Vec<EnvGraph> = ds.train.iter().map(EnvGraph::from_record).collect();
+    let slots: Vec<Slot<'_>> = graphs
+        .iter()
+        .enumerate()
+        .map(|(i, g)| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
+            Slot {
+                graph: g,
+                setup: EpisodeSetup::draw(g, 2, PassDist::Uniform(3), &traffic, &mut rng).unwrap(),
+                teacher: Teacher::Replan {
+                    seed: 40 + i as u64,
+                },
+            }
+        })
+        .collect();
+    let mut retired = 0;
+    let followed = rollout(&slots, true, |asks| {
+        Ok(asks
+            .iter()
+            .map(|a| {
+                let t = a.target.expect("the expert labels every decision");
+                retired += usize::from(t == RETIRE);
+                t
+            })
+            .collect())
+    })
+    .unwrap();
+    assert!(retired > 0, "no retirement was exercised");
+    for (i, (slot, r)) in slots.iter().zip(&followed).enumerate() {
+        let env = marvin::env::Env::new(slot.graph, slot.setup.clone()).unwrap();
+        let own = env
+            .run(&mut Replan::new(40 + i as u64), Execution::Sync)
+            .unwrap();
+        assert_eq!(r.cost_h, own.cost_h, "graph {i}");
+    }
+}
+
+#[test]
+fn dagger_lowers_the_loss_on_the_experts_labels() {
+    let run = tempfile::tempdir().unwrap();
+    let mut cfg = config(Mode::Dagger, run.path().to_path_buf(), 24);
+    cfg.model.retire = true;
+    let s = train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+    let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
+    let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
+    assert!(last < first * 0.9, "loss per decision {first} -> {last}");
+    assert!(s.metrics.iter().all(|m| m.train_cost_h > 0.0));
 }

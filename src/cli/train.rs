@@ -9,7 +9,8 @@ use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// il: imitate the oracle; rl: REINFORCE.
+    /// il: imitate the oracle; rl: REINFORCE; dagger: imitate the re-planning solver, re-solved
+    /// at every decision, on the network's own states.
     #[arg(long, value_enum)]
     mode: Mode,
     /// Dataset folder (from `marvin dataset generate`); the IL cache is written there.
@@ -262,16 +263,20 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
                 .map(|g| marvin::train::rollout::Slot {
                     graph: g,
                     setup: setup(g),
-                    teacher: (mode == Mode::Il).then(|| {
-                        (0..2)
-                            .map(|a| {
-                                (0..g.n)
-                                    .filter(|v| v % 2 == a)
-                                    .flat_map(|v| [v, v])
-                                    .collect()
-                            })
-                            .collect()
-                    }),
+                    teacher: if mode == Mode::Il {
+                        marvin::train::rollout::Teacher::Tours(
+                            (0..2)
+                                .map(|a| {
+                                    (0..g.n)
+                                        .filter(|v| v % 2 == a)
+                                        .flat_map(|v| [v, v])
+                                        .collect()
+                                })
+                                .collect(),
+                        )
+                    } else {
+                        marvin::train::rollout::Teacher::None
+                    },
                 })
                 .collect();
             let refs: Vec<_> = inputs.iter().collect();

@@ -180,6 +180,15 @@ impl Replan {
         self.plans
     }
 
+    /// Drops the current plan, so that the next decision plans afresh from the current state
+    /// over the agents still working (when someone else drove the fleet off the plan).
+    pub fn forget(&mut self, env: &Env<'_>) {
+        for q in &mut self.tours {
+            q.clear();
+        }
+        self.active = (0..env.agents()).map(|a| !env.is_retired(a)).collect();
+    }
+
     fn plan(&mut self, env: &Env<'_>) -> Result<()> {
         let (cost, cycle) = match &self.cost {
             Some(c) => c.clone(),

@@ -1,7 +1,8 @@
 //! Training of SPEC §6: imitation of the oracle (teacher forcing, cross-entropy of the oracle's
 //! next target summed over the rollout, averaged over the batch) and REINFORCE (reward = −total
 //! cost normalised across the mini-batch, gradients through the messages, gradient-norm
-//! clipping). Adam, lr decayed ×0.1 every 2000 epochs by default.
+//! clipping); and DAgger, imitation of the re-planning solver on the network's own states.
+//! Adam, lr decayed ×0.1 every 2000 epochs by default.
 //!
 //! An epoch is one batch of `batch` training graphs, as in the paper. The graphs of epoch e and
 //! every random choice in it come from generators seeded by (seed, e), so a run resumed from a
@@ -34,7 +35,7 @@ use indicatif::ProgressBar;
 use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rollout::{rollout, Ask, Slot, RETIRE};
+use rollout::{rollout, Ask, Slot, Teacher, RETIRE};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -47,6 +48,11 @@ pub enum Mode {
     Il,
     /// REINFORCE.
     Rl,
+    /// Imitation of the re-planning solver on the network's own states (DAgger, Ross et al.
+    /// 2011): the network drives greedily, and at every decision the solver, re-solved from the
+    /// current state with only what the fleet knows, says what it would do. Unlike the oracle's
+    /// next target, that label is a function of the observation, so it can be learned exactly.
+    Dagger,
 }
 
 /// What REINFORCE's advantage is measured against.
@@ -351,15 +357,17 @@ pub struct StepOutcome {
 }
 
 /// Runs one batch of episodes through the network. IL: teacher-forced, returns the summed
-/// cross-entropy per slot; RL: sampled, returns the summed log-probability per slot. Both as a
-/// (B,) tensor, with the episodes' results.
+/// cross-entropy per slot; RL: sampled, returns the summed log-probability per slot; DAgger:
+/// greedy, returns the summed cross-entropy of the expert's labels per slot. All as a (B,)
+/// tensor, with the episodes' results and the number of decisions that count.
 pub fn batch_rollout(
     model: &Marvin,
     slots: &[Slot<'_>],
     inputs: &[&GraphInput],
     rng: &mut ChaCha8Rng,
-    sample_actions: bool,
+    mode: Mode,
 ) -> Result<(Tensor, Vec<crate::env::EpisodeResult>, usize)> {
+    let sample_actions = mode == Mode::Rl;
     let dev = model.device().clone();
     let dt = model.dtype();
     let gb = model.batch(inputs)?;
@@ -373,7 +381,10 @@ pub fn batch_rollout(
     // Logit columns: the padded nodes, then the retire action (column n) if the network has one.
     let w = model.choices(n);
     let results = rollout(slots, retire, |asks: &[Ask]| {
-        decisions += asks.len();
+        decisions += match mode {
+            Mode::Dagger => asks.iter().filter(|a| a.target.is_some()).count(),
+            Mode::Il | Mode::Rl => asks.len(),
+        };
         let mut x = vec![0.0f32; b * n * NODE_FEATURES];
         let mut valid = vec![false; b * w];
         let mut hot = vec![0.0f32; b * agents];
@@ -387,7 +398,12 @@ pub fn batch_rollout(
                 valid[a.idx * w + n] = a.valid[m];
             }
             hot[a.idx * agents + a.agent] = 1.0;
-            live[a.idx] = 1.0;
+            // An unlabelled DAgger decision drives but teaches nothing.
+            live[a.idx] = if mode == Mode::Dagger && a.target.is_none() {
+                0.0
+            } else {
+                1.0
+            };
         }
         let t = |v: Vec<f32>, shape: &[usize]| {
             Tensor::from_vec(v, shape, &dev)
@@ -428,6 +444,23 @@ pub fn batch_rollout(
                 })?;
                 chosen[a.idx] = v as u32;
                 actions.push(action(v));
+            }
+        } else if mode == Mode::Dagger {
+            let scores: Vec<Vec<f32>> = out
+                .logits
+                .to_dtype(DType::F32)
+                .and_then(|l| l.to_vec2())
+                .map_err(model_err)?;
+            for a in asks {
+                let row = &scores[a.idx];
+                let best = (0..w)
+                    .filter(|&v| valid[a.idx * w + v])
+                    .max_by(|&x, &y| row[x].total_cmp(&row[y]).then(y.cmp(&x)))
+                    .ok_or_else(|| Error::Model {
+                        message: "no selectable segment".into(),
+                    })?;
+                chosen[a.idx] = a.target.map_or(0, |v| if v == RETIRE { n } else { v }) as u32;
+                actions.push(action(best));
             }
         } else {
             for a in asks {
@@ -474,12 +507,11 @@ pub fn train_step(
     rng: &mut ChaCha8Rng,
 ) -> Result<StepOutcome> {
     let b = slots.len() as f64;
-    let (acc, results, decisions) =
-        batch_rollout(&st.model, slots, inputs, rng, cfg.mode == Mode::Rl)?;
+    let (acc, results, decisions) = batch_rollout(&st.model, slots, inputs, rng, cfg.mode)?;
     let costs: Vec<f64> = results.iter().map(|r| r.cost_h).collect();
     let cost_h = costs.iter().sum::<f64>() / b;
     let (loss, report) = match cfg.mode {
-        Mode::Il => {
+        Mode::Il | Mode::Dagger => {
             let loss = (acc.sum_all().map_err(model_err)? / b).map_err(model_err)?;
             let v = scalar(&loss)?;
             (loss, v)
@@ -525,7 +557,7 @@ pub fn train_step(
     Ok(StepOutcome {
         loss: loss_v,
         per_decision: match cfg.mode {
-            Mode::Il => report * b / decisions.max(1) as f64,
+            Mode::Il | Mode::Dagger => report * b / decisions.max(1) as f64,
             Mode::Rl => report / decisions.max(1) as f64,
         },
         cost_h,
@@ -597,14 +629,19 @@ fn epoch_slots<'p>(
             Mode::Il => Slot {
                 graph: g,
                 setup: p.solved[i].setup(),
-                teacher: Some(p.solved[i].teacher()),
+                teacher: Teacher::Tours(p.solved[i].teacher()),
             },
-            Mode::Rl => {
+            Mode::Rl | Mode::Dagger => {
                 let mut r = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 100 + k as u64));
                 Slot {
                     graph: g,
                     setup: EpisodeSetup::draw(g, cfg.agents, passes, traffic.as_ref(), &mut r)?,
-                    teacher: None,
+                    teacher: match cfg.mode {
+                        Mode::Dagger => Teacher::Replan {
+                            seed: mix(cfg.seed, epoch as u64, 200 + k as u64),
+                        },
+                        _ => Teacher::None,
+                    },
                 }
             }
         };

@@ -6,7 +6,7 @@ use crate::env::graph::EnvGraph;
 use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution, NODE_FEATURES};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
-use crate::policy::{next_unmapped, Policy};
+use crate::policy::{next_unmapped, Policy, Replan};
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
 
@@ -17,8 +17,26 @@ pub struct Slot<'a> {
     pub graph: &'a EnvGraph,
     /// Its hidden draws.
     pub setup: EpisodeSetup,
-    /// Teacher queues (IL): each agent's oracle tour as target segments.
-    pub teacher: Option<Vec<Vec<usize>>>,
+    /// Who labels its decisions.
+    pub teacher: Teacher,
+}
+
+/// Who labels the decisions of an episode.
+#[derive(Debug, Clone)]
+pub enum Teacher {
+    /// Nobody (RL): the network's own choices.
+    None,
+    /// Each agent's oracle tour as target segments; the agents drive them (IL, teacher forcing).
+    Tours(Vec<Vec<usize>>),
+    /// The re-planning solver run beside the network (DAgger): it labels, the network drives.
+    /// While the network follows it, it keeps its plan, as [`Replan`] does; when the network
+    /// goes elsewhere it plans afresh from there at the next decision. (Re-solving at every
+    /// decision instead makes a much worse expert: near-equal tours flip from one decision to
+    /// the next, and followed step by step they zigzag.)
+    Replan {
+        /// Seed of this episode's solver runs.
+        seed: u64,
+    },
 }
 
 /// A decision request from one episode.
@@ -33,7 +51,7 @@ pub struct Ask {
     /// Selectable segments (not yet mapped), then, when the network has a retire head, whether
     /// this agent may retire.
     pub valid: Vec<bool>,
-    /// The teacher's target, if teacher-forced ([`RETIRE`] when the teacher retires the agent).
+    /// The teacher's target, if it has one ([`RETIRE`] when the teacher retires the agent).
     pub target: Option<usize>,
 }
 
@@ -45,11 +63,22 @@ enum Event {
     Done(usize, Result<EpisodeResult>),
 }
 
+/// A [`Teacher`] during its episode.
+enum Guide {
+    None,
+    Tours(Vec<VecDeque<usize>>),
+    Replan {
+        expert: Replan,
+        /// The network left the plan; plan afresh at the next decision.
+        stale: bool,
+    },
+}
+
 struct Remote {
     idx: usize,
     tx: Sender<Event>,
     rx: Receiver<usize>,
-    teacher: Option<Vec<VecDeque<usize>>>,
+    guide: Guide,
     retire: bool,
 }
 
@@ -58,17 +87,30 @@ impl Policy for Remote {
         "trainee"
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
-        let target = match self.teacher.as_mut() {
-            Some(t) => {
+        let retire_label = self.retire && may_retire(env, agent);
+        let target = match &mut self.guide {
+            Guide::None => None,
+            Guide::Tours(t) => {
                 match next_unmapped(env, &mut t[agent]) {
                     Some(v) => Some(v),
                     // The teacher retires this agent (its tour is done); a network with a
                     // retire head is taught to do the same.
-                    None if self.retire && may_retire(env, agent) => Some(RETIRE),
+                    None if retire_label => Some(RETIRE),
                     None => return Ok(None),
                 }
             }
-            None => None,
+            Guide::Replan { expert, stale } => {
+                if *stale {
+                    expert.forget(env);
+                    *stale = false;
+                }
+                match expert.act(env, agent)? {
+                    Some(v) => Some(v),
+                    None if retire_label => Some(RETIRE),
+                    // Without a retire head the agent has to go on: no label for this one.
+                    None => None,
+                }
+            }
         };
         let n = env.graph().n;
         let mut obs = vec![0.0f32; n * NODE_FEATURES];
@@ -87,7 +129,21 @@ impl Policy for Remote {
             }))
             .map_err(|_| gone())?;
         let a = self.rx.recv().map_err(|_| gone())?;
+        if let Guide::Replan { stale, .. } = &mut self.guide {
+            // Unlabelled (the expert gave the agent nothing, but it cannot retire): the agent
+            // drives on, so it must be planned for again too.
+            *stale |= target != Some(a);
+        }
         Ok((a != RETIRE).then_some(a))
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        match &mut self.guide {
+            Guide::Replan { expert, stale } => {
+                *stale = false;
+                expert.reset(env)
+            }
+            Guide::None | Guide::Tours(_) => Ok(()),
+        }
     }
 }
 
@@ -111,10 +167,16 @@ pub fn rollout(
                 idx,
                 tx: tx.clone(),
                 rx: rrx,
-                teacher: slot
-                    .teacher
-                    .as_ref()
-                    .map(|t| t.iter().map(|q| q.iter().copied().collect()).collect()),
+                guide: match &slot.teacher {
+                    Teacher::None => Guide::None,
+                    Teacher::Tours(t) => {
+                        Guide::Tours(t.iter().map(|q| q.iter().copied().collect()).collect())
+                    }
+                    &Teacher::Replan { seed } => Guide::Replan {
+                        expert: Replan::new(seed),
+                        stale: false,
+                    },
+                },
                 retire,
             };
             let g = slot.graph;
