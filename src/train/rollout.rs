@@ -130,8 +130,8 @@ impl Policy for Remote {
             .map_err(|_| gone())?;
         let a = self.rx.recv().map_err(|_| gone())?;
         if let Guide::Replan { stale, .. } = &mut self.guide {
-            // Unlabelled (the expert gave the agent nothing, but it cannot retire): the agent
-            // drives on, so it must be planned for again too.
+            // The network went elsewhere, or drove on where the expert had nothing for it (no
+            // retire head): either way the plan no longer fits the fleet.
             *stale |= target != Some(a);
         }
         Ok((a != RETIRE).then_some(a))
