@@ -124,14 +124,14 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     );
     let s = train::train(&cfg, a.resume, &bar)?;
     println!(
-        "trained {} epochs in {:.0} s; best validation cost {} (oracle {:.3} h); weights in {}",
+        "trained {} epochs in {:.0} s; {}; weights in {}",
         s.epochs,
         s.seconds,
-        s.best_val_cost_h.map_or("–".into(), |v| format!(
-            "{v:.3} h ({:+.1}%)",
-            (v / s.oracle_val_cost_h - 1.0) * 100.0
+        s.best_val_cost_h.map_or("no validation".into(), |v| format!(
+            "best validation cost {v:.3} h ({:+.1}%) (oracle {:.3} h)",
+            (v / s.oracle_val_cost_h - 1.0) * 100.0,
+            s.oracle_val_cost_h
         )),
-        s.oracle_val_cost_h,
         cfg.out.join("best.safetensors").display()
     );
     Ok(())
