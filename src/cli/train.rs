@@ -127,11 +127,12 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         "trained {} epochs in {:.0} s; {}; weights in {}",
         s.epochs,
         s.seconds,
-        s.best_val_cost_h.map_or("no validation".into(), |v| format!(
-            "best validation cost {v:.3} h ({:+.1}%) (oracle {:.3} h)",
-            (v / s.oracle_val_cost_h - 1.0) * 100.0,
-            s.oracle_val_cost_h
-        )),
+        s.best_val_cost_h
+            .map_or("no validation".into(), |v| format!(
+                "best validation cost {v:.3} h ({:+.1}%) (oracle {:.3} h)",
+                (v / s.oracle_val_cost_h - 1.0) * 100.0,
+                s.oracle_val_cost_h
+            )),
         cfg.out.join("best.safetensors").display()
     );
     Ok(())
