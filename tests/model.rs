@@ -252,19 +252,31 @@ fn retire_head_gradient_matches_finite_differences() {
     check_choice_grads(&m, &gb, &s1, [&x, &u, &bias], 7, &names, &mut rng);
 }
 
-#[test]
-fn retire_never_strands_the_fleet() {
-    // A head that always wants to retire: every agent leaves except the last one still
-    // working, which maps everything; retired agents never left their start.
+/// A network with a retire head whose bias is `bias` (large: it wants to retire).
+fn retiring_model(seed: u64, bias: f32) -> Marvin {
     let cfg = ModelConfig {
-        seed: 7,
+        seed,
         retire: true,
         ..ModelConfig::default()
     };
     let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
-    let b = model::weights::named(&m, "ret.b").expect("ret.b");
-    b.set(&Tensor::new(&[50.0f32], &Device::Cpu).unwrap())
+    set_retire_bias(&m, bias);
+    m
+}
+
+/// Sets the retire head's bias (the network's variables are shared with its clones).
+fn set_retire_bias(m: &Marvin, bias: f32) {
+    model::weights::named(m, "ret.b")
+        .expect("ret.b")
+        .set(&Tensor::new(&[bias], &Device::Cpu).unwrap())
         .unwrap();
+}
+
+#[test]
+fn retire_never_strands_the_fleet() {
+    // A head that always wants to retire: every agent leaves except the last one still
+    // working, which maps everything; retired agents never left their start.
+    let m = retiring_model(7, 50.0);
     let g = ring(20, 3);
     for agents in [2, 3] {
         for fast in [true, false] {
@@ -310,8 +322,8 @@ fn retire_never_strands_the_fleet() {
         retire: false,
         ..PolicyOptions::default()
     });
-    b.set(&Tensor::new(&[-50.0f32], &Device::Cpu).unwrap())
-        .unwrap();
+    // A head that never wants to retire.
+    set_retire_bias(&m, -50.0);
     all_work(PolicyOptions::default());
 }
 
@@ -342,16 +354,7 @@ impl Policy for Retirements {
 fn best_of_samples_drives_its_cheapest_sample_retirements_included() {
     // A retire head that often retires: the replay must retire where the sample did, so the
     // driven cost is exactly the cheapest of the same sampled rollouts.
-    let cfg = ModelConfig {
-        seed: 13,
-        retire: true,
-        ..ModelConfig::default()
-    };
-    let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
-    model::weights::named(&m, "ret.b")
-        .expect("ret.b")
-        .set(&Tensor::new(&[1.0f32], &Device::Cpu).unwrap())
-        .unwrap();
+    let m = retiring_model(13, 1.0);
     let g = ring(20, 5);
     let mut retired = 0;
     for seed in 0..6 {

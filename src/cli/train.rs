@@ -9,8 +9,8 @@ use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// il: imitate the oracle; rl: REINFORCE; dagger: imitate the re-planning solver, re-solved
-    /// at every decision, on the network's own states.
+    /// il: imitate the oracle; rl: REINFORCE; dagger: imitate the re-planning solver on the
+    /// network's own states.
     #[arg(long, value_enum)]
     mode: Mode,
     /// Dataset folder (from `marvin dataset generate`); the IL cache is written there.

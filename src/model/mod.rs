@@ -25,6 +25,7 @@ pub mod weights;
 
 pub use fast::{FastGraph, FastModel};
 pub use learned::Learned;
+pub(crate) use policy::argmax_valid;
 pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
 pub use weights::{load, load_bytes, save, save_bytes, to_bytes};
 

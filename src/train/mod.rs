@@ -49,9 +49,10 @@ pub enum Mode {
     /// REINFORCE.
     Rl,
     /// Imitation of the re-planning solver on the network's own states (DAgger, Ross et al.
-    /// 2011): the network drives greedily, and at every decision the solver, re-solved from the
-    /// current state with only what the fleet knows, says what it would do. Unlike the oracle's
-    /// next target, that label is a function of the observation, so it can be learned exactly.
+    /// 2011): the network drives greedily, and at every decision the solver, which knows only
+    /// what the fleet knows, says what it would do (it keeps its plan while the network follows
+    /// it and plans afresh from wherever the network went otherwise). Unlike the oracle's next
+    /// target, that label does not depend on the hidden pass counts.
     Dagger,
 }
 
@@ -416,6 +417,7 @@ pub fn batch_rollout(
         let bias = choice_bias(&valid, b, w, dt, &dev)?;
         let out = model.forward(&gb, s1.as_ref(), &xt, &u, &bias, None)?;
         let action = |col: usize| if col == n { RETIRE } else { col };
+        let column = |t: usize| if t == RETIRE { n } else { t };
         let logp = log_softmax_last(&out.logits).map_err(model_err)?;
         let mut chosen = vec![0u32; b];
         let mut actions = Vec::with_capacity(asks.len());
@@ -452,14 +454,11 @@ pub fn batch_rollout(
                 .and_then(|l| l.to_vec2())
                 .map_err(model_err)?;
             for a in asks {
-                let row = &scores[a.idx];
-                let best = (0..w)
-                    .filter(|&v| valid[a.idx * w + v])
-                    .max_by(|&x, &y| row[x].total_cmp(&row[y]).then(y.cmp(&x)))
+                let best = model::argmax_valid(&scores[a.idx], |v| valid[a.idx * w + v])
                     .ok_or_else(|| Error::Model {
                         message: "no selectable segment".into(),
                     })?;
-                chosen[a.idx] = a.target.map_or(0, |v| if v == RETIRE { n } else { v }) as u32;
+                chosen[a.idx] = a.target.map_or(0, column) as u32;
                 actions.push(action(best));
             }
         } else {
@@ -467,8 +466,7 @@ pub fn batch_rollout(
                 let v = a.target.ok_or_else(|| Error::Model {
                     message: "teacher forcing without a teacher target".into(),
                 })?;
-                let col = if v == RETIRE { n } else { v };
-                chosen[a.idx] = col as u32;
+                chosen[a.idx] = column(v) as u32;
                 actions.push(v);
             }
         }
