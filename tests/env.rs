@@ -307,6 +307,54 @@ fn eval_reports_every_method_on_the_same_draws() {
     ] {
         assert!(json["methods"][0].get(k).is_some(), "{k}");
     }
+    // Every other method paired with re-planning on the same episodes.
+    let replan = a
+        .methods
+        .iter()
+        .find(|m| m.name == eval::PAIRED_REFERENCE)
+        .expect("replan row");
+    assert_eq!(a.paired.len(), 3);
+    for p in &a.paired {
+        let row = a.methods.iter().find(|m| m.name == p.name).expect("row");
+        assert_eq!(p.reference, "replan");
+        assert!(
+            (p.mean_diff_h - (row.mean_cost_h - replan.mean_cost_h)).abs() < 1e-12,
+            "{}: the mean difference is the difference of the means",
+            p.name
+        );
+        assert!(p.ci95_h >= 0.0 && p.cheaper + p.tied <= 1.0 + 1e-12);
+    }
+    let random = a
+        .paired
+        .iter()
+        .find(|p| p.name == "random")
+        .expect("random");
+    assert!(
+        random.mean_diff_h > 0.0 && random.cheaper < 0.5,
+        "{random:?}"
+    );
+    assert!(json["paired"][0].get("mean_diff_h").is_some());
+    assert!(a.markdown().contains("Against replan on the same episodes"));
+    // A split is stored city by city: fewer episodes than graphs must reach its far end.
+    let picks: Vec<usize> = (0..200)
+        .map(|e| eval::episode_graph(e, 200, 2223))
+        .collect();
+    assert!(picks.windows(2).all(|w| w[0] < w[1]), "distinct, in order");
+    assert!(picks[0] == 0 && picks[199] >= 2223 - 2223 / 200 - 1 && picks[199] < 2223);
+    let cycle: Vec<usize> = (0..7).map(|e| eval::episode_graph(e, 7, 3)).collect();
+    assert_eq!(cycle, [0, 1, 2, 0, 1, 2, 0]);
+    let mut unpaired = setting.clone();
+    unpaired.methods = vec!["oracle".into(), "greedy".into()];
+    let u = eval::run(&ds, &unpaired, &bar).expect("runs");
+    assert!(u.paired.is_empty() && !u.markdown().contains("Against"));
+    // A method's numbers do not depend on the other methods beside it.
+    let mut swapped = setting.clone();
+    swapped.methods.reverse();
+    let s = eval::run(&ds, &swapped, &bar).expect("runs");
+    for x in &a.methods {
+        let y = s.methods.iter().find(|m| m.name == x.name).expect("row");
+        assert_eq!(x.mean_cost_h, y.mean_cost_h, "{}", x.name);
+    }
     let mut bad = setting.clone();
     bad.max_size = 40;
     assert!(eval::run(&ds, &bad, &bar).is_err(), "no bucket of 40");

@@ -37,7 +37,7 @@ pub struct EvalArgs {
     /// Traffic model for the hidden congestion.
     #[arg(long, value_enum, default_value = "macro")]
     traffic: TrafficKind,
-    /// Episodes (default: one per graph of the bucket).
+    /// Episodes (default: one per graph of the bucket); fewer are spread evenly over the graphs.
     #[arg(long)]
     episodes: Option<usize>,
     /// Seed of the hidden draws and of the randomised methods.

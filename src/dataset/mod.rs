@@ -498,14 +498,17 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Seed of one attempt's RNG; FNV-1a over the names so that it is stable across Rust releases
-/// (std's hashers make no such promise).
+/// FNV-1a of a byte stream: a name's hash that is stable across Rust releases (std's hashers
+/// make no such promise), for seeds derived from names.
+pub(crate) fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
+    bytes.into_iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
+/// Seed of one attempt's RNG, from the names.
 fn attempt_seed(master: u64, city: &str, stream: &str, attempt: u64) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for b in city.bytes().chain([0xff]).chain(stream.bytes()) {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
+    let h = fnv1a(city.bytes().chain([0xff]).chain(stream.bytes()));
     mix(mix(h ^ mix(master)) ^ attempt)
 }
 

@@ -83,6 +83,28 @@ pub struct MethodRow {
     pub episodes: usize,
 }
 
+/// The method every other one is paired with: the bar is "cheaper than re-planning".
+pub const PAIRED_REFERENCE: &str = "replan";
+
+/// One method against [`PAIRED_REFERENCE`] on the same episodes. Both ran on identical draws,
+/// so the per-episode difference removes the spread between graphs, which dominates the
+/// independent intervals of the two means.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Paired {
+    /// Method name.
+    pub name: String,
+    /// The method it is compared with.
+    pub reference: String,
+    /// Mean of (method cost − reference cost) over the episodes, hours.
+    pub mean_diff_h: f64,
+    /// Half-width of the 95% confidence interval of that mean, hours.
+    pub ci95_h: f64,
+    /// Share of episodes in which the method is strictly cheaper.
+    pub cheaper: f64,
+    /// Share of episodes in which the two cost the same (to 1 ms).
+    pub tied: f64,
+}
+
 /// The result of `marvin eval`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
@@ -96,6 +118,20 @@ pub struct Report {
     pub mean_segments: f64,
     /// One row per method.
     pub methods: Vec<MethodRow>,
+    /// Every other method paired with [`PAIRED_REFERENCE`], when that was evaluated.
+    #[serde(default)]
+    pub paired: Vec<Paired>,
+}
+
+/// The graph of episode `e` of `episodes` over `graphs` selected graphs. Fewer episodes than
+/// graphs are spread evenly over the selection, because a split is stored city by city: the
+/// first 200 validation graphs would be nearly all one city. More episodes cycle through it.
+pub fn episode_graph(e: usize, episodes: usize, graphs: usize) -> usize {
+    if episodes < graphs {
+        e * graphs / episodes
+    } else {
+        e % graphs.max(1)
+    }
 }
 
 /// The graphs an evaluation runs on.
@@ -182,13 +218,16 @@ pub fn run_with(
     let results: Vec<Vec<Outcome>> = (0..episodes)
         .into_par_iter()
         .map(|e| {
-            let record = graphs[e % graphs.len()];
+            let record = graphs[episode_graph(e, episodes, graphs.len())];
             let g = EnvGraph::from_record(record);
             let mut rng = ChaCha8Rng::seed_from_u64(mix(setting.seed, e as u64, 0));
             let setup = EpisodeSetup::draw(&g, setting.agents, passes, traffic.as_ref(), &mut rng)?;
             let mut row = Vec::with_capacity(setting.methods.len());
-            for (m, name) in setting.methods.iter().enumerate() {
-                let mut policy = factory(name, mix(setting.seed, e as u64, m as u64 + 1))?;
+            for name in &setting.methods {
+                // Seeded by name, not by column: a method's numbers do not depend on which
+                // other methods run beside it.
+                let seed = mix(setting.seed, e as u64, crate::dataset::fnv1a(name.bytes()));
+                let mut policy = factory(name, seed)?;
                 let t = Instant::now();
                 let r = Env::new(&g, setup.clone())?.run(policy.as_mut(), Execution::Async)?;
                 row.push(Outcome {
@@ -204,23 +243,46 @@ pub fn run_with(
     progress.finish_and_clear();
 
     let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+    let ci95 = |xs: &[f64]| {
+        if xs.len() < 2 {
+            return 0.0;
+        }
+        let mu = mean(xs);
+        let var = xs.iter().map(|c| (c - mu).powi(2)).sum::<f64>() / (xs.len() - 1) as f64;
+        1.96 * (var / xs.len() as f64).sqrt()
+    };
+    let paired = match setting.methods.iter().position(|m| m == PAIRED_REFERENCE) {
+        None => Vec::new(),
+        Some(r) => (0..setting.methods.len())
+            .filter(|&m| m != r)
+            .map(|m| {
+                let diff: Vec<f64> = results.iter().map(|e| e[m].cost_h - e[r].cost_h).collect();
+                let share = |f: &dyn Fn(f64) -> bool| {
+                    diff.iter().filter(|&&d| f(d)).count() as f64 / diff.len() as f64
+                };
+                let tie = 1e-3 / 3600.0;
+                Paired {
+                    name: setting.methods[m].clone(),
+                    reference: PAIRED_REFERENCE.into(),
+                    mean_diff_h: mean(&diff),
+                    ci95_h: ci95(&diff),
+                    cheaper: share(&|d| d < -tie),
+                    tied: share(&|d| d.abs() <= tie),
+                }
+            })
+            .collect(),
+    };
     let mut rows: Vec<MethodRow> = setting
         .methods
         .iter()
         .enumerate()
         .map(|(m, name)| {
             let costs: Vec<f64> = results.iter().map(|r| r[m].cost_h).collect();
-            let mu = mean(&costs);
-            let var = if costs.len() > 1 {
-                costs.iter().map(|c| (c - mu).powi(2)).sum::<f64>() / (costs.len() - 1) as f64
-            } else {
-                0.0
-            };
             let ginis: Vec<f64> = results.iter().map(|r| r[m].gini).collect();
             MethodRow {
                 name: name.clone(),
-                mean_cost_h: mu,
-                ci95_h: 1.96 * (var / costs.len() as f64).sqrt(),
+                mean_cost_h: mean(&costs),
+                ci95_h: ci95(&costs),
                 gap: None,
                 runtime_ms: mean(&results.iter().map(|r| r[m].runtime_ms).collect::<Vec<_>>()),
                 gini: mean(&ginis),
@@ -247,6 +309,7 @@ pub fn run_with(
         graphs: graphs.len(),
         mean_segments: graphs.iter().map(|g| g.len() as f64).sum::<f64>() / graphs.len() as f64,
         methods: rows,
+        paired,
     })
 }
 
@@ -282,6 +345,33 @@ impl Report {
                 r.gini_max,
                 r.episodes
             ));
+        }
+        if !self.paired.is_empty() {
+            out.push_str(&format!(
+                "\nAgainst {} on the same episodes (paired difference of the costs, ± its 95% interval):\n\n",
+                self.paired[0].reference
+            ));
+            let base = self
+                .methods
+                .iter()
+                .find(|m| m.name == self.paired[0].reference)
+                .map_or(0.0, |m| m.mean_cost_h);
+            for p in &self.paired {
+                let rel = if base > 0.0 {
+                    format!(" ({:+.1}%)", p.mean_diff_h / base * 100.0)
+                } else {
+                    String::new()
+                };
+                out.push_str(&format!(
+                    "- {}: {:+.4} h ± {:.4}{}, cheaper in {:.0}% of the episodes, tied in {:.0}%\n",
+                    p.name,
+                    p.mean_diff_h,
+                    p.ci95_h,
+                    rel,
+                    p.cheaper * 100.0,
+                    p.tied * 100.0
+                ));
+            }
         }
         out
     }
