@@ -7,6 +7,7 @@ use marvin::env::passes::PassDist;
 use marvin::env::{gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, NODE_FEATURES};
 use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
+use marvin::objective::Objective;
 use marvin::policy::{self, Greedy, Policy};
 use marvin::traffic::{slowdown, Congestion, MacroModel, TrafficModel};
 use rand::SeedableRng;
@@ -279,6 +280,7 @@ fn eval_reports_every_method_on_the_same_draws() {
         traffic: TrafficKind::Macro,
         episodes: Some(4),
         seed: 11,
+        objective: Objective::FleetHours,
     };
     let bar = indicatif::ProgressBar::hidden();
     let a = eval::run(&ds, &setting, &bar).expect("runs");
@@ -366,4 +368,108 @@ fn eval_reports_every_method_on_the_same_draws() {
     assert!(eval::run(&ds, &bad, &bar).is_err());
     let _ = TrafficKind::None.model().name();
     let _: &dyn TrafficModel = &MacroModel::default();
+}
+
+/// Every objective on real test graphs, with and without traffic: the oracle is the cheapest
+/// method on its own objective (paired with each method on the same episodes); under `paper`
+/// every vehicle of every method works (no idle vehicle, load far from the one-vehicle Gini of
+/// 0.5), the shipped MARVIN RL included although its retire head was trained to keep vehicles
+/// home; under `makespan` the oracle's makespan is below every other method's.
+#[test]
+fn every_objective_is_won_by_its_oracle() {
+    let ds = small_dataset();
+    let bar = indicatif::ProgressBar::hidden();
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let mut methods: Vec<String> = policy::BASELINES.iter().map(|s| s.to_string()).collect();
+    methods.push("marvin-rl".into());
+    let learned = marvin::model::Learned::load(&methods, None, &models, None, 0)
+        .expect("the shipped weights load");
+    let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
+        Some(p) => Ok(p),
+        None => policy::baseline(name, seed),
+    };
+    for objective in Objective::ALL {
+        for (traffic, max_size) in [(TrafficKind::Macro, 25), (TrafficKind::None, 50)] {
+            let setting = Setting {
+                dataset: "small".into(),
+                split: Split::Test,
+                max_size,
+                agents: 2,
+                methods: methods.clone(),
+                passes: "uniform:3".into(),
+                traffic,
+                episodes: Some(6),
+                seed: 4,
+                objective,
+            };
+            let r = eval::run_with(&ds, &setting, &factory, &bar).expect("runs");
+            let what = format!("{objective}, {traffic:?}, n <= {max_size}");
+            let row = |m: &str| r.methods.iter().find(|x| x.name == m).expect("row");
+            let oracle = row("oracle");
+            for m in &r.methods {
+                assert!(
+                    oracle.mean_cost_h <= m.mean_cost_h + 1e-9,
+                    "{what}: oracle {} vs {} {}",
+                    oracle.mean_cost_h,
+                    m.name,
+                    m.mean_cost_h
+                );
+                let own = match objective {
+                    Objective::Makespan => m.mean_makespan_h,
+                    _ => m.mean_fleet_hours,
+                };
+                assert!((own - m.mean_cost_h).abs() < 1e-12, "{what}: {}", m.name);
+                if objective == Objective::Paper {
+                    assert_eq!(m.idle_episodes, 0, "{what}: {} left a vehicle home", m.name);
+                    assert!(
+                        m.gini < 0.3 && m.gini_max < 0.45,
+                        "{what}: {} Gini {} / {}",
+                        m.name,
+                        m.gini,
+                        m.gini_max
+                    );
+                }
+                if objective == Objective::Makespan && m.name != "oracle" {
+                    assert!(
+                        oracle.mean_makespan_h < m.mean_makespan_h,
+                        "{what}: makespan of {}",
+                        m.name
+                    );
+                }
+            }
+            let p = r
+                .paired
+                .iter()
+                .find(|p| p.name == "oracle")
+                .expect("paired");
+            assert!(
+                p.mean_diff_h < 0.0,
+                "{what}: oracle against re-planning {p:?}"
+            );
+            assert!(r.markdown().contains(&format!("Objective: {objective}")));
+        }
+    }
+}
+
+/// Retiring is part of the objective: never under `paper`, allowed under the other two (while
+/// another agent works).
+#[test]
+fn retiring_follows_the_objective() {
+    let g = graph(&[10.0, 10.0, 10.0], &[(0, 1), (1, 2), (2, 0)]);
+    let env = |o: Objective| {
+        Env::new(&g, setup(&[0, 1], &[1, 1, 1], &[0.0; 3]))
+            .expect("valid")
+            .with_objective(o)
+    };
+    assert!(!marvin::model::may_retire(&env(Objective::Paper), 0));
+    assert!(marvin::model::may_retire(&env(Objective::FleetHours), 0));
+    assert!(marvin::model::may_retire(&env(Objective::Makespan), 0));
+    let r = env(Objective::Makespan)
+        .run(&mut Greedy::default(), Execution::Async)
+        .expect("runs");
+    assert_eq!(r.objective, Objective::Makespan);
+    let slowest = r.agent_times_s.iter().copied().fold(0.0, f64::max);
+    assert!((r.makespan_h - slowest / 3600.0).abs() < 1e-12);
+    assert!((r.objective_cost_h() - r.makespan_h).abs() < 1e-12);
+    assert!((r.cost_h - r.agent_times_s.iter().sum::<f64>() / 3600.0).abs() < 1e-12);
 }

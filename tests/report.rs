@@ -43,6 +43,7 @@ fn quick_report_runs_every_experiment_and_resumes() {
         city: "aberdeen".into(),
         city_segments: Some(60),
         only: Vec::new(),
+        objective: marvin::objective::Objective::Paper,
     };
     let first = report::run(&cfg, &ProgressBar::hidden()).expect("report runs");
     assert_eq!(first.ran.len(), EXPERIMENTS.len(), "ran {:?}", first.ran);
@@ -103,6 +104,30 @@ fn quick_report_runs_every_experiment_and_resumes() {
         .iter()
         .all(|r| r["cost"].as_f64().unwrap() >= opt - 1e-9));
     assert!(rows.iter().any(|r| r["method"] == "MARVIN"));
+
+    // Table 1 under each objective: the paper's columns only beside the paper's protocol,
+    // every row with fleet-hours and makespan, and under makespan the cost is the makespan.
+    assert!(t1["markdown"].as_str().unwrap().contains("paper (their data)"));
+    assert!(t1["markdown"].as_str().unwrap().contains("Objective **paper**"));
+    for (id, objective) in [
+        ("table1-fleet-hours", "fleet-hours"),
+        ("table1-makespan", "makespan"),
+    ] {
+        let t = read_json(&out.path().join(format!("{id}.json")));
+        let md = t["markdown"].as_str().unwrap();
+        assert!(!md.contains("paper (their data)"), "{id}");
+        assert!(md.contains(&format!("Objective **{objective}**")), "{id}");
+        let report = &t["data"][1]["report"];
+        assert_eq!(report["setting"]["objective"], objective);
+        for r in report["methods"].as_array().unwrap() {
+            let key = if objective == "makespan" {
+                "mean_makespan_h"
+            } else {
+                "mean_fleet_hours"
+            };
+            assert_eq!(r["mean_cost_h"], r[key], "{id}: {}", r["name"]);
+        }
+    }
 
     // A second run finds every experiment finished and runs none of them again.
     let second = report::run(&cfg, &ProgressBar::hidden()).expect("resumes");

@@ -5,9 +5,10 @@ use marvin::dataset::apsp::{all_pairs, Method};
 use marvin::dataset::sampler::{draw, Buffers, CityIndex};
 use marvin::dataset::Edge;
 use marvin::graph::{import, road::RoadOptions};
+use marvin::objective::{Balance, Objective};
 use marvin::solver::{
-    check_routes, route_cost, shortest_cycles, solve, solve_exact, tour_cost, Instance,
-    SolverOptions, Tours, EXACT_MAX_SITES,
+    check_routes, finish_times, makespan, objective_cost, route_cost, shortest_cycles, solve,
+    solve_exact, tour_cost, Instance, SolverOptions, Tours, EXACT_MAX_SITES,
 };
 use marvin::Error;
 use nalgebra::DMatrix;
@@ -89,11 +90,121 @@ fn close(a: f64, b: f64) -> bool {
 }
 
 fn check(inst: &Instance, t: &Tours) {
-    check_routes(inst, &t.routes).expect("every site visited exactly once");
+    check_routes(inst, &t.routes).expect("every site visited exactly once, balance kept");
     assert!(
         close(tour_cost(inst, &t.routes), t.cost),
-        "reported cost is the objective"
+        "reported cost is the sum"
     );
+    assert!(
+        close(makespan(inst, &t.routes), t.makespan),
+        "reported makespan is the largest finishing time"
+    );
+}
+
+/// The solver's search key of a solution (what both solvers minimise).
+fn key(inst: &Instance, t: &Tours) -> f64 {
+    let times: Vec<f64> = finish_times(inst, &t.routes);
+    match inst.objective {
+        // The sums leave out the constant time already spent.
+        Objective::Makespan => inst.objective.search_key(&times),
+        _ => tour_cost(inst, &t.routes),
+    }
+}
+
+/// `paper` and `makespan` against the exact solver: the heuristic's search key equals the
+/// optimum's, and under `paper` every route has its balanced share. Instances have two or three
+/// vehicles; under `makespan` the vehicles also end elsewhere than they start and have time
+/// already spent, as they do when the re-planner plans mid-episode.
+#[test]
+fn heuristic_matches_exact_optimum_for_every_objective() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let c = city("bautzen.osm.pbf");
+    for objective in [Objective::Paper, Objective::Makespan] {
+        let mut count = 0u64;
+        let mut spread = 0;
+        while count < 60 {
+            let max_sites = rng.random_range(3..=10);
+            let mut inst = small_instance(&c, max_sites, &mut rng);
+            let n = inst.n_locations();
+            if inst.starts.len() < 2 || inst.sites.len() < inst.starts.len() {
+                continue;
+            }
+            inst = inst.with_objective(objective);
+            if objective == Objective::Makespan && rng.random_bool(0.5) {
+                let ends = (0..inst.starts.len())
+                    .map(|_| rng.random_range(0..n))
+                    .collect();
+                let offsets = (0..inst.starts.len())
+                    .map(|_| rng.random_range(0.0..120.0))
+                    .collect();
+                inst = inst.with_ends(ends).expect("in range");
+                inst = inst.with_offsets(offsets).expect("finite");
+            }
+            let exact = solve_exact(&inst).expect("valid").expect("small enough");
+            check(&inst, &exact);
+            let opts = SolverOptions::for_instance(&inst).with_seed(count);
+            let heur = solve(&inst, &opts).expect("valid");
+            check(&inst, &heur);
+            assert!(
+                close(key(&inst, &heur), key(&inst, &exact)),
+                "{objective} instance {count}: heuristic {} vs optimum {} (starts {:?}, sites {:?})",
+                key(&inst, &heur),
+                key(&inst, &exact),
+                inst.starts,
+                inst.sites
+            );
+            if objective == Objective::Paper {
+                let b = Balance::new(inst.sites.len(), inst.starts.len());
+                let lengths: Vec<usize> = heur.routes.iter().map(Vec::len).collect();
+                assert!(b.holds(&lengths), "{lengths:?}");
+            }
+            let own = match objective {
+                Objective::Makespan => heur.makespan,
+                _ => heur.cost,
+            };
+            assert!(close(objective_cost(&inst, &heur.routes), own));
+            spread += usize::from(heur.routes.iter().all(|r| !r.is_empty()));
+            count += 1;
+        }
+        assert!(
+            spread >= 30,
+            "{objective}: only {spread} solutions use every vehicle"
+        );
+    }
+}
+
+/// Each objective's optimum is the cheapest of the three optima under that objective.
+#[test]
+fn each_objective_is_optimal_on_its_own_cost() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let c = city("aberdeen.osm.pbf");
+    let mut tested = 0;
+    while tested < 30 {
+        let inst = small_instance(&c, 9, &mut rng);
+        if inst.starts.len() < 2 || inst.sites.len() < 4 {
+            continue;
+        }
+        let solved: Vec<(Objective, Instance, Tours)> = Objective::ALL
+            .into_iter()
+            .map(|o| {
+                let i = inst.clone().with_objective(o);
+                let t = solve_exact(&i).expect("valid").expect("small");
+                (o, i, t)
+            })
+            .collect();
+        for (o, i, t) in &solved {
+            for (_, _, other) in &solved {
+                if *o == Objective::Paper {
+                    // The others need not keep the balance rule.
+                    continue;
+                }
+                assert!(objective_cost(i, &t.routes) <= objective_cost(i, &other.routes) + 1e-6);
+            }
+        }
+        // The unconstrained sum is a lower bound of the balanced one.
+        assert!(solved[1].2.cost <= solved[0].2.cost + 1e-6);
+        tested += 1;
+    }
 }
 
 #[test]
@@ -267,8 +378,11 @@ fn bad_inputs_are_errors() {
     let ok = |starts: Vec<usize>, sites: Vec<usize>| Instance {
         cost: cost.clone(),
         cycle: vec![2.0, 2.0],
+        ends: starts.clone(),
+        offsets: vec![0.0; starts.len()],
         starts,
         sites,
+        objective: Objective::FleetHours,
     };
     let opts = SolverOptions::default();
     let invalid = |inst: &Instance| {
@@ -306,4 +420,115 @@ fn bad_inputs_are_errors() {
     assert!(check_routes(&inst, &[vec![]]).is_err());
     assert!(check_routes(&inst, &[vec![0], vec![]]).is_err());
     assert!(check_routes(&inst, &[vec![0]]).is_ok());
+    let mut wrong = ok(vec![0], vec![1]);
+    wrong.ends = vec![3];
+    assert!(invalid(&wrong).contains("end 3"));
+    let mut wrong = ok(vec![0], vec![1]);
+    wrong.offsets = vec![f64::NAN];
+    assert!(invalid(&wrong).contains("spent"));
+    let mut wrong = ok(vec![0], vec![1]);
+    wrong.offsets.clear();
+    assert!(invalid(&wrong).contains("offsets"));
+    // The balance rule is part of a solution's validity under `paper`.
+    let paper = ok(vec![0, 1], vec![0, 1, 1]).with_objective(Objective::Paper);
+    assert!(check_routes(&paper, &[vec![0, 1, 2], vec![]]).is_err());
+    assert!(check_routes(&paper, &[vec![0, 1], vec![2]]).is_ok());
+}
+
+/// The solver against PyVRP (`scripts/pyvrp_check.py`, installed into `.venv` from
+/// `bridge/requirements.txt`), a well-kept public VRP solver, on real-city instances of 10–40
+/// sites with two or three vehicles: min-sum (`fleet-hours`), and the paper's balance where the
+/// vehicles divide the sites evenly (PyVRP's capacity then forces equal shares; it has no lower
+/// bound on a route's load and no min-max objective, so `makespan` and uneven shares cannot be
+/// put to it). Both answers are priced by marvin's `tour_cost`; ours may not be more than 0.5%
+/// dearer on any instance. PyVRP works in integer milliseconds, which bounds how close the two
+/// can come.
+#[test]
+fn solver_agrees_with_pyvrp() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let python = root.join(".venv/bin/python");
+    assert!(
+        python.exists(),
+        "{} is missing: run scripts/setup-sumo.sh (it installs PyVRP too)",
+        python.display()
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let c = city("bautzen.osm.pbf");
+    let mut instances = Vec::new();
+    while instances.len() < 40 {
+        let (cost, cycle) = region(&c, 10, 30, &mut rng);
+        let n = cycle.len();
+        let vehicles = rng.random_range(2..=3);
+        let mut locs: Vec<usize> = (0..n).collect();
+        locs.shuffle(&mut rng);
+        let starts = locs[..vehicles].to_vec();
+        let mut sites: Vec<usize> = Vec::new();
+        for l in 0..n {
+            for _ in 0..rng.random_range(1..=2) {
+                sites.push(l);
+            }
+        }
+        sites.truncate(40);
+        let balanced = instances.len() % 2 == 1;
+        if balanced {
+            sites.truncate(sites.len() / vehicles * vehicles);
+        }
+        let objective = if balanced {
+            Objective::Paper
+        } else {
+            Objective::FleetHours
+        };
+        let inst = Instance::new(cost, cycle, starts, sites)
+            .expect("valid")
+            .with_objective(objective);
+        instances.push(inst);
+    }
+    let json: Vec<serde_json::Value> = instances
+        .iter()
+        .map(|i| {
+            let cost: Vec<Vec<f64>> = (0..i.n_locations())
+                .map(|a| (0..i.n_locations()).map(|b| i.cost[(a, b)]).collect())
+                .collect();
+            serde_json::json!({
+                "cost": cost, "cycle": i.cycle, "starts": i.starts, "sites": i.sites,
+                "balanced": i.objective == Objective::Paper,
+            })
+        })
+        .collect();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (input, output) = (dir.path().join("in.json"), dir.path().join("out.json"));
+    std::fs::write(&input, serde_json::to_vec(&json).expect("json")).expect("write");
+    let status = std::process::Command::new(&python)
+        .arg(root.join("scripts/pyvrp_check.py"))
+        .args([&input, &output])
+        .status()
+        .expect("python runs");
+    assert!(status.success(), "pyvrp_check.py failed");
+    let theirs: Vec<Vec<Vec<usize>>> =
+        serde_json::from_slice(&std::fs::read(&output).expect("output")).expect("routes");
+    let mut gaps = Vec::new();
+    for (k, (inst, routes)) in instances.iter().zip(&theirs).enumerate() {
+        check_routes(inst, routes).expect("PyVRP visits every site once, balance kept");
+        let pyvrp = tour_cost(inst, routes);
+        let ours = solve(inst, &SolverOptions::for_size(inst.sites.len())).expect("solves");
+        check(inst, &ours);
+        let gap = ours.cost / pyvrp - 1.0;
+        assert!(
+            gap <= 0.005,
+            "instance {k} ({}): ours {:.1} s, PyVRP {pyvrp:.1} s",
+            inst.objective,
+            ours.cost
+        );
+        gaps.push(gap);
+    }
+    let mean = gaps.iter().sum::<f64>() / gaps.len() as f64;
+    let worst = gaps.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let best = gaps.iter().copied().fold(f64::INFINITY, f64::min);
+    println!(
+        "ours against PyVRP over {} instances: mean {:+.3}%, range {:+.3}% .. {:+.3}%",
+        gaps.len(),
+        mean * 100.0,
+        best * 100.0,
+        worst * 100.0
+    );
 }

@@ -214,6 +214,7 @@ fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
                 teacher: Teacher::Replan {
                     seed: 40 + i as u64,
                 },
+                objective: marvin::objective::Objective::FleetHours,
             }
         })
         .collect();

@@ -38,6 +38,9 @@ pub enum BenchCmd {
         /// Reference runs (seeds) per instance.
         #[arg(long, default_value_t = 3)]
         reference_seeds: usize,
+        /// The objective the instances are solved under: fleet-hours, paper or makespan.
+        #[arg(long, default_value = "fleet-hours")]
+        objective: marvin::objective::Objective,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -80,6 +83,7 @@ pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
             seed,
             reference_factor,
             reference_seeds,
+            objective,
             json,
         } => bench_solver(
             marvin::solver::QualityOptions {
@@ -88,6 +92,7 @@ pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
                 seed,
                 reference_factor,
                 reference_seeds,
+                objective,
                 ..Default::default()
             },
             json,
@@ -182,8 +187,8 @@ fn bench_solver(opts: marvin::solver::QualityOptions, json: bool) -> anyhow::Res
         return Ok(());
     }
     println!(
-        "tour solver on {} (seed {}): default options vs best of {} runs at {}x the budget",
-        report.network, report.seed, report.reference_seeds, report.reference_factor
+        "tour solver on {} (seed {}, objective {}): default options vs best of {} runs at {}x the budget",
+        report.network, report.seed, report.objective, report.reference_seeds, report.reference_factor
     );
     println!(
         "{:>8} {:>8} {:>5} {:>7} {:>9} {:>9} {:>9} {:>9} {:>8} {:>10}",

@@ -58,6 +58,11 @@ pub struct EvalArgs {
     /// Learned methods drive the best of N sampled rollouts instead of greedy decoding.
     #[arg(long, default_value_t = 0)]
     sample: usize,
+    /// What the fleet is judged by: paper (the paper's protocol: sum of travel times, every
+    /// vehicle working, balanced oracle tours), fleet-hours (sum, vehicles may stay home) or
+    /// makespan (the last vehicle home, ties broken by the sum).
+    #[arg(long, default_value = "paper")]
+    objective: marvin::objective::Objective,
     /// Folder of the default weights of the learned methods.
     #[arg(long, default_value = marvin::model::learned::MODELS_DIR)]
     models: PathBuf,
@@ -91,6 +96,7 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
         traffic: a.traffic,
         episodes: a.episodes,
         seed: a.seed,
+        objective: a.objective,
     };
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})")

@@ -42,6 +42,11 @@ pub struct ReportArgs {
     /// comm, accuracy, tsp, gini, runtime, city); the others keep their stored results.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
+    /// What every experiment but Table 1 under the other two objectives is judged by: paper (the paper's protocol: sum of travel times, every
+    /// vehicle working, balanced oracle tours), fleet-hours (sum, vehicles may stay home) or
+    /// makespan (the last vehicle home, ties broken by the sum).
+    #[arg(long, default_value = "paper")]
+    objective: marvin::objective::Objective,
 }
 
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
@@ -65,6 +70,7 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
         city: a.city,
         city_segments: a.city_segments,
         only: a.only,
+        objective: a.objective,
     };
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} experiments: {msg} ({elapsed})")

@@ -52,6 +52,10 @@ pub struct RunArgs {
     /// Override SUMO's time-to-teleport, seconds.
     #[arg(long)]
     time_to_teleport: Option<f64>,
+    /// Override the scenario's objective (`[fleet] objective`): paper, fleet-hours or
+    /// makespan.
+    #[arg(long)]
+    objective: Option<marvin::objective::Objective>,
     /// No progress lines on stderr.
     #[arg(long)]
     quiet: bool,
@@ -67,6 +71,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         sc.seed = s;
         sc.traffic.seed = s;
         sc.fleet.seed = Some(s);
+    }
+    if let Some(o) = a.objective {
+        sc.fleet.objective = o;
     }
     let kind = match a.traffic {
         Some(Traffic::Sumo) => TrafficKind::Sumo,
@@ -103,11 +110,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         println!(
-            "{}: {} — coverage {:.1}%, fleet {:.3} h, {} teleports, real-time factor {:.0}x; results in {}",
+            "{}: {} — coverage {:.1}%, fleet {:.3} h, makespan {:.3} h ({}), {} teleports, real-time factor {:.0}x; results in {}",
             sc.name,
             summary.statement,
             100.0 * summary.coverage,
             summary.fleet_cost_h,
+            summary.makespan_h,
+            sc.fleet.objective,
             summary.teleports,
             summary.real_time_factor,
             out.display()
@@ -141,6 +150,9 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
             }
             if let Some(t) = a.time_to_teleport {
                 cmd.arg("--time-to-teleport").arg(t.to_string());
+            }
+            if let Some(o) = a.objective {
+                cmd.arg("--objective").arg(o.name());
             }
             if a.json {
                 cmd.arg("--json");

@@ -85,10 +85,16 @@ pub struct TrainArgs {
     /// Start from these weights (e.g. RL fine-tuning of IL weights).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// The objective: IL imitates its oracle, RL is rewarded by minus its cost, validation is judged by it: paper (the paper's protocol: sum of travel times, every
+    /// vehicle working, balanced oracle tours), fleet-hours (sum, vehicles may stay home) or
+    /// makespan (the last vehicle home, ties broken by the sum).
+    #[arg(long, default_value = "paper")]
+    objective: marvin::objective::Objective,
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let cfg = TrainConfig {
+        objective: a.objective,
         mode: a.mode,
         dataset: a.dataset,
         out: a.out,
@@ -262,6 +268,7 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
             let slots: Vec<_> = graphs
                 .iter()
                 .map(|g| marvin::train::rollout::Slot {
+                    objective: marvin::objective::Objective::FleetHours,
                     graph: g,
                     setup: setup(g),
                     teacher: if mode == Mode::Il {

@@ -13,6 +13,7 @@ pub mod passes;
 
 use crate::dataset::apsp::HeapEntry;
 use crate::error::{Error, Result};
+use crate::objective::Objective;
 use crate::policy::Policy;
 use crate::traffic::{Congestion, TrafficModel};
 use graph::EnvGraph;
@@ -95,8 +96,12 @@ pub enum Execution {
 /// What one episode cost.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeResult {
-    /// Total travel time of the fleet including the return, hours.
+    /// The objective the episode was run under.
+    pub objective: Objective,
+    /// Total travel time of the fleet including the return (fleet-hours), hours.
     pub cost_h: f64,
+    /// Time until the last vehicle was home, hours.
+    pub makespan_h: f64,
     /// Travel time of each agent including its return, seconds.
     pub agent_times_s: Vec<f64>,
     /// Gini coefficient of the agents' times.
@@ -107,6 +112,13 @@ pub struct EpisodeResult {
     pub segments_driven: usize,
     /// Segments entered by each agent in order, starting with its start segment.
     pub routes: Vec<Vec<usize>>,
+}
+
+impl EpisodeResult {
+    /// The episode's cost under its objective ([`Objective::cost`] of the agents' times), hours.
+    pub fn objective_cost_h(&self) -> f64 {
+        self.objective.cost(&self.agent_times_s) / 3600.0
+    }
 }
 
 /// Gini coefficient of non-negative loads: 0 when equal, towards 1 when one agent does all.
@@ -153,10 +165,12 @@ pub struct Env<'g> {
     decisions: usize,
     scratch: Scratch,
     static_max: [f64; 4],
+    objective: Objective,
 }
 
 impl<'g> Env<'g> {
-    /// Starts an episode: every agent on its start segment, which counts as one pass.
+    /// Starts an episode: every agent on its start segment, which counts as one pass. The
+    /// objective is `fleet-hours` unless [`Env::with_objective`] says otherwise.
     pub fn new(g: &'g EnvGraph, setup: EpisodeSetup) -> Result<Self> {
         check_agents(g.n, setup.starts.len())?;
         if setup.passes.len() != g.n || setup.congestion.rho.len() != g.n {
@@ -192,12 +206,25 @@ impl<'g> Env<'g> {
             scratch: Scratch::default(),
             static_max,
             setup,
+            objective: Objective::FleetHours,
         };
         for a in 0..agents {
             let s = env.pos[a];
             env.pass(a, s);
         }
         Ok(env)
+    }
+
+    /// The same episode judged by another objective (policies read it: the balanced oracle and
+    /// re-planner, and whether a learned policy may retire an agent).
+    pub fn with_objective(mut self, objective: Objective) -> Self {
+        self.objective = objective;
+        self
+    }
+
+    /// The objective the episode is judged by (public knowledge).
+    pub fn objective(&self) -> Objective {
+        self.objective
     }
 
     /// The static graph.
@@ -425,7 +452,9 @@ impl<'g> Env<'g> {
         }
         let cost_h = self.clock.iter().sum::<f64>() / 3600.0;
         Ok(EpisodeResult {
+            objective: self.objective,
             cost_h,
+            makespan_h: Objective::Makespan.cost(&self.clock) / 3600.0,
             gini: gini(&self.clock),
             agent_times_s: self.clock.clone(),
             decisions: self.decisions,

@@ -10,6 +10,7 @@ use crate::env::graph::EnvGraph;
 use crate::env::passes::PassDist;
 use crate::env::{check_agents, Env, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
+use crate::objective::Objective;
 use crate::policy::{self, Policy};
 use crate::traffic::{MacroModel, NoTraffic, TrafficModel};
 use indicatif::ProgressBar;
@@ -60,6 +61,14 @@ pub struct Setting {
     pub episodes: Option<usize>,
     /// Master seed.
     pub seed: u64,
+    /// What the methods are judged by (reports written before objectives existed were
+    /// `fleet-hours`).
+    #[serde(default = "legacy_objective")]
+    pub objective: Objective,
+}
+
+fn legacy_objective() -> Objective {
+    Objective::FleetHours
 }
 
 /// One method's row of the table.
@@ -67,8 +76,18 @@ pub struct Setting {
 pub struct MethodRow {
     /// Method name.
     pub name: String,
-    /// Mean fleet cost, hours.
+    /// Mean cost under the objective in force, hours (fleet-hours under `paper` and
+    /// `fleet-hours`, the makespan under `makespan`).
     pub mean_cost_h: f64,
+    /// Mean total travel time of the fleet, hours, whatever the objective.
+    #[serde(default)]
+    pub mean_fleet_hours: f64,
+    /// Mean time until the last vehicle is home, hours, whatever the objective.
+    #[serde(default)]
+    pub mean_makespan_h: f64,
+    /// Episodes in which some vehicle never left home.
+    #[serde(default)]
+    pub idle_episodes: usize,
     /// Half-width of the 95% confidence interval of the mean cost, hours.
     pub ci95_h: f64,
     /// Mean cost / oracle mean cost - 1 (`null` without an oracle row).
@@ -172,9 +191,14 @@ fn mix(seed: u64, episode: u64, salt: u64) -> u64 {
 /// Per-episode outcome of one method.
 #[derive(Debug, Clone, Copy)]
 struct Outcome {
+    /// Under the objective in force.
     cost_h: f64,
+    fleet_hours: f64,
+    makespan_h: f64,
     runtime_ms: f64,
     gini: f64,
+    /// Some vehicle never left home.
+    idle: bool,
 }
 
 /// Builds a method's policy for one episode.
@@ -229,11 +253,16 @@ pub fn run_with(
                 let seed = mix(setting.seed, e as u64, crate::dataset::fnv1a(name.bytes()));
                 let mut policy = factory(name, seed)?;
                 let t = Instant::now();
-                let r = Env::new(&g, setup.clone())?.run(policy.as_mut(), Execution::Async)?;
+                let r = Env::new(&g, setup.clone())?
+                    .with_objective(setting.objective)
+                    .run(policy.as_mut(), Execution::Async)?;
                 row.push(Outcome {
-                    cost_h: r.cost_h,
+                    cost_h: r.objective_cost_h(),
+                    fleet_hours: r.cost_h,
+                    makespan_h: r.makespan_h,
                     runtime_ms: t.elapsed().as_secs_f64() * 1e3,
                     gini: r.gini,
+                    idle: r.agent_times_s.iter().any(|&t| t <= 0.0),
                 });
             }
             progress.inc(1);
@@ -279,12 +308,18 @@ pub fn run_with(
         .map(|(m, name)| {
             let costs: Vec<f64> = results.iter().map(|r| r[m].cost_h).collect();
             let ginis: Vec<f64> = results.iter().map(|r| r[m].gini).collect();
+            let of = |f: fn(&Outcome) -> f64| {
+                mean(&results.iter().map(|r| f(&r[m])).collect::<Vec<_>>())
+            };
             MethodRow {
                 name: name.clone(),
                 mean_cost_h: mean(&costs),
+                mean_fleet_hours: of(|o| o.fleet_hours),
+                mean_makespan_h: of(|o| o.makespan_h),
+                idle_episodes: results.iter().filter(|r| r[m].idle).count(),
                 ci95_h: ci95(&costs),
                 gap: None,
-                runtime_ms: mean(&results.iter().map(|r| r[m].runtime_ms).collect::<Vec<_>>()),
+                runtime_ms: of(|o| o.runtime_ms),
                 gini: mean(&ginis),
                 gini_max: ginis.iter().copied().fold(0.0, f64::max),
                 episodes: costs.len(),
@@ -318,7 +353,9 @@ impl Report {
     pub fn markdown(&self) -> String {
         let s = &self.setting;
         let mut out = format!(
-            "Test city: {} · split {:?} · n ≤ {} ({} graphs, {:.1} segments on average) · {} agents · passes {} · traffic {:?} · seed {}\n\n",
+            "Objective: {} ({}) · cities: {} · split {:?} · n ≤ {} ({} graphs, {:.1} segments on average) · {} agents · passes {} · traffic {:?} · seed {}\n\n",
+            s.objective,
+            s.objective.describe(),
             self.cities.join(", "),
             s.split,
             s.max_size,
@@ -329,23 +366,28 @@ impl Report {
             s.traffic,
             s.seed
         );
-        out.push_str(
-            "| method | cost (h) | ± 95% | gap | runtime (ms) | Gini (mean / max) | episodes |\n",
-        );
-        out.push_str("|---|---|---|---|---|---|---|\n");
+        out.push_str(&format!(
+            "| method | cost (h, {}) | ± 95% | gap | fleet-hours | makespan (h) | runtime (ms) | Gini (mean / max) | idle | episodes |\n",
+            s.objective
+        ));
+        out.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
         for r in &self.methods {
             out.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {} | {:.1} | {:.3} / {:.3} | {} |\n",
+                "| {} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.1} | {:.3} / {:.3} | {} | {} |\n",
                 r.name,
                 r.mean_cost_h,
                 r.ci95_h,
                 r.gap.map_or("–".into(), |g| format!("{:.1}%", g * 100.0)),
+                r.mean_fleet_hours,
+                r.mean_makespan_h,
                 r.runtime_ms,
                 r.gini,
                 r.gini_max,
+                r.idle_episodes,
                 r.episodes
             ));
         }
+        out.push_str("\nidle: episodes in which some vehicle never left home.\n");
         if !self.paired.is_empty() {
             out.push_str(&format!(
                 "\nAgainst {} on the same episodes (paired difference of the costs, ± its 95% interval):\n\n",

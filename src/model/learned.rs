@@ -145,8 +145,9 @@ impl Policy for BestOfSamples {
                 log: Vec::new(),
             };
             let r = env.clone().run(&mut rec, Execution::Async)?;
-            if best.as_ref().is_none_or(|(c, _)| r.cost_h < *c) {
-                best = Some((r.cost_h, rec.log));
+            let cost = r.objective_cost_h();
+            if best.as_ref().is_none_or(|(c, _)| cost < *c) {
+                best = Some((cost, rec.log));
             }
         }
         self.plan = best.map(|b| b.1).unwrap_or_default();

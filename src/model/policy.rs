@@ -166,10 +166,11 @@ impl MarvinPolicy {
     }
 }
 
-/// Whether `agent` may retire: only while another agent is still working, so that the fleet
-/// never stops with segments unmapped.
+/// Whether `agent` may retire: only where the episode's objective allows it (not under
+/// `paper`) and only while another agent is still working, so that the fleet never stops with
+/// segments unmapped.
 pub fn may_retire(env: &Env<'_>, agent: usize) -> bool {
-    (0..env.agents()).any(|a| a != agent && !env.is_retired(a))
+    env.objective().allows_retire() && (0..env.agents()).any(|a| a != agent && !env.is_retired(a))
 }
 
 /// Which choices are open to `agent`: the segments not yet mapped, then (with a retire head)

@@ -77,14 +77,33 @@ fn tour_costs(env: &Env<'_>, time: impl Fn(usize) -> f64) -> Result<(DMatrix<f64
 }
 
 /// The oracle's closed-tour problem for an episode: every segment repeated as often as it still
-/// needs passes, true congestion-adjusted times, the agents' current positions as depots.
+/// needs passes, true congestion-adjusted times, from the agents' current positions back to
+/// their starts, under the episode's objective.
 pub fn oracle_instance(env: &Env<'_>) -> Result<Instance> {
     let (cost, cycle) = tour_costs(env, |v| env.true_time(v))?;
     let sites: Vec<usize> = (0..env.graph().n)
         .flat_map(|v| std::iter::repeat_n(v, env.remaining_passes(v) as usize))
         .collect();
-    let starts: Vec<usize> = (0..env.agents()).map(|a| env.position(a)).collect();
-    Instance::new(cost, cycle, starts, sites)
+    let agents: Vec<usize> = (0..env.agents()).collect();
+    fleet_instance(env, cost, cycle, &agents, sites)
+}
+
+/// The problem of the `agents` from where they are (with the time they have spent) back to their
+/// starts, under the episode's objective.
+fn fleet_instance(
+    env: &Env<'_>,
+    cost: DMatrix<f64>,
+    cycle: Vec<f64>,
+    agents: &[usize],
+    sites: Vec<usize>,
+) -> Result<Instance> {
+    let starts = agents.iter().map(|&a| env.position(a)).collect();
+    let homes = agents.iter().map(|&a| env.start(a)).collect();
+    let spent = agents.iter().map(|&a| env.clock(a)).collect();
+    Instance::new(cost, cycle, starts, sites)?
+        .with_objective(env.objective())
+        .with_ends(homes)?
+        .with_offsets(spent)
 }
 
 /// Turns solved tours into one queue of target locations per vehicle.
@@ -107,8 +126,9 @@ pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
 }
 
 /// Full information: every pass count and congestion. Expands each segment into as many sites
-/// as it needs passes, solves the closed-tour problem on the true times once, and drives it,
-/// skipping targets that were already mapped on the way.
+/// as it needs passes, solves the closed-tour problem on the true times once under the
+/// episode's objective (balanced tours under `paper`, min-max under `makespan`), and drives
+/// it, skipping targets that were already mapped on the way.
 #[derive(Debug, Clone)]
 pub struct Oracle {
     seed: u64,
@@ -137,7 +157,7 @@ impl Policy for Oracle {
     }
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
         let inst = oracle_instance(env)?;
-        let opts = SolverOptions::for_size(inst.sites.len()).with_seed(self.seed);
+        let opts = SolverOptions::for_instance(&inst).with_seed(self.seed);
         let tours = solver::solve(&inst, &opts)?;
         self.planned_s = tours.cost;
         self.tours = queues(&inst, &tours);
@@ -153,7 +173,9 @@ impl Policy for Oracle {
 
 /// The re-planning solver: free-flow times, no knowledge of pass counts. Plans tours that cover
 /// every segment not yet mapped once, drives them, and when an agent runs out of targets plans
-/// again over what is still unmapped, from where the active agents are.
+/// again over what is still unmapped, from where the active agents are back to their starts,
+/// under the episode's objective: balanced over the active agents under `paper`, and under
+/// `makespan` minimising the largest (time spent so far + remaining tour).
 #[derive(Debug, Clone)]
 pub struct Replan {
     seed: u64,
@@ -203,11 +225,10 @@ impl Replan {
             }
         };
         let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
-        let starts = agents.iter().map(|&a| env.position(a)).collect();
         let sites: Vec<usize> = env.unmapped().collect();
-        let inst = Instance::new(cost, cycle, starts, sites)?;
-        let opts = SolverOptions::for_size(inst.sites.len())
-            .with_seed(self.seed.wrapping_add(self.plans as u64));
+        let inst = fleet_instance(env, cost, cycle, &agents, sites)?;
+        let opts =
+            SolverOptions::for_instance(&inst).with_seed(self.seed.wrapping_add(self.plans as u64));
         let tours = solver::solve(&inst, &opts)?;
         for (k, q) in queues(&inst, &tours).into_iter().enumerate() {
             self.tours[agents[k]] = q;

@@ -146,7 +146,9 @@ pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
         snaps: Vec::new(),
         decisions: 0,
     };
-    let r = Env::new(&eg, setup)?.run(&mut policy, Execution::Async)?;
+    let r = Env::new(&eg, setup)?
+        .with_objective(ctx.cfg.objective)
+        .run(&mut policy, Execution::Async)?;
     bar.finish_and_clear();
 
     let geom = |i: usize| -> Vec<[f64; 2]> {

@@ -8,6 +8,7 @@ use crate::env::{Env, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::eval::{self, MethodRow, Setting, TrafficKind};
 use crate::model::{Marvin, ModelConfig};
+use crate::objective::Objective;
 use indicatif::ProgressBar;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -81,6 +82,8 @@ pub struct EvalSpec<'m> {
     pub episodes: Option<usize>,
     /// Value iterations override of the learned methods.
     pub iterations: Option<usize>,
+    /// What the methods are judged by.
+    pub objective: Objective,
 }
 
 /// Runs one evaluation on the test split; a missing bucket or a fleet too large for the graphs
@@ -135,6 +138,7 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
         traffic: TrafficKind::Macro,
         episodes: spec.episodes,
         seed: ctx.cfg.seed,
+        objective: spec.objective,
     };
     let factory = |name: &str, seed: u64| ctx.pool.policy(name, seed, spec.iterations);
     bar.set_message(spec.label.clone());
@@ -145,7 +149,9 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
 /// Runs experiment `id`; `done` holds the sections finished before it.
 pub fn run_one(ctx: &Ctx<'_>, id: &str, done: &[Section]) -> Result<Section> {
     match id {
-        "table1" => table1(ctx),
+        "table1" => table1(ctx, Objective::Paper),
+        "table1-fleet-hours" => table1(ctx, Objective::FleetHours),
+        "table1-makespan" => table1(ctx, Objective::Makespan),
         "table3" => table3(ctx),
         "agents" => agents(ctx),
         "iterations" => iterations(ctx),
@@ -207,10 +213,21 @@ fn graphs_line(e: &Evaluated) -> String {
     }
 }
 
-fn table1(ctx: &Ctx<'_>) -> Result<Section> {
+/// Table 1 under one objective; the paper's columns stand only beside `paper`, the protocol
+/// its numbers were measured under.
+fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
     let bar = ctx.bar("table 1");
     let mut all = Vec::new();
-    let mut md = String::new();
+    let with_paper = objective == Objective::Paper;
+    let mut md = format!(
+        "Objective **{objective}**: {}. Cost is {}; every row also gives fleet-hours and \
+         makespan. The shipped weights were trained for fleet-hours.\n\n",
+        objective.describe(),
+        match objective {
+            Objective::Makespan => "the time until the last vehicle is home",
+            _ => "the fleet's total travel time",
+        }
+    );
     for (k, &(label, max_size, agents)) in SETTINGS.iter().enumerate() {
         let e = evaluate(
             ctx,
@@ -222,6 +239,7 @@ fn table1(ctx: &Ctx<'_>) -> Result<Section> {
                 passes: "uniform:3".into(),
                 episodes: ctx.sizes.episodes,
                 iterations: None,
+                objective,
             },
             &bar,
         )?;
@@ -232,29 +250,62 @@ fn table1(ctx: &Ctx<'_>) -> Result<Section> {
         } else {
             md.push_str(&format!("{}.\n\n", graphs_line(&e)));
         }
-        md.push_str(&format!(
-            "| method | cost (h) | ± 95% CI | gap | runtime (ms) | episodes | {0} cost | {0} gap | {0} runtime |\n",
-            paper::LABEL
-        ));
-        md.push_str("|---|---|---|---|---|---|---|---|---|\n");
+        md.push_str(
+            "| method | cost (h) | ± 95% CI | gap | fleet-hours | makespan (h) | Gini | runtime (ms) | episodes |",
+        );
+        if with_paper {
+            md.push_str(&format!(
+                " {0} cost | {0} gap | {0} runtime |",
+                paper::LABEL
+            ));
+        }
+        md.push('\n');
+        md.push_str("|---|---|---|---|---|---|---|---|---|");
+        md.push_str(if with_paper { "---|---|---|\n" } else { "\n" });
         for m in TABLE1_METHODS {
-            let p = paper::table1(m).map(|t| t[k]);
-            let pcols = p.map_or("– | – | –".into(), |(c, g, r)| {
-                format!("{c:.2} | {g:.1}% | {r}")
-            });
             let ours = match (e.row(m), e.missing.iter().find(|x| x.0 == m)) {
                 (Some(r), _) => format!(
-                    "{:.3} | {:.3} | {} | {:.2} | {}",
+                    "{:.3} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.2} | {}",
                     r.mean_cost_h,
                     r.ci95_h,
                     r.gap.map_or("–".into(), |g| format!("{:.1}%", g * 100.0)),
+                    r.mean_fleet_hours,
+                    r.mean_makespan_h,
+                    r.gini,
                     r.runtime_ms,
                     r.episodes
                 ),
-                (None, Some((_, why))) => format!("{why} | – | – | – | –"),
-                (None, None) => "not run | – | – | – | –".into(),
+                (None, Some((_, why))) => format!("{why} | – | – | – | – | – | – | –"),
+                (None, None) => "not run | – | – | – | – | – | – | –".into(),
             };
-            md.push_str(&format!("| {} | {ours} | {pcols} |\n", display_name(m)));
+            md.push_str(&format!("| {} | {ours} |", display_name(m)));
+            if with_paper {
+                let p = paper::table1(m).map(|t| t[k]);
+                let pcols = p.map_or("– | – | –".into(), |(c, g, r)| {
+                    format!("{c:.2} | {g:.1}% | {r}")
+                });
+                md.push_str(&format!(" {pcols} |"));
+            }
+            md.push('\n');
+        }
+        if let Some(r) = &e.report {
+            for p in &r.paired {
+                let base = e.row(&p.reference).map_or(0.0, |m| m.mean_cost_h);
+                if base > 0.0 && p.name != "random" {
+                    md.push_str(&format!(
+                        "{}{} {:+.1}% ± {:.1} against re-planning (paired)",
+                        if p.name == r.paired[0].name {
+                            "\n"
+                        } else {
+                            " · "
+                        },
+                        display_name(&p.name),
+                        p.mean_diff_h / base * 100.0,
+                        p.ci95_h / base * 100.0
+                    ));
+                }
+            }
+            md.push('\n');
         }
         md.push('\n');
         all.push(e);
@@ -277,6 +328,7 @@ fn table3(ctx: &Ctx<'_>) -> Result<Section> {
                 passes: p.clone(),
                 episodes: Some(ctx.sizes.sweep_episodes),
                 iterations: None,
+                objective: ctx.cfg.objective,
             },
             &bar,
         )?);
@@ -399,6 +451,7 @@ fn sweep_section(
                 passes: "uniform:3".into(),
                 episodes: Some(ctx.sizes.sweep_episodes),
                 iterations,
+                objective: ctx.cfg.objective,
             },
             bar,
         )?);
@@ -556,7 +609,9 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
                     ))
                 };
                 let t = Instant::now();
-                let r = Env::new(&g, setup.clone())?.run(p.as_mut(), Execution::Async)?;
+                let r = Env::new(&g, setup.clone())?
+                    .with_objective(ctx.cfg.objective)
+                    .run(p.as_mut(), Execution::Async)?;
                 acc.0 += t.elapsed().as_secs_f64() * 1e3;
                 acc.1 += r.cost_h;
             }

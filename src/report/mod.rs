@@ -22,6 +22,7 @@ use crate::dataset::{Dataset, Split};
 use crate::error::{Error, Result};
 use crate::fsutil::write_atomic;
 use crate::model::{self, Marvin, MarvinPolicy, PolicyOptions};
+use crate::objective::Objective;
 use crate::policy::{self, Policy};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
@@ -52,6 +53,14 @@ pub struct ReportConfig {
     pub city_segments: Option<usize>,
     /// Run only these experiments (ids); empty: all.
     pub only: Vec<String>,
+    /// The objective of every experiment but the Table 1 variants of the other two objectives
+    /// (reports configured before objectives existed were `fleet-hours`).
+    #[serde(default = "legacy_objective")]
+    pub objective: Objective,
+}
+
+fn legacy_objective() -> Objective {
+    Objective::FleetHours
 }
 
 /// How large each experiment is: the full suite or the CI one.
@@ -131,8 +140,13 @@ impl Sizes {
 }
 
 /// The experiments, in report order: (id, title).
-pub const EXPERIMENTS: [(&str, &str); 10] = [
-    ("table1", "1. Table 1: methods in the four settings"),
+pub const EXPERIMENTS: [(&str, &str); 12] = [
+    (
+        "table1",
+        "1. Table 1: methods in the four settings (the paper's protocol)",
+    ),
+    ("table1-fleet-hours", "1b. Table 1 under fleet-hours"),
+    ("table1-makespan", "1c. Table 1 under makespan"),
     ("table3", "2. Table 3: pass distributions"),
     ("agents", "3. Cost against the number of agents"),
     ("iterations", "4. Cost against value iterations K"),
@@ -442,8 +456,9 @@ fn fingerprint(ctx: &Ctx<'_>, id: &str) -> String {
         String::new()
     };
     serde_json::json!({
-        "version": 1,
+        "version": 2,
         "id": id,
+        "objective": ctx.cfg.objective,
         "dataset": ctx.cfg.dataset,
         "quick": ctx.cfg.quick,
         "seed": ctx.cfg.seed,

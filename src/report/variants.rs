@@ -192,6 +192,7 @@ pub fn comm(ctx: &Ctx<'_>) -> Result<Section> {
             passes: "uniform:3".into(),
             episodes: Some(ctx.sizes.sweep_episodes),
             iterations: None,
+            objective: ctx.cfg.objective,
         },
         &bar,
     )?;
@@ -318,7 +319,7 @@ pub fn accuracy(ctx: &Ctx<'_>) -> Result<Section> {
             g,
             2,
             passes,
-            TrafficKind::Macro,
+            (TrafficKind::Macro, ctx.cfg.objective),
             train::mix(ctx.cfg.seed, 0xacc, 0),
             i,
         )?);
@@ -345,7 +346,9 @@ pub fn accuracy(ctx: &Ctx<'_>) -> Result<Section> {
                 hits: 0,
                 total: 0,
             };
-            Env::new(g, s.setup())?.run(&mut p, Execution::Sync)?;
+            Env::new(g, s.setup())?
+                .with_objective(ctx.cfg.objective)
+                .run(&mut p, Execution::Sync)?;
             hits += p.hits;
             total += p.total;
         }

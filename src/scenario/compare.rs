@@ -12,9 +12,10 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// The summary keys compared, with their labels, in table order.
-const KEYS: [(&str, &str); 15] = [
+const KEYS: [(&str, &str); 16] = [
     ("coverage", "coverage (fraction)"),
     ("fleet_cost_h", "fleet cost (h)"),
+    ("makespan_h", "makespan (h)"),
     ("gini", "Gini of agent times"),
     ("passes_made", "passes made"),
     ("passes_needed", "passes needed"),

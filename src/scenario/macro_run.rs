@@ -26,7 +26,7 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         passes,
         congestion,
     };
-    let env = Env::new(&g, setup)?;
+    let env = Env::new(&g, setup)?.with_objective(scenario.fleet.objective);
     let t0 = Instant::now();
     let res = env.clone().run(policy, Execution::Async)?;
     let policy_s = t0.elapsed().as_secs_f64();
@@ -89,6 +89,8 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         passes_needed,
         passes_made: (res.segments_driven + starts.len()) as u64,
         fleet_cost_h: res.cost_h,
+        makespan_h: res.makespan_h,
+        objective: scenario.fleet.objective.name().into(),
         gini: res.gini,
         agents,
         teleports: 0,

@@ -17,6 +17,7 @@ use crate::error::{Error, Result};
 use crate::graph::geo::Projection;
 use crate::graph::road::RoadOptions;
 use crate::graph::{self, RoadGraph, Segment};
+use crate::objective::Objective;
 use petgraph::graph::NodeIndex;
 use petgraph::visit::EdgeRef;
 use rand::SeedableRng;
@@ -92,6 +93,11 @@ pub struct FleetSpec {
     pub starts: Vec<String>,
     /// Seed of the random starts.
     pub seed: Option<u64>,
+    /// What the run is judged by and the policy plans for: `paper` (default), `fleet-hours`
+    /// or `makespan` (see [`Objective`]). The summary reports fleet-hours and makespan
+    /// whatever it is.
+    #[serde(default)]
+    pub objective: Objective,
 }
 
 /// Which traffic model.
@@ -417,6 +423,17 @@ impl Scenario {
             self.fleet.size,
             self.fleet.seed.unwrap_or(self.seed),
         )?;
+        if self.fleet.size > g.n {
+            return Err(Error::Scenario {
+                path: self.file.clone(),
+                line: 0,
+                message: format!(
+                    "fleet.size: {} vehicles for a region of {} segments; every vehicle needs \
+                     its own start segment (objective {})",
+                    self.fleet.size, g.n, self.fleet.objective
+                ),
+            });
+        }
         let dist = self.pass_dist()?;
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let passes = (0..g.n).map(|_| dist.sample(&mut rng)).collect();

@@ -11,9 +11,14 @@
 //! - Re-rooting: read a route as a cycle of sites and open it at its best edge for its own depot
 //!   or, exchanging whole routes, for another vehicle's depot. Handing a whole tour to the vehicle
 //!   whose start lies on it is one move here but dozens of uphill steps for the other moves.
+//!
+//! Every move is priced by its change of the search key ([`key_delta`]: the sum, or under
+//! `makespan` the largest finishing time plus the tie share of the sum), and under the paper's
+//! balance rule the moves that change route lengths are only priced when both new lengths keep
+//! the rule (exchange, 2-opt and re-rooting keep the lengths or swap two valid ones).
 
 use super::search::Sol;
-use super::Model;
+use super::{key_delta, Model, TopFinish};
 
 /// Smallest gain (seconds) worth a move: below it a "gain" may be rounding noise, and accepting
 /// it could cycle.
@@ -96,21 +101,26 @@ fn join(model: &Model, x: u32, r: &[u32], f: &[f64], j: usize, depot: u32) -> f6
 /// Best tail exchange between two routes.
 fn two_opt_star(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let v = sol.routes.len();
+    let top = TopFinish::new(model, &sol.cost);
     let mut best = (-MIN_GAIN, 0, 0, 0, 0);
     for a in 0..v {
         for b in a + 1..v {
             let (ra, rb) = (&sol.routes[a], &sol.routes[b]);
             let (fa, fb) = (&buf.fwd[a], &buf.fwd[b]);
             let (da, db) = (ra[0], rb[0]);
-            let old = sol.cost[a] + sol.cost[b];
+            let (sa, sb) = (ra.len() - 2, rb.len() - 2);
             for i in 0..ra.len() - 1 {
                 for j in 0..rb.len() - 1 {
-                    if i == ra.len() - 2 && j == rb.len() - 2 {
+                    if i == sa && j == sb {
+                        continue;
+                    }
+                    // a keeps its first i sites and takes b's last sb - j; b likewise.
+                    if !model.lengths_ok(i + sb - j, j + sa - i) {
                         continue;
                     }
                     let new_a = fa[i] + join(model, ra[i], rb, fb, j, da);
                     let new_b = fb[j] + join(model, rb[j], ra, fa, i, db);
-                    let delta = new_a + new_b - old;
+                    let delta = key_delta(model, &top, &sol.cost, (a, new_a), (b, new_b));
                     if delta < best.0 {
                         best = (delta, a, b, i, j);
                     }
@@ -133,13 +143,14 @@ fn two_opt_star(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     sol.routes[b].push(db);
     buf.refresh(model, sol, a);
     buf.refresh(model, sol, b);
-    sol.total = sol.cost.iter().sum();
+    sol.total = model.score(&sol.cost);
     true
 }
 
 /// Best move of a chain of 1–3 visits to another edge, forward or reversed.
 fn or_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let v = sol.routes.len();
+    let top = TopFinish::new(model, &sol.cost);
     // (delta, from route, chain start, chain length, to route, edge index, reversed)
     let mut best = (-MIN_GAIN, 0, 0, 0, 0, 0, false);
     for a in 0..v {
@@ -162,18 +173,34 @@ fn or_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
                     continue;
                 }
                 for (b, rb) in sol.routes.iter().enumerate() {
+                    if b != a && !model.lengths_ok(la - 2 - k, rb.len() - 2 + k) {
+                        continue;
+                    }
+                    // Route a without the chain; `added` is what taking it in costs.
+                    let cut_a = sol.cost[a] - gain;
+                    let price = |added: f64| {
+                        if b == a {
+                            let new = cut_a + added;
+                            key_delta(model, &top, &sol.cost, (a, new), (a, new))
+                        } else {
+                            let new_b = sol.cost[b] + added;
+                            key_delta(model, &top, &sol.cost, (a, cut_a), (b, new_b))
+                        }
+                    };
                     for q in 0..rb.len() - 1 {
                         if b == a && q + 1 >= p && q <= e {
                             continue;
                         }
                         let (x, y) = (rb[q], rb[q + 1]);
-                        let base = model.c(x, y) + gain;
-                        let fwd = model.c(x, first) + inner_f + model.c(last, y) - base;
+                        let fwd = model.c(x, first) + inner_f + model.c(last, y) - model.c(x, y);
+                        let fwd = price(fwd);
                         if fwd < best.0 {
                             best = (fwd, a, p, k, b, q, false);
                         }
                         if k > 1 {
-                            let rev = model.c(x, last) + inner_b + model.c(first, y) - base;
+                            let rev =
+                                model.c(x, last) + inner_b + model.c(first, y) - model.c(x, y);
+                            let rev = price(rev);
                             if rev < best.0 {
                                 best = (rev, a, p, k, b, q, true);
                             }
@@ -199,13 +226,14 @@ fn or_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     if b != a {
         buf.refresh(model, sol, b);
     }
-    sol.total = sol.cost.iter().sum();
+    sol.total = model.score(&sol.cost);
     true
 }
 
 /// Best swap of two visits that are not neighbours in one route (that case is a 2-opt).
 fn exchange(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let v = sol.routes.len();
+    let top = TopFinish::new(model, &sol.cost);
     let mut best = (-MIN_GAIN, 0, 0, 0, 0);
     for a in 0..v {
         let ra = &sol.routes[a];
@@ -216,10 +244,16 @@ fn exchange(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
                 let from = if b == a { p + 2 } else { 1 };
                 for q in from..rb.len().saturating_sub(1) {
                     let (pv, w, nv) = (rb[q - 1], rb[q], rb[q + 1]);
-                    let delta =
-                        model.c(pu, w) + model.c(w, nu) - out_u + model.c(pv, u) + model.c(u, nv)
-                            - model.c(pv, w)
-                            - model.c(w, nv);
+                    let into_a = model.c(pu, w) + model.c(w, nu) - out_u;
+                    let into_b = model.c(pv, u) + model.c(u, nv) - model.c(pv, w) - model.c(w, nv);
+                    let delta = if b == a {
+                        let new = sol.cost[a] + into_a + into_b;
+                        key_delta(model, &top, &sol.cost, (a, new), (a, new))
+                    } else {
+                        let new_a = sol.cost[a] + into_a;
+                        let new_b = sol.cost[b] + into_b;
+                        key_delta(model, &top, &sol.cost, (a, new_a), (b, new_b))
+                    };
                     if delta < best.0 {
                         best = (delta, a, p, b, q);
                     }
@@ -238,12 +272,13 @@ fn exchange(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     if b != a {
         buf.refresh(model, sol, b);
     }
-    sol.total = sol.cost.iter().sum();
+    sol.total = model.score(&sol.cost);
     true
 }
 
 /// Best reversal of a stretch within one route.
 fn two_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
+    let top = TopFinish::new(model, &sol.cost);
     let mut best = (-MIN_GAIN, 0, 0, 0);
     for (a, r) in sol.routes.iter().enumerate() {
         let (f, bw) = (&buf.fwd[a], &buf.bwd[a]);
@@ -257,6 +292,8 @@ fn two_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
                     - old_in
                     - (f[j] - f[i])
                     - model.c(last, after);
+                let new = sol.cost[a] + delta;
+                let delta = key_delta(model, &top, &sol.cost, (a, new), (a, new));
                 if delta < best.0 {
                     best = (delta, a, i, j);
                 }
@@ -269,16 +306,16 @@ fn two_opt(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let (_, a, i, j) = best;
     sol.routes[a][i..=j].reverse();
     buf.refresh(model, sol, a);
-    sol.total = sol.cost.iter().sum();
+    sol.total = model.score(&sol.cost);
     true
 }
 
 /// Cheapest way to open the cycle of route `r`'s sites for `depot`: (cost, index of the first
-/// site after the depot). An empty route costs 0.
+/// site after the depot). An empty route costs the drive from the depot's start to its end.
 fn best_rooting(model: &Model, r: &[u32], f: &[f64], depot: u32) -> (f64, usize) {
     let m = r.len() - 2;
     match m {
-        0 => (0.0, 1),
+        0 => (model.c(depot, depot), 1),
         1 => (model.c(depot, r[1]) + model.c(r[1], depot), 1),
         _ => {
             // Legs between sites along the route plus the closing leg make the cycle.
@@ -300,13 +337,14 @@ fn best_rooting(model: &Model, r: &[u32], f: &[f64], depot: u32) -> (f64, usize)
 /// at its best edge for its new depot).
 fn reroot(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let v = sol.routes.len();
+    let top = TopFinish::new(model, &sol.cost);
     // (delta, a, b, first site index of a's cycle for b's depot, and of b's cycle for a's)
     let mut best = (-MIN_GAIN, 0, 0, 0, 0);
     for a in 0..v {
         let ra = &sol.routes[a];
         if ra.len() > 3 {
             let (c, i) = best_rooting(model, ra, &buf.fwd[a], ra[0]);
-            let delta = c - sol.cost[a];
+            let delta = key_delta(model, &top, &sol.cost, (a, c), (a, c));
             if delta < best.0 {
                 best = (delta, a, a, i, i);
             }
@@ -318,7 +356,8 @@ fn reroot(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
             }
             let (ca, ia) = best_rooting(model, ra, &buf.fwd[a], rb[0]);
             let (cb, ib) = best_rooting(model, rb, &buf.fwd[b], ra[0]);
-            let delta = ca + cb - sol.cost[a] - sol.cost[b];
+            // a's sites go to b's depot (cost ca) and b's to a's (cost cb).
+            let delta = key_delta(model, &top, &sol.cost, (a, cb), (b, ca));
             if delta < best.0 {
                 best = (delta, a, b, ia, ib);
             }
@@ -346,6 +385,6 @@ fn reroot(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     if b != a {
         buf.refresh(model, sol, b);
     }
-    sol.total = sol.cost.iter().sum();
+    sol.total = model.score(&sol.cost);
     true
 }

@@ -8,7 +8,7 @@
 //! reference is the best of several long runs (other seeds, a multiple of the iteration budget)
 //! and of the default run itself, so a gap is never negative.
 
-use super::{shortest_cycles, solve, Instance, SolverOptions};
+use super::{objective_cost, shortest_cycles, solve, Instance, Objective, SolverOptions};
 use crate::dataset::apsp::{all_pairs, Method};
 use crate::dataset::sampler::{self, Buffers, CityIndex};
 use crate::dataset::Edge;
@@ -45,6 +45,8 @@ pub struct QualityOptions {
     pub reference_factor: usize,
     /// Reference runs per instance (seeds 1..=n).
     pub reference_seeds: usize,
+    /// The objective the instances are solved (and the gaps measured) under.
+    pub objective: Objective,
 }
 
 impl Default for QualityOptions {
@@ -60,6 +62,7 @@ impl Default for QualityOptions {
             max_passes: 3,
             reference_factor: 20,
             reference_seeds: 3,
+            objective: Objective::FleetHours,
         }
     }
 }
@@ -102,6 +105,8 @@ pub struct QualityReport {
     pub reference_factor: usize,
     /// Reference runs per instance.
     pub reference_seeds: usize,
+    /// The objective.
+    pub objective: Objective,
     /// One row per (size, fleet).
     pub rows: Vec<QualityRow>,
 }
@@ -185,6 +190,7 @@ pub fn quality_report(
             let (mut seg_sum, mut site_sum) = (0usize, 0usize);
             for _ in 0..opts.instances {
                 let inst = sample_instance(&city, segments, vehicles, opts.max_passes, &mut rng)
+                    .map(|i| i.with_objective(opts.objective))
                     .ok_or_else(|| {
                         Error::Invalid(format!(
                             "solver quality: {}: no strongly connected region of about {segments} \
@@ -194,9 +200,10 @@ pub fn quality_report(
                     })?;
                 seg_sum += inst.n_locations();
                 site_sum += inst.sites.len();
-                let base = SolverOptions::for_size(inst.sites.len());
+                let base = SolverOptions::for_instance(&inst);
                 let t = Instant::now();
                 let tours = solve(&inst, &base)?;
+                let own = objective_cost(&inst, &tours.routes);
                 times.push(t.elapsed().as_secs_f64() * 1e3);
                 let long = SolverOptions {
                     max_iterations: base.max_iterations * opts.reference_factor,
@@ -208,12 +215,17 @@ pub fn quality_report(
                     .map(|seed| {
                         let t = Instant::now();
                         let r = solve(&inst, &long.clone().with_seed(seed));
-                        r.map(|r| (r.cost, t.elapsed().as_secs_f64() * 1e3))
+                        r.map(|r| {
+                            (
+                                objective_cost(&inst, &r.routes),
+                                t.elapsed().as_secs_f64() * 1e3,
+                            )
+                        })
                     })
                     .collect::<Result<_>>()?;
-                let best = refs.iter().map(|r| r.0).fold(tours.cost, f64::min);
+                let best = refs.iter().map(|r| r.0).fold(own, f64::min);
                 ref_times.extend(refs.iter().map(|r| r.1));
-                gaps.push(tours.cost / best - 1.0);
+                gaps.push(own / best - 1.0);
                 if let Some(p) = progress {
                     p.inc(1);
                 }
@@ -239,6 +251,7 @@ pub fn quality_report(
         seed: opts.seed,
         reference_factor: opts.reference_factor,
         reference_seeds: opts.reference_seeds,
+        objective: opts.objective,
         rows,
     })
 }

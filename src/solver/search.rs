@@ -1,8 +1,11 @@
 //! Ruin and recreate by string removals under simulated annealing (SISR, Christiaens & Vanden
-//! Berghe 2020), adapted to several depots and a min-sum objective without capacities.
+//! Berghe 2020), adapted to several depots, no capacities, and the three objectives (the
+//! paper's balance rule limits how far recreate grows a route; makespan prices each insertion by
+//! its change of the search key).
 
 use super::local_search::{self, LsBuffers};
-use super::{Model, SolverOptions};
+use super::{Model, Objective, SolverOptions, TopFinish};
+use crate::objective::MAKESPAN_TIE;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -35,20 +38,23 @@ pub(crate) struct Sol {
     pub routes: Vec<Vec<u32>>,
     /// Cost of each route.
     pub cost: Vec<f64>,
-    /// Sum of the route costs.
+    /// The search key of the route costs ([`Model::score`]): their sum, or under `makespan`
+    /// the largest finishing time plus the tie-breaking share of the sum.
     pub total: f64,
 }
 
 impl Sol {
-    /// Every vehicle stays at home.
+    /// Every vehicle drives straight to its end (stays at home when that is its start).
     pub fn empty(model: &Model) -> Self {
-        Sol {
+        let mut sol = Sol {
             routes: (0..model.v)
                 .map(|k| vec![model.depot(k), model.depot(k)])
                 .collect(),
             cost: vec![0.0; model.v],
             total: 0.0,
-        }
+        };
+        sol.recompute(model);
+        sol
     }
 
     /// Recomputes every route cost from scratch, so that incremental deltas never drift.
@@ -56,7 +62,7 @@ impl Sol {
         for (c, r) in self.cost.iter_mut().zip(&self.routes) {
             *c = model.route_cost(r);
         }
-        self.total = self.cost.iter().sum();
+        self.total = model.score(&self.cost);
     }
 }
 
@@ -106,7 +112,13 @@ impl<'a> Context<'a> {
                 .total_cmp(&home[*a as usize])
                 .then(a.cmp(b))
         });
-        let mut solo: Vec<(f64, usize)> = (0..model.v)
+        // Single-vehicle starts only make sense where one vehicle may serve everything.
+        let solo_vehicles = if model.objective == Objective::FleetHours {
+            model.v
+        } else {
+            0
+        };
+        let mut solo: Vec<(f64, usize)> = (0..solo_vehicles)
             .map(|k| {
                 let mut sol = Sol::empty(model);
                 recreate(
@@ -143,7 +155,7 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
         // Which vehicles serve the sites is the stickiest decision (a whole tour rarely moves
         // to another vehicle step by step), so restarts after the first begin from one
         // vehicle serving everything, the most promising vehicles first.
-        let only = (r > 0 && model.v > 1).then(|| ctx.solo[(r - 1) % model.v]);
+        let only = (r > 0 && ctx.solo.len() > 1).then(|| ctx.solo[(r - 1) % ctx.solo.len()]);
         let sol = anneal(&ctx, only, opts.max_iterations, deadline, &mut rng, &mut ls);
         if best.as_ref().is_none_or(|b| sol.total < b.total) {
             best = Some(sol);
@@ -349,7 +361,9 @@ impl Blink {
 }
 
 /// Greedy cheapest insertion of `sites`, in order, into every route or only route `only`, with
-/// blinks; route costs are updated incrementally (the caller recomputes them exactly afterwards).
+/// blinks; each position is priced by its change of the search key, and under the balance rule
+/// a route only grows while the others can still reach their share. Route costs are updated
+/// incrementally (the caller recomputes them exactly afterwards).
 fn recreate(
     model: &Model,
     sol: &mut Sol,
@@ -359,33 +373,55 @@ fn recreate(
     mut rng: Option<&mut ChaCha8Rng>,
 ) {
     for &x in sites {
-        let mut best = (f64::INFINITY, 0usize, 0usize);
+        let top = model.minmax().then(|| TopFinish::new(model, &sol.cost));
+        let may_grow = |k: usize, routes: &[Vec<u32>]| match model.balance {
+            None => true,
+            Some(b) => {
+                let full = routes.iter().filter(|r| r.len() - 2 == b.hi).count();
+                b.may_grow(routes[k].len() - 2, full)
+            }
+        };
+        // (search-key change, route, position, route-cost change)
+        let mut best = (f64::INFINITY, 0usize, 0usize, 0.0);
         for (k, r) in sol.routes.iter().enumerate() {
-            if only.is_some_and(|o| o != k) {
+            if only.is_some_and(|o| o != k) || !may_grow(k, &sol.routes) {
                 continue;
             }
+            // Under makespan the key of growing route k by `delta` is
+            // max(others, finish_k + delta) - old max + ε·delta; the first two terms depend on
+            // the route alone.
+            let (others, finish, old_max) = match &top {
+                Some(t) => (t.max_except(k, k), sol.cost[k] + model.offset[k], t.max()),
+                None => (0.0, 0.0, 0.0),
+            };
             for (p, w) in r.windows(2).enumerate() {
                 if blink.skip(&mut rng) {
                     continue;
                 }
                 let delta = model.c(w[0], x) + model.c(x, w[1]) - model.c(w[0], w[1]);
-                if delta < best.0 {
-                    best = (delta, k, p + 1);
+                let key = if top.is_some() {
+                    others.max(finish + delta) - old_max + MAKESPAN_TIE * delta
+                } else {
+                    delta
+                };
+                if key < best.0 {
+                    best = (key, k, p + 1, delta);
                 }
             }
         }
         if !best.0.is_finite() {
-            // Every position blinked (tiny instance): take the first one.
-            let r = &sol.routes[0];
-            best = (
-                model.c(r[0], x) + model.c(x, r[1]) - model.c(r[0], r[1]),
-                0,
-                1,
-            );
+            // Every position blinked (tiny instance): take the first one of the first route
+            // that may grow (there always is one while sites are left to insert).
+            let k = (0..sol.routes.len())
+                .find(|&k| only.is_none_or(|o| o == k) && may_grow(k, &sol.routes))
+                .unwrap_or(0);
+            let r = &sol.routes[k];
+            let delta = model.c(r[0], x) + model.c(x, r[1]) - model.c(r[0], r[1]);
+            best = (delta, k, 1, delta);
         }
-        let (delta, k, p) = best;
+        let (_, k, p, delta) = best;
         sol.routes[k].insert(p, x);
         sol.cost[k] += delta;
-        sol.total += delta;
+        sol.total = model.score(&sol.cost);
     }
 }

@@ -184,7 +184,7 @@ pub fn run(scenario: &Scenario, policy: &mut dyn Policy, opts: &RunOptions) -> R
         passes,
         congestion: Congestion::free_flow(g.n),
     };
-    let mut env = Env::new(&g, setup)?;
+    let mut env = Env::new(&g, setup)?.with_objective(scenario.fleet.objective);
 
     let ttt = opts.time_to_teleport_s.unwrap_or(t.time_to_teleport_s);
     let args: Vec<String> = [
@@ -921,6 +921,8 @@ impl Loop<'_> {
             passes_needed: self.total_passes,
             passes_made: self.done_passes,
             fleet_cost_h: fleet_s / 3600.0,
+            makespan_h: crate::objective::Objective::Makespan.cost(&times) / 3600.0,
+            objective: scenario.fleet.objective.name().into(),
             gini: crate::env::gini(&times),
             agents,
             teleports: self.agents.iter().map(|a| a.teleports).sum(),

@@ -117,8 +117,14 @@ pub struct Summary {
     pub passes_needed: u64,
     /// Passes made.
     pub passes_made: u64,
-    /// Sum of the agents' travel times, hours.
+    /// Sum of the agents' travel times (fleet-hours), hours.
     pub fleet_cost_h: f64,
+    /// Time until the last vehicle was home (or stopped), hours.
+    #[serde(default)]
+    pub makespan_h: f64,
+    /// The objective the scenario is judged by.
+    #[serde(default)]
+    pub objective: String,
     /// Gini coefficient of the agents' times.
     pub gini: f64,
     /// Per-agent results.
@@ -300,9 +306,10 @@ pub fn write_all(
     plot_coverage(&dir.join("coverage.png"), coverage, &title)?;
     let mut spec = routes_map(region, env.routes(), &title);
     spec.subtitle = format!(
-        "{} segments, fleet {:.2} h, {} teleports; dots mark the starts",
+        "{} segments, fleet {:.2} h, makespan {:.2} h, {} teleports; dots mark the starts",
         region.len(),
         s.fleet_cost_h,
+        s.makespan_h,
         s.teleports
     );
     map::render(&spec, &dir.join("map.png"), ImageFormat::Png)

@@ -1,5 +1,6 @@
 //! The IL cache: for each training graph, the hidden draws of its instance and the oracle's
-//! tours, solved once and kept next to the dataset in `DIR/il-cache-<seed>.bin` (postcard).
+//! tours under one objective, solved once and kept next to the dataset in
+//! `DIR/il-cache-<seed>-<objective>.bin` (postcard).
 //! Solving is the dear part of imitation (tens of milliseconds per graph), so a second run with
 //! the same seed and settings starts training at once.
 
@@ -10,6 +11,7 @@ use crate::env::{Env, EpisodeSetup};
 use crate::error::{Error, Result};
 use crate::eval::TrafficKind;
 use crate::fsutil::write_atomic;
+use crate::objective::Objective;
 use crate::solver::{self, SolverOptions};
 use crate::traffic::Congestion;
 use indicatif::ProgressBar;
@@ -20,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Version of the cache layout.
-pub const CACHE_VERSION: u32 = 1;
+pub const CACHE_VERSION: u32 = 2;
 
 /// One solved training instance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -74,6 +76,8 @@ pub struct CacheKey {
     pub passes: String,
     /// Traffic model.
     pub traffic: TrafficKind,
+    /// The objective the oracle solved for.
+    pub objective: Objective,
     /// Ids of the first and last training graph (guards against a regenerated dataset).
     pub train_ids: (u32, u32),
 }
@@ -84,9 +88,9 @@ struct CacheFile {
     solved: Vec<Solved>,
 }
 
-/// Path of the cache for a seed.
-pub fn cache_path(dataset: &Path, seed: u64) -> PathBuf {
-    dataset.join(format!("il-cache-{seed}.bin"))
+/// Path of the cache for a seed and an objective.
+pub fn cache_path(dataset: &Path, seed: u64, objective: Objective) -> PathBuf {
+    dataset.join(format!("il-cache-{seed}-{objective}.bin"))
 }
 
 /// Seed of training instance `i`.
@@ -94,12 +98,13 @@ pub fn instance_seed(seed: u64, i: usize) -> u64 {
     super::mix(seed, i as u64, 0x11)
 }
 
-/// Draws instance `i` and solves it with full information, like [`crate::policy::Oracle`].
+/// Draws instance `i` and solves it with full information under `objective`, like
+/// [`crate::policy::Oracle`].
 pub fn solve_instance(
     record: &GraphRecord,
     agents: usize,
     passes: PassDist,
-    traffic: TrafficKind,
+    (traffic, objective): (TrafficKind, Objective),
     seed: u64,
     i: usize,
 ) -> Result<Solved> {
@@ -107,9 +112,9 @@ pub fn solve_instance(
     let mut rng = ChaCha8Rng::seed_from_u64(instance_seed(seed, i));
     let model = traffic.model();
     let setup = EpisodeSetup::draw(&g, agents, passes, model.as_ref(), &mut rng)?;
-    let env = Env::new(&g, setup.clone())?;
+    let env = Env::new(&g, setup.clone())?.with_objective(objective);
     let inst = crate::policy::oracle_instance(&env)?;
-    let opts = SolverOptions::for_size(inst.sites.len()).with_seed(instance_seed(seed, i) ^ 1);
+    let opts = SolverOptions::for_instance(&inst).with_seed(instance_seed(seed, i) ^ 1);
     let tours = solver::solve(&inst, &opts)?;
     Ok(Solved {
         graph_id: record.id,
@@ -134,7 +139,7 @@ pub fn load_or_build(
     key: CacheKey,
     progress: &ProgressBar,
 ) -> Result<Vec<Solved>> {
-    let path = cache_path(dataset, key.seed);
+    let path = cache_path(dataset, key.seed, key.objective);
     let passes: PassDist = key.passes.parse()?;
     let mut solved: Vec<Solved> = match std::fs::read(&path) {
         Ok(bytes) => match postcard::from_bytes::<CacheFile>(&bytes) {
@@ -154,7 +159,8 @@ pub fn load_or_build(
     let fresh: Vec<Solved> = (have..count)
         .into_par_iter()
         .map(|i| {
-            let r = solve_instance(&train[i], key.agents, passes, key.traffic, key.seed, i);
+            let settings = (key.traffic, key.objective);
+            let r = solve_instance(&train[i], key.agents, passes, settings, key.seed, i);
             progress.inc(1);
             r
         })

@@ -28,6 +28,7 @@ use crate::model::{
     self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Marvin, MarvinPolicy,
     ModelConfig, PolicyOptions, CHANNELS,
 };
+use crate::objective::Objective;
 use crate::policy::Policy;
 use adam::Adam;
 use candle_core::{DType, Device, Tensor};
@@ -121,6 +122,14 @@ pub struct TrainConfig {
     /// RL baseline.
     #[serde(default)]
     pub baseline: Baseline,
+    /// The objective: IL imitates its oracle, RL's reward is minus its cost, validation is
+    /// judged by it (runs made before objectives existed were `fleet-hours`).
+    #[serde(default = "legacy_objective")]
+    pub objective: Objective,
+}
+
+fn legacy_objective() -> Objective {
+    Objective::FleetHours
 }
 
 impl Default for TrainConfig {
@@ -146,6 +155,7 @@ impl Default for TrainConfig {
             traffic: TrafficKind::Macro,
             init: None,
             baseline: Baseline::default(),
+            objective: Objective::default(),
         }
     }
 }
@@ -506,7 +516,8 @@ pub fn train_step(
 ) -> Result<StepOutcome> {
     let b = slots.len() as f64;
     let (acc, results, decisions) = batch_rollout(&st.model, slots, inputs, rng, cfg.mode)?;
-    let costs: Vec<f64> = results.iter().map(|r| r.cost_h).collect();
+    // The reward is minus the episode's cost under the objective.
+    let costs: Vec<f64> = results.iter().map(|r| r.objective_cost_h()).collect();
     let cost_h = costs.iter().sum::<f64>() / b;
     let (loss, report) = match cfg.mode {
         Mode::Il | Mode::Dagger => {
@@ -585,7 +596,10 @@ fn greedy_costs(model: &Marvin, slots: &[Slot<'_>]) -> Result<Vec<f64>> {
         .map(|slot| {
             let mut p = MarvinPolicy::new(model.clone(), PolicyOptions::default());
             let env = crate::env::Env::new(slot.graph, slot.setup.clone())?;
-            Ok(env.run(&mut p, crate::env::Execution::Sync)?.cost_h)
+            let r = env
+                .with_objective(slot.objective)
+                .run(&mut p, crate::env::Execution::Sync)?;
+            Ok(r.objective_cost_h())
         })
         .collect()
 }
@@ -628,6 +642,7 @@ fn epoch_slots<'p>(
                 graph: g,
                 setup: p.solved[i].setup(),
                 teacher: Teacher::Tours(p.solved[i].teacher()),
+                objective: cfg.objective,
             },
             Mode::Rl | Mode::Dagger => {
                 let mut r = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 100 + k as u64));
@@ -640,6 +655,7 @@ fn epoch_slots<'p>(
                         },
                         _ => Teacher::None,
                     },
+                    objective: cfg.objective,
                 }
             }
         };
@@ -660,6 +676,7 @@ fn val_setting(cfg: &TrainConfig, max_size: usize, method: &str) -> Setting {
         traffic: cfg.traffic,
         episodes: Some(cfg.val_episodes),
         seed: mix(cfg.seed, 7, 7),
+        objective: cfg.objective,
     }
 }
 
@@ -794,6 +811,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, progress: &ProgressBar) -> Result<
             agents: cfg.agents,
             passes: cfg.passes.clone(),
             traffic: cfg.traffic,
+            objective: cfg.objective,
             train_ids: (all_train[0].id, all_train[all_train.len() - 1].id),
         };
         cache::load_or_build(&cfg.dataset, all_train, count, key, progress)?

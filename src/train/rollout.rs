@@ -6,6 +6,7 @@ use crate::env::graph::EnvGraph;
 use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution, NODE_FEATURES};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
+use crate::objective::Objective;
 use crate::policy::{next_unmapped, Policy, Replan};
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
@@ -19,6 +20,8 @@ pub struct Slot<'a> {
     pub setup: EpisodeSetup,
     /// Who labels its decisions.
     pub teacher: Teacher,
+    /// What the episode is judged by (whether agents may retire; the DAgger expert's plans).
+    pub objective: Objective,
 }
 
 /// Who labels the decisions of an episode.
@@ -181,8 +184,12 @@ pub fn rollout(
             };
             let g = slot.graph;
             let setup = slot.setup.clone();
+            let objective = slot.objective;
             s.spawn(move || {
-                let r = Env::new(g, setup).and_then(|env| env.run(&mut remote, Execution::Sync));
+                let r = Env::new(g, setup).and_then(|env| {
+                    env.with_objective(objective)
+                        .run(&mut remote, Execution::Sync)
+                });
                 // The trainer may have stopped on an error; nothing is left to tell then.
                 let _ = tx.send(Event::Done(idx, r));
             });
