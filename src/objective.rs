@@ -23,7 +23,9 @@ use std::str::FromStr;
 pub const MAKESPAN_TIE: f64 = 1e-3;
 
 /// The fleet's objective.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Objective {
     /// The paper's protocol: min-sum, every vehicle working, balanced oracle tours.

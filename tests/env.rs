@@ -382,8 +382,9 @@ fn every_objective_is_won_by_its_oracle() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     let mut methods: Vec<String> = policy::BASELINES.iter().map(|s| s.to_string()).collect();
     methods.push("marvin-rl".into());
-    let learned = marvin::model::Learned::load(&methods, None, &models, None, 0)
-        .expect("the shipped weights load");
+    let learned =
+        marvin::model::Learned::load(&methods, None, (&models, Objective::FleetHours), None, 0)
+            .expect("the shipped weights load");
     let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
         Some(p) => Ok(p),
         None => policy::baseline(name, seed),

@@ -107,8 +107,14 @@ fn quick_report_runs_every_experiment_and_resumes() {
 
     // Table 1 under each objective: the paper's columns only beside the paper's protocol,
     // every row with fleet-hours and makespan, and under makespan the cost is the makespan.
-    assert!(t1["markdown"].as_str().unwrap().contains("paper (their data)"));
-    assert!(t1["markdown"].as_str().unwrap().contains("Objective **paper**"));
+    assert!(t1["markdown"]
+        .as_str()
+        .unwrap()
+        .contains("paper (their data)"));
+    assert!(t1["markdown"]
+        .as_str()
+        .unwrap()
+        .contains("Objective **paper**"));
     for (id, objective) in [
         ("table1-fleet-hours", "fleet-hours"),
         ("table1-makespan", "makespan"),

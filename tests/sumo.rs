@@ -231,9 +231,9 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
     require_venv();
     let dir = tempfile::tempdir().expect("tempdir");
     // Any weights file works as `name = "marvin"`; a seeded fresh network keeps the test
-    // independent of what models/ ships. Its retire head always wants to retire: the first
-    // vehicle to decide stays home, the other (which may not retire) maps everything, under
-    // both traffic models.
+    // independent of what models/ ships. Its retire head always wants to retire: under
+    // fleet-hours the first vehicle to decide stays home, the other (which may not retire) maps
+    // everything, under both traffic models; under the paper's protocol nobody may retire.
     let w = dir.path().join("w.safetensors");
     let m = marvin::model::Marvin::new(
         marvin::model::ModelConfig {
@@ -263,18 +263,43 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
             traffic,
             "--out",
             out.to_str().expect("utf8"),
+            "--objective",
+            "fleet-hours",
             "--quiet",
         ]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let s = summary(&out);
         assert_eq!(s["policy"], "marvin");
         assert_eq!(s["traffic"], traffic);
+        assert_eq!(s["objective"], "fleet-hours");
         assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
-        // Two vehicles, one of them home all along.
+        // Two vehicles, one of them home all along: the makespan is the fleet's time.
         let gini = s["gini"].as_f64().expect("gini");
         assert!((gini - 0.5).abs() < 1e-6, "{traffic}: gini {gini}");
+        let (fleet, makespan) = (s["fleet_cost_h"].as_f64(), s["makespan_h"].as_f64());
+        assert!(fleet.is_some() && (fleet.unwrap() - makespan.unwrap()).abs() < 1e-9);
         outs.push(out);
     }
+    // The scenario names no objective, so it is judged by the paper's protocol: the retire head
+    // is masked and both vehicles work; the makespan is then below the fleet's hours.
+    let paper = dir.path().join("paper");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--traffic",
+        "macro",
+        "--out",
+        paper.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&paper);
+    assert_eq!(s["objective"], "paper");
+    assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
+    for a in s["agents"].as_array().expect("agents") {
+        assert!(a["time_s"].as_f64().expect("time") > 0.0, "{a}");
+    }
+    assert!(s["makespan_h"].as_f64().expect("makespan") < s["fleet_cost_h"].as_f64().expect("h"));
     let md = dir.path().join("cmp.md");
     let o = marvin(&[
         "compare",
@@ -313,4 +338,31 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("missing.safetensors"), "{err}");
+}
+
+/// A fleet larger than its region is a clear error naming the scenario and the key, before any
+/// simulation starts.
+#[test]
+fn a_fleet_larger_than_its_region_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let text = std::fs::read_to_string(&sc)
+        .expect("read")
+        .replace("size = 2", "size = 500");
+    std::fs::write(&sc, text).expect("write");
+    for traffic in ["macro", "sumo"] {
+        let o = marvin(&[
+            "run",
+            sc.to_str().expect("utf8"),
+            "--traffic",
+            traffic,
+            "--quiet",
+        ]);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("small.toml") && err.contains("fleet.size") && err.contains("500"),
+            "{traffic}: {err}"
+        );
+    }
 }

@@ -81,10 +81,22 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
     let learned = marvin::model::Learned::load(
         &a.methods,
         a.weights.as_deref(),
-        &a.models,
+        (&a.models, a.objective),
         a.iterations,
         a.sample,
     )?;
+    let mut mismatched: Vec<_> = learned
+        .trained
+        .iter()
+        .filter(|(_, &o)| o != a.objective)
+        .collect();
+    mismatched.sort();
+    for (name, trained) in mismatched {
+        eprintln!(
+            "note: the {name} weights were trained for the {trained} objective; evaluated here under {}",
+            a.objective
+        );
+    }
     let ds = dataset::read(&a.dataset)?;
     let setting = Setting {
         dataset: a.dataset.display().to_string(),

@@ -4,6 +4,7 @@
 use super::{MarvinPolicy, PolicyOptions};
 use crate::env::{Env, Execution};
 use crate::error::{Error, Result};
+use crate::objective::Objective;
 use crate::policy::Policy;
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -12,15 +13,41 @@ use std::path::{Path, PathBuf};
 pub const MODELS_DIR: &str = "models";
 
 /// Default weights file of a learned method: `models/<name>.safetensors` (`marvin` has none;
-/// it is the method name for `--weights FILE`).
+/// it is the method name for `--weights FILE`). These files were trained for `fleet-hours`.
 pub fn default_weights(models_dir: &Path, name: &str) -> PathBuf {
     models_dir.join(format!("{name}.safetensors"))
+}
+
+/// The weights file of a learned method for an objective: `models/<objective>/<name>.safetensors`
+/// where that file exists, else [`default_weights`].
+pub fn weights_for(models_dir: &Path, name: &str, objective: Objective) -> PathBuf {
+    let own = models_dir
+        .join(objective.name())
+        .join(format!("{name}.safetensors"));
+    if own.is_file() {
+        own
+    } else {
+        default_weights(models_dir, name)
+    }
+}
+
+/// Metadata key of the objective a weights file was trained for.
+pub const OBJECTIVE_KEY: &str = "objective";
+
+/// The objective a weights file was trained for, from its metadata: files written before
+/// objectives existed carry none and were trained for `fleet-hours`.
+pub fn trained_objective(meta: &HashMap<String, String>) -> Objective {
+    meta.get(OBJECTIVE_KEY)
+        .and_then(|o| o.parse().ok())
+        .unwrap_or(Objective::FleetHours)
 }
 
 /// Networks loaded once for an evaluation, with how to run them.
 #[derive(Debug, Clone)]
 pub struct Learned {
     models: HashMap<String, super::Marvin>,
+    /// The objective each network was trained for.
+    pub trained: HashMap<String, Objective>,
     /// Value iterations override.
     pub iterations: Option<usize>,
     /// Best of this many sampled rollouts instead of greedy decoding (0 or 1: greedy).
@@ -29,15 +56,16 @@ pub struct Learned {
 
 impl Learned {
     /// Loads the weights of every learned method in `methods`: `weights` for `marvin`, the
-    /// default file in `models_dir` for the others.
+    /// file for `objective` in `models_dir` for the others ([`weights_for`]).
     pub fn load(
         methods: &[String],
         weights: Option<&Path>,
-        models_dir: &Path,
+        (models_dir, objective): (&Path, Objective),
         iterations: Option<usize>,
         samples: usize,
     ) -> Result<Self> {
         let mut models = HashMap::new();
+        let mut trained = HashMap::new();
         for m in methods {
             if !crate::policy::LEARNED.contains(&m.as_str()) {
                 continue;
@@ -47,16 +75,18 @@ impl Learned {
                 ("marvin", None) => {
                     return Err(Error::Invalid("method marvin needs --weights FILE".into()))
                 }
-                (name, _) => default_weights(models_dir, name),
+                (name, _) => weights_for(models_dir, name, objective),
             };
-            let (model, _) = super::load(&path)?;
+            let (model, meta) = super::load(&path)?;
             models.insert(m.clone(), model);
+            trained.insert(m.clone(), trained_objective(&meta));
         }
         if iterations == Some(0) {
             return Err(Error::Invalid("--iterations must be at least 1".into()));
         }
         Ok(Learned {
             models,
+            trained,
             iterations,
             samples,
         })

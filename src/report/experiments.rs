@@ -84,19 +84,21 @@ pub struct EvalSpec<'m> {
     pub iterations: Option<usize>,
     /// What the methods are judged by.
     pub objective: Objective,
+    /// The learned methods, if not the report's own pool.
+    pub pool: Option<&'m super::Pool>,
 }
 
 /// Runs one evaluation on the test split; a missing bucket or a fleet too large for the graphs
 /// is recorded as skipped, not an error, so one absent bucket does not sink the report.
 pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result<Evaluated> {
+    let pool = spec.pool.unwrap_or(&ctx.pool);
     let mut missing = Vec::new();
     let mut methods = Vec::new();
     for &m in spec.methods {
-        if crate::policy::BASELINES.contains(&m) || ctx.pool.nets.contains_key(m) {
+        if crate::policy::BASELINES.contains(&m) || pool.nets.contains_key(m) {
             methods.push(m.to_string());
         } else {
-            let why = ctx
-                .pool
+            let why = pool
                 .why_missing(m)
                 .unwrap_or_else(|| format!("no weights for {m}"));
             missing.push((m.to_string(), why));
@@ -140,7 +142,7 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
         seed: ctx.cfg.seed,
         objective: spec.objective,
     };
-    let factory = |name: &str, seed: u64| ctx.pool.policy(name, seed, spec.iterations);
+    let factory = |name: &str, seed: u64| pool.policy(name, seed, spec.iterations);
     bar.set_message(spec.label.clone());
     out.report = Some(eval::run_with(ctx.ds, &setting, &factory, bar)?);
     Ok(out)
@@ -219,14 +221,21 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
     let bar = ctx.bar("table 1");
     let mut all = Vec::new();
     let with_paper = objective == Objective::Paper;
+    // Each objective's own weights where they exist (models/<objective>/).
+    let own = super::table1_pool(ctx.cfg, objective)?;
     let mut md = format!(
         "Objective **{objective}**: {}. Cost is {}; every row also gives fleet-hours and \
-         makespan. The shipped weights were trained for fleet-hours.\n\n",
+         makespan. Learned methods: {}.\n\n",
         objective.describe(),
         match objective {
             Objective::Makespan => "the time until the last vehicle is home",
             _ => "the fleet's total travel time",
-        }
+        },
+        super::TABLE1_LEARNED
+            .iter()
+            .map(|m| format!("{} {}", display_name(m), own.origin(m)))
+            .collect::<Vec<_>>()
+            .join("; ")
     );
     for (k, &(label, max_size, agents)) in SETTINGS.iter().enumerate() {
         let e = evaluate(
@@ -240,6 +249,7 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
                 episodes: ctx.sizes.episodes,
                 iterations: None,
                 objective,
+                pool: Some(&own),
             },
             &bar,
         )?;
@@ -329,6 +339,7 @@ fn table3(ctx: &Ctx<'_>) -> Result<Section> {
                 episodes: Some(ctx.sizes.sweep_episodes),
                 iterations: None,
                 objective: ctx.cfg.objective,
+                pool: None,
             },
             &bar,
         )?);
@@ -452,6 +463,7 @@ fn sweep_section(
                 episodes: Some(ctx.sizes.sweep_episodes),
                 iterations,
                 objective: ctx.cfg.objective,
+                pool: None,
             },
             bar,
         )?);

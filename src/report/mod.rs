@@ -188,6 +188,8 @@ pub struct Net {
     pub path: PathBuf,
     /// True if the report trained it (`--train-epochs`), false for shipped weights.
     pub report_trained: bool,
+    /// The objective it was trained for.
+    pub trained: Objective,
 }
 
 /// The learned methods of the report: what was loaded, and what is missing.
@@ -203,13 +205,14 @@ impl Pool {
     /// Loads `name` from `path` if the file exists, else records it as missing.
     pub fn add(&mut self, name: &str, path: &Path, report_trained: bool) -> Result<()> {
         if path.exists() {
-            let (model, _) = model::load(path)?;
+            let (model, meta) = model::load(path)?;
             self.nets.insert(
                 name.to_string(),
                 Net {
                     model,
                     path: path.to_path_buf(),
                     report_trained,
+                    trained: model::learned::trained_objective(&meta),
                 },
             );
             self.missing.remove(name);
@@ -258,9 +261,17 @@ impl Pool {
     pub fn origin(&self, name: &str) -> String {
         match self.nets.get(name) {
             Some(n) if n.report_trained => {
-                format!("**report-trained** ({})", n.path.display())
+                format!(
+                    "**report-trained** ({}, trained for {})",
+                    n.path.display(),
+                    n.trained
+                )
             }
-            Some(n) => format!("shipped weights ({})", n.path.display()),
+            Some(n) => format!(
+                "shipped weights ({}, trained for {})",
+                n.path.display(),
+                n.trained
+            ),
             None => self.why_missing(name).unwrap_or_else(|| "baseline".into()),
         }
     }
@@ -359,14 +370,7 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
         .collect();
     cities.sort();
     cities.dedup();
-    let mut pool = Pool::default();
-    for name in TABLE1_LEARNED {
-        pool.add(
-            name,
-            &model::learned::default_weights(&cfg.models, name),
-            false,
-        )?;
-    }
+    let mut pool = table1_pool(cfg, cfg.objective)?;
     // Variants for the ablation and accuracy experiments: shipped, else report-trained.
     variants::prepare(cfg, &mut pool, overall)?;
     let ctx = Ctx {
@@ -434,11 +438,30 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
     })
 }
 
+/// The Table 1 networks for an objective: `models/<objective>/<name>.safetensors` where it
+/// exists, else the fleet-hours files ([`model::learned::weights_for`]).
+pub fn table1_pool(cfg: &ReportConfig, objective: Objective) -> Result<Pool> {
+    let mut pool = Pool::default();
+    for name in TABLE1_LEARNED {
+        let path = model::learned::weights_for(&cfg.models, name, objective);
+        pool.add(name, &path, false)?;
+    }
+    Ok(pool)
+}
+
 /// What decides whether a stored section is still valid: the settings that matter and the
 /// weights files it could see (a weights file appearing later reruns the tables it feeds).
 fn fingerprint(ctx: &Ctx<'_>, id: &str) -> String {
-    let nets: Vec<String> = ctx
-        .pool
+    // The Table 1 variants read their own objective's weights.
+    let own = match id {
+        "table1" => table1_pool(ctx.cfg, Objective::Paper).ok(),
+        "table1-fleet-hours" => table1_pool(ctx.cfg, Objective::FleetHours).ok(),
+        "table1-makespan" => table1_pool(ctx.cfg, Objective::Makespan).ok(),
+        _ => None,
+    };
+    let nets: Vec<String> = own
+        .as_ref()
+        .unwrap_or(&ctx.pool)
         .nets
         .iter()
         .map(|(k, n)| {

@@ -193,6 +193,7 @@ pub fn comm(ctx: &Ctx<'_>) -> Result<Section> {
             episodes: Some(ctx.sizes.sweep_episodes),
             iterations: None,
             objective: ctx.cfg.objective,
+            pool: None,
         },
         &bar,
     )?;

@@ -372,8 +372,9 @@ impl Scenario {
     }
 
     /// The fleet policy the scenario names: a baseline, or a learned method with its weights
-    /// (`policy.weights`, relative to the scenario file, else `models/<name>.safetensors`
-    /// relative to the current folder, like `marvin eval`).
+    /// (`policy.weights`, relative to the scenario file, else the file for the scenario's
+    /// objective in `models/` relative to the current folder, like `marvin eval`). Weights
+    /// trained for another objective are used with a note on stderr.
     pub fn policy(&self) -> Result<Box<dyn crate::policy::Policy>> {
         let name = self.policy.name.as_str();
         if !crate::policy::LEARNED.contains(&name) {
@@ -388,12 +389,23 @@ impl Scenario {
                     message: "policy \"marvin\" needs `weights = \"FILE\"` in [policy]".into(),
                 })
             }
-            (None, _) => crate::model::learned::default_weights(
+            (None, _) => crate::model::learned::weights_for(
                 Path::new(crate::model::learned::MODELS_DIR),
                 name,
+                self.fleet.objective,
             ),
         };
-        let (model, _) = crate::model::load(&path)?;
+        let (model, meta) = crate::model::load(&path)?;
+        let trained = crate::model::learned::trained_objective(&meta);
+        if trained != self.fleet.objective {
+            eprintln!(
+                "note: {}: the weights {} were trained for the {trained} objective; the scenario \
+                 is judged by {}",
+                self.file.display(),
+                path.display(),
+                self.fleet.objective
+            );
+        }
         Ok(Box::new(crate::model::MarvinPolicy::new(
             model,
             crate::model::PolicyOptions {
@@ -418,11 +430,6 @@ impl Scenario {
     /// The fleet's start segments and every segment's hidden pass count, drawn the same way for
     /// a SUMO and a macro run so that the two are comparable.
     pub fn fleet_draws(&self, region: &Region, g: &EnvGraph) -> Result<(Vec<usize>, Vec<u32>)> {
-        let starts = region.starts(
-            &self.fleet.starts,
-            self.fleet.size,
-            self.fleet.seed.unwrap_or(self.seed),
-        )?;
         if self.fleet.size > g.n {
             return Err(Error::Scenario {
                 path: self.file.clone(),
@@ -434,6 +441,11 @@ impl Scenario {
                 ),
             });
         }
+        let starts = region.starts(
+            &self.fleet.starts,
+            self.fleet.size,
+            self.fleet.seed.unwrap_or(self.seed),
+        )?;
         let dist = self.pass_dist()?;
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let passes = (0..g.n).map(|_| dist.sample(&mut rng)).collect();
@@ -744,6 +756,23 @@ size = 2
             s.network_path(),
             Path::new("scenarios/../networks/bautzen.osm.pbf")
         );
+    }
+
+    #[test]
+    fn the_fleet_names_its_objective() {
+        let s = Scenario::parse(OK, Path::new("x.toml")).expect("parses");
+        assert_eq!(s.fleet.objective, Objective::Paper, "the default");
+        let text = OK.replace("size = 2", "size = 2\nobjective = \"makespan\"");
+        let s = Scenario::parse(&text, Path::new("x.toml")).expect("parses");
+        assert_eq!(s.fleet.objective, Objective::Makespan);
+        let text = OK.replace("size = 2", "size = 2\nobjective = \"min-max\"");
+        let msg = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.starts_with("x.toml:5:"), "{msg}");
+        for name in ["paper", "fleet-hours", "makespan"] {
+            assert!(msg.contains(name), "{msg}");
+        }
     }
 
     #[test]

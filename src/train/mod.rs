@@ -931,6 +931,10 @@ fn provenance(
         ("seed", cfg.seed.to_string()),
         ("batch", cfg.batch.to_string()),
         ("agents", cfg.agents.to_string()),
+        (
+            crate::model::learned::OBJECTIVE_KEY,
+            cfg.objective.name().to_string(),
+        ),
         ("oracle_val_cost_h", format!("{oracle:.6}")),
     ];
     if let Some(x) = val {
