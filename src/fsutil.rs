@@ -6,20 +6,132 @@ use std::path::Path;
 
 /// Writes a file atomically: a temporary sibling first, then a rename, so a crash never leaves
 /// half a file where a finished one is expected.
+///
+/// Only regular files are replaced. `-` writes to standard output; a symbolic link is written
+/// through (its target is replaced atomically and the link stays); a FIFO, a device or a socket
+/// is refused with an error naming it, never replaced by a regular file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
+    if path.as_os_str() == "-" {
+        let mut out = std::io::stdout().lock();
+        return out
+            .write_all(bytes)
+            .and_then(|_| out.flush())
+            .map_err(|e| Error::io(path, e));
+    }
+    let target = match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => {
+            let resolved = std::fs::canonicalize(path).map_err(|e| Error::io(path, e))?;
+            return write_atomic(&resolved, bytes);
+        }
+        Ok(m) if !m.is_file() => {
+            return Err(Error::Invalid(format!(
+                "{}: is not a regular file ({}); refusing to replace it",
+                path.display(),
+                kind_of(&m)
+            )))
+        }
+        _ => path,
+    };
+    let dir = target
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let name = path
+    let name = target
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "out".into());
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
-    f.sync_all().map_err(|e| Error::io(&tmp, e))?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    let written = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(Error::io(&tmp, e));
+    }
+    std::fs::rename(&tmp, target).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(target, e)
+    })
+}
+
+/// What kind of non-regular file this is, for error messages.
+fn kind_of(m: &std::fs::Metadata) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    let t = m.file_type();
+    if t.is_dir() {
+        "a folder"
+    } else if t.is_fifo() {
+        "a FIFO"
+    } else if t.is_char_device() || t.is_block_device() {
+        "a device"
+    } else if t.is_socket() {
+        "a socket"
+    } else {
+        "not a regular file"
+    }
+}
+
+/// Replaces the folder `dst` by the complete folder `src` (a sibling of it): `dst` is renamed
+/// aside first, so a crash leaves either the old folder, or the new one with the old beside
+/// it as `.<name>.old-<pid>` (removed by the next writer), never a mix of the two.
+pub fn swap_dir(src: &Path, dst: &Path) -> Result<()> {
+    let name = dst
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    let parent = dst
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+    let had_old = match std::fs::symlink_metadata(dst) {
+        Ok(m) if m.is_dir() => {
+            std::fs::rename(dst, &old).map_err(|e| Error::io(dst, e))?;
+            true
+        }
+        Ok(_) => {
+            return Err(Error::Invalid(format!(
+                "{}: exists and is not a folder; refusing to replace it",
+                dst.display()
+            )))
+        }
+        Err(_) => false,
+    };
+    std::fs::rename(src, dst).map_err(|e| Error::io(dst, e))?;
+    if had_old {
+        std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Removes the hidden siblings in `dir` whose names start with `prefix` and end in the pid of a
+/// process that is no longer running (what a killed writer left behind), and `.old-<pid>`
+/// folders of [`swap_dir`] likewise. Best effort: what cannot be removed stays.
+pub fn remove_stale_siblings(dir: &Path, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let old_prefix = prefix.replace(".partial-", ".old-");
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let pid = [prefix, old_prefix.as_str()]
+            .iter()
+            .find_map(|p| name.strip_prefix(p))
+            .and_then(|rest| rest.parse::<i32>().ok());
+        if let Some(pid) = pid {
+            if !process_alive(pid) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+}
+
+/// Whether a process with this pid exists (signal 0 probes without sending anything).
+pub fn process_alive(pid: i32) -> bool {
+    // SAFETY: kill with signal 0 performs only the existence and permission check.
+    let r = unsafe { libc::kill(pid, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }

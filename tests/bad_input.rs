@@ -174,3 +174,53 @@ fn fuzz_found_overflowing_block_is_an_error() {
     let e = fails(&f);
     assert!(e.contains("PBF block 1 "), "{e}");
 }
+
+/// Issue 17, finding 6: every output was written by renaming a temporary file over the path,
+/// so `-o` naming a FIFO or a symlink replaced it with a regular file (and, as root, `-o
+/// /dev/full` replaced the device). Now a FIFO is refused and left as it is, a symlink is
+/// written through and stays a link, and `-` writes to standard output.
+#[test]
+fn outputs_never_replace_what_is_not_a_regular_file() {
+    use std::os::unix::fs::FileTypeExt;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let export = |out: &Path, format: Option<&str>| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_marvin"));
+        cmd.args(["graph", "export"])
+            .arg(networks().join("bautzen.osm.pbf"))
+            .arg("-o")
+            .arg(out);
+        if let Some(f) = format {
+            cmd.args(["--format", f]);
+        }
+        cmd.output().expect("marvin runs")
+    };
+    let fifo = dir.path().join("pipe.geojson");
+    let c = std::ffi::CString::new(fifo.to_str().expect("utf8")).expect("path");
+    // SAFETY: mkfifo with a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo");
+    let o = export(&fifo, None);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("a FIFO"), "{err}");
+    let kind = std::fs::symlink_metadata(&fifo)
+        .expect("still there")
+        .file_type();
+    assert!(kind.is_fifo(), "the FIFO was replaced");
+
+    let real = dir.path().join("real.geojson");
+    let link = dir.path().join("link.geojson");
+    std::fs::write(&real, b"old").expect("write");
+    std::os::unix::fs::symlink(&real, &link).expect("symlink");
+    let o = export(&link, None);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let kind = std::fs::symlink_metadata(&link).expect("link").file_type();
+    assert!(kind.is_symlink(), "the link was replaced");
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&real).expect("target")).expect("JSON");
+    assert!(v["features"].is_array(), "written through the link");
+
+    let o = export(Path::new("-"), Some("geojson"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("JSON on stdout");
+    assert!(v["features"].is_array());
+    assert!(!Path::new("-").exists(), "wrote a file named -");
+}

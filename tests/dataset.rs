@@ -378,7 +378,7 @@ fn reader_refuses_other_versions_and_other_files() {
     let d = tempfile::tempdir().expect("temp dir");
     let bad = d.path().join("test.bin");
     std::fs::write(&bad, &bytes).expect("write");
-    let e = dataset::read_split(d.path(), Split::Test)
+    let e = dataset::format::read_file(&bad)
         .expect_err("version 99 is refused")
         .to_string();
     assert!(e.contains("test.bin"), "{e}");
@@ -388,17 +388,153 @@ fn reader_refuses_other_versions_and_other_files() {
     );
 
     std::fs::write(&bad, b"PK\x03\x04 not a dataset").expect("write");
-    let e = dataset::read_split(d.path(), Split::Test)
+    let e = dataset::format::read_file(&bad)
         .expect_err("refused")
         .to_string();
     assert!(e.contains("not a marvin dataset"), "{e}");
 
     // A truncated file is reported, not a panic.
     std::fs::write(&bad, &std::fs::read(&src).expect("test.bin")[..200]).expect("write");
-    let e = dataset::read_split(d.path(), Split::Test)
+    let e = dataset::format::read_file(&bad)
         .expect_err("refused")
         .to_string();
     assert!(e.contains("corrupt"), "{e}");
+}
+
+/// A copy of the written dataset folder to damage.
+fn copy_of_dataset() -> tempfile::TempDir {
+    let d = tempfile::tempdir().expect("temp dir");
+    for f in ["train.bin", "val.bin", "test.bin", "manifest.json"] {
+        std::fs::copy(dir().join(f), d.path().join(f)).expect("copy");
+    }
+    d
+}
+
+/// Issue 17, finding 7: before checksums, 44 of 60 random 3-byte corruptions of `val.bin` were
+/// read without complaint (some changed travel times silently). Now every one is refused,
+/// naming the file.
+#[test]
+fn corrupt_files_are_refused() {
+    let d = copy_of_dataset();
+    let val = d.path().join("val.bin");
+    let good = std::fs::read(&val).expect("val.bin");
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    for _ in 0..60 {
+        let mut bytes = good.clone();
+        for _ in 0..3 {
+            let i = rand::Rng::random_range(&mut rng, 0..bytes.len());
+            bytes[i] ^= rand::Rng::random_range(&mut rng, 1..=255u8);
+        }
+        std::fs::write(&val, &bytes).expect("write");
+        let e = dataset::read(d.path())
+            .expect_err("corruption is refused")
+            .to_string();
+        assert!(e.contains("val.bin") && e.contains("corrupt"), "{e}");
+        assert!(dataset::read_split(d.path(), Split::Val).is_err());
+    }
+    std::fs::write(&val, &good).expect("restore");
+    assert_eq!(&dataset::read(d.path()).expect("intact again"), ds());
+}
+
+/// Issue 17, finding 5: readers ignored `manifest.json`, so a folder without one (a generation
+/// that did not finish) or with a garbage one was read. Now it is refused.
+#[test]
+fn a_folder_without_a_valid_manifest_is_refused() {
+    let d = copy_of_dataset();
+    let m = d.path().join("manifest.json");
+    std::fs::write(&m, b"{ not json").expect("write");
+    let e = dataset::read(d.path()).expect_err("garbage").to_string();
+    assert!(e.contains("manifest.json"), "{e}");
+    std::fs::remove_file(&m).expect("remove");
+    let e = dataset::read(d.path()).expect_err("missing").to_string();
+    assert!(
+        e.contains("manifest.json") && e.contains("not a complete dataset"),
+        "{e}"
+    );
+    // A manifest of an older marvin (no checksums) asks for a regeneration.
+    let mut old: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir().join("manifest.json")).expect("read"))
+            .expect("json");
+    for f in old["files"].as_array_mut().expect("files") {
+        f[1].as_object_mut().expect("entry").remove("checksum");
+    }
+    std::fs::write(&m, serde_json::to_vec(&old).expect("json")).expect("write");
+    let e = dataset::read(d.path())
+        .expect_err("no checksums")
+        .to_string();
+    assert!(e.contains("regenerate"), "{e}");
+}
+
+/// Issue 17, finding 5: a regeneration over an existing dataset is written beside it and
+/// swapped in whole: what the folder held before (the old files, an imitation cache) is gone
+/// only once the new dataset is complete, and no partial folder is left behind, also not one
+/// that a killed writer left.
+#[test]
+fn a_regeneration_replaces_the_folder_whole() {
+    let parent = tempfile::tempdir().expect("temp dir");
+    let target = parent.path().join("data");
+    dataset::write(&target, ds()).expect("first write");
+    std::fs::write(target.join("il-cache-0-paper.bin"), b"stale").expect("cache");
+    // What a writer killed mid-way leaves: a partial folder named after a pid that is gone.
+    let dead = parent.path().join(".data.partial-999999999");
+    std::fs::create_dir_all(&dead).expect("partial");
+    let other = generate(&params(8)).expect("generation succeeds");
+    let before = dataset::identity(&target).expect("identity");
+    dataset::write(&target, &other).expect("second write");
+    assert_eq!(&dataset::read(&target).expect("reads"), &other);
+    assert_ne!(dataset::identity(&target).expect("identity"), before);
+    assert!(
+        !target.join("il-cache-0-paper.bin").exists(),
+        "a stale cache survived"
+    );
+    let left: Vec<String> = std::fs::read_dir(parent.path())
+        .expect("list")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left, ["data"], "left behind: {left:?}");
+}
+
+/// Issue 17, finding 5, through the binary: `dataset generate` killed at any moment while it
+/// regenerates over an existing dataset leaves a folder that reads as the old dataset or the new
+/// one, never a mix and never nothing.
+#[test]
+fn a_killed_regeneration_keeps_a_whole_dataset() {
+    let parent = tempfile::tempdir().expect("temp dir");
+    let target = parent.path().join("data");
+    dataset::write(&target, ds()).expect("first write");
+    let old = dataset::identity(&target).expect("identity");
+    let exe = env!("CARGO_BIN_EXE_marvin");
+    let generate = |seed: u64| {
+        std::process::Command::new(exe)
+            .args(["dataset", "generate", "--out"])
+            .arg(&target)
+            .arg("--networks")
+            .arg(networks())
+            .args(["--train-graphs", "300", "--test-cities", "aberdeen"])
+            .args(["--test-graphs", "20", "--seed", &seed.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("marvin starts")
+    };
+    // A whole run first, to place the kills: the files are written at the end.
+    let t = std::time::Instant::now();
+    assert!(generate(1).wait().expect("runs").success());
+    let full = t.elapsed();
+    dataset::write(&target, ds()).expect("back to the first dataset");
+    let mut outcomes = Vec::new();
+    let shares = [0.5, 0.8, 0.9, 0.93, 0.96, 0.98, 0.99, 1.0, 1.02, 1.05];
+    for (k, share) in shares.into_iter().enumerate() {
+        let mut child = generate(10 + k as u64);
+        std::thread::sleep(full.mul_f64(share));
+        let _ = child.kill();
+        let _ = child.wait();
+        let ds = dataset::read(&target).expect("the folder still holds a whole dataset");
+        assert!(!ds.train.is_empty());
+        let id = dataset::identity(&target).expect("identity");
+        outcomes.push(if id == old { "old" } else { "new" });
+    }
+    println!("after each kill: {outcomes:?}");
 }
 
 #[test]

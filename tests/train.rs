@@ -5,6 +5,7 @@ mod common;
 
 use indicatif::ProgressBar;
 use marvin::model::{self, Marvin};
+use marvin::objective::Objective;
 use marvin::train::{self, Mode, TrainConfig};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -47,7 +48,7 @@ fn params(m: &Marvin) -> Vec<f32> {
 fn imitation_lowers_the_loss() {
     let run = tempfile::tempdir().unwrap();
     let cfg = config(Mode::Il, run.path().to_path_buf(), 24);
-    let s = train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+    let s = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
     let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     assert!(last < first * 0.9, "loss per decision {first} -> {last}");
@@ -62,7 +63,7 @@ fn imitation_lowers_the_loss() {
     ] {
         assert!(run.path().join(f).exists(), "{f} missing");
     }
-    assert!(dataset_dir().join("il-cache-0.bin").exists());
+    assert!(train::cache::cache_path(dataset_dir(), 0, cfg.objective).exists());
     let csv = std::fs::read_to_string(run.path().join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 25);
 }
@@ -90,7 +91,7 @@ fn reinforcement_moves(baseline: train::Baseline) {
         &candle_core::Device::Cpu,
     )
     .unwrap();
-    train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
     let (after, _) = model::load(&run.path().join("last.safetensors")).unwrap();
     let (a, b) = (params(&init), params(&after));
     let moved = a.iter().zip(&b).filter(|(x, y)| x != y).count();
@@ -107,20 +108,20 @@ fn resume_is_identical_to_an_uninterrupted_run() {
         let straight = tempfile::tempdir().unwrap();
         train::train(
             &config(mode, straight.path().to_path_buf(), 4),
-            false,
+            train::Launch::Start,
             &ProgressBar::hidden(),
         )
         .unwrap();
         let split = tempfile::tempdir().unwrap();
         train::train(
             &config(mode, split.path().to_path_buf(), 2),
-            false,
+            train::Launch::Start,
             &ProgressBar::hidden(),
         )
         .unwrap();
         let s = train::train(
             &config(mode, split.path().to_path_buf(), 4),
-            true,
+            train::Launch::Resume,
             &ProgressBar::hidden(),
         )
         .unwrap();
@@ -167,7 +168,7 @@ fn retire_head_fine_tunes_from_weights_without_it() {
     cfg.init = Some(init.clone());
     cfg.model.retire = true;
     cfg.lr = 0.0;
-    train::train(&cfg, false, &ProgressBar::hidden()).expect("one epoch");
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
     let (start, _) = model::load(&dir.path().join("zero/last.safetensors")).unwrap();
     assert!(start.has_retire());
     let shared = |m: &Marvin| -> Vec<f32> {
@@ -179,16 +180,23 @@ fn retire_head_fine_tunes_from_weights_without_it() {
     };
     assert_eq!(shared(&start), params(&plain));
     for mode in [Mode::Il, Mode::Rl] {
-        let mut cfg = config(mode, dir.path().join(format!("{mode:?}")), 4);
-        cfg.init = Some(init.clone());
-        cfg.model.retire = true;
-        train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
-        let (after, _) = model::load(&cfg.out.join("last.safetensors")).unwrap();
-        let (a, b) = (head(&start), head(&after));
-        assert!(
-            a.iter().zip(&b).any(|(x, y)| x != y),
-            "{mode:?}: the retire head did not move"
-        );
+        // Retiring is part of the fleet-hours objective; under the paper's protocol it is
+        // never open, so the head gets no gradient and must not move.
+        for objective in [Objective::FleetHours, Objective::Paper] {
+            let mut cfg = config(mode, dir.path().join(format!("{mode:?}-{objective}")), 4);
+            cfg.init = Some(init.clone());
+            cfg.model.retire = true;
+            cfg.objective = objective;
+            train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+            let (after, _) = model::load(&cfg.out.join("last.safetensors")).unwrap();
+            let (a, b) = (head(&start), head(&after));
+            let moved = a.iter().zip(&b).any(|(x, y)| x != y);
+            assert_eq!(
+                moved,
+                objective == Objective::FleetHours,
+                "{mode:?}, {objective}: did the retire head move?"
+            );
+        }
     }
 }
 
@@ -245,9 +253,111 @@ fn dagger_lowers_the_loss_on_the_experts_labels() {
     let run = tempfile::tempdir().unwrap();
     let mut cfg = config(Mode::Dagger, run.path().to_path_buf(), 24);
     cfg.model.retire = true;
-    let s = train::train(&cfg, false, &ProgressBar::hidden()).expect("trains");
+    // Under fleet-hours, where the expert also teaches retirements. (Under the paper's
+    // protocol the loss on the balanced expert's labels does not fall in these 24 epochs, 1.62
+    // -> 1.64 nats: each re-plan splits the remaining work between the vehicles afresh.)
+    cfg.objective = marvin::objective::Objective::FleetHours;
+    let s = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
     let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     assert!(last < first * 0.9, "loss per decision {first} -> {last}");
     assert!(s.metrics.iter().all(|m| m.train_cost_h > 0.0));
+}
+
+/// Issue 17, finding 3: `--resume` without a checkpoint started from scratch over the run
+/// (metrics.csv 150 rows -> 3), a new run into an existing folder wiped it, and `--resume` with
+/// another dataset was accepted. Each is refused now, and the folder is left as it was.
+#[test]
+fn run_folders_are_never_replaced_unasked() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = config(Mode::Il, run.path().to_path_buf(), 4);
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let metrics = || std::fs::read_to_string(run.path().join("metrics.csv")).unwrap();
+    let before = metrics();
+    let err = |launch, cfg: &TrainConfig| {
+        train::train(cfg, launch, &ProgressBar::hidden())
+            .expect_err("refused")
+            .to_string()
+    };
+    let e = err(train::Launch::Start, &cfg);
+    assert!(
+        e.contains("already holds a training run") && e.contains("--overwrite"),
+        "{e}"
+    );
+    assert_eq!(metrics(), before, "a refused start touched the run");
+
+    std::fs::remove_file(run.path().join("checkpoint.safetensors")).unwrap();
+    let e = err(train::Launch::Resume, &cfg);
+    assert!(e.contains("no checkpoint.safetensors"), "{e}");
+    assert_eq!(metrics(), before, "a refused resume touched the run");
+
+    // --resume with another dataset (same sizes, other graphs) is refused by its identity.
+    let run2 = tempfile::tempdir().unwrap();
+    let cfg2 = config(Mode::Il, run2.path().to_path_buf(), 2);
+    train::train(&cfg2, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let other = tempfile::tempdir().unwrap();
+    copy_regenerated(other.path(), 9);
+    let moved = TrainConfig {
+        dataset: other.path().to_path_buf(),
+        epochs: 4,
+        ..cfg2.clone()
+    };
+    let e = err(train::Launch::Resume, &moved);
+    assert!(e.contains("another dataset"), "{e}");
+
+    // --overwrite starts over, as asked.
+    let s = train::train(&cfg, train::Launch::Overwrite, &ProgressBar::hidden()).expect("trains");
+    assert_eq!(s.epochs, 4);
+    assert_eq!(metrics().lines().count(), 5);
+}
+
+/// The tiny dataset drawn with another seed, written to `out`.
+fn copy_regenerated(out: &Path, seed: u64) {
+    let nets = tempfile::tempdir().unwrap();
+    common::tiny_dataset_seeded(nets.path(), out, seed);
+}
+
+/// Issue 17, finding 4: the imitation cache was keyed on the first and last graph ids only, so
+/// after a regeneration in place it served the tours of other graphs. It is keyed on the
+/// dataset's identity now: an old cache put back beside a regenerated dataset is solved again.
+#[test]
+fn a_stale_imitation_cache_is_not_reused() {
+    let data = tempfile::tempdir().unwrap();
+    copy_regenerated(data.path(), 21);
+    let run = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        dataset: data.path().to_path_buf(),
+        ..config(Mode::Il, run.path().to_path_buf(), 1)
+    };
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let cache = train::cache::cache_path(data.path(), cfg.seed, cfg.objective);
+    let old_cache = std::fs::read(&cache).expect("the cache was written");
+    // Regenerate in place with another seed (same sizes, so the same graph ids), then put the
+    // old cache back.
+    copy_regenerated(data.path(), 22);
+    assert!(!cache.exists(), "the regeneration kept the old cache");
+    std::fs::write(&cache, &old_cache).unwrap();
+    let ds = marvin::dataset::read(data.path()).unwrap();
+    let key = train::cache::CacheKey {
+        version: train::cache::CACHE_VERSION,
+        seed: cfg.seed,
+        agents: cfg.agents,
+        passes: cfg.passes.clone(),
+        traffic: cfg.traffic,
+        objective: cfg.objective,
+        dataset: marvin::dataset::identity(data.path()).unwrap(),
+        solver: marvin::solver::SEARCH_VERSION,
+    };
+    let solved =
+        train::cache::load_or_build(data.path(), &ds.train, 4, key, &ProgressBar::hidden())
+            .unwrap();
+    for (s, g) in solved.iter().zip(&ds.train) {
+        assert_eq!(s.graph_id, g.id);
+        assert_eq!(s.passes.len(), g.len(), "tours of another graph");
+    }
+    assert_ne!(
+        std::fs::read(&cache).unwrap(),
+        old_cache,
+        "the stale cache was kept"
+    );
 }

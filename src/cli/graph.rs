@@ -150,6 +150,9 @@ pub fn run(cmd: GraphCmd) -> anyhow::Result<()> {
                     map::render(&map::network_map(&g, width), &out, map::ImageFormat::Png)?
                 }
             }
+            if out.as_os_str() == "-" {
+                return Ok(());
+            }
             let size = std::fs::metadata(&out)
                 .with_context(|| format!("{}: written but cannot be read back", out.display()))?
                 .len();

@@ -44,9 +44,13 @@ pub struct TrainArgs {
     /// Seed of everything (weights, batches, draws, sampling).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Continue the run in --out from its last checkpoint.
-    #[arg(long)]
+    /// Continue the run in --out from its last checkpoint (an error if there is none).
+    #[arg(long, conflicts_with = "overwrite")]
     resume: bool,
+    /// Start over in an --out that already holds a run, deleting it (without this, such an
+    /// --out is an error).
+    #[arg(long)]
+    overwrite: bool,
     /// Initial learning rate (Adam).
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
@@ -94,6 +98,7 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     let cfg = TrainConfig {
+        dataset_id: None,
         objective: a.objective,
         mode: a.mode,
         dataset: a.dataset,
@@ -128,7 +133,12 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("{bar:30} {pos}/{len} epochs {elapsed} (eta {eta}) {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let s = train::train(&cfg, a.resume, &bar)?;
+    let launch = match (a.resume, a.overwrite) {
+        (true, _) => train::Launch::Resume,
+        (false, true) => train::Launch::Overwrite,
+        (false, false) => train::Launch::Start,
+    };
+    let s = train::train(&cfg, launch, &bar)?;
     println!(
         "trained {} epochs in {:.0} s; {}; weights in {}",
         s.epochs,

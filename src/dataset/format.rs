@@ -7,8 +7,14 @@
 //!   3. a [postcard](https://docs.rs/postcard) encoding of `(Header, Split, Vec<GraphRecord>)`:
 //!      the generation header (the same in all three files), which split the file holds, and its
 //!      graphs in id order.
-//! - `manifest.json`: the header, and per split the file name, graph count and size in bytes;
-//!   written last, so its presence means the folder is complete.
+//! - `manifest.json`: the header, and per split the file name, graph count, size in bytes and
+//!   CRC-32 of the file's bytes; written last, so its presence means the folder is complete.
+//!
+//! Every read checks the manifest first: a folder without one is incomplete (a generation that
+//! did not finish), and a file whose size or CRC-32 differs from its entry is corrupt or was
+//! changed after generation; both are refused, naming the file. [`write`] builds the new folder
+//! as a hidden sibling and swaps it in only when complete, so an interrupted regeneration
+//! leaves the previous dataset as it was.
 //!
 //! Matrices are stored as `{rows, cols, data}` with `data` in row-major order (entry (i, j) at
 //! `i * cols + j`), both in postcard and in the JSON export. Readers refuse files whose magic or
@@ -177,10 +183,96 @@ impl GraphRecord {
     }
 }
 
-/// Reads one split's file from a dataset folder.
+/// Reads one split's file from a dataset folder, checked against the folder's manifest.
 pub fn read_split(dir: &Path, split: Split) -> Result<(Header, Vec<GraphRecord>)> {
+    let manifest = read_manifest(dir)?;
+    read_checked(dir, &manifest, split)
+}
+
+/// Reads a dataset file on its own, without a manifest to check it against (for inspecting a
+/// loose file; [`read`] and [`read_split`] check).
+pub fn read_file(path: &Path) -> Result<(Header, Split, Vec<GraphRecord>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_split(path, &bytes)
+}
+
+/// CRC-32 of a file's bytes as written in the manifest.
+fn checksum(bytes: &[u8]) -> String {
+    format!("crc32:{:08x}", crc32fast::hash(bytes))
+}
+
+/// Reads and checks `manifest.json`.
+pub fn read_manifest(dir: &Path) -> Result<Manifest> {
+    let path = dir.join(MANIFEST);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(Error::Dataset {
+                path,
+                message:
+                    "missing: the folder is not a complete dataset (a generation that did \
+                          not finish, or not a dataset folder); run `marvin dataset generate` again"
+                        .into(),
+            })
+        }
+        Err(e) => return Err(Error::io(&path, e)),
+    };
+    let m: Manifest = serde_json::from_slice(&bytes).map_err(|source| Error::Json {
+        path: path.clone(),
+        source,
+    })?;
+    if m.format != "marvin-dataset" || m.format_version != FORMAT_VERSION {
+        return Err(Error::Dataset {
+            path,
+            message: format!(
+                "describes {} version {}, but this marvin reads marvin-dataset version \
+                 {FORMAT_VERSION}; regenerate the dataset",
+                m.format, m.format_version
+            ),
+        });
+    }
+    if let Some((s, _)) = m.files.iter().find(|(_, f)| f.checksum.is_empty()) {
+        return Err(Error::Dataset {
+            path,
+            message: format!(
+                "has no checksum for {} (written by an older marvin); regenerate the dataset",
+                s.as_str()
+            ),
+        });
+    }
+    Ok(m)
+}
+
+/// Reads one split's file and checks it against its manifest entry before decoding it.
+fn read_checked(
+    dir: &Path,
+    manifest: &Manifest,
+    split: Split,
+) -> Result<(Header, Vec<GraphRecord>)> {
     let path = split_file(dir, split);
+    let entry = manifest
+        .files
+        .iter()
+        .find(|(s, _)| *s == split)
+        .map(|(_, f)| f)
+        .ok_or_else(|| Error::Dataset {
+            path: dir.join(MANIFEST),
+            message: format!("has no entry for {}", split.as_str()),
+        })?;
     let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    if bytes.len() != entry.bytes || checksum(&bytes) != entry.checksum {
+        return Err(Error::Dataset {
+            path,
+            message: format!(
+                "does not match manifest.json ({} bytes, {}; the manifest says {} bytes, {}): \
+                 the file is corrupt or was changed after generation",
+                bytes.len(),
+                checksum(&bytes),
+                entry.bytes,
+                entry.checksum
+            ),
+        });
+    }
     let (header, found, graphs) = decode_split(&path, &bytes)?;
     if found != split {
         return Err(Error::Dataset {
@@ -191,11 +283,12 @@ pub fn read_split(dir: &Path, split: Split) -> Result<(Header, Vec<GraphRecord>)
     Ok((header, graphs))
 }
 
-/// Reads a whole dataset folder.
+/// Reads a whole dataset folder, every file checked against the manifest.
 pub fn read(dir: &Path) -> Result<Dataset> {
-    let (header, train) = read_split(dir, Split::Train)?;
-    let (h_val, val) = read_split(dir, Split::Val)?;
-    let (h_test, test) = read_split(dir, Split::Test)?;
+    let manifest = read_manifest(dir)?;
+    let (header, train) = read_checked(dir, &manifest, Split::Train)?;
+    let (h_val, val) = read_checked(dir, &manifest, Split::Val)?;
+    let (h_test, test) = read_checked(dir, &manifest, Split::Test)?;
     for (h, s) in [(&h_val, Split::Val), (&h_test, Split::Test)] {
         if *h != header {
             return Err(Error::Dataset {
@@ -224,6 +317,9 @@ pub struct ManifestFile {
     pub graphs: usize,
     /// File size in bytes.
     pub bytes: usize,
+    /// `crc32:<8 hex digits>` of the file's bytes (empty in manifests of older marvins).
+    #[serde(default)]
+    pub checksum: String,
 }
 
 /// `manifest.json`: what the folder holds, readable without marvin.
@@ -239,8 +335,56 @@ pub struct Manifest {
     pub header: Header,
 }
 
-/// Writes a dataset folder: the three split files, then the manifest (each atomically).
+impl Manifest {
+    /// The dataset's identity: the CRC-32 of its files' checksums, so two folders with the same
+    /// identity hold the same bytes (what training runs and the imitation cache are keyed on).
+    pub fn identity(&self) -> String {
+        let all: Vec<&str> = self
+            .files
+            .iter()
+            .map(|(_, f)| f.checksum.as_str())
+            .collect();
+        checksum(all.join(",").as_bytes())
+    }
+}
+
+/// The identity of the dataset in `dir` ([`Manifest::identity`]).
+pub fn identity(dir: &Path) -> Result<String> {
+    Ok(read_manifest(dir)?.identity())
+}
+
+/// Writes a dataset folder: the three split files, then the manifest, into a hidden sibling
+/// (`.<name>.partial-<pid>`), which then replaces `dir` whole. Whatever `dir` held before
+/// (an older dataset and its imitation caches) stays untouched until the new folder is
+/// complete; a failed write removes its partial folder, and partial folders of writers that
+/// died are removed by the next write.
 pub fn write(dir: &Path, ds: &Dataset) -> Result<Manifest> {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .ok_or_else(|| Error::Invalid(format!("{}: not a folder name", dir.display())))?;
+    let parent = dir
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    crate::fsutil::remove_stale_siblings(parent, &format!(".{name}.partial-"));
+    let partial = parent.join(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&partial);
+    let written = write_into(&partial, ds);
+    let manifest = match written {
+        Ok(m) => m,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            return Err(e);
+        }
+    };
+    crate::fsutil::swap_dir(&partial, dir)?;
+    Ok(manifest)
+}
+
+/// The files of [`write`], written straight into `dir`.
+fn write_into(dir: &Path, ds: &Dataset) -> Result<Manifest> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut files = Vec::new();
     for split in Split::ALL {
@@ -257,6 +401,7 @@ pub fn write(dir: &Path, ds: &Dataset) -> Result<Manifest> {
                 file: format!("{}.bin", split.as_str()),
                 graphs: ds.split(split).len(),
                 bytes: bytes.len(),
+                checksum: checksum(&bytes),
             },
         ));
     }

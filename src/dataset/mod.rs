@@ -60,7 +60,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-pub use format::{read, read_split, write, FORMAT_VERSION, MAGIC};
+pub use format::{identity, read, read_split, write, FORMAT_VERSION, MAGIC};
 
 /// Attempts allowed per wanted graph and city before the city counts as exhausted.
 pub const MAX_ATTEMPTS_PER_GRAPH: u64 = 50;

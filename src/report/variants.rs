@@ -134,10 +134,11 @@ pub fn prepare(cfg: &ReportConfig, pool: &mut Pool, bar: &ProgressBar) -> Result
                 val_episodes: 0,
                 checkpoint_every: cfg.train_epochs.clamp(1, 50),
                 train_graphs: Some(if cfg.quick { 8 } else { 2000 }),
+                objective: cfg.objective,
                 ..TrainConfig::default()
             };
             // A checkpoint left by an interrupted report is continued, not restarted.
-            train::train(&tc, true, &ProgressBar::hidden())?;
+            train::train(&tc, train::Launch::ResumeOrStart, &ProgressBar::hidden())?;
         }
         pool.add(&format!("trained-{}", s.name), &best, true)?;
     }

@@ -223,6 +223,10 @@ pub struct Tours {
     pub makespan: f64,
 }
 
+/// Version of the search: bumped whenever a change can alter the tours [`solve`] returns for a
+/// given instance and seed, so that stored solutions (the imitation cache) are solved again.
+pub const SEARCH_VERSION: u32 = 2;
+
 /// Share of the iterations a `makespan` instance gets. Its routes are balanced, so each ruin
 /// removes strings from several routes (under the sums one route often serves nearly all sites
 /// and only one string can go) and an iteration costs about twice as much. Measured on the

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Version of the cache layout.
-pub const CACHE_VERSION: u32 = 2;
+pub const CACHE_VERSION: u32 = 3;
 
 /// One solved training instance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,8 +78,10 @@ pub struct CacheKey {
     pub traffic: TrafficKind,
     /// The objective the oracle solved for.
     pub objective: Objective,
-    /// Ids of the first and last training graph (guards against a regenerated dataset).
-    pub train_ids: (u32, u32),
+    /// Identity of the dataset (its files' checksums): a regenerated dataset is another one.
+    pub dataset: String,
+    /// Version of the solver's search ([`crate::solver::SEARCH_VERSION`]).
+    pub solver: u32,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

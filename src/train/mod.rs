@@ -126,11 +126,39 @@ pub struct TrainConfig {
     /// judged by it (runs made before objectives existed were `fleet-hours`).
     #[serde(default = "legacy_objective")]
     pub objective: Objective,
+    /// Identity of the dataset the run trains on ([`dataset::identity`]); set by [`train`],
+    /// `None` in runs made before datasets had one.
+    #[serde(default)]
+    pub dataset_id: Option<String>,
 }
 
 fn legacy_objective() -> Objective {
     Objective::FleetHours
 }
+
+/// How [`train`] treats what the run folder already holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Launch {
+    /// A new run; a folder that already holds one is an error.
+    Start,
+    /// A new run; an earlier run in the folder is deleted first.
+    Overwrite,
+    /// Continue from the folder's checkpoint; no checkpoint is an error.
+    Resume,
+    /// Continue from the checkpoint if there is one, else start (the report's own training).
+    ResumeOrStart,
+}
+
+/// Files a run writes into its folder.
+const RUN_FILES: [&str; 7] = [
+    "checkpoint.safetensors",
+    "best.safetensors",
+    "last.safetensors",
+    "metrics.csv",
+    "loss.png",
+    "validation.png",
+    "train.json",
+];
 
 impl Default for TrainConfig {
     fn default() -> Self {
@@ -156,6 +184,7 @@ impl Default for TrainConfig {
             init: None,
             baseline: Baseline::default(),
             objective: Objective::default(),
+            dataset_id: None,
         }
     }
 }
@@ -729,6 +758,17 @@ fn check_resume(stored: &TrainConfig, cfg: &TrainConfig) -> Result<()> {
         c.out = PathBuf::new();
         c.dataset = PathBuf::new();
         c.init = None;
+        c.dataset_id = None;
+    }
+    if let (Some(was), Some(now)) = (&stored.dataset_id, &cfg.dataset_id) {
+        if was != now {
+            return Err(Error::Invalid(format!(
+                "--resume: the run in {} trained on another dataset (identity {was}; {} is {now}); \
+                 resume it with the dataset it started on",
+                cfg.out.display(),
+                cfg.dataset.display()
+            )));
+        }
     }
     if a != b {
         return Err(Error::Invalid(format!(
@@ -740,8 +780,39 @@ fn check_resume(stored: &TrainConfig, cfg: &TrainConfig) -> Result<()> {
     Ok(())
 }
 
-/// Trains as configured; `resume` continues from `out/checkpoint.safetensors`.
-pub fn train(cfg: &TrainConfig, resume: bool, progress: &ProgressBar) -> Result<Summary> {
+/// What `launch` allows given what `out` holds: whether to resume. A run folder is never
+/// replaced or restarted without being asked to.
+fn prepare_run_folder(cfg: &TrainConfig, launch: Launch) -> Result<bool> {
+    let ckpt = cfg.out.join("checkpoint.safetensors");
+    let has_run = RUN_FILES.iter().any(|f| cfg.out.join(f).exists());
+    match launch {
+        Launch::Resume if !ckpt.exists() => Err(Error::Invalid(format!(
+            "--resume: {} has no checkpoint.safetensors, so there is nothing to resume; start \
+             without --resume",
+            cfg.out.display()
+        ))),
+        Launch::Resume => Ok(true),
+        Launch::ResumeOrStart => Ok(ckpt.exists()),
+        Launch::Start if has_run => Err(Error::Invalid(format!(
+            "{} already holds a training run; --resume continues it, --overwrite starts over \
+             (and deletes it)",
+            cfg.out.display()
+        ))),
+        Launch::Start => Ok(false),
+        Launch::Overwrite => {
+            for f in RUN_FILES {
+                let p = cfg.out.join(f);
+                if p.exists() {
+                    std::fs::remove_file(&p).map_err(|e| Error::io(&p, e))?;
+                }
+            }
+            Ok(false)
+        }
+    }
+}
+
+/// Trains as configured; see [`Launch`] for how an existing run folder is treated.
+pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Result<Summary> {
     let start = Instant::now();
     if cfg.batch == 0 || cfg.epochs == 0 || cfg.agents == 0 {
         return Err(Error::Invalid(
@@ -749,8 +820,13 @@ pub fn train(cfg: &TrainConfig, resume: bool, progress: &ProgressBar) -> Result<
         ));
     }
     let passes: PassDist = cfg.passes.parse()?;
+    let cfg = &TrainConfig {
+        dataset_id: Some(dataset::identity(&cfg.dataset)?),
+        ..cfg.clone()
+    };
+    let resume = prepare_run_folder(cfg, launch)?;
     let ckpt_path = cfg.out.join("checkpoint.safetensors");
-    let mut st = if resume && ckpt_path.exists() {
+    let mut st = if resume {
         let (stored, st) = load_checkpoint(&ckpt_path)?;
         check_resume(&stored, cfg)?;
         st
@@ -812,7 +888,8 @@ pub fn train(cfg: &TrainConfig, resume: bool, progress: &ProgressBar) -> Result<
             passes: cfg.passes.clone(),
             traffic: cfg.traffic,
             objective: cfg.objective,
-            train_ids: (all_train[0].id, all_train[all_train.len() - 1].id),
+            dataset: cfg.dataset_id.clone().unwrap_or_default(),
+            solver: crate::solver::SEARCH_VERSION,
         };
         cache::load_or_build(&cfg.dataset, all_train, count, key, progress)?
     } else {

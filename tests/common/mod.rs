@@ -7,6 +7,12 @@ use std::path::Path;
 /// A tiny dataset in `out` from three shipped extracts copied into `nets`: 16 training graphs
 /// of at most 14 segments, 4 test graphs of the held-out Aberdeen.
 pub fn tiny_dataset(nets: &Path, out: &Path) {
+    tiny_dataset_seeded(nets, out, 5);
+}
+
+/// [`tiny_dataset`] drawn with another seed: the same sizes, other graphs.
+#[allow(dead_code)] // not every test binary that shares this module needs it
+pub fn tiny_dataset_seeded(nets: &Path, out: &Path, seed: u64) {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("networks");
     for c in ["bautzen", "nuremberg-laufamholz", "aberdeen"] {
         std::fs::copy(
@@ -22,7 +28,7 @@ pub fn tiny_dataset(nets: &Path, out: &Path) {
         test_cities: vec!["aberdeen".into()],
         test_graphs: 4,
         test_buckets: vec![25],
-        seed: 5,
+        seed,
         ..GenerateParams::default()
     };
     let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
