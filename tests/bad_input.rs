@@ -224,3 +224,18 @@ fn outputs_never_replace_what_is_not_a_regular_file() {
     assert!(v["features"].is_array());
     assert!(!Path::new("-").exists(), "wrote a file named -");
 }
+
+/// Issue 17, finding 8: `graph info /dev/zero` read until memory was gone and a FIFO without a
+/// writer blocked for ever. Inputs that cannot be files of a finite size are refused at once.
+#[test]
+fn devices_and_fifos_are_not_inputs() {
+    let e = fails(Path::new("/dev/zero"));
+    assert!(e.contains("a device"), "{e}");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let fifo = dir.path().join("extract.osm.pbf");
+    let c = std::ffi::CString::new(fifo.to_str().expect("utf8")).expect("path");
+    // SAFETY: mkfifo with a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo");
+    let e = fails(&fifo);
+    assert!(e.contains("a FIFO"), "{e}");
+}

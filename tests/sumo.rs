@@ -366,3 +366,35 @@ fn a_fleet_larger_than_its_region_is_refused() {
         );
     }
 }
+
+/// Issue 17, finding 8: the macroscopic run ignored `max_time_s` and reported full coverage
+/// where SUMO stopped at 4%. It stops the fleet at the limit now and says so.
+#[test]
+fn the_macro_run_keeps_the_time_limit() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "max_time_s = 120");
+    let out = dir.path().join("out");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--traffic",
+        "macro",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    assert_eq!(s["status"], "incomplete", "{}", s["statement"]);
+    let coverage = s["coverage"].as_f64().expect("coverage");
+    assert!(coverage > 0.0 && coverage < 1.0, "{coverage}");
+    assert!(s["statement"]
+        .as_str()
+        .expect("text")
+        .contains("max_time_s"));
+    assert!(!s["unmapped"].as_array().expect("list").is_empty());
+    for a in s["agents"].as_array().expect("agents") {
+        // A decision under way when the limit passes is finished, so a little past it.
+        assert!(a["time_s"].as_f64().expect("time") < 120.0 + 600.0, "{a}");
+    }
+}

@@ -75,6 +75,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(o) = a.objective {
         sc.fleet.objective = o;
     }
+    if let Some(t) = a.time_to_teleport {
+        marvin::scenario::check_time_to_teleport(t)?;
+    }
     let kind = match a.traffic {
         Some(Traffic::Sumo) => TrafficKind::Sumo,
         Some(Traffic::Macro) => TrafficKind::Macro,

@@ -192,7 +192,7 @@ pub fn read_split(dir: &Path, split: Split) -> Result<(Header, Vec<GraphRecord>)
 /// Reads a dataset file on its own, without a manifest to check it against (for inspecting a
 /// loose file; [`read`] and [`read_split`] check).
 pub fn read_file(path: &Path) -> Result<(Header, Split, Vec<GraphRecord>)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::fsutil::read_input(path)?;
     decode_split(path, &bytes)
 }
 
@@ -204,19 +204,15 @@ fn checksum(bytes: &[u8]) -> String {
 /// Reads and checks `manifest.json`.
 pub fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join(MANIFEST);
-    let bytes = match std::fs::read(&path) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(Error::Dataset {
-                path,
-                message:
-                    "missing: the folder is not a complete dataset (a generation that did \
-                          not finish, or not a dataset folder); run `marvin dataset generate` again"
-                        .into(),
-            })
-        }
-        Err(e) => return Err(Error::io(&path, e)),
-    };
+    if !path.exists() {
+        return Err(Error::Dataset {
+            path,
+            message: "missing: the folder is not a complete dataset (a generation that did not \
+                      finish, or not a dataset folder); run `marvin dataset generate` again"
+                .into(),
+        });
+    }
+    let bytes = crate::fsutil::read_input(&path)?;
     let m: Manifest = serde_json::from_slice(&bytes).map_err(|source| Error::Json {
         path: path.clone(),
         source,
@@ -259,7 +255,7 @@ fn read_checked(
             path: dir.join(MANIFEST),
             message: format!("has no entry for {}", split.as_str()),
         })?;
-    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let bytes = crate::fsutil::read_input(&path)?;
     if bytes.len() != entry.bytes || checksum(&bytes) != entry.checksum {
         return Err(Error::Dataset {
             path,

@@ -112,6 +112,10 @@ pub struct EpisodeResult {
     pub segments_driven: usize,
     /// Segments entered by each agent in order, starting with its start segment.
     pub routes: Vec<Vec<usize>>,
+    /// Segments left unmapped (0 unless a time limit stopped the fleet first).
+    pub unmapped: usize,
+    /// Per agent: stopped by the time limit away from home (it did not drive back).
+    pub stopped: Vec<bool>,
 }
 
 impl EpisodeResult {
@@ -166,6 +170,7 @@ pub struct Env<'g> {
     scratch: Scratch,
     static_max: [f64; 4],
     objective: Objective,
+    time_limit: Option<f64>,
 }
 
 impl<'g> Env<'g> {
@@ -207,6 +212,7 @@ impl<'g> Env<'g> {
             static_max,
             setup,
             objective: Objective::FleetHours,
+            time_limit: None,
         };
         for a in 0..agents {
             let s = env.pos[a];
@@ -219,6 +225,16 @@ impl<'g> Env<'g> {
     /// re-planner, and whether a learned policy may retire an agent).
     pub fn with_objective(mut self, objective: Objective) -> Self {
         self.objective = objective;
+        self
+    }
+
+    /// The same episode with a time limit, seconds: an agent whose clock has reached it takes
+    /// no more decisions and stays where it is (the decision it was on when the limit passed
+    /// is finished); when every working agent is stopped the episode ends with segments
+    /// unmapped. Agents that were not stopped still drive home. What `max_time_s` means for a
+    /// scenario under the macroscopic model.
+    pub fn with_time_limit(mut self, limit_s: f64) -> Self {
+        self.time_limit = Some(limit_s);
         self
     }
 
@@ -401,14 +417,26 @@ impl<'g> Env<'g> {
         // Every decision targets an unmapped segment and so makes at least one pass.
         let limit = total_passes as usize + self.agents() * 2 + 10;
         let mut turn = 0usize;
+        let mut stopped = vec![false; self.agents()];
         while self.unmapped > 0 {
+            if let Some(limit) = self.time_limit {
+                for a in 0..self.agents() {
+                    stopped[a] |= !self.retired[a] && self.clock[a] >= limit;
+                }
+                if (0..self.agents()).all(|a| self.retired[a] || stopped[a])
+                    && stopped.iter().any(|&s| s)
+                {
+                    break;
+                }
+            }
+            let free = |a: usize| !self.retired[a] && !stopped[a];
             let agent = match mode {
                 Execution::Async => (0..self.agents())
-                    .filter(|&a| !self.retired[a])
+                    .filter(|&a| free(a))
                     .min_by(|&a, &b| self.clock[a].total_cmp(&self.clock[b]).then(a.cmp(&b))),
                 Execution::Sync => (0..self.agents())
                     .map(|k| (turn + k) % self.agents())
-                    .find(|&a| !self.retired[a]),
+                    .find(|&a| free(a)),
             };
             let Some(agent) = agent else {
                 return Err(Error::Invalid(format!(
@@ -446,7 +474,7 @@ impl<'g> Env<'g> {
             }
         }
         let full_info = policy.full_information();
-        for a in 0..self.agents() {
+        for a in (0..self.agents()).filter(|&a| !stopped[a]) {
             let home = self.setup.starts[a];
             self.drive(a, home, false, full_info);
         }
@@ -460,6 +488,8 @@ impl<'g> Env<'g> {
             decisions: self.decisions,
             segments_driven: self.routes.iter().map(|r| r.len() - 1).sum(),
             routes: self.routes,
+            unmapped: self.unmapped,
+            stopped,
         })
     }
 

@@ -6,7 +6,12 @@ use rand_chacha::ChaCha8Rng;
 use std::fmt;
 use std::str::FromStr;
 
-/// A distribution of the hidden pass count M_v (always at least 1), paper Table 3.
+/// Most passes a segment may need: every distribution is bounded by it (the paper's go up to
+/// 10; an unbounded count would only grow memory and time without end).
+pub const MAX_PASSES: u32 = 100;
+
+/// A distribution of the hidden pass count M_v (always at least 1 and at most [`MAX_PASSES`]),
+/// paper Table 3.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PassDist {
     /// Uniform on 1..=k (`uniform:3`, the training default).
@@ -62,7 +67,7 @@ impl PassDist {
             PassDist::Exponential(mean) => {
                 let u: f64 = rng.random::<f64>();
                 let x = -mean * (1.0 - u).ln();
-                x.ceil().clamp(1.0, 1000.0) as u32
+                x.ceil().clamp(1.0, f64::from(MAX_PASSES)) as u32
             }
         }
     }
@@ -73,7 +78,7 @@ impl PassDist {
             PassDist::Uniform(k) | PassDist::Only(k) => k.max(1),
             PassDist::TruncGaussian { max, .. } => max.max(1),
             PassDist::TwoOrFour => 4,
-            PassDist::Exponential(_) => 1000,
+            PassDist::Exponential(_) => MAX_PASSES,
         }
     }
 }
@@ -98,14 +103,18 @@ impl FromStr for PassDist {
         let int = |p: &str| -> Result<u32> {
             p.parse::<u32>()
                 .ok()
-                .filter(|&k| k >= 1)
-                .ok_or_else(|| bad("counts must be integers >= 1"))
+                .filter(|&k| (1..=MAX_PASSES).contains(&k))
+                .ok_or_else(|| bad(&format!("counts must be integers from 1 to {MAX_PASSES}")))
         };
         let num = |p: &str| -> Result<f64> {
             p.parse::<f64>()
                 .ok()
-                .filter(|x| x.is_finite() && *x > 0.0)
-                .ok_or_else(|| bad("parameters must be positive numbers"))
+                .filter(|x| x.is_finite() && *x > 0.0 && *x <= f64::from(MAX_PASSES))
+                .ok_or_else(|| {
+                    bad(&format!(
+                        "parameters must be positive numbers of at most {MAX_PASSES}"
+                    ))
+                })
         };
         match parts.as_slice() {
             ["uniform", k] => Ok(PassDist::Uniform(int(k)?)),
@@ -152,7 +161,7 @@ mod tests {
             ("tgauss", 1, 3),
             ("2or4", 2, 4),
             ("only:3", 3, 3),
-            ("exp:2", 1, 1000),
+            ("exp:2", 1, MAX_PASSES),
         ] {
             let d: PassDist = s.parse().expect("parses");
             assert_eq!(d.to_string().parse::<PassDist>().expect("round trip"), d);
@@ -173,6 +182,20 @@ mod tests {
             "ceil(Exp(2)) has mean ~2.5: {mean}"
         );
         assert!("uniform:0".parse::<PassDist>().is_err());
+        // Issue 17, finding 8: `uniform:4294967295` grew memory without end.
+        for huge in [
+            "uniform:4294967295",
+            "only:101",
+            "tgauss:2:1:5000",
+            "exp:1e9",
+        ] {
+            let e = huge.parse::<PassDist>().expect_err(huge).to_string();
+            assert!(e.contains("100"), "{e}");
+        }
+        assert_eq!(
+            "uniform:100".parse::<PassDist>().ok(),
+            Some(PassDist::Uniform(100))
+        );
         assert!("poisson:2".parse::<PassDist>().is_err());
     }
 }

@@ -9,6 +9,9 @@ use crate::policy::Policy;
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 
+/// Most sampled rollouts per episode (`--sample`): each one is a whole episode.
+pub const MAX_SAMPLES: usize = 10_000;
+
 /// Folder of the shipped weights, relative to the repository root.
 pub const MODELS_DIR: &str = "models";
 
@@ -81,8 +84,16 @@ impl Learned {
             models.insert(m.clone(), model);
             trained.insert(m.clone(), trained_objective(&meta));
         }
-        if iterations == Some(0) {
-            return Err(Error::Invalid("--iterations must be at least 1".into()));
+        if let Some(k) = iterations.filter(|k| !(1..=super::MAX_ITERATIONS).contains(k)) {
+            return Err(Error::Invalid(format!(
+                "--iterations {k}: must be from 1 to {}",
+                super::MAX_ITERATIONS
+            )));
+        }
+        if samples > MAX_SAMPLES {
+            return Err(Error::Invalid(format!(
+                "--sample {samples}: at most {MAX_SAMPLES} rollouts per episode"
+            )));
         }
         Ok(Learned {
             models,

@@ -39,6 +39,9 @@ use serde::{Deserialize, Serialize};
 
 /// Width of the node encodings.
 pub const HIDDEN: usize = 16;
+/// Most value iterations K a network may run (weights metadata and `--iterations`); the paper
+/// sweeps 1–10.
+pub const MAX_ITERATIONS: usize = 100;
 /// Communication channels per node.
 pub const CHANNELS: usize = 16;
 /// Hidden width of the pairwise MLP g.

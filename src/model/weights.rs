@@ -95,11 +95,29 @@ pub(crate) fn config_from_meta(path: &Path, meta: &HashMap<String, String>) -> R
         path: path.to_path_buf(),
         message: format!("no {CONFIG_KEY} in the safetensors metadata: not a marvin weights file"),
     })?;
-    serde_json::from_str(raw).map_err(|e| Error::Dataset {
+    let config: ModelConfig = serde_json::from_str(raw).map_err(|e| Error::Dataset {
         path: path.to_path_buf(),
         message: format!("bad {CONFIG_KEY}: {e}"),
-    })
+    })?;
+    // Issue 17, finding 8: `iterations = 1e9` in the metadata never finished a decision.
+    let bounded = [
+        ("iterations", config.iterations, super::MAX_ITERATIONS),
+        ("hidden", config.hidden, MAX_WIDTH),
+        ("channels", config.channels, MAX_WIDTH),
+    ];
+    for (key, value, max) in bounded {
+        if !(1..=max).contains(&value) {
+            return Err(Error::Dataset {
+                path: path.to_path_buf(),
+                message: format!("{CONFIG_KEY}: {key} = {value} is outside 1..={max}"),
+            });
+        }
+    }
+    Ok(config)
 }
+
+/// Widest hidden layer or channel count a weights file may ask for.
+const MAX_WIDTH: usize = 1024;
 
 /// The metadata every weights file carries, plus `extra`.
 pub(crate) fn base_meta(
@@ -146,7 +164,7 @@ pub fn load_bytes(
 
 /// Reads a weights file (f32, CPU).
 pub fn load(path: &Path) -> Result<(Marvin, HashMap<String, String>)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::fsutil::read_input(path)?;
     load_bytes(path, &bytes, DType::F32, &Device::Cpu)
 }
 

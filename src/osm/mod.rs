@@ -264,7 +264,7 @@ pub fn detect_format(path: &Path, head: &[u8]) -> Result<Format> {
 
 /// Reads an extract in any supported format.
 pub fn read(path: &Path) -> Result<(OsmData, Format)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::fsutil::read_input(path)?;
     read_bytes(path, &bytes)
 }
 

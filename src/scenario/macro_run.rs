@@ -26,7 +26,9 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         passes,
         congestion,
     };
-    let env = Env::new(&g, setup)?.with_objective(scenario.fleet.objective);
+    let env = Env::new(&g, setup)?
+        .with_objective(scenario.fleet.objective)
+        .with_time_limit(scenario.traffic.max_time_s);
     let t0 = Instant::now();
     let res = env.clone().run(policy, Execution::Async)?;
     let policy_s = t0.elapsed().as_secs_f64();
@@ -38,7 +40,12 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         .map(|(a, r)| AgentSummary {
             agent: a,
             start: keys[starts[a]].clone(),
-            status: "home".into(),
+            status: if res.stopped[a] {
+                "out at the time limit"
+            } else {
+                "home"
+            }
+            .into(),
             time_s: res.agent_times_s[a],
             distance_m: r[1..].iter().map(|&v| region.segments[v].length_m).sum(),
             passes: r.len(),
@@ -57,8 +64,8 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         },
         CoveragePoint {
             time_s: res.agent_times_s.iter().copied().fold(0.0, f64::max),
-            mapped: g.n,
-            coverage: 1.0,
+            mapped: g.n - res.unmapped,
+            coverage: (g.n - res.unmapped) as f64 / g.n as f64,
             passes: res.segments_driven as u64,
         },
     ];
@@ -71,20 +78,40 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
     // The fleet works in parallel, so the simulated span is the longest agent's time.
     let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
     let wall_s = wall.elapsed().as_secs_f64();
+    let unmapped: Vec<String> = (0..g.n)
+        .filter(|&v| !env_done.is_mapped(v))
+        .map(|v| keys[v].clone())
+        .collect();
+    let (status, statement) = if unmapped.is_empty() {
+        (
+            "complete",
+            format!(
+                "all {} segments mapped; every vehicle back at its start",
+                g.n
+            ),
+        )
+    } else {
+        (
+            "incomplete",
+            format!(
+                "{} of {} segments left unmapped: the run hit max_time_s ({} s)",
+                unmapped.len(),
+                g.n,
+                scenario.traffic.max_time_s
+            ),
+        )
+    };
     let summary = Summary {
         scenario: scenario.name.clone(),
         traffic: "macro".into(),
         policy: policy.name().to_string(),
         seed: scenario.seed,
-        status: "complete".into(),
-        statement: format!(
-            "all {} segments mapped; every vehicle back at its start",
-            g.n
-        ),
+        status: status.into(),
+        statement,
         segments: g.n,
         transitions: g.edge_count(),
-        coverage: 1.0,
-        unmapped: Vec::new(),
+        coverage: (g.n - unmapped.len()) as f64 / g.n as f64,
+        unmapped,
         not_in_sumo: Vec::new(),
         passes_needed,
         passes_made: (res.segments_driven + starts.len()) as u64,

@@ -158,13 +158,41 @@ pub const DEMAND_LEVELS: [(&str, f64); 4] = [
     ("heavy", 40.0),
 ];
 
+/// Most background vehicles per hour a scenario may ask for by number (Monaco's "heavy" is
+/// about 6,000; SUMO slows to a crawl long before 20,000).
+pub const MAX_DEMAND_VPH: f64 = 20_000.0;
+
+/// Largest fleet a scenario may have.
+pub const MAX_FLEET: usize = 1_000;
+
+/// Limits of the scenario's time settings, seconds: (key, lower bound (exclusive unless 0 is
+/// allowed), upper bound). Every one is checked before any work.
+const TIME_LIMITS: [(&str, f64, f64); 4] = [
+    ("warmup_s", 0.0, 86_400.0),
+    ("max_time_s", 0.0, 7.0 * 86_400.0),
+    ("stuck_limit_s", 0.0, 86_400.0),
+    ("time_to_teleport_s", 0.0, 86_400.0),
+];
+
+/// Checks a SUMO `--time-to-teleport` value (scenario key or command-line override).
+pub fn check_time_to_teleport(t: f64) -> Result<()> {
+    let (key, lo, hi) = TIME_LIMITS[3];
+    if t > lo && t <= hi {
+        Ok(())
+    } else {
+        Err(Error::Invalid(format!(
+            "{key} must be in ({lo}, {hi}] seconds, got {t}"
+        )))
+    }
+}
+
 impl Demand {
     /// Vehicles per hour for a region with `lane_km` lane-kilometres.
     pub fn per_hour(&self, lane_km: f64) -> Result<f64> {
         match self {
-            Demand::PerHour(q) if q.is_finite() && *q >= 0.0 => Ok(*q),
+            Demand::PerHour(q) if (0.0..=MAX_DEMAND_VPH).contains(q) => Ok(*q),
             Demand::PerHour(q) => Err(Error::Invalid(format!(
-                "traffic.demand must be a non-negative number of vehicles per hour, got {q}"
+                "traffic.demand must be from 0 to {MAX_DEMAND_VPH} vehicles per hour, got {q}"
             ))),
             Demand::Level(l) => DEMAND_LEVELS
                 .iter()
@@ -288,7 +316,7 @@ fn line_of(text: &str, offset: usize) -> usize {
 impl Scenario {
     /// Reads and checks a scenario file.
     pub fn load(path: &Path) -> Result<Scenario> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::fsutil::read_input_text(path)?;
         Self::parse(&text, path)
     }
 
@@ -305,7 +333,8 @@ impl Scenario {
             .filter(|p| !p.as_os_str().is_empty())
             .unwrap_or(Path::new("."))
             .to_path_buf();
-        if s.name.is_empty() {
+        let named = !s.name.is_empty();
+        if !named {
             s.name = path
                 .file_stem()
                 .map(|n| n.to_string_lossy().into_owned())
@@ -324,9 +353,27 @@ impl Scenario {
                 message: format!("{key}: {message}"),
             }
         };
+        // The name becomes a folder under runs/: one plain path component only.
+        let plain = |c: char| c.is_ascii_alphanumeric() || "._-".contains(c);
+        if named && (!s.name.chars().all(plain) || s.name.starts_with('.') || s.name.len() > 100) {
+            return Err(bad(
+                "name",
+                format!(
+                    "{:?} must be 1 to 100 letters, digits, '.', '_' or '-', not starting with \
+                     '.' (it names the result folder runs/<name>)",
+                    s.name
+                ),
+            ));
+        }
         s.pass_dist().map_err(|e| bad("passes", e.to_string()))?;
-        if s.fleet.size == 0 {
-            return Err(bad("size", "the fleet needs at least one vehicle".into()));
+        if s.fleet.size == 0 || s.fleet.size > MAX_FLEET {
+            return Err(bad(
+                "size",
+                format!(
+                    "the fleet needs 1 to {MAX_FLEET} vehicles, not {}",
+                    s.fleet.size
+                ),
+            ));
         }
         if !s.fleet.starts.is_empty() && s.fleet.starts.len() != s.fleet.size {
             return Err(bad(
@@ -357,17 +404,43 @@ impl Scenario {
             .per_hour(1.0)
             .map_err(|e| bad("demand", e.to_string()))?;
         let t = &s.traffic;
-        if !(t.step_s > 0.0 && t.step_s <= 10.0) {
-            return Err(bad("step_s", "must be in (0, 10] seconds".into()));
-        }
-        if !(t.warmup_s >= 0.0 && t.max_time_s > 0.0 && t.stuck_limit_s > 0.0) {
+        // SUMO's own bounds: steps below a millisecond are refused by SUMO itself.
+        if !(t.step_s >= 0.001 && t.step_s <= 10.0) {
             return Err(bad(
-                "warmup_s",
-                "warmup_s must be >= 0, max_time_s and stuck_limit_s > 0".into(),
+                "step_s",
+                format!("must be in [0.001, 10] seconds, got {}", t.step_s),
             ));
+        }
+        let values = [
+            t.warmup_s,
+            t.max_time_s,
+            t.stuck_limit_s,
+            t.time_to_teleport_s,
+        ];
+        for ((key, lo, hi), v) in TIME_LIMITS.into_iter().zip(values) {
+            // NaN fails both comparisons; warm-up alone may be 0.
+            let above = if key == "warmup_s" { v >= lo } else { v > lo };
+            if !(above && v <= hi) {
+                let open = if key == "warmup_s" { "[" } else { "(" };
+                return Err(bad(
+                    key,
+                    format!("must be in {open}{lo}, {hi}] seconds, got {v}"),
+                ));
+            }
         }
         crate::policy::check_methods(std::slice::from_ref(&s.policy.name))
             .map_err(|e| bad("name", e.to_string()))?;
+        if s.policy.weights.is_some() && !crate::policy::LEARNED.contains(&s.policy.name.as_str()) {
+            return Err(bad(
+                "weights",
+                format!(
+                    "policy {:?} is a baseline and takes no weights; name a learned policy \
+                     ({}) or remove the weights",
+                    s.policy.name,
+                    crate::policy::LEARNED.join(", ")
+                ),
+            ));
+        }
         Ok(s)
     }
 
@@ -773,6 +846,56 @@ size = 2
         for name in ["paper", "fleet-hours", "makespan"] {
             assert!(msg.contains(name), "{msg}");
         }
+    }
+
+    /// Issue 17, findings 8 and 9: absurd numbers hung a run (`warmup_s = 1e9`, `demand = 1e7`)
+    /// or were accepted (`time_to_teleport_s = nan`, negative); each is refused with its key.
+    #[test]
+    fn every_number_has_a_range() {
+        let with = |section: &str, line: &str| {
+            let text = if section == "fleet" {
+                OK.replace("size = 2", line)
+            } else {
+                format!("{OK}[{section}]\n{line}\n")
+            };
+            Scenario::parse(&text, Path::new("x.toml"))
+                .map(|_| ())
+                .map_err(|e| e.to_string())
+        };
+        for (section, line, key) in [
+            ("traffic", "warmup_s = 1e9", "warmup_s"),
+            ("traffic", "max_time_s = 1e12", "max_time_s"),
+            ("traffic", "demand = 1e7", "demand"),
+            ("traffic", "time_to_teleport_s = nan", "time_to_teleport_s"),
+            ("traffic", "time_to_teleport_s = -5", "time_to_teleport_s"),
+            ("traffic", "stuck_limit_s = inf", "stuck_limit_s"),
+            ("fleet", "size = 100000", "size"),
+        ] {
+            let e = with(section, line).expect_err(line);
+            assert!(e.contains(key), "{line}: {e}");
+        }
+        assert!(with("traffic", "warmup_s = 0").is_ok());
+        assert!(with("traffic", "step_s = 1e-9")
+            .expect_err("tiny step")
+            .contains("step_s"));
+        let e =
+            with("policy", "name = \"greedy\"\nweights = \"w.safetensors\"").expect_err("weights");
+        assert!(e.contains("weights") && e.contains("baseline"), "{e}");
+        for name in ["../../etc", "a/b", ".hidden", ""] {
+            let text = format!("name = {name:?}\n{OK}");
+            let e = Scenario::parse(&text, Path::new("x.toml"))
+                .map(|_| ())
+                .map_err(|e| e.to_string());
+            if name.is_empty() {
+                // An empty name falls back to the file stem.
+                assert!(e.is_ok(), "{e:?}");
+            } else {
+                assert!(e.expect_err(name).contains("name"), "{name}");
+            }
+        }
+        assert!(with("traffic", "demand = 500").is_ok());
+        assert!(check_time_to_teleport(f64::NAN).is_err());
+        assert!(check_time_to_teleport(120.0).is_ok());
     }
 
     #[test]

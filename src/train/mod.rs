@@ -331,7 +331,7 @@ pub fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<()>
 
 /// Reads a checkpoint with its training configuration.
 pub fn load_checkpoint(path: &Path) -> Result<(TrainConfig, State)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::fsutil::read_input(path)?;
     let (tensors, meta) = model::weights::from_bytes(path, &bytes, DType::F32, &Device::Cpu)?;
     let bad = |m: String| Error::Dataset {
         path: path.to_path_buf(),
