@@ -420,8 +420,8 @@ impl<'g> Env<'g> {
         let mut stopped = vec![false; self.agents()];
         while self.unmapped > 0 {
             if let Some(limit) = self.time_limit {
-                for a in 0..self.agents() {
-                    stopped[a] |= !self.retired[a] && self.clock[a] >= limit;
+                for (a, s) in stopped.iter_mut().enumerate() {
+                    *s |= !self.retired[a] && self.clock[a] >= limit;
                 }
                 if (0..self.agents()).all(|a| self.retired[a] || stopped[a])
                     && stopped.iter().any(|&s| s)
