@@ -161,3 +161,100 @@ pub fn read_input_text(path: &Path) -> Result<String> {
         ))
     })
 }
+
+/// A lock on an output folder: `.<name>.lock` beside it holds the owner's pid. Dropping the
+/// guard releases it; a lock whose owner is no longer running is taken over.
+#[derive(Debug)]
+pub struct FolderLock {
+    path: std::path::PathBuf,
+}
+
+impl FolderLock {
+    /// Takes the lock on `dir`, or fails naming the process that holds it.
+    pub fn take(dir: &Path) -> Result<Self> {
+        let (parent, name) = split_dir(dir);
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        let path = parent.join(format!(".{name}.lock"));
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(mut f) => {
+                    f.write_all(std::process::id().to_string().as_bytes())
+                        .map_err(|e| Error::io(&path, e))?;
+                    return Ok(FolderLock { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let owner = std::fs::read_to_string(&path)
+                        .ok()
+                        .and_then(|s| s.trim().parse::<i32>().ok());
+                    match owner {
+                        Some(pid) if process_alive(pid) => {
+                            return Err(Error::Invalid(format!(
+                                "{}: another marvin (pid {pid}) is writing this folder; wait \
+                                 for it or choose another --out (lock {})",
+                                dir.display(),
+                                path.display()
+                            )))
+                        }
+                        // Its owner died (or never wrote its pid): stale, take it over.
+                        _ => {
+                            let _ = std::fs::remove_file(&path);
+                        }
+                    }
+                }
+                Err(e) => return Err(Error::io(&path, e)),
+            }
+        }
+        Err(Error::Invalid(format!(
+            "{}: cannot take the lock {}",
+            dir.display(),
+            path.display()
+        )))
+    }
+}
+
+impl Drop for FolderLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// The parent folder (`.` for a bare name) and the file name of `dir`.
+fn split_dir(dir: &Path) -> (&Path, String) {
+    let parent = dir
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    (parent, name)
+}
+
+/// Writes a result folder safely: under a [`FolderLock`] on `out`, `write` fills a fresh
+/// hidden sibling (`.<name>.partial-<pid>`), which replaces `out` whole when `write` returns
+/// `Ok`. A previous result in `out` is untouched until then; when `write` fails the partial
+/// folder is removed and `out` stays as it was; a killed writer leaves only its partial folder,
+/// which the next writer removes.
+pub fn write_folder<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Result<T> {
+    let _lock = FolderLock::take(out)?;
+    let (parent, name) = split_dir(out);
+    remove_stale_siblings(parent, &format!(".{name}.partial-"));
+    let partial = parent.join(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&partial);
+    std::fs::create_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
+    match write(&partial) {
+        Ok(v) => {
+            swap_dir(&partial, out)?;
+            Ok(v)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            Err(e)
+        }
+    }
+}

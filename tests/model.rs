@@ -729,3 +729,98 @@ fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
         );
     }
 }
+
+/// Issue 17, finding 7: a bit-flipped weights file loaded with other weights, NaN weights
+/// loaded, and weights whose configuration says GAT but whose tensors are MARVIN's loaded.
+/// Each is refused now, naming the file; and a method name must match its file's variant.
+#[test]
+fn damaged_or_mismatched_weights_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let net = marvin::model::Marvin::new(
+        marvin::model::ModelConfig::default(),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .expect("network");
+    let path = dir.path().join("w.safetensors");
+    marvin::model::save(&net, &path, &[]).expect("save");
+    let good = std::fs::read(&path).expect("read");
+    marvin::model::load(&path).expect("an intact file loads");
+    // A flipped bit in the tensor data (the last bytes of the file are tensor values).
+    let mut flipped = good.clone();
+    let last = flipped.len() - 3;
+    flipped[last] ^= 0x10;
+    std::fs::write(&path, &flipped).expect("write");
+    let e = marvin::model::load(&path).expect_err("flipped").to_string();
+    assert!(e.contains("w.safetensors") && e.contains("checksum"), "{e}");
+
+    // NaN weights.
+    let (name, var) = net.named_vars().into_iter().next().expect("a parameter");
+    let nan = Tensor::full(f32::NAN, var.dims(), &Device::Cpu).expect("tensor");
+    var.set(&nan).expect("set");
+    marvin::model::save(&net, &path, &[]).expect("save");
+    let e = marvin::model::load(&path).expect_err("NaN").to_string();
+    assert!(e.contains(&name) && e.contains("NaN"), "{e}");
+
+    // MARVIN's tensors under a GAT configuration. The variants share one set of parameter
+    // names and shapes, so only the checksum, which covers the configuration, can tell.
+    let marvin = marvin::model::Marvin::new(
+        marvin::model::ModelConfig::default(),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .expect("network");
+    marvin::model::save(&marvin, &path, &[]).expect("save");
+    let (_, sealed) = marvin::model::load(&path).expect("loads");
+    let gat_config = marvin::model::ModelConfig {
+        variant: marvin::model::Variant::Gat,
+        ..marvin::model::ModelConfig::default()
+    };
+    let mut meta = sealed.clone();
+    meta.insert(
+        "marvin_config".to_string(),
+        serde_json::to_string(&gat_config).expect("json"),
+    );
+    let tensors: Vec<(String, Tensor)> = marvin
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_detached_tensor()))
+        .collect();
+    let named = tensors.iter().map(|(n, t)| (n.as_str(), t));
+    let bytes = safetensors::tensor::serialize(named, Some(meta)).expect("serialise");
+    std::fs::write(&path, bytes).expect("write");
+    let e = marvin::model::load(&path)
+        .expect_err("mismatch")
+        .to_string();
+    assert!(e.contains("checksum"), "{e}");
+
+    // gvin.safetensors given to the method marvin-rl.
+    let gvin = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gvin.safetensors");
+    let (g, _) = marvin::model::load(&gvin).expect("shipped gvin");
+    let e = marvin::model::learned::check_variant("marvin-rl", &g, &gvin)
+        .expect_err("wrong variant")
+        .to_string();
+    assert!(e.contains("Gvin") && e.contains("marvin-rl"), "{e}");
+    marvin::model::learned::check_variant("gvin", &g, &gvin).expect("its own method");
+    marvin::model::learned::check_variant("marvin", &g, &gvin).expect("any file");
+}
+
+/// Every shipped weights file carries its checksum (so a damaged copy is noticed).
+#[test]
+fn shipped_weights_are_sealed() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let mut seen = 0;
+    for e in std::fs::read_dir(&models).expect("models/") {
+        let p = e.expect("entry").path();
+        if p.extension().and_then(|x| x.to_str()) == Some("safetensors") {
+            let (_, meta) = marvin::model::load(&p).expect("loads");
+            assert!(
+                meta.contains_key("crc32"),
+                "{} has no checksum",
+                p.display()
+            );
+            seen += 1;
+        }
+    }
+    assert!(seen >= 4, "only {seen} weights files");
+}

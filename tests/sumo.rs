@@ -272,6 +272,11 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
         assert_eq!(s["policy"], "marvin");
         assert_eq!(s["traffic"], traffic);
         assert_eq!(s["objective"], "fleet-hours");
+        // The summary names the file that ran (issue 17, finding 7).
+        assert!(s["weights"]
+            .as_str()
+            .expect("weights")
+            .ends_with("w.safetensors"));
         assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
         // Two vehicles, one of them home all along: the makespan is the fleet's time.
         let gini = s["gini"].as_f64().expect("gini");
@@ -397,4 +402,87 @@ fn the_macro_run_keeps_the_time_limit() {
         // A decision under way when the limit passes is finished, so a little past it.
         assert!(a["time_s"].as_f64().expect("time") < 120.0 + 600.0, "{a}");
     }
+}
+
+/// Well-formed XML: quick-xml reads it to the end without an error.
+fn well_formed(path: &Path) -> bool {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut r = quick_xml::Reader::from_str(&text);
+    loop {
+        match r.read_event() {
+            Ok(quick_xml::events::Event::Eof) => return !text.is_empty(),
+            Ok(_) => {}
+            Err(_) => return false,
+        }
+    }
+}
+
+fn spawn_run(sc: &Path, out: &Path, seed: &str) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args([
+            "run",
+            sc.to_str().expect("utf8"),
+            "--traffic",
+            "sumo",
+            "--quiet",
+        ])
+        .args(["--out", out.to_str().expect("utf8"), "--seed", seed])
+        .env("MARVIN_VENV", venv())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("marvin starts")
+}
+
+/// Issue 17, findings 1 and 2: a SUMO run killed mid-way left the previous run's summary.json
+/// ("complete, seed 1") beside its own truncated XML, and two runs into one `--out` both
+/// succeeded and left XML that was not well-formed. Now a run writes a hidden sibling folder
+/// swapped in whole at its end, under a lock.
+#[test]
+fn killed_and_concurrent_runs_never_mix_a_result_folder() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let out = dir.path().join("out");
+    let mut first = spawn_run(&sc, &out, "4");
+    assert!(first.wait().expect("runs").success());
+    assert_eq!(summary(&out)["seed"], 4);
+    let consistent = |what: &str| {
+        let s = summary(&out);
+        assert_eq!(s["status"], "complete", "{what}: {}", s["statement"]);
+        for f in ["tripinfo.xml", "sumo-summary.xml"] {
+            assert!(well_formed(&out.join(f)), "{what}: {f} is not well-formed");
+        }
+        s["seed"].as_u64().expect("seed")
+    };
+    for delay_ms in [200u64, 600, 1200] {
+        let mut child = spawn_run(&sc, &out, "7");
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let _ = child.kill();
+        let _ = child.wait();
+        let seed = consistent(&format!("killed after {delay_ms} ms"));
+        assert!(seed == 4 || seed == 7);
+    }
+    // Two at once: the second is refused while the first holds the folder.
+    let a = spawn_run(&sc, &out, "8");
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    let b = spawn_run(&sc, &out, "9");
+    let (oa, ob) = (
+        a.wait_with_output().expect("a"),
+        b.wait_with_output().expect("b"),
+    );
+    let refused: Vec<String> = [&oa, &ob]
+        .iter()
+        .filter(|o| !o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stderr).into_owned())
+        .collect();
+    assert_eq!(refused.len(), 1, "exactly one run is refused: {refused:?}");
+    assert!(refused[0].contains("another marvin"), "{}", refused[0]);
+    assert_eq!(consistent("after two at once"), 8);
+    let left: Vec<String> = std::fs::read_dir(dir.path())
+        .expect("list")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".out.lock"))
+        .collect();
+    assert!(left.is_empty(), "the lock was not released: {left:?}");
 }

@@ -85,8 +85,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     };
     let out = sc.output_dir(a.out.as_deref());
     let mut policy = sc.policy()?;
-    let summary = match kind {
-        TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), &out)?,
+    // The run fills a hidden sibling of `out` that replaces it whole at the end, under a lock:
+    // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
+    let summary = marvin::fsutil::write_folder(&out, |dir| match kind {
+        TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), dir),
         TrafficKind::Sumo => {
             let root = sumo::project_root();
             let venv = sumo::venv_path(&root);
@@ -95,9 +97,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
                     "SUMO is not set up yet ({} is missing): running `marvin sumo setup` first",
                     venv.display()
                 );
-                sumo::setup(&venv, "python3").context("setting up SUMO")?;
+                sumo::setup(&venv, "python3")
+                    .map_err(|e| marvin::Error::Invalid(format!("setting up SUMO: {e:#}")))?;
             }
-            let mut opts = RunOptions::new(&out);
+            let mut opts = RunOptions::new(dir);
             opts.venv = venv;
             opts.read = match a.read {
                 Read::Poll => ReadMode::Poll,
@@ -106,9 +109,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             opts.time_to_teleport_s = a.time_to_teleport;
             opts.progress = !a.quiet;
             sumo::cosim::run(&sc, policy.as_mut(), &opts)
-                .with_context(|| format!("running {}", path.display()))?
         }
-    };
+    })
+    .with_context(|| format!("running {}", path.display()))?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -34,6 +34,28 @@ pub fn weights_for(models_dir: &Path, name: &str, objective: Objective) -> PathB
     }
 }
 
+/// Checks that a learned method's weights are the network its name promises (`gvin` and `gat`
+/// their variants, `marvin-il`/`marvin-rl` MARVIN); `marvin` takes any file.
+pub fn check_variant(name: &str, model: &super::Marvin, path: &Path) -> Result<()> {
+    use super::Variant;
+    let want = match name {
+        "gvin" => Variant::Gvin,
+        "gat" => Variant::Gat,
+        "marvin-il" | "marvin-rl" => Variant::Marvin,
+        _ => return Ok(()),
+    };
+    if model.config.variant == want {
+        Ok(())
+    } else {
+        Err(Error::Invalid(format!(
+            "{}: method {name} needs {want:?} weights, but the file holds a {:?} network; use \
+             the method of that variant, or `marvin` with --weights for any file",
+            path.display(),
+            model.config.variant
+        )))
+    }
+}
+
 /// Metadata key of the objective a weights file was trained for.
 pub const OBJECTIVE_KEY: &str = "objective";
 
@@ -81,6 +103,7 @@ impl Learned {
                 (name, _) => weights_for(models_dir, name, objective),
             };
             let (model, meta) = super::load(&path)?;
+            check_variant(m, &model, &path)?;
             models.insert(m.clone(), model);
             trained.insert(m.clone(), trained_objective(&meta));
         }

@@ -1,5 +1,11 @@
 //! Weights files: safetensors with the [`ModelConfig`] as JSON in the header's metadata, so one
 //! file is enough to rebuild the network.
+//!
+//! Every file written carries [`CHECKSUM_KEY`], a CRC-32 over the configuration and every
+//! tensor's name and values; a read recomputes it, so a flipped bit anywhere that matters is
+//! an error, not silently different weights (files written before it existed have none and are
+//! read as they are). Reads also refuse non-finite values, and a weights file whose tensors are
+//! not exactly its configuration's (say, MARVIN's tensors under a GAT configuration).
 
 use super::{model_err, Marvin, ModelConfig};
 use crate::error::{Error, Result};
@@ -14,6 +20,30 @@ pub const CONFIG_KEY: &str = "marvin_config";
 pub const FORMAT_KEY: &str = "format";
 /// Value of [`FORMAT_KEY`] in weights files.
 pub const FORMAT: &str = "marvin-weights-v1";
+/// Metadata key of the checksum over the configuration and the tensors.
+pub const CHECKSUM_KEY: &str = "crc32";
+
+/// CRC-32 of the configuration text and of every tensor (sorted by name): its name, shape and
+/// f32 values.
+fn tensors_checksum(config: &str, tensors: &[(&str, &Tensor)]) -> Result<String> {
+    let mut h = crc32fast::Hasher::new();
+    h.update(config.as_bytes());
+    for (name, t) in tensors {
+        h.update(name.as_bytes());
+        for d in t.dims() {
+            h.update(&(*d as u64).to_le_bytes());
+        }
+        let values = t
+            .flatten_all()
+            .and_then(|t| t.to_dtype(DType::F32))
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(model_err)?;
+        for v in values {
+            h.update(&v.to_le_bytes());
+        }
+    }
+    Ok(format!("{:08x}", h.finalize()))
+}
 
 /// Serialises named tensors (as f32) with string metadata.
 pub fn to_bytes(tensors: Vec<(String, Tensor)>, meta: HashMap<String, String>) -> Result<Vec<u8>> {
@@ -22,6 +52,10 @@ pub fn to_bytes(tensors: Vec<(String, Tensor)>, meta: HashMap<String, String>) -
         f32s.push((name, t.to_dtype(DType::F32).map_err(model_err)?));
     }
     f32s.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut meta = meta;
+    let named: Vec<(&str, &Tensor)> = f32s.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    let config = meta.get(CONFIG_KEY).cloned().unwrap_or_default();
+    meta.insert(CHECKSUM_KEY.into(), tensors_checksum(&config, &named)?);
     safetensors::tensor::serialize(f32s.iter().map(|(n, t)| (n.as_str(), t)), Some(meta)).map_err(
         |e| Error::Model {
             message: format!("cannot serialise tensors: {e}"),
@@ -45,6 +79,31 @@ pub(crate) fn from_bytes(
     let meta = meta.metadata().clone().unwrap_or_default();
     let raw = candle_core::safetensors::load_buffer(bytes, device)
         .map_err(|e| bad(format!("cannot read tensors: {e}")))?;
+    let mut sorted: Vec<(&String, &Tensor)> = raw.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    if let Some(want) = meta.get(CHECKSUM_KEY) {
+        let named: Vec<(&str, &Tensor)> = sorted.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+        let config = meta.get(CONFIG_KEY).cloned().unwrap_or_default();
+        let got = tensors_checksum(&config, &named)?;
+        if &got != want {
+            return Err(bad(format!(
+                "its tensors or configuration do not match its checksum ({got}, stored {want}): \
+                 the file is corrupt or was changed"
+            )));
+        }
+    }
+    for (name, t) in &sorted {
+        let finite = t
+            .flatten_all()
+            .and_then(|t| t.to_dtype(DType::F32))
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(model_err)?
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite {
+            return Err(bad(format!("tensor {name} holds NaN or infinite values")));
+        }
+    }
     let mut out = HashMap::with_capacity(raw.len());
     for (k, t) in raw {
         out.insert(k, t.to_dtype(dtype).map_err(model_err)?);
@@ -159,6 +218,21 @@ pub fn load_bytes(
     let config = config_from_meta(path, &meta)?;
     let model = Marvin::new(config, dtype, device)?;
     assign(path, &model, &tensors, "")?;
+    let names: std::collections::HashSet<String> =
+        model.named_vars().into_iter().map(|(n, _)| n).collect();
+    let mut extra: Vec<&String> = tensors.keys().filter(|k| !names.contains(*k)).collect();
+    extra.sort();
+    if let Some(first) = extra.first() {
+        return Err(Error::Dataset {
+            path: path.to_path_buf(),
+            message: format!(
+                "holds {} tensor(s) its configuration (variant {:?}) has no place for, e.g. \
+                 {first}: the tensors are another network's",
+                extra.len(),
+                model.config.variant
+            ),
+        });
+    }
     Ok((model, meta))
 }
 

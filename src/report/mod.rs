@@ -206,6 +206,7 @@ impl Pool {
     pub fn add(&mut self, name: &str, path: &Path, report_trained: bool) -> Result<()> {
         if path.exists() {
             let (model, meta) = model::load(path)?;
+            model::learned::check_variant(name, &model, path)?;
             self.nets.insert(
                 name.to_string(),
                 Net {

@@ -105,6 +105,9 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
         scenario: scenario.name.clone(),
         traffic: "macro".into(),
         policy: policy.name().to_string(),
+        weights: scenario
+            .weights_path()?
+            .map_or(String::new(), |p| p.display().to_string()),
         seed: scenario.seed,
         status: status.into(),
         statement,

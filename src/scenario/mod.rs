@@ -450,25 +450,11 @@ impl Scenario {
     /// trained for another objective are used with a note on stderr.
     pub fn policy(&self) -> Result<Box<dyn crate::policy::Policy>> {
         let name = self.policy.name.as_str();
-        if !crate::policy::LEARNED.contains(&name) {
+        let Some(path) = self.weights_path()? else {
             return crate::policy::baseline(name, self.seed);
-        }
-        let path = match (&self.policy.weights, name) {
-            (Some(w), _) => self.base.join(w),
-            (None, "marvin") => {
-                return Err(Error::Scenario {
-                    path: self.file.clone(),
-                    line: 0,
-                    message: "policy \"marvin\" needs `weights = \"FILE\"` in [policy]".into(),
-                })
-            }
-            (None, _) => crate::model::learned::weights_for(
-                Path::new(crate::model::learned::MODELS_DIR),
-                name,
-                self.fleet.objective,
-            ),
         };
         let (model, meta) = crate::model::load(&path)?;
+        crate::model::learned::check_variant(name, &model, &path)?;
         let trained = crate::model::learned::trained_objective(&meta);
         if trained != self.fleet.objective {
             eprintln!(
@@ -488,6 +474,30 @@ impl Scenario {
                 ..crate::model::PolicyOptions::default()
             },
         )))
+    }
+
+    /// The weights file a learned policy runs with (`None` for a baseline): `policy.weights`
+    /// relative to the scenario file, else the file for the scenario's objective in `models/`.
+    pub fn weights_path(&self) -> Result<Option<PathBuf>> {
+        let name = self.policy.name.as_str();
+        if !crate::policy::LEARNED.contains(&name) {
+            return Ok(None);
+        }
+        Ok(Some(match (&self.policy.weights, name) {
+            (Some(w), _) => self.base.join(w),
+            (None, "marvin") => {
+                return Err(Error::Scenario {
+                    path: self.file.clone(),
+                    line: 0,
+                    message: "policy \"marvin\" needs `weights = \"FILE\"` in [policy]".into(),
+                })
+            }
+            (None, _) => crate::model::learned::weights_for(
+                Path::new(crate::model::learned::MODELS_DIR),
+                name,
+                self.fleet.objective,
+            ),
+        }))
     }
 
     /// The network file, resolved against the scenario's folder.

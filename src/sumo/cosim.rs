@@ -910,6 +910,11 @@ impl Loop<'_> {
             scenario: scenario.name.clone(),
             traffic: "sumo".into(),
             policy: policy.name().to_string(),
+            weights: scenario
+                .weights_path()
+                .ok()
+                .flatten()
+                .map_or(String::new(), |p| p.display().to_string()),
             seed: scenario.seed,
             status,
             statement,

@@ -96,6 +96,9 @@ pub struct Summary {
     pub traffic: String,
     /// Policy name.
     pub policy: String,
+    /// The weights file the policy ran with (empty for a baseline).
+    #[serde(default)]
+    pub weights: String,
     /// Scenario seed.
     pub seed: u64,
     /// `complete`, `mapped`, `incomplete`, `aborted`.
