@@ -239,3 +239,27 @@ fn devices_and_fifos_are_not_inputs() {
     let e = fails(&fifo);
     assert!(e.contains("a FIFO"), "{e}");
 }
+
+/// Issue 17, finding 9: a PBF block that cannot be read was reported at the byte offset of the
+/// block before it. The offset named is the bad block's own start now.
+#[test]
+fn a_bad_pbf_block_is_named_by_its_own_offset() {
+    let pbf = std::fs::read(networks().join("bautzen.osm.pbf")).expect("shipped");
+    let mut r = osmpbf::BlobReader::new_seekable(std::io::Cursor::new(&pbf[..])).expect("reader");
+    let mut starts = Vec::new();
+    while let Some(h) = r.next_header_skip_blob() {
+        let (_, offset) = h.expect("intact file");
+        starts.push(offset.expect("seekable reader knows offsets").0);
+    }
+    assert!(starts.len() >= 2, "{starts:?}");
+    // Break the header length of the second block: it can no longer be read at all.
+    let bad = starts[1] as usize;
+    let mut broken = pbf.clone();
+    broken[bad..bad + 4].copy_from_slice(&u32::MAX.to_be_bytes());
+    let dir = tempfile::tempdir().expect("tempdir");
+    let e = fails(&write(dir.path(), "broken.osm.pbf", &broken));
+    assert!(
+        e.contains("PBF block 1") && e.contains(&format!("byte offset {bad})")),
+        "{e} (block starts {starts:?})"
+    );
+}

@@ -46,6 +46,19 @@ fn guarded<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
     })
 }
 
+/// Where the block starting at `offset` ends (so the next one starts): a 4-byte big-endian
+/// header length, the header, then the blob whose size the header gives. osmpbf's `Blob` does
+/// not expose its size, so a header-only reader positioned at the block reads it.
+fn block_end(bytes: &[u8], offset: u64) -> Option<u64> {
+    let at = usize::try_from(offset).ok()?;
+    let len = u32::from_be_bytes(bytes.get(at..at + 4)?.try_into().ok()?);
+    let mut r = BlobReader::new_seekable(Cursor::new(bytes)).ok()?;
+    r.seek(osmpbf::ByteOffset(offset)).ok()?;
+    let (header, _) = r.next_header_skip_blob()?.ok()?;
+    let size = u64::try_from(header.get_blob_size()).ok()?;
+    Some(offset + 4 + u64::from(len) + size)
+}
+
 pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
     let pbf_err = |block: usize, offset: u64, message: String| Error::Pbf {
         path: path.to_path_buf(),
@@ -56,11 +69,12 @@ pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
     let reader =
         BlobReader::new_seekable(Cursor::new(bytes)).map_err(|e| pbf_err(0, 0, e.to_string()))?;
     let mut blobs = Vec::new();
+    // Where the next block starts: 0 at first, then just past the block read last.
     let mut next_offset = 0u64;
     for (i, blob) in reader.enumerate() {
         let blob = blob.map_err(|e| pbf_err(i, next_offset, e.to_string()))?;
         let offset = blob.offset().map_or(next_offset, |o| o.0);
-        next_offset = offset;
+        next_offset = block_end(bytes, offset).unwrap_or(offset);
         blobs.push((i, offset, blob));
     }
     if blobs.is_empty() {
