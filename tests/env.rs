@@ -337,6 +337,12 @@ fn eval_reports_every_method_on_the_same_draws() {
     );
     assert!(json["paired"][0].get("mean_diff_h").is_some());
     assert!(a.markdown().contains("Against replan on the same episodes"));
+    // Issue 17, finding 9: the header said "Test city" whatever the split.
+    let mut val = setting.clone();
+    val.split = Split::Val;
+    val.max_size = 25;
+    let v = eval::run(&ds, &val, &bar).expect("runs on the validation split");
+    assert!(!v.markdown().contains("Test city") && v.markdown().contains("split Val"));
     // A split is stored city by city: fewer episodes than graphs must reach its far end.
     let picks: Vec<usize> = (0..200)
         .map(|e| eval::episode_graph(e, 200, 2223))

@@ -824,3 +824,50 @@ fn shipped_weights_are_sealed() {
     }
     assert!(seen >= 4, "only {seen} weights files");
 }
+
+/// Issue 17, finding 8: `iterations = 1e9` in a weights file's metadata, `eval --iterations
+/// 1e8` and `--sample 1e8` never finished. Each is refused before any work.
+#[test]
+fn absurd_iteration_and_sample_counts_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let net = marvin::model::Marvin::new(
+        marvin::model::ModelConfig::default(),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .expect("network");
+    let huge = marvin::model::ModelConfig {
+        iterations: 1_000_000_000,
+        ..marvin::model::ModelConfig::default()
+    };
+    let mut meta = std::collections::HashMap::new();
+    meta.insert(
+        "marvin_config".to_string(),
+        serde_json::to_string(&huge).expect("json"),
+    );
+    let tensors: Vec<(String, Tensor)> = net
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_detached_tensor()))
+        .collect();
+    let named = tensors.iter().map(|(n, t)| (n.as_str(), t));
+    let bytes = safetensors::tensor::serialize(named, Some(meta)).expect("serialise");
+    let path = dir.path().join("huge.safetensors");
+    std::fs::write(&path, bytes).expect("write");
+    let e = marvin::model::load(&path).expect_err("refused").to_string();
+    assert!(e.contains("iterations") && e.contains("1000000000"), "{e}");
+
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let methods = vec!["marvin-rl".to_string()];
+    let objective = marvin::objective::Objective::FleetHours;
+    let load = |iterations, samples| {
+        marvin::model::Learned::load(&methods, None, (&models, objective), iterations, samples)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    };
+    let e = load(Some(100_000_000), 0).expect_err("iterations");
+    assert!(e.contains("--iterations"), "{e}");
+    let e = load(None, 100_000_000).expect_err("samples");
+    assert!(e.contains("--sample"), "{e}");
+    assert!(load(Some(10), 8).is_ok());
+}

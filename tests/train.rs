@@ -361,3 +361,25 @@ fn a_stale_imitation_cache_is_not_reused() {
         "the stale cache was kept"
     );
 }
+
+/// Issue 17, finding 7: a bit-flipped checkpoint resumed with different weights. Its checksum
+/// refuses it now.
+#[test]
+fn a_damaged_checkpoint_is_not_resumed() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = config(Mode::Il, run.path().to_path_buf(), 2);
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let ckpt = run.path().join("checkpoint.safetensors");
+    let mut bytes = std::fs::read(&ckpt).unwrap();
+    let last = bytes.len() - 5;
+    bytes[last] ^= 0x01;
+    std::fs::write(&ckpt, bytes).unwrap();
+    let more = TrainConfig { epochs: 4, ..cfg };
+    let e = train::train(&more, train::Launch::Resume, &ProgressBar::hidden())
+        .expect_err("refused")
+        .to_string();
+    assert!(
+        e.contains("checkpoint.safetensors") && e.contains("checksum"),
+        "{e}"
+    );
+}
