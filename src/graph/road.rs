@@ -291,9 +291,11 @@ fn implicit_code(code: &str) -> Option<MaxSpeed> {
         .map(|z| z.trim_start_matches(':'))
         .filter(|z| !z.is_empty())
     {
-        // DE:zone30, DE:zone:30
+        // DE:zone30, DE:zone:30. Only a positive, finite number is a speed: the fuzzer's
+        // `FR:zone-0` (and `zone0`, `zonenan`, `zoneinf`) would give a segment that takes
+        // for ever to drive.
         if let Ok(v) = z.parse::<f64>() {
-            return Some(MaxSpeed::Kmh(v));
+            return (v.is_finite() && v > 0.0).then_some(MaxSpeed::Kmh(v));
         }
     }
     let kmh = match (country.as_str(), kind.as_str()) {
@@ -409,6 +411,16 @@ mod tests {
         assert_eq!(kmh("signals"), None);
         assert_eq!(kmh("fast"), None);
         assert_eq!(kmh("-5"), None);
+        // Found by the maxspeed fuzz target: a zone with no positive speed is no speed.
+        for bad in [
+            "FR:zone-0",
+            "DE:zone0",
+            "DE:zonenan",
+            "DE:zone:inf",
+            "DE:zone-30",
+        ] {
+            assert_eq!(kmh(bad), None, "{bad}");
+        }
         assert_eq!(
             parse_maxspeed(Some("none")).map(|s| s.resolve(HighwayClass::Motorway)),
             Some(130.0)
