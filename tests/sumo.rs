@@ -486,3 +486,112 @@ fn killed_and_concurrent_runs_never_mix_a_result_folder() {
         .collect();
     assert!(left.is_empty(), "the lock was not released: {left:?}");
 }
+
+/// Issue 16: a macro run's `routes.csv` had only its header and its coverage curve two points.
+/// Both come from every pass and its time now.
+#[test]
+fn a_macro_result_folder_has_real_routes_and_coverage() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let out = dir.path().join("out");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--traffic",
+        "macro",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    let segments = s["segments"].as_u64().expect("segments") as usize;
+    let routes = std::fs::read_to_string(out.join("routes.csv")).expect("routes.csv");
+    let passes = s["passes_made"].as_u64().expect("passes") as usize;
+    assert_eq!(
+        routes.lines().count(),
+        passes + 1,
+        "one row per pass and a header"
+    );
+    let coverage = std::fs::read_to_string(out.join("coverage.csv")).expect("coverage.csv");
+    let rows: Vec<&str> = coverage.lines().skip(1).collect();
+    assert_eq!(
+        rows.len(),
+        segments + 1,
+        "a point per mapped segment and the start"
+    );
+    let times: Vec<f64> = rows
+        .iter()
+        .map(|r| r.split(',').next().expect("time").parse().expect("number"))
+        .collect();
+    assert!(times.windows(2).all(|w| w[0] <= w[1]), "in time order");
+    assert!(
+        rows.last().expect("last").contains(",1"),
+        "ends at full coverage: {rows:?}"
+    );
+}
+
+/// Issue 16: `--policy` overrides the scenario's policy, and `marvin run --jobs N` forwards
+/// every option to its child processes and prints each child's output whole (two JSON
+/// summaries that parse one after the other, not interleaved lines).
+#[test]
+fn policy_override_and_jobs_forward_every_option() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let a = small_scenario(dir.path(), "");
+    let b = dir.path().join("other.toml");
+    let text = std::fs::read_to_string(&a)
+        .expect("read")
+        .replace("aberdeen-small", "aberdeen-other");
+    std::fs::write(&b, text).expect("write");
+    let out = dir.path().join("runs");
+    let o = marvin(&[
+        "run",
+        a.to_str().expect("utf8"),
+        b.to_str().expect("utf8"),
+        "--jobs",
+        "2",
+        "--traffic",
+        "macro",
+        "--policy",
+        "replan",
+        "--objective",
+        "makespan",
+        "--seed",
+        "3",
+        "--json",
+        "--out",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let docs: Vec<serde_json::Value> = serde_json::Deserializer::from_slice(&o.stdout)
+        .into_iter()
+        .collect::<Result<_, _>>()
+        .expect("whole JSON documents, one after the other");
+    assert_eq!(docs.len(), 2);
+    let mut names: Vec<&str> = docs
+        .iter()
+        .map(|d| d["scenario"].as_str().expect("name"))
+        .collect();
+    names.sort_unstable();
+    assert_eq!(names, ["aberdeen-other", "aberdeen-small"]);
+    for d in &docs {
+        assert_eq!(d["policy"], "replan");
+        assert_eq!(d["objective"], "makespan");
+        assert_eq!(d["seed"], 3);
+        assert_eq!(d["traffic"], "macro");
+    }
+    assert!(out.join("small/summary.json").exists() && out.join("other/summary.json").exists());
+    // Weights for a baseline are refused.
+    let o = marvin(&[
+        "run",
+        a.to_str().expect("utf8"),
+        "--traffic",
+        "macro",
+        "--policy",
+        "greedy",
+        "--weights",
+        "w.safetensors",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("baseline"));
+}

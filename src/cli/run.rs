@@ -56,6 +56,14 @@ pub struct RunArgs {
     /// makespan.
     #[arg(long)]
     objective: Option<marvin::objective::Objective>,
+    /// Override the scenario's policy (`[policy] name`): a baseline or a learned method, so
+    /// that one scenario file runs every method.
+    #[arg(long)]
+    policy: Option<String>,
+    /// Weights file for a learned --policy (relative to the current folder); without it the
+    /// method's file in models/ for the objective.
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// No progress lines on stderr.
     #[arg(long)]
     quiet: bool,
@@ -74,6 +82,22 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     if let Some(o) = a.objective {
         sc.fleet.objective = o;
+    }
+    if let Some(p) = &a.policy {
+        marvin::policy::check_methods(std::slice::from_ref(p))?;
+        sc.policy.name = p.clone();
+        sc.policy.weights = None;
+    }
+    if let Some(w) = &a.weights {
+        if !marvin::policy::LEARNED.contains(&sc.policy.name.as_str()) {
+            anyhow::bail!(
+                "--weights {}: the policy {:?} is a baseline and takes no weights",
+                w.display(),
+                sc.policy.name
+            );
+        }
+        // Absolute, so that resolving against the scenario's folder leaves it as given.
+        sc.policy.weights = Some(std::path::absolute(w).context("resolving --weights")?);
     }
     if let Some(t) = a.time_to_teleport {
         marvin::scenario::check_time_to_teleport(t)?;
@@ -136,55 +160,80 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
     let jobs = a.jobs.max(1);
     let mut queue: Vec<&PathBuf> = a.scenarios.iter().collect();
     queue.reverse();
-    let mut running: Vec<(PathBuf, std::process::Child)> = Vec::new();
+    // Each child's output is collected whole by a thread of its own and printed when the child
+    // ends, so two children never interleave their lines or their JSON.
+    let (tx, rx) = std::sync::mpsc::channel::<(PathBuf, std::io::Result<std::process::Output>)>();
+    let mut running = 0usize;
     let mut failed = Vec::new();
-    while !queue.is_empty() || !running.is_empty() {
-        while running.len() < jobs {
+    while !queue.is_empty() || running > 0 {
+        while running < jobs {
             let Some(p) = queue.pop() else { break };
-            let mut cmd = Command::new(&exe);
-            cmd.arg("run").arg(p).arg("--quiet");
-            if let Some(t) = a.traffic {
-                cmd.arg("--traffic")
-                    .arg(if t == Traffic::Sumo { "sumo" } else { "macro" });
-            }
-            if let Some(o) = &a.out {
-                let name = p.file_stem().map(PathBuf::from).unwrap_or_default();
-                cmd.arg("--out").arg(o.join(name));
-            }
-            if let Some(s) = a.seed {
-                cmd.arg("--seed").arg(s.to_string());
-            }
-            if let Some(t) = a.time_to_teleport {
-                cmd.arg("--time-to-teleport").arg(t.to_string());
-            }
-            if let Some(o) = a.objective {
-                cmd.arg("--objective").arg(o.name());
-            }
-            if a.json {
-                cmd.arg("--json");
-            }
-            let child = cmd
+            let child = child_command(&exe, a, p)
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
                 .spawn()
                 .with_context(|| format!("starting a run of {}", p.display()))?;
-            running.push((p.clone(), child));
+            let tx = tx.clone();
+            let p = p.clone();
+            std::thread::spawn(move || {
+                // The receiver lives until every child has reported.
+                let _ = tx.send((p, child.wait_with_output()));
+            });
+            running += 1;
         }
-        let mut i = 0;
-        while i < running.len() {
-            if let Some(status) = running[i].1.try_wait()? {
-                let (p, _) = running.swap_remove(i);
-                if !status.success() {
-                    failed.push(p.display().to_string());
-                }
-            } else {
-                i += 1;
-            }
+        let (p, out) = rx.recv().context("waiting for a run")?;
+        running -= 1;
+        let out = out.with_context(|| format!("waiting for the run of {}", p.display()))?;
+        use std::io::Write;
+        std::io::stdout().write_all(&out.stdout)?;
+        std::io::stderr().write_all(&out.stderr)?;
+        if !out.status.success() {
+            failed.push(p.display().to_string());
         }
-        std::thread::sleep(std::time::Duration::from_millis(100));
     }
     if !failed.is_empty() {
         anyhow::bail!("{} scenario(s) failed: {}", failed.len(), failed.join(", "));
     }
     Ok(())
+}
+
+/// The `marvin run` command line of one scenario of a `--jobs` run: every option of this one.
+fn child_command(exe: &std::path::Path, a: &RunArgs, scenario: &PathBuf) -> Command {
+    let mut cmd = Command::new(exe);
+    cmd.arg("run").arg(scenario);
+    if let Some(t) = a.traffic {
+        cmd.arg("--traffic")
+            .arg(if t == Traffic::Sumo { "sumo" } else { "macro" });
+    }
+    if let Some(o) = &a.out {
+        let name = scenario.file_stem().map(PathBuf::from).unwrap_or_default();
+        cmd.arg("--out").arg(o.join(name));
+    }
+    if let Some(s) = a.seed {
+        cmd.arg("--seed").arg(s.to_string());
+    }
+    cmd.arg("--read").arg(match a.read {
+        Read::Poll => "poll",
+        Read::Subscribe => "subscribe",
+    });
+    if let Some(t) = a.time_to_teleport {
+        cmd.arg("--time-to-teleport").arg(t.to_string());
+    }
+    if let Some(o) = a.objective {
+        cmd.arg("--objective").arg(o.name());
+    }
+    if let Some(p) = &a.policy {
+        cmd.arg("--policy").arg(p);
+    }
+    if let Some(w) = &a.weights {
+        cmd.arg("--weights").arg(w);
+    }
+    if a.json {
+        cmd.arg("--json");
+    }
+    // Children never print progress: their stderr is shown whole when they end.
+    cmd.arg("--quiet");
+    cmd
 }
 
 #[derive(Debug, Args)]

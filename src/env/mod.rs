@@ -112,6 +112,9 @@ pub struct EpisodeResult {
     pub segments_driven: usize,
     /// Segments entered by each agent in order, starting with its start segment.
     pub routes: Vec<Vec<usize>>,
+    /// The agent's clock, seconds, when it had driven each segment of `routes` (the pass
+    /// counts then; 0 for the start).
+    pub route_times_s: Vec<Vec<f64>>,
     /// Segments left unmapped (0 unless a time limit stopped the fleet first).
     pub unmapped: usize,
     /// Per agent: stopped by the time limit away from home (it did not drive back).
@@ -166,6 +169,7 @@ pub struct Env<'g> {
     clock: Vec<f64>,
     retired: Vec<bool>,
     routes: Vec<Vec<usize>>,
+    route_times: Vec<Vec<f64>>,
     decisions: usize,
     scratch: Scratch,
     static_max: [f64; 4],
@@ -207,6 +211,7 @@ impl<'g> Env<'g> {
             clock: vec![0.0; agents],
             retired: vec![false; agents],
             routes: setup.starts.iter().map(|&s| vec![s]).collect(),
+            route_times: vec![vec![0.0]; agents],
             decisions: 0,
             scratch: Scratch::default(),
             static_max,
@@ -404,6 +409,7 @@ impl<'g> Env<'g> {
             let v = s.path[i];
             self.clock[agent] += self.true_time(v);
             self.routes[agent].push(v);
+            self.route_times[agent].push(self.clock[agent]);
             self.pass(agent, v);
         }
         self.pos[agent] = target;
@@ -488,6 +494,7 @@ impl<'g> Env<'g> {
             decisions: self.decisions,
             segments_driven: self.routes.iter().map(|r| r.len() - 1).sum(),
             routes: self.routes,
+            route_times_s: self.route_times,
             unmapped: self.unmapped,
             stopped,
         })
@@ -498,6 +505,7 @@ impl<'g> Env<'g> {
     pub fn record_pass(&mut self, agent: usize, v: usize, clock_s: f64) {
         self.clock[agent] = clock_s;
         self.routes[agent].push(v);
+        self.route_times[agent].push(clock_s);
         self.pos[agent] = v;
         self.pass(agent, v);
     }

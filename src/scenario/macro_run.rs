@@ -19,6 +19,7 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
     let g = region.env_graph();
     let (starts, passes) = scenario.fleet_draws(&region, &g)?;
     let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
+    let passes_left = passes.clone();
     let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
     let congestion = MacroModel::default().congestion(&g, &mut trng)?;
     let setup = EpisodeSetup {
@@ -52,23 +53,10 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
             teleports: 0,
             reinserts: 0,
             route: r.iter().map(|&v| keys[v].clone()).collect(),
-            route_times_s: Vec::new(),
+            route_times_s: res.route_times_s[a].clone(),
         })
         .collect();
-    let coverage = vec![
-        CoveragePoint {
-            time_s: 0.0,
-            mapped: 0,
-            coverage: 0.0,
-            passes: 0,
-        },
-        CoveragePoint {
-            time_s: res.agent_times_s.iter().copied().fold(0.0, f64::max),
-            mapped: g.n - res.unmapped,
-            coverage: (g.n - res.unmapped) as f64 / g.n as f64,
-            passes: res.segments_driven as u64,
-        },
-    ];
+    let coverage = coverage_curve(&res, &passes_left, g.n);
     let mut env_done = env;
     for (a, r) in res.routes.iter().enumerate() {
         for &v in &r[1..] {
@@ -160,4 +148,40 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
     std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
     report::write_all(out, &summary, &coverage, &region, &env_done, scenario)?;
     Ok(summary)
+}
+
+/// The coverage curve of a finished episode: every pass in time order (the starts at 0), a
+/// point each time a segment becomes mapped, as the SUMO run records it live.
+fn coverage_curve(res: &crate::env::EpisodeResult, passes: &[u32], n: usize) -> Vec<CoveragePoint> {
+    let mut events: Vec<(f64, usize)> = res
+        .routes
+        .iter()
+        .zip(&res.route_times_s)
+        .flat_map(|(r, t)| t.iter().copied().zip(r.iter().copied()))
+        .collect();
+    events.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut left = passes.to_vec();
+    let mut mapped = 0usize;
+    let mut out = vec![CoveragePoint {
+        time_s: 0.0,
+        mapped: 0,
+        coverage: 0.0,
+        passes: 0,
+    }];
+    for (k, (t, v)) in events.into_iter().enumerate() {
+        if left[v] == 0 {
+            continue;
+        }
+        left[v] -= 1;
+        if left[v] == 0 {
+            mapped += 1;
+            out.push(CoveragePoint {
+                time_s: t,
+                mapped,
+                coverage: mapped as f64 / n.max(1) as f64,
+                passes: k as u64 + 1,
+            });
+        }
+    }
+    out
 }
