@@ -236,10 +236,11 @@ fn split_dir(dir: &Path) -> (&Path, String) {
 }
 
 /// Writes a result folder safely: under a [`FolderLock`] on `out`, `write` fills a fresh
-/// hidden sibling (`.<name>.partial-<pid>`), which replaces `out` whole when `write` returns
-/// `Ok`. A previous result in `out` is untouched until then; when `write` fails the partial
-/// folder is removed and `out` stays as it was; a killed writer leaves only its partial folder,
-/// which the next writer removes.
+/// hidden sibling (`.<name>.partial-<pid>`), which replaces `out` whole when `write` ends. A
+/// run that failed but wrote its `summary.json` (status `aborted`, with what it had done)
+/// replaces `out` too, and its error is returned; one that failed before writing a summary is
+/// removed and `out` stays as it was. A previous result is untouched until the new folder is
+/// finished; a killed writer leaves only its partial folder, which the next writer removes.
 pub fn write_folder<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Result<T> {
     let _lock = FolderLock::take(out)?;
     let (parent, name) = split_dir(out);
@@ -253,7 +254,11 @@ pub fn write_folder<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Re
             Ok(v)
         }
         Err(e) => {
-            let _ = std::fs::remove_dir_all(&partial);
+            if partial.join("summary.json").is_file() {
+                swap_dir(&partial, out)?;
+            } else {
+                let _ = std::fs::remove_dir_all(&partial);
+            }
             Err(e)
         }
     }
