@@ -730,18 +730,45 @@ fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
     }
 }
 
+/// A fresh f32 network of the default configuration.
+fn default_net() -> marvin::model::Marvin {
+    marvin::model::Marvin::new(
+        marvin::model::ModelConfig::default(),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .expect("network")
+}
+
+/// Writes `net`'s tensors as a weights file whose metadata is `meta` with `config` as the
+/// network configuration, bypassing `model::save` (which would describe the network as it is).
+fn write_with_config(
+    net: &marvin::model::Marvin,
+    config: &marvin::model::ModelConfig,
+    mut meta: std::collections::HashMap<String, String>,
+    path: &Path,
+) {
+    meta.insert(
+        "marvin_config".to_string(),
+        serde_json::to_string(config).expect("json"),
+    );
+    let tensors: Vec<(String, Tensor)> = net
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_detached_tensor()))
+        .collect();
+    let named = tensors.iter().map(|(n, t)| (n.as_str(), t));
+    let bytes = safetensors::tensor::serialize(named, Some(meta)).expect("serialise");
+    std::fs::write(path, bytes).expect("write");
+}
+
 /// Issue 17, finding 7: a bit-flipped weights file loaded with other weights, NaN weights
 /// loaded, and weights whose configuration says GAT but whose tensors are MARVIN's loaded.
 /// Each is refused now, naming the file; and a method name must match its file's variant.
 #[test]
 fn damaged_or_mismatched_weights_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let net = marvin::model::Marvin::new(
-        marvin::model::ModelConfig::default(),
-        DType::F32,
-        &Device::Cpu,
-    )
-    .expect("network");
+    let net = default_net();
     let path = dir.path().join("w.safetensors");
     marvin::model::save(&net, &path, &[]).expect("save");
     let good = std::fs::read(&path).expect("read");
@@ -764,31 +791,14 @@ fn damaged_or_mismatched_weights_are_refused() {
 
     // MARVIN's tensors under a GAT configuration. The variants share one set of parameter
     // names and shapes, so only the checksum, which covers the configuration, can tell.
-    let marvin = marvin::model::Marvin::new(
-        marvin::model::ModelConfig::default(),
-        DType::F32,
-        &Device::Cpu,
-    )
-    .expect("network");
+    let marvin = default_net();
     marvin::model::save(&marvin, &path, &[]).expect("save");
     let (_, sealed) = marvin::model::load(&path).expect("loads");
     let gat_config = marvin::model::ModelConfig {
         variant: marvin::model::Variant::Gat,
         ..marvin::model::ModelConfig::default()
     };
-    let mut meta = sealed.clone();
-    meta.insert(
-        "marvin_config".to_string(),
-        serde_json::to_string(&gat_config).expect("json"),
-    );
-    let tensors: Vec<(String, Tensor)> = marvin
-        .named_vars()
-        .into_iter()
-        .map(|(n, v)| (n, v.as_detached_tensor()))
-        .collect();
-    let named = tensors.iter().map(|(n, t)| (n.as_str(), t));
-    let bytes = safetensors::tensor::serialize(named, Some(meta)).expect("serialise");
-    std::fs::write(&path, bytes).expect("write");
+    write_with_config(&marvin, &gat_config, sealed, &path);
     let e = marvin::model::load(&path)
         .expect_err("mismatch")
         .to_string();
@@ -830,30 +840,13 @@ fn shipped_weights_are_sealed() {
 #[test]
 fn absurd_iteration_and_sample_counts_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let net = marvin::model::Marvin::new(
-        marvin::model::ModelConfig::default(),
-        DType::F32,
-        &Device::Cpu,
-    )
-    .expect("network");
+    let net = default_net();
     let huge = marvin::model::ModelConfig {
         iterations: 1_000_000_000,
         ..marvin::model::ModelConfig::default()
     };
-    let mut meta = std::collections::HashMap::new();
-    meta.insert(
-        "marvin_config".to_string(),
-        serde_json::to_string(&huge).expect("json"),
-    );
-    let tensors: Vec<(String, Tensor)> = net
-        .named_vars()
-        .into_iter()
-        .map(|(n, v)| (n, v.as_detached_tensor()))
-        .collect();
-    let named = tensors.iter().map(|(n, t)| (n.as_str(), t));
-    let bytes = safetensors::tensor::serialize(named, Some(meta)).expect("serialise");
     let path = dir.path().join("huge.safetensors");
-    std::fs::write(&path, bytes).expect("write");
+    write_with_config(&net, &huge, std::collections::HashMap::new(), &path);
     let e = marvin::model::load(&path).expect_err("refused").to_string();
     assert!(e.contains("iterations") && e.contains("1000000000"), "{e}");
 

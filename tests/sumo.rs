@@ -62,6 +62,19 @@ fn marvin(args: &[&str]) -> std::process::Output {
         .expect("run marvin")
 }
 
+/// `marvin run SCENARIO --traffic macro --out OUT --quiet`.
+fn run_macro(scenario: &Path, out: &Path) -> std::process::Output {
+    marvin(&[
+        "run",
+        scenario.to_str().expect("utf8"),
+        "--traffic",
+        "macro",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ])
+}
+
 fn summary(dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
     serde_json::from_str(&text).expect("summary parses")
@@ -379,15 +392,7 @@ fn the_macro_run_keeps_the_time_limit() {
     let dir = tempfile::tempdir().expect("tempdir");
     let sc = small_scenario(dir.path(), "max_time_s = 120");
     let out = dir.path().join("out");
-    let o = marvin(&[
-        "run",
-        sc.to_str().expect("utf8"),
-        "--traffic",
-        "macro",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--quiet",
-    ]);
+    let o = run_macro(&sc, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = summary(&out);
     assert_eq!(s["status"], "incomplete", "{}", s["statement"]);
@@ -494,15 +499,7 @@ fn a_macro_result_folder_has_real_routes_and_coverage() {
     let dir = tempfile::tempdir().expect("tempdir");
     let sc = small_scenario(dir.path(), "");
     let out = dir.path().join("out");
-    let o = marvin(&[
-        "run",
-        sc.to_str().expect("utf8"),
-        "--traffic",
-        "macro",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--quiet",
-    ]);
+    let o = run_macro(&sc, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = summary(&out);
     let segments = s["segments"].as_u64().expect("segments") as usize;

@@ -52,15 +52,7 @@ fn imitation_lowers_the_loss() {
     let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     assert!(last < first * 0.9, "loss per decision {first} -> {last}");
-    for f in [
-        "checkpoint.safetensors",
-        "best.safetensors",
-        "last.safetensors",
-        "metrics.csv",
-        "loss.png",
-        "validation.png",
-        "train.json",
-    ] {
+    for f in train::RUN_FILES {
         assert!(run.path().join(f).exists(), "{f} missing");
     }
     assert!(train::cache::cache_path(dataset_dir(), 0, cfg.objective).exists());

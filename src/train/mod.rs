@@ -150,7 +150,7 @@ pub enum Launch {
 }
 
 /// Files a run writes into its folder.
-const RUN_FILES: [&str; 7] = [
+pub const RUN_FILES: [&str; 7] = [
     "checkpoint.safetensors",
     "best.safetensors",
     "last.safetensors",
