@@ -1,18 +1,24 @@
 # The Python half of marvin's bridge to libsumo. Every per-step exchange is one call into this
 # module, so the Rust side pays for one interpreter crossing per step instead of one per vehicle.
 import os
+import site as _site
 import sys
 import time
 
 ls = None
 _subscribed = set()
+_started = False
 
 
 def init(site, sumo_home):
     global ls
     os.environ["SUMO_HOME"] = sumo_home
-    if site not in sys.path:
-        sys.path.insert(0, site)
+    # addsitedir also reads the venv's .pth files; its entries go first, so that the venv's
+    # packages win over any of the same name in the interpreter's own site-packages.
+    before = list(sys.path)
+    _site.addsitedir(site)
+    added = [p for p in sys.path if p not in before]
+    sys.path[:] = added + before
     import libsumo
 
     ls = libsumo
@@ -20,17 +26,28 @@ def init(site, sumo_home):
 
 
 def start(args):
+    global _started
     _subscribed.clear()
-    ls.start(list(args))
+    try:
+        ls.start(list(args))
+    except Exception:
+        # A start that failed half-way may hold SUMO's state: release it before reporting.
+        try:
+            ls.close()
+        except Exception:
+            pass
+        raise
+    _started = True
 
 
 def close():
+    # Only a started simulation is closed, once; what closing it raises is reported.
+    global _started
     _subscribed.clear()
-    try:
-        ls.close()
-    except Exception:
-        # Closing twice (after SUMO aborted itself) is not an error worth reporting.
-        pass
+    if not _started:
+        return
+    _started = False
+    ls.close()
 
 
 def subscribe(vid):

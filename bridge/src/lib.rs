@@ -236,7 +236,29 @@ fn load_helper(py: Python<'_>) -> Result<Py<PyModule>> {
     Ok(m.unbind())
 }
 
+/// Checks that the venv was made with the embedded interpreter's Python (major.minor): a venv of
+/// another Python holds compiled extensions this interpreter cannot load, which would surface as
+/// an opaque ImportError.
+fn check_python(py: Python<'_>, install: &Install) -> Result<()> {
+    let v = py.version_info();
+    let embedded = format!("{}.{}", v.major, v.minor);
+    match &install.venv_python {
+        Some(made) if !made.starts_with(&format!("{embedded}.")) && made != &embedded => {
+            Err(BridgeError::Venv {
+                path: install.venv.clone(),
+                message: format!(
+                    "was made with Python {made}, but marvin embeds Python {embedded}; remove it \
+                     and run `marvin sumo setup` (or scripts/setup-sumo.sh with \
+                     PYTHON=python{embedded})"
+                ),
+            })
+        }
+        _ => Ok(()),
+    }
+}
+
 fn import(py: Python<'_>, helper: &Py<PyModule>, install: &Install) -> Result<Versions> {
+    check_python(py, install)?;
     let site = install.site_packages.to_string_lossy().into_owned();
     let home = install.sumo_home.to_string_lossy().into_owned();
     let r = helper
@@ -320,11 +342,6 @@ impl Sumo {
     /// Versions of the imported libsumo and interpreter.
     pub fn versions(&self) -> &Versions {
         &self.versions
-    }
-
-    /// Paths of the installation in use.
-    pub fn install(&self) -> &Install {
-        &self.install
     }
 
     /// How fleet vehicles are read.
@@ -468,12 +485,6 @@ impl Sumo {
         Ok(())
     }
 
-    /// Lets SUMO route a vehicle to a new destination edge by its own router.
-    pub fn change_target(&mut self, id: &str, edge: &str) -> Result<()> {
-        self.libsumo("vehicle", "changeTarget", (id, edge))?;
-        Ok(())
-    }
-
     /// Removes a vehicle from the network (reason: SUMO's REMOVE_VAPORIZED).
     pub fn remove_vehicle(&mut self, id: &str) -> Result<()> {
         self.libsumo("vehicle", "remove", (id, 2))?;
@@ -498,30 +509,6 @@ impl Sumo {
         self.extract("vehicle.getRoute", v)
     }
 
-    /// A vehicle's position along its lane, metres.
-    pub fn lane_position(&mut self, id: &str) -> Result<f64> {
-        let v = self.libsumo("vehicle", "getLanePosition", (id,))?;
-        self.extract("vehicle.getLanePosition", v)
-    }
-
-    /// Every vehicle id in the network.
-    pub fn vehicle_ids(&mut self) -> Result<Vec<String>> {
-        let v = self.libsumo("vehicle", "getIDList", ())?;
-        self.extract("vehicle.getIDList", v)
-    }
-
-    /// Current mean speed on an edge (m/s).
-    pub fn edge_mean_speed(&mut self, edge: &str) -> Result<f64> {
-        let v = self.libsumo("edge", "getLastStepMeanSpeed", (edge,))?;
-        self.extract("edge.getLastStepMeanSpeed", v)
-    }
-
-    /// SUMO's current estimate of an edge's travel time (s).
-    pub fn edge_travel_time(&mut self, edge: &str) -> Result<f64> {
-        let v = self.libsumo("edge", "getTraveltime", (edge,))?;
-        self.extract("edge.getTraveltime", v)
-    }
-
     /// Ends the simulation (writes SUMO's output files). Safe to call twice.
     pub fn close(&mut self) -> Result<()> {
         if !self.open {
@@ -537,5 +524,77 @@ impl Sumo {
 impl Drop for Sumo {
     fn drop(&mut self) {
         let _ = self.close();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fails(venv: &Path) -> String {
+        match Install::locate(venv) {
+            Err(e) => e.to_string(),
+            Ok(i) => panic!("located {i:?}"),
+        }
+    }
+
+    /// `Install::locate` on hand-made folders: each missing piece is named with what to do,
+    /// and a complete venv gives its paths and the Python it was made with.
+    #[test]
+    fn locate_names_what_is_missing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let venv = dir.path().join(".venv");
+        let e = fails(&venv);
+        assert!(
+            e.contains("cannot read") && e.contains("marvin sumo setup"),
+            "{e}"
+        );
+        let site = venv.join("lib/python3.11/site-packages");
+        std::fs::create_dir_all(&site).expect("mkdir");
+        let e = fails(&venv);
+        assert!(e.contains("eclipse-sumo is not installed"), "{e}");
+        std::fs::create_dir_all(site.join("sumo/bin")).expect("mkdir");
+        std::fs::write(
+            venv.join("pyvenv.cfg"),
+            "home = /usr/bin\nversion = 3.11.7\ninclude-system-site-packages = false\n",
+        )
+        .expect("cfg");
+        let i = Install::locate(&venv).expect("a complete venv");
+        assert_eq!(i.site_packages, site);
+        assert_eq!(i.sumo_home, site.join("sumo"));
+        assert_eq!(i.venv_python.as_deref(), Some("3.11.7"));
+        assert_eq!(i.binary("sumo"), site.join("sumo/bin/sumo"));
+    }
+
+    /// A venv made with another Python is refused before libsumo is imported, saying what to do.
+    #[test]
+    fn a_venv_of_another_python_is_refused() {
+        let install = |v: &str| Install {
+            venv: PathBuf::from("/tmp/venv"),
+            site_packages: PathBuf::from("/tmp/venv/lib/python/site-packages"),
+            sumo_home: PathBuf::from("/tmp/venv/lib/python/site-packages/sumo"),
+            venv_python: Some(v.to_string()),
+        };
+        Python::attach(|py| {
+            let v = py.version_info();
+            let own = format!("{}.{}.{}", v.major, v.minor, v.patch);
+            assert!(check_python(py, &install(&own)).is_ok());
+            let e = check_python(py, &install("2.7.18"))
+                .expect_err("another Python")
+                .to_string();
+            assert!(
+                e.contains("2.7.18") && e.contains("marvin sumo setup"),
+                "{e}"
+            );
+        });
+    }
+
+    /// Without site-packages under lib/python*, the venv is refused.
+    #[test]
+    fn locate_needs_site_packages() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        std::fs::create_dir_all(dir.path().join("lib/python3.11")).expect("mkdir");
+        let e = fails(dir.path());
+        assert!(e.contains("no lib/python*/site-packages"), "{e}");
     }
 }
