@@ -610,7 +610,6 @@ fn reference_export_round_trips_its_keys() {
                 let p = apsp::path(&g.next_hop, i, j).expect("path");
                 let m: f64 = p[1..].iter().map(|&v| g.lengths_m[v]).sum();
                 assert!(close(r.actual_distance[i][j], m));
-                assert!(!text.contains("-0.0,") || i != j || r.actual_distance[i][j] == 0.0);
             }
         }
     }

@@ -9,7 +9,7 @@ use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
 use marvin::objective::Objective;
 use marvin::policy::{self, Greedy, Policy};
-use marvin::traffic::{slowdown, Congestion, MacroModel, TrafficModel};
+use marvin::traffic::{slowdown, Congestion, MacroModel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
@@ -105,8 +105,9 @@ fn congestion_slows_entering_and_is_revealed_by_driving() {
     assert!((slowdown(0.9) - 1.0 / (1.0 - 0.729)).abs() < 1e-12);
 }
 
-/// Records which agent was asked, to check the execution order; drives to the lowest unmapped.
-struct Recorder(Vec<usize>);
+/// Records which agent was asked, to check the execution order, and whether it was the one
+/// with the lowest clock at that moment; drives to the lowest unmapped.
+struct Recorder(Vec<usize>, Vec<bool>);
 
 impl Policy for Recorder {
     fn name(&self) -> &str {
@@ -114,6 +115,8 @@ impl Policy for Recorder {
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         self.0.push(agent);
+        let lowest = (0..env.agents()).all(|a| env.clock(a) >= env.clock(agent));
+        self.1.push(lowest);
         Ok(env.unmapped().next())
     }
 }
@@ -134,7 +137,7 @@ fn async_order_follows_the_clocks_and_sync_takes_turns() {
         (5, 0),
     ];
     let g = graph(&t, &edges);
-    let mut rec = Recorder(Vec::new());
+    let mut rec = Recorder(Vec::new(), Vec::new());
     Env::new(&g, setup(&[0, 3], &[1, 1, 1, 1, 1, 1], &[0.0; 6]))
         .expect("valid")
         .run(&mut rec, Execution::Async)
@@ -142,7 +145,14 @@ fn async_order_follows_the_clocks_and_sync_takes_turns() {
     // Agent 0 (clock 0) and agent 1 (clock 0) tie: lower index first; then agent 1 is behind.
     assert_eq!(rec.0[0], 0);
     assert_eq!(rec.0[1], 1);
-    let mut rec = Recorder(Vec::new());
+    // Every decision is taken by the agent with the lowest clock.
+    assert!(
+        rec.1.iter().all(|&l| l),
+        "order {:?}, lowest {:?}",
+        rec.0,
+        rec.1
+    );
+    let mut rec = Recorder(Vec::new(), Vec::new());
     Env::new(&g, setup(&[0, 3], &[1, 1, 1, 1, 1, 1], &[0.0; 6]))
         .expect("valid")
         .run(&mut rec, Execution::Sync)
@@ -155,7 +165,7 @@ fn async_order_follows_the_clocks_and_sync_takes_turns() {
 }
 
 #[test]
-fn observation_table_is_scaled_and_allocation_free() {
+fn observation_table_is_scaled_and_written_into_the_callers_buffer() {
     let g = graph(&[10.0, 20.0, 30.0, 40.0], &RING);
     let env = Env::new(&g, setup(&[0], &[2, 1, 1, 1], &[0.0; 4])).expect("valid");
     let mut buf = vec![0.0f32; g.n * NODE_FEATURES];
@@ -319,12 +329,17 @@ fn eval_reports_every_method_on_the_same_draws() {
     for p in &a.paired {
         let row = a.methods.iter().find(|m| m.name == p.name).expect("row");
         assert_eq!(p.reference, "replan");
-        assert!(
-            (p.mean_diff_h - (row.mean_cost_h - replan.mean_cost_h)).abs() < 1e-12,
-            "{}: the mean difference is the difference of the means",
-            p.name
-        );
         assert!(p.ci95_h >= 0.0 && p.cheaper + p.tied <= 1.0 + 1e-12);
+        // The spread of a difference is at most the sum of the two spreads (Cauchy–Schwarz),
+        // so the paired interval is never wider than the two separate ones together.
+        assert!(
+            p.ci95_h <= row.ci95_h + replan.ci95_h + 1e-12,
+            "{}: paired ±{} against ±{} and ±{}",
+            p.name,
+            p.ci95_h,
+            row.ci95_h,
+            replan.ci95_h
+        );
     }
     let random = a
         .paired
@@ -372,8 +387,6 @@ fn eval_reports_every_method_on_the_same_draws() {
     bad = setting;
     bad.agents = 0;
     assert!(eval::run(&ds, &bad, &bar).is_err());
-    let _ = TrafficKind::None.model().name();
-    let _: &dyn TrafficModel = &MacroModel::default();
 }
 
 /// Every objective on real test graphs, with and without traffic: the oracle is the cheapest

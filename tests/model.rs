@@ -520,9 +520,7 @@ fn shipped_weights_load_and_run() {
     let mut found = 0;
     for name in ["marvin-il", "marvin-rl", "gvin", "gat"] {
         let p = dir.join(format!("{name}.safetensors"));
-        if !p.exists() {
-            continue;
-        }
+        assert!(p.exists(), "{} is not shipped", p.display());
         found += 1;
         let (m, meta) = model::load(&p).expect("shipped weights load");
         assert!(meta.contains_key("mode"), "{name}: no provenance metadata");
