@@ -1,4 +1,5 @@
-//! The library's error type: every variant names the file and what is wrong with it.
+//! The library's error type: every variant about a file names it and what is wrong with it;
+//! `Invalid` (a bad argument), `Model` and `Sumo` carry a message instead.
 
 use std::path::PathBuf;
 
