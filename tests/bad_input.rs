@@ -206,6 +206,22 @@ fn outputs_never_replace_what_is_not_a_regular_file() {
         .file_type();
     assert!(kind.is_fifo(), "the FIFO was replaced");
 
+    // A device node of our own (the kind /dev/full is), so that a regression could only
+    // replace a node in a temporary folder; creating one needs root, as CI runs.
+    let dev = dir.path().join("full.geojson");
+    let c = std::ffi::CString::new(dev.to_str().expect("utf8")).expect("path");
+    // SAFETY: mknod with a valid NUL-terminated path; makedev(1, 7) is /dev/full's number.
+    let made = unsafe { libc::mknod(c.as_ptr(), libc::S_IFCHR | 0o600, libc::makedev(1, 7)) };
+    if made == 0 {
+        let o = export(&dev, None);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("a device"), "{err}");
+        let kind = std::fs::symlink_metadata(&dev)
+            .expect("still there")
+            .file_type();
+        assert!(kind.is_char_device(), "the device node was replaced");
+    }
+
     let real = dir.path().join("real.geojson");
     let link = dir.path().join("link.geojson");
     std::fs::write(&real, b"old").expect("write");
