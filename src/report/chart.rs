@@ -123,157 +123,44 @@ fn draw(
     Ok(())
 }
 
-/// Standard base64 (RFC 4648, with padding), for the images inlined into the HTML page.
-pub fn base64(bytes: &[u8]) -> String {
-    const T: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-    let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
-    for chunk in bytes.chunks(3) {
-        let b = [
-            chunk[0],
-            chunk.get(1).copied().unwrap_or(0),
-            chunk.get(2).copied().unwrap_or(0),
-        ];
-        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
-        out.push(T[(n >> 18) as usize & 63] as char);
-        out.push(T[(n >> 12) as usize & 63] as char);
-        out.push(if chunk.len() > 1 {
-            T[(n >> 6) as usize & 63] as char
-        } else {
-            '='
-        });
-        out.push(if chunk.len() > 2 {
-            T[n as usize & 63] as char
-        } else {
-            '='
-        });
-    }
-    out
-}
-
-fn escape(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
-}
-
-/// Inline Markdown of the report's own text: `**bold**`, `` `code` ``, `*italic*`.
-fn inline(s: &str) -> String {
-    let s = escape(s);
-    let mut out = String::new();
-    let mut rest = s.as_str();
-    // Markers are toggled in order of appearance; the report never nests them.
-    let mut bold = false;
-    let mut code = false;
-    while let Some(i) = rest.find(['*', '`']) {
-        out.push_str(&rest[..i]);
-        if rest[i..].starts_with("**") && !code {
-            out.push_str(if bold { "</b>" } else { "<b>" });
-            bold = !bold;
-            rest = &rest[i + 2..];
-        } else if rest[i..].starts_with('`') {
-            out.push_str(if code { "</code>" } else { "<code>" });
-            code = !code;
-            rest = &rest[i + 1..];
-        } else {
-            out.push('*');
-            rest = &rest[i + 1..];
-        }
-    }
-    out.push_str(rest);
-    if bold {
-        out.push_str("</b>");
-    }
-    if code {
-        out.push_str("</code>");
-    }
-    out
-}
-
-/// Renders the report's Markdown (headings, paragraphs, lists, pipe tables, images) as one
-/// self-contained HTML page; images are read from `dir` and inlined as base64 data URIs.
+/// Renders the report's Markdown (CommonMark with pipe tables, through pulldown-cmark) as one
+/// self-contained HTML page; images are read from `dir` and inlined as base64 data URIs (an
+/// image that cannot be read keeps its file name, so the page still works beside the files).
 pub fn html_page(title: &str, markdown: &str, dir: &Path) -> String {
+    use base64::Engine as _;
+    use pulldown_cmark::{CowStr, Event, Options, Parser, Tag};
     let mut out = format!(
         "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{}</title>\n<style>\
 body{{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.45}}\
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}\
 td:first-child,th:first-child{{text-align:left}}th{{background:#eee}}img{{max-width:100%}}\
 code{{background:#f3f3f3}}</style></head><body>\n",
-        escape(title)
+        quick_xml::escape::escape(title)
     );
-    let lines: Vec<&str> = markdown.lines().collect();
-    let mut i = 0;
-    let mut para: Vec<String> = Vec::new();
-    let flush = |para: &mut Vec<String>, out: &mut String| {
-        if !para.is_empty() {
-            out.push_str(&format!("<p>{}</p>\n", para.join(" ")));
-            para.clear();
-        }
-    };
-    while i < lines.len() {
-        let l = lines[i].trim_end();
-        if l.trim().is_empty() {
-            flush(&mut para, &mut out);
-            i += 1;
-        } else if let Some(h) = l.strip_prefix('#') {
-            flush(&mut para, &mut out);
-            let level = 1 + h.chars().take_while(|&c| c == '#').count();
-            let text = h.trim_start_matches('#').trim();
-            out.push_str(&format!("<h{level}>{}</h{level}>\n", inline(text)));
-            i += 1;
-        } else if l.starts_with('|') {
-            flush(&mut para, &mut out);
-            out.push_str("<table>\n");
-            let mut first = true;
-            while i < lines.len() && lines[i].starts_with('|') {
-                let row = lines[i].trim().trim_matches('|');
-                let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-                let separator = cells
-                    .iter()
-                    .all(|c| !c.is_empty() && c.chars().all(|ch| ch == '-' || ch == ':'));
-                if !separator {
-                    let tag = if first { "th" } else { "td" };
-                    out.push_str("<tr>");
-                    for c in cells {
-                        out.push_str(&format!("<{tag}>{}</{tag}>", inline(c)));
-                    }
-                    out.push_str("</tr>\n");
-                    first = false;
-                }
-                i += 1;
-            }
-            out.push_str("</table>\n");
-        } else if l.starts_with("- ") {
-            flush(&mut para, &mut out);
-            out.push_str("<ul>\n");
-            while i < lines.len() && lines[i].starts_with("- ") {
-                out.push_str(&format!("<li>{}</li>\n", inline(&lines[i][2..])));
-                i += 1;
-            }
-            out.push_str("</ul>\n");
-        } else if let Some(img) = l.strip_prefix("![") {
-            flush(&mut para, &mut out);
-            let (alt, rest) = img.split_once("](").unwrap_or((img, ""));
-            let file = rest.trim_end_matches(')');
-            match std::fs::read(dir.join(file)) {
-                Ok(bytes) => out.push_str(&format!(
-                    "<p><img alt=\"{}\" src=\"data:image/png;base64,{}\"></p>\n",
-                    escape(alt),
-                    base64(&bytes)
+    let events = Parser::new_ext(markdown, Options::ENABLE_TABLES).map(|event| match event {
+        Event::Start(Tag::Image {
+            link_type,
+            dest_url,
+            title,
+            id,
+        }) => {
+            let dest_url = match std::fs::read(dir.join(dest_url.as_ref())) {
+                Ok(bytes) => CowStr::from(format!(
+                    "data:image/png;base64,{}",
+                    base64::engine::general_purpose::STANDARD.encode(bytes)
                 )),
-                Err(e) => out.push_str(&format!(
-                    "<p><i>image {} missing: {}</i></p>\n",
-                    escape(file),
-                    escape(&e.to_string())
-                )),
-            }
-            i += 1;
-        } else {
-            para.push(inline(l));
-            i += 1;
+                Err(_) => dest_url,
+            };
+            Event::Start(Tag::Image {
+                link_type,
+                dest_url,
+                title,
+                id,
+            })
         }
-    }
-    flush(&mut para, &mut out);
+        other => other,
+    });
+    pulldown_cmark::html::push_html(&mut out, events);
     out.push_str("</body></html>\n");
     out
 }
@@ -283,21 +170,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn base64_matches_rfc4648_vectors() {
-        assert_eq!(base64(b""), "");
-        assert_eq!(base64(b"f"), "Zg==");
-        assert_eq!(base64(b"fo"), "Zm8=");
-        assert_eq!(base64(b"foo"), "Zm9v");
-        assert_eq!(base64(b"foobar"), "Zm9vYmFy");
-    }
-
-    #[test]
-    fn tables_and_headings_become_html() {
-        let md = "# T\n\ntext **b**\n\n| a | b |\n|---|---|\n| 1 | 2 |\n";
-        let h = html_page("x", md, Path::new("."));
+    fn tables_headings_and_images_become_html() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        std::fs::write(dir.path().join("p.png"), b"\x89PNG").expect("write");
+        let md = "# T\n\ntext **b** & c\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n![plot](p.png)\n";
+        let h = html_page("x <y>", md, dir.path());
         assert!(h.contains("<h1>T</h1>"));
-        assert!(h.contains("<b>b</b>"));
+        assert!(h.contains("<strong>b</strong>") && h.contains("&amp; c"));
         assert!(h.contains("<th>a</th>") && h.contains("<td>2</td>"));
         assert!(!h.contains("---"));
+        assert!(h.contains("<title>x &lt;y&gt;</title>"));
+        assert!(h.contains("src=\"data:image/png;base64,iVBORw==\""), "{h}");
     }
 }
