@@ -32,15 +32,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         }
         _ => path,
     };
-    let dir = target
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let (dir, name) = split_dir(target);
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let name = target
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     let written = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -78,14 +71,7 @@ fn kind_of(m: &std::fs::Metadata) -> &'static str {
 /// aside first, so a crash leaves either the old folder, or the new one with the old beside
 /// it as `.<name>.old-<pid>` (removed by the next writer), never a mix of the two.
 pub fn swap_dir(src: &Path, dst: &Path) -> Result<()> {
-    let name = dst
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let parent = dst
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let (parent, name) = split_dir(dst);
     let old = parent.join(format!(".{name}.old-{}", std::process::id()));
     let had_old = match std::fs::symlink_metadata(dst) {
         Ok(m) if m.is_dir() => {
@@ -107,19 +93,20 @@ pub fn swap_dir(src: &Path, dst: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Removes the hidden siblings in `dir` whose names start with `prefix` and end in the pid of a
-/// process that is no longer running (what a killed writer left behind), and `.old-<pid>`
-/// folders of [`swap_dir`] likewise. Best effort: what cannot be removed stays.
-pub fn remove_stale_siblings(dir: &Path, prefix: &str) {
+/// Removes the hidden siblings of folder `name` in `dir` that a writer which is no longer
+/// running left behind: its partial folder (`.<name>.partial-<pid>`, [`write_folder`]) and the
+/// old folder [`swap_dir`] had set aside (`.<name>.old-<pid>`). Best effort: what cannot be
+/// removed stays.
+fn remove_stale_siblings(dir: &Path, name: &str) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
-    let old_prefix = prefix.replace(".partial-", ".old-");
+    let prefixes = [format!(".{name}.partial-"), format!(".{name}.old-")];
     for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let pid = [prefix, old_prefix.as_str()]
+        let entry = e.file_name().to_string_lossy().into_owned();
+        let pid = prefixes
             .iter()
-            .find_map(|p| name.strip_prefix(p))
+            .find_map(|p| entry.strip_prefix(p.as_str()))
             .and_then(|rest| rest.parse::<i32>().ok());
         if let Some(pid) = pid {
             if !process_alive(pid) {
@@ -235,16 +222,26 @@ fn split_dir(dir: &Path) -> (&Path, String) {
     (parent, name)
 }
 
-/// Writes a result folder safely: under a [`FolderLock`] on `out`, `write` fills a fresh
-/// hidden sibling (`.<name>.partial-<pid>`), which replaces `out` whole when `write` ends. A
-/// run that failed but wrote its `summary.json` (status `aborted`, with what it had done)
-/// replaces `out` too, and its error is returned; one that failed before writing a summary is
-/// removed and `out` stays as it was. A previous result is untouched until the new folder is
-/// finished; a killed writer leaves only its partial folder, which the next writer removes.
-pub fn write_folder<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Result<T> {
+/// Writes a folder safely: under a [`FolderLock`] on `out`, `write` fills a fresh hidden
+/// sibling (`.<name>.partial-<pid>`), which replaces `out` whole when `write` succeeds. When it
+/// fails, the partial folder replaces `out` all the same if `keep_failed` says it is worth
+/// keeping (a run that wrote an `aborted` summary), and is removed otherwise; the error is
+/// returned either way. A previous folder is untouched until the new one is finished; a killed
+/// writer leaves only its partial folder, which the next writer removes.
+pub fn write_folder<T>(
+    out: &Path,
+    write: impl FnOnce(&Path) -> Result<T>,
+    keep_failed: impl FnOnce(&Path) -> bool,
+) -> Result<T> {
+    if out.file_name().is_none() {
+        return Err(Error::Invalid(format!(
+            "{}: not a folder name to write into",
+            out.display()
+        )));
+    }
     let _lock = FolderLock::take(out)?;
     let (parent, name) = split_dir(out);
-    remove_stale_siblings(parent, &format!(".{name}.partial-"));
+    remove_stale_siblings(parent, &name);
     let partial = parent.join(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&partial);
     std::fs::create_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
@@ -254,7 +251,7 @@ pub fn write_folder<T>(out: &Path, write: impl FnOnce(&Path) -> Result<T>) -> Re
             Ok(v)
         }
         Err(e) => {
-            if partial.join("summary.json").is_file() {
+            if keep_failed(&partial) {
                 swap_dir(&partial, out)?;
             } else {
                 let _ = std::fs::remove_dir_all(&partial);

@@ -29,6 +29,13 @@ fn fails(file: &Path) -> String {
     stderr
 }
 
+/// Makes a FIFO at `path`.
+fn mkfifo(path: &Path) {
+    let c = std::ffi::CString::new(path.to_str().expect("utf8")).expect("path");
+    // SAFETY: mkfifo with a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo");
+}
+
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
     let p = dir.join(name);
     std::fs::write(&p, bytes).expect("temp file");
@@ -195,9 +202,7 @@ fn outputs_never_replace_what_is_not_a_regular_file() {
         cmd.output().expect("marvin runs")
     };
     let fifo = dir.path().join("pipe.geojson");
-    let c = std::ffi::CString::new(fifo.to_str().expect("utf8")).expect("path");
-    // SAFETY: mkfifo with a valid NUL-terminated path.
-    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo");
+    mkfifo(&fifo);
     let o = export(&fifo, None);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("a FIFO"), "{err}");
@@ -249,9 +254,7 @@ fn devices_and_fifos_are_not_inputs() {
     assert!(e.contains("a device"), "{e}");
     let dir = tempfile::tempdir().expect("tempdir");
     let fifo = dir.path().join("extract.osm.pbf");
-    let c = std::ffi::CString::new(fifo.to_str().expect("utf8")).expect("path");
-    // SAFETY: mkfifo with a valid NUL-terminated path.
-    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo");
+    mkfifo(&fifo);
     let e = fails(&fifo);
     assert!(e.contains("a FIFO"), "{e}");
 }

@@ -83,22 +83,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(o) = a.objective {
         sc.fleet.objective = o;
     }
-    if let Some(p) = &a.policy {
-        marvin::policy::check_methods(std::slice::from_ref(p))?;
-        sc.policy.name = p.clone();
-        sc.policy.weights = None;
-    }
-    if let Some(w) = &a.weights {
-        if !marvin::policy::LEARNED.contains(&sc.policy.name.as_str()) {
-            anyhow::bail!(
-                "--weights {}: the policy {:?} is a baseline and takes no weights",
-                w.display(),
-                sc.policy.name
-            );
-        }
-        // Absolute, so that resolving against the scenario's folder leaves it as given.
-        sc.policy.weights = Some(std::path::absolute(w).context("resolving --weights")?);
-    }
+    sc.override_policy(a.policy.as_deref(), a.weights.as_deref())?;
     if let Some(t) = a.time_to_teleport {
         marvin::scenario::check_time_to_teleport(t)?;
     }
@@ -111,7 +96,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let mut policy = sc.policy()?;
     // The run fills a hidden sibling of `out` that replaces it whole at the end, under a lock:
     // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
-    let summary = marvin::fsutil::write_folder(&out, |dir| match kind {
+    let run = |dir: &std::path::Path| match kind {
         TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), dir),
         TrafficKind::Sumo => {
             let root = sumo::project_root();
@@ -134,8 +119,11 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             opts.progress = !a.quiet;
             sumo::cosim::run(&sc, policy.as_mut(), &opts)
         }
-    })
-    .with_context(|| format!("running {}", path.display()))?;
+    };
+    // A failed run that still wrote its summary (status `aborted`) replaces the folder too.
+    let aborted = |dir: &std::path::Path| dir.join("summary.json").is_file();
+    let summary = marvin::fsutil::write_folder(&out, run, aborted)
+        .with_context(|| format!("running {}", path.display()))?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

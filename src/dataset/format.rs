@@ -350,33 +350,11 @@ pub fn identity(dir: &Path) -> Result<String> {
 }
 
 /// Writes a dataset folder: the three split files, then the manifest, into a hidden sibling
-/// (`.<name>.partial-<pid>`), which then replaces `dir` whole. Whatever `dir` held before
-/// (an older dataset and its imitation caches) stays untouched until the new folder is
-/// complete; a failed write removes its partial folder, and partial folders of writers that
-/// died are removed by the next write.
+/// that then replaces `dir` whole ([`crate::fsutil::write_folder`]). Whatever `dir` held
+/// before (an older dataset and its imitation caches) stays untouched until the new folder is
+/// complete; a failed write removes its partial folder.
 pub fn write(dir: &Path, ds: &Dataset) -> Result<Manifest> {
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .ok_or_else(|| Error::Invalid(format!("{}: not a folder name", dir.display())))?;
-    let parent = dir
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-    crate::fsutil::remove_stale_siblings(parent, &format!(".{name}.partial-"));
-    let partial = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&partial);
-    let written = write_into(&partial, ds);
-    let manifest = match written {
-        Ok(m) => m,
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&partial);
-            return Err(e);
-        }
-    };
-    crate::fsutil::swap_dir(&partial, dir)?;
-    Ok(manifest)
+    crate::fsutil::write_folder(dir, |partial| write_into(partial, ds), |_| false)
 }
 
 /// The files of [`write`], written straight into `dir`.

@@ -23,26 +23,29 @@ pub const FORMAT: &str = "marvin-weights-v1";
 /// Metadata key of the checksum over the configuration and the tensors.
 pub const CHECKSUM_KEY: &str = "crc32";
 
+/// A tensor's values as f32, in row-major order.
+fn f32_values(t: &Tensor) -> Result<Vec<f32>> {
+    t.flatten_all()
+        .and_then(|t| t.to_dtype(DType::F32))
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(model_err)
+}
+
 /// CRC-32 of the configuration text and of every tensor (sorted by name): its name, shape and
-/// f32 values.
-fn tensors_checksum(config: &str, tensors: &[(&str, &Tensor)]) -> Result<String> {
+/// f32 values (as [`f32_values`] gives them).
+fn tensors_checksum(config: &str, tensors: &[(&str, &[usize], &[f32])]) -> String {
     let mut h = crc32fast::Hasher::new();
     h.update(config.as_bytes());
-    for (name, t) in tensors {
+    for (name, dims, values) in tensors {
         h.update(name.as_bytes());
-        for d in t.dims() {
+        for d in *dims {
             h.update(&(*d as u64).to_le_bytes());
         }
-        let values = t
-            .flatten_all()
-            .and_then(|t| t.to_dtype(DType::F32))
-            .and_then(|t| t.to_vec1::<f32>())
-            .map_err(model_err)?;
-        for v in values {
+        for v in *values {
             h.update(&v.to_le_bytes());
         }
     }
-    Ok(format!("{:08x}", h.finalize()))
+    format!("{:08x}", h.finalize())
 }
 
 /// Serialises named tensors (as f32) with string metadata.
@@ -53,9 +56,17 @@ pub fn to_bytes(tensors: Vec<(String, Tensor)>, meta: HashMap<String, String>) -
     }
     f32s.sort_by(|a, b| a.0.cmp(&b.0));
     let mut meta = meta;
-    let named: Vec<(&str, &Tensor)> = f32s.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    let values = f32s
+        .iter()
+        .map(|(_, t)| f32_values(t))
+        .collect::<Result<Vec<_>>>()?;
+    let named: Vec<(&str, &[usize], &[f32])> = f32s
+        .iter()
+        .zip(&values)
+        .map(|((n, t), v)| (n.as_str(), t.dims(), v.as_slice()))
+        .collect();
     let config = meta.get(CONFIG_KEY).cloned().unwrap_or_default();
-    meta.insert(CHECKSUM_KEY.into(), tensors_checksum(&config, &named)?);
+    meta.insert(CHECKSUM_KEY.into(), tensors_checksum(&config, &named));
     safetensors::tensor::serialize(f32s.iter().map(|(n, t)| (n.as_str(), t)), Some(meta)).map_err(
         |e| Error::Model {
             message: format!("cannot serialise tensors: {e}"),
@@ -81,10 +92,19 @@ pub(crate) fn from_bytes(
         .map_err(|e| bad(format!("cannot read tensors: {e}")))?;
     let mut sorted: Vec<(&String, &Tensor)> = raw.iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(b.0));
+    // Each tensor's values are read once, for the checksum and the finiteness check.
+    let values = sorted
+        .iter()
+        .map(|(_, t)| f32_values(t))
+        .collect::<Result<Vec<_>>>()?;
     if let Some(want) = meta.get(CHECKSUM_KEY) {
-        let named: Vec<(&str, &Tensor)> = sorted.iter().map(|(n, t)| (n.as_str(), *t)).collect();
+        let named: Vec<(&str, &[usize], &[f32])> = sorted
+            .iter()
+            .zip(&values)
+            .map(|((n, t), v)| (n.as_str(), t.dims(), v.as_slice()))
+            .collect();
         let config = meta.get(CONFIG_KEY).cloned().unwrap_or_default();
-        let got = tensors_checksum(&config, &named)?;
+        let got = tensors_checksum(&config, &named);
         if &got != want {
             return Err(bad(format!(
                 "its tensors or configuration do not match its checksum ({got}, stored {want}): \
@@ -92,15 +112,8 @@ pub(crate) fn from_bytes(
             )));
         }
     }
-    for (name, t) in &sorted {
-        let finite = t
-            .flatten_all()
-            .and_then(|t| t.to_dtype(DType::F32))
-            .and_then(|t| t.to_vec1::<f32>())
-            .map_err(model_err)?
-            .iter()
-            .all(|v| v.is_finite());
-        if !finite {
+    for ((name, _), v) in sorted.iter().zip(&values) {
+        if !v.iter().all(|x| x.is_finite()) {
             return Err(bad(format!("tensor {name} holds NaN or infinite values")));
         }
     }

@@ -148,12 +148,22 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
     Ok(out)
 }
 
+/// The objective of a Table 1 experiment id (`None` for the other experiments).
+pub fn table1_objective(id: &str) -> Option<Objective> {
+    match id {
+        "table1" => Some(Objective::Paper),
+        "table1-fleet-hours" => Some(Objective::FleetHours),
+        "table1-makespan" => Some(Objective::Makespan),
+        _ => None,
+    }
+}
+
 /// Runs experiment `id`; `done` holds the sections finished before it.
 pub fn run_one(ctx: &Ctx<'_>, id: &str, done: &[Section]) -> Result<Section> {
     match id {
-        "table1" => table1(ctx, Objective::Paper),
-        "table1-fleet-hours" => table1(ctx, Objective::FleetHours),
-        "table1-makespan" => table1(ctx, Objective::Makespan),
+        "table1" | "table1-fleet-hours" | "table1-makespan" => {
+            table1(ctx, table1_objective(id).unwrap_or_default())
+        }
         "table3" => table3(ctx),
         "agents" => agents(ctx),
         "iterations" => iterations(ctx),
@@ -222,7 +232,7 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
     let mut all = Vec::new();
     let with_paper = objective == Objective::Paper;
     // Each objective's own weights where they exist (models/<objective>/).
-    let own = super::table1_pool(ctx.cfg, objective)?;
+    let own = &ctx.table1_pools[&objective];
     let mut md = format!(
         "Objective **{objective}**: {}. Cost is {}; every row also gives fleet-hours and \
          makespan. Learned methods: {}.\n\n",
@@ -249,7 +259,7 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
                 episodes: ctx.sizes.episodes,
                 iterations: None,
                 objective,
-                pool: Some(&own),
+                pool: Some(own),
             },
             &bar,
         )?;
@@ -299,21 +309,23 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
             md.push('\n');
         }
         if let Some(r) = &e.report {
-            for p in &r.paired {
-                let base = e.row(&p.reference).map_or(0.0, |m| m.mean_cost_h);
-                if base > 0.0 && p.name != "random" {
-                    md.push_str(&format!(
-                        "{}{} {:+.1}% ± {:.1} against re-planning (paired)",
-                        if p.name == r.paired[0].name {
-                            "\n"
-                        } else {
-                            " · "
-                        },
-                        display_name(&p.name),
-                        p.mean_diff_h / base * 100.0,
-                        p.ci95_h / base * 100.0
-                    ));
-                }
+            let parts: Vec<String> = r
+                .paired
+                .iter()
+                .filter_map(|p| {
+                    let base = e.row(&p.reference).map_or(0.0, |m| m.mean_cost_h);
+                    (base > 0.0 && p.name != "random").then(|| {
+                        format!(
+                            "{} {:+.1}% ± {:.1} against re-planning (paired)",
+                            display_name(&p.name),
+                            p.mean_diff_h / base * 100.0,
+                            p.ci95_h / base * 100.0
+                        )
+                    })
+                })
+                .collect();
+            if !parts.is_empty() {
+                md.push_str(&format!("\n{}", parts.join(" · ")));
             }
             md.push('\n');
         }

@@ -290,6 +290,8 @@ pub struct Ctx<'a> {
     pub test_cities: String,
     /// Learned methods.
     pub pool: Pool,
+    /// The Table 1 networks of each objective ([`table1_pool`]), loaded once.
+    pub table1_pools: BTreeMap<Objective, Pool>,
 }
 
 impl Ctx<'_> {
@@ -371,7 +373,11 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
         .collect();
     cities.sort();
     cities.dedup();
-    let mut pool = table1_pool(cfg, cfg.objective)?;
+    let mut table1_pools = BTreeMap::new();
+    for o in Objective::ALL {
+        table1_pools.insert(o, table1_pool(cfg, o)?);
+    }
+    let mut pool = table1_pools[&cfg.objective].clone();
     // Variants for the ablation and accuracy experiments: shipped, else report-trained.
     variants::prepare(cfg, &mut pool, overall)?;
     let ctx = Ctx {
@@ -380,6 +386,7 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
         ds: &ds,
         test_cities: cities.join(", "),
         pool,
+        table1_pools,
     };
 
     let mut sections: Vec<Section> = Vec::new();
@@ -441,7 +448,7 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
 
 /// The Table 1 networks for an objective: `models/<objective>/<name>.safetensors` where it
 /// exists, else the fleet-hours files ([`model::learned::weights_for`]).
-pub fn table1_pool(cfg: &ReportConfig, objective: Objective) -> Result<Pool> {
+fn table1_pool(cfg: &ReportConfig, objective: Objective) -> Result<Pool> {
     let mut pool = Pool::default();
     for name in TABLE1_LEARNED {
         let path = model::learned::weights_for(&cfg.models, name, objective);
@@ -454,14 +461,8 @@ pub fn table1_pool(cfg: &ReportConfig, objective: Objective) -> Result<Pool> {
 /// weights files it could see (a weights file appearing later reruns the tables it feeds).
 fn fingerprint(ctx: &Ctx<'_>, id: &str) -> String {
     // The Table 1 variants read their own objective's weights.
-    let own = match id {
-        "table1" => table1_pool(ctx.cfg, Objective::Paper).ok(),
-        "table1-fleet-hours" => table1_pool(ctx.cfg, Objective::FleetHours).ok(),
-        "table1-makespan" => table1_pool(ctx.cfg, Objective::Makespan).ok(),
-        _ => None,
-    };
+    let own = experiments::table1_objective(id).map(|o| &ctx.table1_pools[&o]);
     let nets: Vec<String> = own
-        .as_ref()
         .unwrap_or(&ctx.pool)
         .nets
         .iter()

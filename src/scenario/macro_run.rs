@@ -19,7 +19,6 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
     let g = region.env_graph();
     let (starts, passes) = scenario.fleet_draws(&region, &g)?;
     let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
-    let passes_left = passes.clone();
     let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
     let congestion = MacroModel::default().congestion(&g, &mut trng)?;
     let setup = EpisodeSetup {
@@ -56,7 +55,7 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
             route_times_s: res.route_times_s[a].clone(),
         })
         .collect();
-    let coverage = coverage_curve(&res, &passes_left, g.n);
+    let coverage = coverage_curve(&res, &env.hidden().passes, g.n);
     let mut env_done = env;
     for (a, r) in res.routes.iter().enumerate() {
         for &v in &r[1..] {

@@ -283,6 +283,21 @@ pub struct PolicySpec {
     pub retire: bool,
 }
 
+impl PolicySpec {
+    /// Weights are only for learned policies: the message when a baseline is given some.
+    fn check_weights(&self) -> std::result::Result<(), String> {
+        if self.weights.is_some() && !crate::policy::LEARNED.contains(&self.name.as_str()) {
+            return Err(format!(
+                "policy {:?} is a baseline and takes no weights; name a learned policy ({}) or \
+                 remove the weights",
+                self.name,
+                crate::policy::LEARNED.join(", ")
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn default_retire() -> bool {
     true
 }
@@ -430,18 +445,28 @@ impl Scenario {
         }
         crate::policy::check_methods(std::slice::from_ref(&s.policy.name))
             .map_err(|e| bad("name", e.to_string()))?;
-        if s.policy.weights.is_some() && !crate::policy::LEARNED.contains(&s.policy.name.as_str()) {
-            return Err(bad(
-                "weights",
-                format!(
-                    "policy {:?} is a baseline and takes no weights; name a learned policy \
-                     ({}) or remove the weights",
-                    s.policy.name,
-                    crate::policy::LEARNED.join(", ")
-                ),
-            ));
-        }
+        s.policy.check_weights().map_err(|m| bad("weights", m))?;
         Ok(s)
+    }
+
+    /// Runs another policy than the file names (`marvin run --policy NAME [--weights FILE]`):
+    /// the same checks as the file's `[policy]`. Weights are taken as given (relative to the
+    /// current folder), not relative to the scenario file.
+    pub fn override_policy(&mut self, name: Option<&str>, weights: Option<&Path>) -> Result<()> {
+        if let Some(n) = name {
+            crate::policy::check_methods(&[n.to_string()])?;
+            self.policy.name = n.to_string();
+            self.policy.weights = None;
+        }
+        if let Some(w) = weights {
+            // Absolute, so that resolving against the scenario's folder leaves it as given.
+            let abs = std::path::absolute(w).map_err(|e| Error::io(w, e))?;
+            self.policy.weights = Some(abs);
+            self.policy
+                .check_weights()
+                .map_err(|m| Error::Invalid(format!("--weights {}: {m}", w.display())))?;
+        }
+        Ok(())
     }
 
     /// The fleet policy the scenario names: a baseline, or a learned method with its weights
