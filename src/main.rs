@@ -19,6 +19,8 @@ fn main() {
         let n = std::thread::available_parallelism().map_or(1, |n| n.get());
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    // SAFETY: no thread has started yet (see the function's doc).
+    unsafe { marvin::sumo::prepare_process_environment() };
     let args = cli::Cli::parse();
     if let Err(e) = cli::run(args) {
         eprintln!("error: {}", one_line(&e));

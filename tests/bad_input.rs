@@ -282,3 +282,38 @@ fn a_bad_pbf_block_is_named_by_its_own_offset() {
         "{e} (block starts {starts:?})"
     );
 }
+
+/// A marvin built without the `sumo` feature (`cargo build --no-default-features`, no libpython)
+/// refuses a SUMO run in one line that says how to get the feature, and still runs the same
+/// scenario under the macroscopic model.
+#[cfg(not(feature = "sumo"))]
+#[test]
+fn sumo_run_without_the_feature_says_how_to_get_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/bautzen.toml");
+    let run = |traffic: &str, out: &str| {
+        Command::new(env!("CARGO_BIN_EXE_marvin"))
+            .arg("run")
+            .arg(&scenario)
+            .args(["--traffic", traffic, "--quiet", "--out"])
+            .arg(dir.path().join(out))
+            .output()
+            .expect("marvin runs")
+    };
+    let out = run("sumo", "sumo");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    assert!(
+        stderr.contains("without the `sumo` feature") && stderr.contains("--traffic macro"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("sumo/summary.json").exists());
+    let out = run("macro", "macro");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(dir.path().join("macro/summary.json").is_file());
+}

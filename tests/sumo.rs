@@ -1,3 +1,4 @@
+#![cfg(feature = "sumo")]
 //! SUMO co-simulation with real SUMO (the venv at `<repo>/.venv`, made by
 //! `scripts/setup-sumo.sh` or `marvin sumo setup`).
 //!

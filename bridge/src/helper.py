@@ -12,7 +12,12 @@ _started = False
 
 def init(site, sumo_home):
     global ls
-    os.environ["SUMO_HOME"] = sumo_home
+    # marvin's main sets SUMO_HOME (and PROJ_LIB/PROJ_DATA) before any thread exists
+    # (Install::environment), so normally nothing is written here: setting the environment while
+    # other threads run is unsafe in C. A library caller that did not is still given the pinned
+    # SUMO rather than whatever SUMO_HOME points at.
+    if os.environ.get("SUMO_HOME") != sumo_home:
+        os.environ["SUMO_HOME"] = sumo_home
     # addsitedir also reads the venv's .pth files; its entries go first, so that the venv's
     # packages win over any of the same name in the interpreter's own site-packages.
     before = list(sys.path)

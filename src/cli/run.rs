@@ -98,6 +98,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
     let run = |dir: &std::path::Path| match kind {
         TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), dir),
+        TrafficKind::Sumo if !sumo::AVAILABLE => Err(sumo::without_feature()),
         TrafficKind::Sumo => {
             let root = sumo::project_root();
             let venv = sumo::venv_path(&root);

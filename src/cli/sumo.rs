@@ -26,7 +26,7 @@ pub fn run(cmd: SumoCmd) -> anyhow::Result<()> {
         SumoCmd::Doctor => {
             println!("venv:            {}", venv.display());
             println!("pinned version:  {SUMO_VERSION}");
-            let (install, v) = marvin_bridge::probe(&venv)
+            let (install, v) = sumo::probe(&venv)
                 .map_err(|e| anyhow::anyhow!("{e}\n(run `marvin sumo setup`)"))?;
             println!("site-packages:   {}", install.site_packages.display());
             println!("SUMO_HOME:       {}", install.sumo_home.display());

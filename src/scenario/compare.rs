@@ -2,7 +2,7 @@
 //! `--traffic sumo`) side by side, so that the effect of the traffic model on the fleet is one
 //! table instead of two JSON files read by eye.
 //!
-//! The summaries are read as JSON values rather than as [`crate::sumo::report::Summary`], so
+//! The summaries are read as JSON values rather than as [`crate::scenario::result::Summary`], so
 //! that folders written by an older or newer marvin still compare on the keys they share.
 
 use crate::error::{Error, Result};

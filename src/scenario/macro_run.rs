@@ -1,11 +1,11 @@
 //! A scenario under the built-in macroscopic traffic model: the same region, starts and pass
 //! counts as the SUMO run of the same seed, so the two summaries are comparable.
 
+use super::result::{self, AgentSummary, CoveragePoint, Summary};
 use super::Scenario;
 use crate::env::{Env, EpisodeSetup, Execution};
 use crate::error::Result;
 use crate::policy::Policy;
-use crate::sumo::report::{self, AgentSummary, CoveragePoint, Summary};
 use crate::traffic::{MacroModel, TrafficModel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -65,11 +65,8 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
     // The fleet works in parallel, so the simulated span is the longest agent's time.
     let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
     let wall_s = wall.elapsed().as_secs_f64();
-    let unmapped: Vec<String> = (0..g.n)
-        .filter(|&v| !env_done.is_mapped(v))
-        .map(|v| keys[v].clone())
-        .collect();
-    let (status, statement) = if unmapped.is_empty() {
+    let unmapped = env_done.unmapped_count();
+    let (status, statement) = if unmapped == 0 {
         (
             "complete",
             format!(
@@ -82,70 +79,24 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
             "incomplete",
             format!(
                 "{} of {} segments left unmapped: the run hit max_time_s ({} s)",
-                unmapped.len(),
-                g.n,
-                scenario.traffic.max_time_s
+                unmapped, g.n, scenario.traffic.max_time_s
             ),
         )
     };
-    let summary = Summary {
-        scenario: scenario.name.clone(),
-        traffic: "macro".into(),
-        policy: policy.name().to_string(),
-        weights: scenario
-            .weights_path()?
-            .map_or(String::new(), |p| p.display().to_string()),
-        seed: scenario.seed,
-        status: status.into(),
-        statement,
-        segments: g.n,
-        transitions: g.edge_count(),
-        coverage: (g.n - unmapped.len()) as f64 / g.n as f64,
-        unmapped,
-        not_in_sumo: Vec::new(),
-        passes_needed,
-        passes_made: (res.segments_driven + starts.len()) as u64,
-        fleet_cost_h: res.cost_h,
-        makespan_h: res.makespan_h,
-        objective: scenario.fleet.objective.name().into(),
-        gini: res.gini,
-        agents,
-        teleports: 0,
-        background_teleports: 0,
-        collisions: 0,
-        incidents: Vec::new(),
-        sim_time_s: span_s,
-        warmup_s: 0.0,
-        wall_s,
-        sim_wall_s: wall_s,
-        real_time_factor: span_s / wall_s.max(1e-9),
-        bridge_s: 0.0,
-        sumo_step_s: 0.0,
-        bridge_share_of_sumo: 0.0,
-        policy_s,
-        read_mode: String::new(),
-        observed_over_free_flow: {
-            let f = env_done.hidden().congestion.factors();
-            let ff = &g.free_flow_s;
-            let (mut o, mut t) = (0.0, 0.0);
-            for r in &res.routes {
-                for &v in &r[1..] {
-                    o += ff[v] * f[v];
-                    t += ff[v];
-                }
-            }
-            if t > 0.0 {
-                o / t
-            } else {
-                1.0
-            }
-        },
-        demand: Default::default(),
-        network: Default::default(),
-        versions: None,
-    };
+    let mut summary = Summary::of_run(scenario, "macro", policy.name(), &env_done, &keys, agents)?;
+    summary.status = status.into();
+    summary.statement = statement;
+    summary.passes_needed = passes_needed;
+    summary.passes_made = (res.segments_driven + starts.len()) as u64;
+    summary.sim_time_s = span_s;
+    summary.warmup_s = 0.0;
+    summary.wall_s = wall_s;
+    summary.sim_wall_s = wall_s;
+    summary.real_time_factor = span_s / wall_s.max(1e-9);
+    summary.policy_s = policy_s;
+    summary.observed_over_free_flow = observed_over_free_flow(&res, &env_done);
     std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
-    report::write_all(out, &summary, &coverage, &region, &env_done, scenario)?;
+    result::write_all(out, &summary, &coverage, &region, &env_done, scenario)?;
     Ok(summary)
 }
 
@@ -183,4 +134,22 @@ fn coverage_curve(res: &crate::env::EpisodeResult, passes: &[u32], n: usize) -> 
         }
     }
     out
+}
+
+/// The fleet's traversal time over its free-flow time along the routes driven.
+fn observed_over_free_flow(res: &crate::env::EpisodeResult, env: &Env<'_>) -> f64 {
+    let f = env.hidden().congestion.factors();
+    let ff = &env.graph().free_flow_s;
+    let (mut observed, mut free) = (0.0, 0.0);
+    for r in &res.routes {
+        for &v in &r[1..] {
+            observed += ff[v] * f[v];
+            free += ff[v];
+        }
+    }
+    if free > 0.0 {
+        observed / free
+    } else {
+        1.0
+    }
 }

@@ -6,6 +6,7 @@
 
 pub mod compare;
 mod macro_run;
+pub mod result;
 
 pub use macro_run::run_macro;
 

@@ -10,14 +10,14 @@
 
 use super::demand::{self, shortest_path, DemandReport};
 use super::net::{self, NetReport};
-use super::report::{self, AgentSummary, CoveragePoint, Incident, Summary};
-use super::{bridge_err, sumo_err, venv_path, ReadMode};
+use super::simulation::{ReadMode, Simulation, StepReport, VehicleState};
+use super::{bridge_err, sumo_err, venv_path};
 use crate::env::{Env, EpisodeSetup};
 use crate::error::Result;
 use crate::policy::Policy;
+use crate::scenario::result::{self as report, AgentSummary, CoveragePoint, Incident, Summary};
 use crate::scenario::{Region, Scenario};
 use crate::traffic::{Congestion, MIN_SPEED_FRACTION};
-use marvin_bridge::Sumo;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -98,6 +98,44 @@ struct Agent {
     driven: Vec<(f64, usize)>,
 }
 
+impl Agent {
+    /// An agent at its start, not yet in the network.
+    fn parked(start: usize, now: f64) -> Agent {
+        Agent {
+            vid: String::new(),
+            incarnation: 0,
+            start,
+            route: vec![start],
+            idx: 0,
+            target_idx: 0,
+            entered_at: now,
+            state: State::Pending,
+            since: now,
+            last_progress: now,
+            depart: None,
+            heading_home: false,
+            end_time: None,
+            distance_m: 0.0,
+            passes: 1,
+            teleports: 0,
+            reinserts: 0,
+            failures: 0,
+            driven: vec![(now, start)],
+        }
+    }
+}
+
+/// A step's event lists, as fleet agents.
+struct StepEvents {
+    teleported: Vec<usize>,
+    collided: Vec<usize>,
+    departed: Vec<usize>,
+    arrived: Vec<usize>,
+    teleport_ended: Vec<usize>,
+}
+
+/// Simulated seconds between rewrites of `coverage.csv` (and progress lines).
+const COVERAGE_FLUSH_S: f64 = 300.0;
 /// Re-insertions in a row (without driving onto an edge in between) after which an agent is
 /// given up.
 const MAX_REINSERTS: usize = 10;
@@ -106,11 +144,11 @@ const INSERT_PATIENCE_S: f64 = 200.0;
 /// Metres a route runs past its target, so the vehicle cannot arrive before it is re-routed.
 const RUN_ON_M: f64 = 150.0;
 
-struct Loop<'a> {
+struct Loop<'a, S> {
     region: &'a Region,
     out: Vec<Vec<usize>>,
     keys: Vec<String>,
-    sumo: Sumo,
+    sim: S,
     agents: Vec<Agent>,
     incidents: Vec<Incident>,
     coverage: Vec<CoveragePoint>,
@@ -124,38 +162,86 @@ struct Loop<'a> {
 }
 
 /// Runs a scenario under SUMO and writes its result folder; returns the summary.
+#[cfg(feature = "sumo")]
 pub fn run(scenario: &Scenario, policy: &mut dyn Policy, opts: &RunOptions) -> Result<Summary> {
     let wall = Instant::now();
     std::fs::create_dir_all(&opts.out).map_err(|e| crate::Error::io(&opts.out, e))?;
-    let install = marvin_bridge::Install::locate(&opts.venv).map_err(bridge_err)?;
-    let say = |m: &str| {
-        if opts.progress {
-            eprintln!("{m}");
-        }
-    };
-    let mut region = scenario.region()?;
-    say(&format!(
-        "region: {} segments, {} transitions, {:.1} lane-km",
-        region.len(),
-        region.transitions.len(),
-        region.lane_km()
-    ));
+    let install = marvin_bridge::Install::locate(&opts.venv).map_err(super::bridge_err)?;
+    let prepared = prepare(scenario, &install, opts)?;
+    let args = sumo_args(scenario, opts);
+    let sumo =
+        marvin_bridge::Sumo::start(&opts.venv, &args, opts.read).map_err(super::bridge_err)?;
+    co_simulate(sumo, prepared, scenario, policy, opts, wall)
+}
+
+/// Without the `sumo` feature there is no libsumo to run: says how to get it.
+#[cfg(not(feature = "sumo"))]
+pub fn run(_scenario: &Scenario, _policy: &mut dyn Policy, _opts: &RunOptions) -> Result<Summary> {
+    Err(super::without_feature())
+}
+
+/// What a run needs before the simulator starts: the region SUMO can hold, its network and its
+/// background demand.
+pub struct Prepared {
+    /// The scenario's region without what SUMO cannot represent.
+    pub region: Region,
+    /// Keys of the segments left out (see [`Summary::not_in_sumo`]).
+    pub not_in_sumo: Vec<String>,
+    /// What netconvert built.
+    pub net: NetReport,
+    /// The background demand written for SUMO.
+    pub demand: DemandReport,
+}
+
+fn say(opts: &RunOptions, m: &str) {
+    if opts.progress {
+        eprintln!("{m}");
+    }
+}
+
+/// The scenario's region as SUMO will hold it, and the keys of what had to be left out.
+pub fn sumo_region(scenario: &Scenario, opts: &RunOptions) -> Result<(Region, Vec<String>)> {
+    let region = scenario.region()?;
+    say(
+        opts,
+        &format!(
+            "region: {} segments, {} transitions, {:.1} lane-km",
+            region.len(),
+            region.transitions.len(),
+            region.lane_km()
+        ),
+    );
     // SUMO has no edge that starts and ends at the same junction (closed ways with a single
     // junction): netconvert drops them, so they leave the region before it is built.
     let (trimmed, not_in_sumo) = region.without(|s| s.from_node == s.to_node);
-    if !not_in_sumo.is_empty() {
-        say(&format!(
-            "{} segment(s) cannot be SUMO edges (self-loops) or were cut off with them: {}",
-            not_in_sumo.len(),
-            not_in_sumo.join(", ")
-        ));
-        region = trimmed;
-    }
+    let region = if not_in_sumo.is_empty() {
+        region
+    } else {
+        say(
+            opts,
+            &format!(
+                "{} segment(s) cannot be SUMO edges (self-loops) or were cut off with them: {}",
+                not_in_sumo.len(),
+                not_in_sumo.join(", ")
+            ),
+        );
+        trimmed
+    };
     if region.is_empty() {
         return Err(sumo_err("the region has no segments SUMO can represent"));
     }
+    Ok((region, not_in_sumo))
+}
+
+/// Builds the SUMO network and the background demand under `opts.out/sumo`.
+pub fn prepare(
+    scenario: &Scenario,
+    install: &marvin_bridge::Install,
+    opts: &RunOptions,
+) -> Result<Prepared> {
+    let (mut region, not_in_sumo) = sumo_region(scenario, opts)?;
     let net_dir = opts.out.join("sumo");
-    let netrep: NetReport = net::build(&region, &install, &net_dir)?;
+    let netrep: NetReport = net::build(&region, install, &net_dir)?;
     netrep.check(&region)?;
     if !netrep.missing_connections.is_empty() {
         // The check proved the rest strongly connected: route around what netconvert dropped.
@@ -166,35 +252,37 @@ pub fn run(scenario: &Scenario, policy: &mut dyn Policy, opts: &RunOptions) -> R
             !missing.contains(&format!("{} -> {}", segs[a].key(), segs[b].key()))
         });
     }
-    say(&format!(
-        "netconvert: {} edges, {} connections, {} traffic lights, {} warnings; built/drawn length {:.3}",
-        netrep.edges, netrep.connections, netrep.traffic_lights, netrep.warning_count, netrep.length_ratio
-    ));
+    say(
+        opts,
+        &format!(
+            "netconvert: {} edges, {} connections, {} traffic lights, {} warnings; built/drawn length {:.3}",
+            netrep.edges, netrep.connections, netrep.traffic_lights, netrep.warning_count, netrep.length_ratio
+        ),
+    );
     let t = &scenario.traffic;
     let vph = t.demand.per_hour(region.lane_km())?;
     let rou = net_dir.join("background.rou.xml");
-    let demand: DemandReport =
-        demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
+    let demand = demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
+    Ok(Prepared {
+        region,
+        not_in_sumo,
+        net: netrep,
+        demand,
+    })
+}
 
-    let g = region.env_graph();
-    let (starts, passes) = scenario.fleet_draws(&region, &g)?;
-    let total_passes: u64 = passes.iter().map(|&p| u64::from(p)).sum();
-    let setup = EpisodeSetup {
-        starts: starts.clone(),
-        passes,
-        congestion: Congestion::free_flow(g.n),
-    };
-    let mut env = Env::new(&g, setup)?.with_objective(scenario.fleet.objective);
-
+/// SUMO's command line (without the program) for a prepared run.
+#[cfg(feature = "sumo")]
+fn sumo_args(scenario: &Scenario, opts: &RunOptions) -> Vec<String> {
+    let t = &scenario.traffic;
+    let path = |p: PathBuf| p.to_string_lossy().into_owned();
+    let net_dir = opts.out.join("sumo");
     let ttt = opts.time_to_teleport_s.unwrap_or(t.time_to_teleport_s);
-    let args: Vec<String> = [
+    vec![
         "-n".into(),
-        net_dir
-            .join("region.net.xml")
-            .to_string_lossy()
-            .into_owned(),
+        path(net_dir.join("region.net.xml")),
         "-r".into(),
-        rou.to_string_lossy().into_owned(),
+        path(net_dir.join("background.rou.xml")),
         "--step-length".into(),
         format!("{}", t.step_s),
         "--seed".into(),
@@ -206,33 +294,47 @@ pub fn run(scenario: &Scenario, policy: &mut dyn Policy, opts: &RunOptions) -> R
         "--collision.action".into(),
         "teleport".into(),
         "--tripinfo-output".into(),
-        opts.out.join("tripinfo.xml").to_string_lossy().into_owned(),
+        path(opts.out.join("tripinfo.xml")),
         "--tripinfo-output.write-unfinished".into(),
         "--summary-output".into(),
-        opts.out
-            .join("sumo-summary.xml")
-            .to_string_lossy()
-            .into_owned(),
+        path(opts.out.join("sumo-summary.xml")),
         "--no-step-log".into(),
         "--no-warnings".into(),
         "--duration-log.disable".into(),
         "--error-log".into(),
-        opts.out
-            .join("sumo-errors.log")
-            .to_string_lossy()
-            .into_owned(),
+        path(opts.out.join("sumo-errors.log")),
     ]
-    .into();
-    let mut sumo = Sumo::start(&opts.venv, &args, opts.read).map_err(bridge_err)?;
-    sumo.add_type("fleet", [230, 30, 30, 255])
+}
+
+/// Drives a started simulation through the scenario and writes the result folder, also when
+/// the run fails part-way (its summary then says `aborted` and holds what was mapped so far).
+/// [`run`] calls it with SUMO; any other [`Simulation`] whose edge ids are the region's segment
+/// keys can be driven the same way (the unit tests drive a scripted fake).
+pub fn co_simulate<S: Simulation>(
+    mut sim: S,
+    prepared: Prepared,
+    scenario: &Scenario,
+    policy: &mut dyn Policy,
+    opts: &RunOptions,
+    wall: Instant,
+) -> Result<Summary> {
+    let region = &prepared.region;
+    let g = region.env_graph();
+    let (starts, passes) = scenario.fleet_draws(region, &g)?;
+    let total_passes: u64 = passes.iter().map(|&p| u64::from(p)).sum();
+    let setup = EpisodeSetup {
+        starts: starts.clone(),
+        passes,
+        congestion: Congestion::free_flow(g.n),
+    };
+    let mut env = Env::new(&g, setup)?.with_objective(scenario.fleet.objective);
+    sim.add_type("fleet", [230, 30, 30, 255])
         .map_err(bridge_err)?;
-    let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
-    let out = demand::successors(&region);
     let mut lp = Loop {
-        region: &region,
-        out,
-        keys,
-        sumo,
+        region,
+        out: demand::successors(region),
+        keys: region.segments.iter().map(|s| s.key()).collect(),
+        sim,
         agents: Vec::new(),
         incidents: Vec::new(),
         coverage: Vec::new(),
@@ -247,23 +349,22 @@ pub fn run(scenario: &Scenario, policy: &mut dyn Policy, opts: &RunOptions) -> R
     let sim_wall = Instant::now();
     let result = lp.simulate(scenario, policy, &mut env, &starts, opts, wall);
     let sim_wall_s = sim_wall.elapsed().as_secs_f64();
-    let end_time = lp.sumo.time().unwrap_or(0.0);
-    let close = lp.sumo.close().map_err(bridge_err);
+    let end_time = lp.sim.time().unwrap_or(0.0);
+    let close = lp.sim.close().map_err(bridge_err);
     let mut summary = lp.summary(
-        scenario, policy, &env, &netrep, &demand, end_time, sim_wall_s, wall,
-    );
-    summary.not_in_sumo = not_in_sumo;
+        scenario, policy, &env, &prepared, end_time, sim_wall_s, wall,
+    )?;
     if let Err(e) = &result {
         summary.status = "aborted".into();
         summary.statement = format!("SUMO run aborted at t={end_time:.0}s: {e}");
     }
-    report::write_all(&opts.out, &summary, &lp.coverage, &region, &env, scenario)?;
+    report::write_all(&opts.out, &summary, &lp.coverage, region, &env, scenario)?;
     result?;
     close?;
     Ok(summary)
 }
 
-impl Loop<'_> {
+impl<S: Simulation> Loop<'_, S> {
     fn now_incident(&mut self, time: f64, agent: Option<usize>, kind: &str, detail: String) {
         self.incidents.push(Incident {
             time_s: time,
@@ -376,11 +477,11 @@ impl Loop<'_> {
         ag.entered_at = now;
         ag.state = State::Pending;
         let vid = ag.vid.clone();
-        self.sumo
+        self.sim
             .add_vehicle(&vid, &rid, &edges, "fleet", "now")
             .map_err(bridge_err)?;
-        if self.sumo.mode() == ReadMode::Subscribe {
-            self.sumo.subscribe(&vid).map_err(bridge_err)?;
+        if self.sim.mode() == ReadMode::Subscribe {
+            self.sim.subscribe(&vid).map_err(bridge_err)?;
         }
         Ok(())
     }
@@ -395,7 +496,8 @@ impl Loop<'_> {
         });
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// The run after the simulator started: warm-up, the fleet's launch, then one simulator step
+    /// at a time until every vehicle is home or lost, or the time limit.
     fn simulate(
         &mut self,
         scenario: &Scenario,
@@ -406,185 +508,31 @@ impl Loop<'_> {
         wall: Instant,
     ) -> Result<()> {
         let t = &scenario.traffic;
-        // Warm-up: background traffic only.
-        let mut now = 0.0;
-        while now + 1e-9 < t.warmup_s {
-            let rep = self.sumo.step(&[]).map_err(bridge_err)?;
-            self.background_teleports += rep.teleport_start.len();
-            now = rep.time;
-        }
+        let mut now = self.warm_up(t.warmup_s)?;
         policy.reset(env)?;
-        for (a, &s) in starts.iter().enumerate() {
-            self.agents.push(Agent {
-                vid: String::new(),
-                incarnation: 0,
-                start: s,
-                route: vec![s],
-                idx: 0,
-                target_idx: 0,
-                entered_at: now,
-                state: State::Pending,
-                since: now,
-                last_progress: now,
-                depart: None,
-                heading_home: false,
-                end_time: None,
-                distance_m: 0.0,
-                passes: 1,
-                teleports: 0,
-                reinserts: 0,
-                failures: 0,
-                driven: vec![(now, s)],
-            });
-            self.done_passes += 1;
-            let route = self.decide(env, policy, a, vec![s], now)?;
-            if self.agents[a].heading_home && route.len() == 1 {
-                // Retired before it left: it stays parked at its start and is never inserted,
-                // so it costs nothing, as in the environment.
-                let ag = &mut self.agents[a];
-                ag.state = State::Home;
-                ag.end_time = Some(now);
-                continue;
-            }
-            self.insert(a, route, now)?;
-        }
+        self.launch(env, policy, starts, now)?;
         self.record_coverage(env, now);
         let mut last_flush = now;
-        let mut ids: Vec<String> = Vec::new();
-        let mut watched: Vec<usize> = Vec::new();
         let mut homing_sent = false;
         loop {
-            ids.clear();
-            watched.clear();
-            for (a, ag) in self.agents.iter().enumerate() {
-                if !matches!(ag.state, State::Home | State::Lost) {
-                    ids.push(ag.vid.clone());
-                    watched.push(a);
-                }
-            }
+            let watched = self.watched();
             if watched.is_empty() {
                 break;
             }
             if now - t.warmup_s > t.max_time_s {
-                self.now_incident(
-                    now,
-                    None,
-                    "time_limit",
-                    format!("stopped after max_time_s = {}", t.max_time_s),
-                );
+                let detail = format!("stopped after max_time_s = {}", t.max_time_s);
+                self.now_incident(now, None, "time_limit", detail);
                 break;
             }
-            let rep = self.sumo.step(&ids).map_err(bridge_err)?;
+            let ids: Vec<String> = watched
+                .iter()
+                .map(|&a| self.agents[a].vid.clone())
+                .collect();
+            let rep = self.sim.step(&ids).map_err(bridge_err)?;
             now = rep.time;
-            let vid_of: HashMap<&str, usize> = watched
-                .iter()
-                .map(|&a| (self.agents[a].vid.as_str(), a))
-                .collect();
-            let mut teleported = Vec::new();
-            for v in &rep.teleport_start {
-                match vid_of.get(v.as_str()) {
-                    Some(&a) => teleported.push(a),
-                    None => self.background_teleports += 1,
-                }
-            }
-            let mut collided = Vec::new();
-            for v in &rep.colliding {
-                if let Some(&a) = vid_of.get(v.as_str()) {
-                    collided.push(a);
-                }
-            }
-            let departed: Vec<usize> = rep
-                .departed
-                .iter()
-                .filter_map(|v| vid_of.get(v.as_str()).copied())
-                .collect();
-            let arrived: Vec<usize> = rep
-                .arrived
-                .iter()
-                .filter_map(|v| vid_of.get(v.as_str()).copied())
-                .collect();
-            let ended: Vec<usize> = rep
-                .teleport_end
-                .iter()
-                .filter_map(|v| vid_of.get(v.as_str()).copied())
-                .collect();
-            self.collisions += rep.colliding.len();
-            drop(vid_of);
-            for a in collided {
-                self.now_incident(
-                    now,
-                    Some(a),
-                    "collision",
-                    format!("{} collided (SUMO teleports it)", self.agents[a].vid),
-                );
-            }
-            for a in departed {
-                let ag = &mut self.agents[a];
-                if ag.depart.is_none() {
-                    ag.depart = Some(now);
-                }
-                if ag.state == State::Pending {
-                    ag.state = if ag.heading_home {
-                        State::Homing
-                    } else {
-                        State::Driving
-                    };
-                    ag.entered_at = now;
-                    ag.last_progress = now;
-                }
-            }
-            for a in teleported {
-                let ag = &mut self.agents[a];
-                ag.state = State::Teleporting;
-                ag.teleports += 1;
-                let edge = self.keys[ag.route[ag.idx.min(ag.route.len() - 1)]].clone();
-                self.now_incident(
-                    now,
-                    Some(a),
-                    "teleport",
-                    format!("SUMO teleported it from {edge}"),
-                );
-            }
-            for (k, &a) in watched.iter().enumerate() {
-                let st = rep.vehicles.get(k).cloned().flatten();
-                self.advance(env, policy, a, st, now, ended.contains(&a))?;
-            }
-            for a in arrived {
-                self.arrive(env, policy, a, now)?;
-            }
-            // Watchdogs: insertion that never happens, vehicles that stop moving.
-            for a in 0..self.agents.len() {
-                let ag = &self.agents[a];
-                let waited = now - ag.since;
-                if ag.state == State::Pending && waited > INSERT_PATIENCE_S {
-                    let vid = ag.vid.clone();
-                    let _ = self.sumo.remove_vehicle(&vid);
-                    self.now_incident(
-                        now,
-                        Some(a),
-                        "insertion",
-                        format!("{vid} not inserted after {waited:.0}s; added again one edge on"),
-                    );
-                    // The edge is full (a jam): retrying there would fail the same way, so
-                    // the vehicle moves on along its route, as a SUMO teleport would.
-                    self.reinsert(env, policy, a, now, 1)?;
-                } else if matches!(ag.state, State::Driving | State::Homing)
-                    && now - ag.last_progress > t.stuck_limit_s
-                {
-                    let vid = ag.vid.clone();
-                    let _ = self.sumo.remove_vehicle(&vid);
-                    self.now_incident(
-                        now,
-                        Some(a),
-                        "stuck",
-                        format!(
-                            "{vid} made no progress for {:.0}s; re-inserted one edge on",
-                            now - ag.last_progress
-                        ),
-                    );
-                    self.reinsert(env, policy, a, now, 1)?;
-                }
-            }
+            let events = self.events(&rep, &watched);
+            self.apply(env, policy, &rep, &watched, events, now)?;
+            self.watchdogs(env, policy, now, t.stuck_limit_s)?;
             if env.unmapped_count() == 0 && !homing_sent {
                 homing_sent = true;
                 self.record_coverage(env, now);
@@ -594,23 +542,181 @@ impl Loop<'_> {
                     }
                 }
             }
-            if now - last_flush >= 300.0 {
+            if now - last_flush >= COVERAGE_FLUSH_S {
                 last_flush = now;
-                self.record_coverage(env, now);
-                if opts.progress {
-                    eprintln!(
-                        "t={:>6.0}s coverage {:.1}% ({} unmapped), wall {:.1}s",
-                        now,
-                        100.0 * (1.0 - env.unmapped_count() as f64 / env.graph().n as f64),
-                        env.unmapped_count(),
-                        wall.elapsed().as_secs_f64()
-                    );
-                }
-                report::write_coverage(&opts.out, &self.coverage)?;
+                self.flush(env, opts, now, wall)?;
             }
         }
         self.record_coverage(env, now);
         Ok(())
+    }
+
+    /// Steps background traffic alone for the warm-up; returns the time after it.
+    fn warm_up(&mut self, warmup_s: f64) -> Result<f64> {
+        let mut now = 0.0;
+        while now + 1e-9 < warmup_s {
+            let rep = self.sim.step(&[]).map_err(bridge_err)?;
+            self.background_teleports += rep.teleport_start.len();
+            now = rep.time;
+        }
+        Ok(now)
+    }
+
+    /// Gives every vehicle its first target and adds it to the network; a vehicle the policy
+    /// retires at once stays parked at its start and is never inserted, so it costs nothing,
+    /// as in the environment.
+    fn launch(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        starts: &[usize],
+        now: f64,
+    ) -> Result<()> {
+        for (a, &s) in starts.iter().enumerate() {
+            self.agents.push(Agent::parked(s, now));
+            self.done_passes += 1;
+            let route = self.decide(env, policy, a, vec![s], now)?;
+            if self.agents[a].heading_home && route.len() == 1 {
+                let ag = &mut self.agents[a];
+                ag.state = State::Home;
+                ag.end_time = Some(now);
+                continue;
+            }
+            self.insert(a, route, now)?;
+        }
+        Ok(())
+    }
+
+    /// The agents still in play (neither home nor lost).
+    fn watched(&self) -> Vec<usize> {
+        (0..self.agents.len())
+            .filter(|&a| !matches!(self.agents[a].state, State::Home | State::Lost))
+            .collect()
+    }
+
+    /// The step's event lists as fleet agents, counting what concerns background traffic.
+    fn events(&mut self, rep: &StepReport, watched: &[usize]) -> StepEvents {
+        let vid_of: HashMap<&str, usize> = watched
+            .iter()
+            .map(|&a| (self.agents[a].vid.as_str(), a))
+            .collect();
+        let fleet = |ids: &[String]| -> Vec<usize> {
+            ids.iter()
+                .filter_map(|v| vid_of.get(v.as_str()).copied())
+                .collect()
+        };
+        let events = StepEvents {
+            teleported: fleet(&rep.teleport_start),
+            collided: fleet(&rep.colliding),
+            departed: fleet(&rep.departed),
+            arrived: fleet(&rep.arrived),
+            teleport_ended: fleet(&rep.teleport_end),
+        };
+        self.background_teleports += rep.teleport_start.len() - events.teleported.len();
+        self.collisions += rep.colliding.len();
+        events
+    }
+
+    /// Acts on a step: records collisions and teleports, starts inserted vehicles, moves every
+    /// watched vehicle along its route, and handles arrivals.
+    fn apply(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        rep: &StepReport,
+        watched: &[usize],
+        events: StepEvents,
+        now: f64,
+    ) -> Result<()> {
+        for a in events.collided {
+            let detail = format!("{} collided (SUMO teleports it)", self.agents[a].vid);
+            self.now_incident(now, Some(a), "collision", detail);
+        }
+        for a in events.departed {
+            let ag = &mut self.agents[a];
+            if ag.depart.is_none() {
+                ag.depart = Some(now);
+            }
+            if ag.state == State::Pending {
+                ag.state = if ag.heading_home {
+                    State::Homing
+                } else {
+                    State::Driving
+                };
+                ag.entered_at = now;
+                ag.last_progress = now;
+            }
+        }
+        for a in events.teleported {
+            let ag = &mut self.agents[a];
+            ag.state = State::Teleporting;
+            ag.teleports += 1;
+            let edge = self.keys[ag.route[ag.idx.min(ag.route.len() - 1)]].clone();
+            self.now_incident(
+                now,
+                Some(a),
+                "teleport",
+                format!("SUMO teleported it from {edge}"),
+            );
+        }
+        for (k, &a) in watched.iter().enumerate() {
+            let st = rep.vehicles.get(k).cloned().flatten();
+            let ended = events.teleport_ended.contains(&a);
+            self.advance(env, policy, a, st, now, ended)?;
+        }
+        for a in events.arrived {
+            self.arrive(env, policy, a, now)?;
+        }
+        Ok(())
+    }
+
+    /// Insertion that never happens and vehicles that stop moving: each is taken out and put
+    /// back one edge on. The edge is full (a jam): retrying there would fail the same way, so the
+    /// vehicle moves on along its route, as a SUMO teleport would.
+    fn watchdogs(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        now: f64,
+        stuck_limit_s: f64,
+    ) -> Result<()> {
+        for a in 0..self.agents.len() {
+            let ag = &self.agents[a];
+            let vid = ag.vid.clone();
+            let waited = now - ag.since;
+            let still = now - ag.last_progress;
+            let (kind, detail) = if ag.state == State::Pending && waited > INSERT_PATIENCE_S {
+                let d = format!("{vid} not inserted after {waited:.0}s; added again one edge on");
+                ("insertion", d)
+            } else if matches!(ag.state, State::Driving | State::Homing) && still > stuck_limit_s {
+                let d = format!("{vid} made no progress for {still:.0}s; re-inserted one edge on");
+                ("stuck", d)
+            } else {
+                continue;
+            };
+            // The vehicle may already be gone; either way it is added again below.
+            let _ = self.sim.remove_vehicle(&vid);
+            self.now_incident(now, Some(a), kind, detail);
+            self.reinsert(env, policy, a, now, 1)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the coverage so far (an aborted run keeps it) and reports progress.
+    fn flush(&mut self, env: &Env<'_>, opts: &RunOptions, now: f64, wall: Instant) -> Result<()> {
+        self.record_coverage(env, now);
+        let n = env.graph().n;
+        say(
+            opts,
+            &format!(
+                "t={:>6.0}s coverage {:.1}% ({} unmapped), wall {:.1}s",
+                now,
+                100.0 * (1.0 - env.unmapped_count() as f64 / n as f64),
+                env.unmapped_count(),
+                wall.elapsed().as_secs_f64()
+            ),
+        );
+        report::write_coverage(&opts.out, &self.coverage)
     }
 
     fn advance(
@@ -618,7 +724,7 @@ impl Loop<'_> {
         env: &mut Env<'_>,
         policy: &mut dyn Policy,
         a: usize,
-        st: Option<marvin_bridge::VehicleState>,
+        st: Option<VehicleState>,
         now: f64,
         teleport_ended: bool,
     ) -> Result<()> {
@@ -721,18 +827,18 @@ impl Loop<'_> {
     fn reroute(&mut self, a: usize, route: Vec<usize>) -> Result<()> {
         let edges = self.edges(&route);
         let vid = self.agents[a].vid.clone();
-        if let Err(e) = self.sumo.set_route(&vid, &edges) {
-            let have = self.sumo.route(&vid).unwrap_or_default();
-            let road = self.sumo.road_id(&vid).unwrap_or_default();
-            let ri = self.sumo.route_index(&vid).unwrap_or(-1);
+        if let Err(e) = self.sim.set_route(&vid, &edges) {
+            let have = self.sim.route(&vid).unwrap_or_default();
+            let road = self.sim.road_id(&vid).unwrap_or_default();
+            let ri = self.sim.route_index(&vid).unwrap_or(-1);
             return Err(sumo_err(format!(
                 "{e}; the vehicle is on {road} (route index {ri} of {have:?}), new route {edges:?}"
             )));
         }
         // SUMO keeps the edges already driven at the head of the replaced route and the route
         // index running on, so the new route is read back rather than assumed to start at 0.
-        let have = self.sumo.route(&vid).map_err(bridge_err)?;
-        let ri = self.sumo.route_index(&vid).map_err(bridge_err)?;
+        let have = self.sim.route(&vid).map_err(bridge_err)?;
+        let ri = self.sim.route_index(&vid).map_err(bridge_err)?;
         let ri = usize::try_from(ri).unwrap_or(0);
         let mut mapped = Vec::with_capacity(have.len());
         for k in &have {
@@ -751,7 +857,7 @@ impl Loop<'_> {
 
     fn send_home(&mut self, env: &mut Env<'_>, a: usize, _now: f64) -> Result<()> {
         let vid = self.agents[a].vid.clone();
-        let road = self.sumo.road_id(&vid).unwrap_or_default();
+        let road = self.sim.road_id(&vid).unwrap_or_default();
         let prefix = if self.agents[a].state == State::Teleporting || road.is_empty() {
             vec![self.agents[a].route[self.agents[a].idx]]
         } else {
@@ -833,21 +939,60 @@ impl Loop<'_> {
         self.insert(a, route, now)
     }
 
+    /// The run's summary: what every run reports ([`Summary::of_run`]), the status as SUMO
+    /// left the fleet, and what only a co-simulation measures.
     #[allow(clippy::too_many_arguments)]
     fn summary(
         &self,
         scenario: &Scenario,
         policy: &dyn Policy,
         env: &Env<'_>,
-        net: &NetReport,
-        demand: &DemandReport,
+        prepared: &Prepared,
         end_time: f64,
         sim_wall_s: f64,
         wall: Instant,
-    ) -> Summary {
-        let n = env.graph().n;
-        let agents: Vec<AgentSummary> = self
-            .agents
+    ) -> Result<Summary> {
+        let agents = self.agent_summaries(end_time);
+        let mut s = Summary::of_run(scenario, "sumo", policy.name(), env, &self.keys, agents)?;
+        (s.status, s.statement) = self.status(s.segments, s.unmapped.len());
+        s.not_in_sumo = prepared.not_in_sumo.clone();
+        s.passes_needed = self.total_passes;
+        s.passes_made = self.done_passes;
+        s.teleports = self.agents.iter().map(|a| a.teleports).sum();
+        s.background_teleports = self.background_teleports;
+        s.collisions = self.collisions;
+        s.incidents = self.incidents.clone();
+        s.sim_time_s = end_time;
+        s.wall_s = wall.elapsed().as_secs_f64();
+        s.sim_wall_s = sim_wall_s;
+        s.real_time_factor = if sim_wall_s > 0.0 {
+            end_time / sim_wall_s
+        } else {
+            0.0
+        };
+        let (call_s, step_s) = self.sim.timings();
+        s.bridge_s = call_s - step_s;
+        s.sumo_step_s = step_s;
+        s.bridge_share_of_sumo = if step_s > 0.0 {
+            (call_s - step_s) / step_s
+        } else {
+            0.0
+        };
+        s.policy_s = self.policy_s;
+        s.read_mode = format!("{:?}", self.sim.mode()).to_lowercase();
+        s.observed_over_free_flow = if self.ff_sum > 0.0 {
+            self.obs_sum / self.ff_sum
+        } else {
+            1.0
+        };
+        s.demand = prepared.demand.clone();
+        s.network = prepared.net.clone();
+        s.versions = self.sim.versions().map(Into::into);
+        Ok(s)
+    }
+
+    fn agent_summaries(&self, end_time: f64) -> Vec<AgentSummary> {
+        self.agents
             .iter()
             .enumerate()
             .map(|(a, ag)| {
@@ -869,97 +1014,43 @@ impl Loop<'_> {
                     route_times_s: ag.driven.iter().map(|&(t, _)| t).collect(),
                 }
             })
-            .collect();
-        let unmapped: Vec<String> = env.unmapped().map(|v| self.keys[v].clone()).collect();
+            .collect()
+    }
+
+    /// `complete` (all mapped, all home), `mapped` (some vehicle not home) or `incomplete`, and
+    /// the sentence that says why.
+    fn status(&self, n: usize, unmapped: usize) -> (String, String) {
         let all_home = self.agents.iter().all(|a| a.state == State::Home);
-        let (status, statement) = if unmapped.is_empty() && all_home {
+        if unmapped == 0 && all_home {
             (
-                "complete".to_string(),
+                "complete".into(),
                 format!("all {n} segments mapped; every vehicle back at its start"),
             )
-        } else if unmapped.is_empty() {
-            let lost = self
+        } else if unmapped == 0 {
+            let out = self
                 .agents
                 .iter()
                 .filter(|a| a.state != State::Home)
                 .count();
-            ("mapped".to_string(), format!("all {n} segments mapped; {lost} vehicle(s) did not get back to their start (see incidents)"))
+            (
+                "mapped".into(),
+                format!("all {n} segments mapped; {out} vehicle(s) did not get back to their start (see incidents)"),
+            )
         } else {
             let active = self
                 .agents
                 .iter()
                 .filter(|a| !matches!(a.state, State::Lost))
                 .count();
+            let why = if active == 0 {
+                "every fleet vehicle was lost (see incidents)"
+            } else {
+                "the run hit max_time_s"
+            };
             (
-                "incomplete".to_string(),
-                format!(
-                    "{} of {n} segments left unmapped: {}",
-                    unmapped.len(),
-                    if active == 0 {
-                        "every fleet vehicle was lost (see incidents)".to_string()
-                    } else {
-                        "the run hit max_time_s".to_string()
-                    }
-                ),
+                "incomplete".into(),
+                format!("{unmapped} of {n} segments left unmapped: {why}"),
             )
-        };
-        let fleet_s: f64 = agents.iter().map(|a| a.time_s).sum();
-        let times: Vec<f64> = agents.iter().map(|a| a.time_s).collect();
-        let wall_s = wall.elapsed().as_secs_f64();
-        Summary {
-            scenario: scenario.name.clone(),
-            traffic: "sumo".into(),
-            policy: policy.name().to_string(),
-            weights: scenario
-                .weights_path()
-                .ok()
-                .flatten()
-                .map_or(String::new(), |p| p.display().to_string()),
-            seed: scenario.seed,
-            status,
-            statement,
-            segments: n,
-            transitions: env.graph().edge_count(),
-            coverage: (n - unmapped.len()) as f64 / n as f64,
-            unmapped,
-            not_in_sumo: Vec::new(),
-            passes_needed: self.total_passes,
-            passes_made: self.done_passes,
-            fleet_cost_h: fleet_s / 3600.0,
-            makespan_h: crate::objective::Objective::Makespan.cost(&times) / 3600.0,
-            objective: scenario.fleet.objective.name().into(),
-            gini: crate::env::gini(&times),
-            agents,
-            teleports: self.agents.iter().map(|a| a.teleports).sum(),
-            background_teleports: self.background_teleports,
-            collisions: self.collisions,
-            incidents: self.incidents.clone(),
-            sim_time_s: end_time,
-            warmup_s: scenario.traffic.warmup_s,
-            wall_s,
-            sim_wall_s,
-            real_time_factor: if sim_wall_s > 0.0 {
-                end_time / sim_wall_s
-            } else {
-                0.0
-            },
-            bridge_s: self.sumo.call_s - self.sumo.sumo_s,
-            sumo_step_s: self.sumo.sumo_s,
-            bridge_share_of_sumo: if self.sumo.sumo_s > 0.0 {
-                (self.sumo.call_s - self.sumo.sumo_s) / self.sumo.sumo_s
-            } else {
-                0.0
-            },
-            policy_s: self.policy_s,
-            read_mode: format!("{:?}", self.sumo.mode()).to_lowercase(),
-            observed_over_free_flow: if self.ff_sum > 0.0 {
-                self.obs_sum / self.ff_sum
-            } else {
-                1.0
-            },
-            demand: demand.clone(),
-            network: net.clone(),
-            versions: Some(self.sumo.versions().clone().into()),
         }
     }
 }
@@ -967,6 +1058,8 @@ impl Loop<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scenario::result::Incident;
+    use crate::sumo::fake::{FakeSumo, Script};
     use crate::traffic::slowdown;
 
     #[test]
@@ -977,5 +1070,210 @@ mod tests {
         }
         assert_eq!(rho_from_factor(0.5), 0.0);
         assert!((slowdown(rho_from_factor(10.0)) - 4.0).abs() < 1e-9);
+    }
+
+    const WARMUP_S: f64 = 20.0;
+
+    /// Runs the shipped Bautzen scenario (47 segments, 2 vehicles, greedy) against the fake,
+    /// with `edit` applied to the scenario; returns the run's result and the summary it wrote.
+    fn run_fake(
+        edit: impl FnOnce(&mut Scenario),
+        script: Script,
+    ) -> (Result<Summary>, serde_json::Value, tempfile::TempDir) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/bautzen.toml");
+        let mut sc = Scenario::load(&path).expect("bautzen scenario");
+        sc.traffic.warmup_s = WARMUP_S;
+        sc.traffic.step_s = 1.0;
+        edit(&mut sc);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let opts = RunOptions::new(dir.path());
+        let (region, not_in_sumo) = sumo_region(&sc, &opts).expect("region");
+        let edges = region
+            .segments
+            .iter()
+            .map(|s| (s.key(), s.length_m))
+            .collect();
+        let prepared = Prepared {
+            region,
+            not_in_sumo,
+            net: NetReport::default(),
+            demand: DemandReport::default(),
+        };
+        let fake = FakeSumo::new(edges, sc.traffic.step_s, 12.0, script);
+        let mut policy = sc.policy().expect("policy");
+        let res = co_simulate(fake, prepared, &sc, policy.as_mut(), &opts, Instant::now());
+        let text = std::fs::read_to_string(dir.path().join("summary.json")).expect("summary");
+        let json = serde_json::from_str(&text).expect("summary json");
+        (res, json, dir)
+    }
+
+    fn incidents<'a>(s: &'a Summary, kind: &str) -> Vec<&'a Incident> {
+        s.incidents.iter().filter(|i| i.kind == kind).collect()
+    }
+
+    #[test]
+    fn a_clean_run_maps_everything_and_brings_the_fleet_home() {
+        let (res, json, dir) = run_fake(|_| {}, Script::default());
+        let s = res.expect("clean run");
+        assert_eq!(s.status, "complete", "{}", s.statement);
+        assert_eq!(json["status"], "complete");
+        assert_eq!(s.coverage, 1.0);
+        assert!(s.incidents.is_empty(), "{:?}", s.incidents);
+        assert!(
+            s.agents.iter().all(|a| a.status == "home"),
+            "{:?}",
+            s.agents
+        );
+        assert!(s.passes_made >= s.passes_needed);
+        // Every pass is a row of routes.csv, and the coverage curve climbs to 1.
+        let routes = std::fs::read_to_string(dir.path().join("routes.csv")).expect("routes");
+        let rows: usize = s.agents.iter().map(|a| a.route.len()).sum();
+        assert_eq!(routes.lines().count(), rows + 1);
+        assert_eq!(rows as u64, s.passes_made);
+        let cov = std::fs::read_to_string(dir.path().join("coverage.csv")).expect("coverage");
+        assert!(cov.lines().count() > 10, "{cov}");
+        assert!(
+            cov.lines().last().is_some_and(|l| l.contains(",1.000000,")),
+            "{cov}"
+        );
+        // Each vehicle's time runs from its departure to its return, after the warm-up.
+        for a in &s.agents {
+            assert!(a.time_s > 0.0 && a.route_times_s[0] >= WARMUP_S, "{a:?}");
+        }
+    }
+
+    #[test]
+    fn a_vehicle_sumo_never_inserts_is_added_again_one_edge_on() {
+        let script = Script {
+            never_insert: vec!["fleet0".into()],
+            ..Script::default()
+        };
+        let (res, _, _dir) = run_fake(|_| {}, script);
+        let s = res.expect("run");
+        let ins = incidents(&s, "insertion");
+        assert_eq!(ins.len(), 1, "{:?}", s.incidents);
+        assert_eq!(ins[0].agent, Some(0));
+        assert!(ins[0].time_s > WARMUP_S + INSERT_PATIENCE_S, "{:?}", ins[0]);
+        assert_eq!(s.agents[0].reinserts, 1);
+        assert_eq!(s.status, "complete", "{}", s.statement);
+    }
+
+    #[test]
+    fn a_stuck_vehicle_is_reinserted_and_the_run_completes() {
+        let script = Script {
+            freeze: vec![("fleet1".into(), WARMUP_S + 30.0)],
+            ..Script::default()
+        };
+        let (res, _, _dir) = run_fake(|sc| sc.traffic.stuck_limit_s = 60.0, script);
+        let s = res.expect("run");
+        let stuck = incidents(&s, "stuck");
+        assert_eq!(stuck.len(), 1, "{:?}", s.incidents);
+        assert_eq!(stuck[0].agent, Some(1));
+        // It last moved at most a step before it froze, and was caught a limit later.
+        let t = stuck[0].time_s;
+        assert!(t > WARMUP_S + 89.0 && t < WARMUP_S + 92.0, "{:?}", stuck[0]);
+        assert_eq!(s.agents[1].reinserts, 1);
+        assert_eq!(s.status, "complete", "{}", s.statement);
+    }
+
+    #[test]
+    fn a_vehicle_that_leaves_early_is_put_back() {
+        let script = Script {
+            vanish: vec![("fleet0".into(), WARMUP_S + 25.0)],
+            ..Script::default()
+        };
+        let (res, _, _dir) = run_fake(|_| {}, script);
+        let s = res.expect("run");
+        let removed = incidents(&s, "removed");
+        assert_eq!(removed.len(), 1, "{:?}", s.incidents);
+        assert_eq!(removed[0].agent, Some(0));
+        assert_eq!(s.agents[0].reinserts, 1);
+        assert_eq!(s.status, "complete", "{}", s.statement);
+    }
+
+    #[test]
+    fn a_vehicle_that_keeps_failing_is_given_up_and_the_fleet_goes_on() {
+        let script = Script {
+            never_insert: vec!["fleet1*".into()],
+            ..Script::default()
+        };
+        let (res, json, _dir) = run_fake(|_| {}, script);
+        let s = res.expect("run");
+        assert_eq!(incidents(&s, "insertion").len(), MAX_REINSERTS + 1);
+        assert_eq!(incidents(&s, "lost").len(), 1, "{:?}", s.incidents);
+        assert_eq!(s.agents[1].status, "lost");
+        assert_eq!(s.agents[1].time_s, 0.0, "it never departed");
+        assert_eq!(s.agents[0].status, "home");
+        assert_eq!(s.coverage, 1.0, "the other vehicle maps the rest");
+        assert_eq!(s.status, "mapped", "{}", s.statement);
+        assert!(s.statement.contains("did not get back"), "{}", s.statement);
+        assert_eq!(json["status"], "mapped");
+    }
+
+    #[test]
+    fn teleported_edges_are_not_passes() {
+        let script = Script {
+            teleport: vec![("fleet0".into(), WARMUP_S + 15.0)],
+            ..Script::default()
+        };
+        let (res, _, _dir) = run_fake(|_| {}, script);
+        let s = res.expect("run");
+        assert_eq!(incidents(&s, "teleport").len(), 1, "{:?}", s.incidents);
+        assert_eq!(s.teleports, 1);
+        assert_eq!(s.agents[0].teleports, 1);
+        let a = &s.agents[0];
+        assert_eq!(a.passes, a.route.len());
+        // The edge jumped over is not a pass: exactly one step of the driven route is not a
+        // transition of the region.
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/bautzen.toml");
+        let sc = Scenario::load(&path).expect("bautzen scenario");
+        let region = sc.region().expect("region");
+        let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
+        let moves: std::collections::HashSet<(&str, &str)> = region
+            .transitions
+            .iter()
+            .map(|&(u, v)| (keys[u].as_str(), keys[v].as_str()))
+            .collect();
+        let jumps = a
+            .route
+            .windows(2)
+            .filter(|w| !moves.contains(&(w[0].as_str(), w[1].as_str())))
+            .count();
+        assert_eq!(jumps, 1, "{:?}", a.route);
+        assert_eq!(s.status, "complete", "{}", s.statement);
+    }
+
+    #[test]
+    fn the_time_limit_stops_the_run_as_incomplete() {
+        let (res, json, _dir) = run_fake(|sc| sc.traffic.max_time_s = 60.0, Script::default());
+        let s = res.expect("run");
+        let limit = incidents(&s, "time_limit");
+        assert_eq!(limit.len(), 1, "{:?}", s.incidents);
+        assert!(limit[0].time_s > WARMUP_S + 60.0 && limit[0].time_s < WARMUP_S + 62.0);
+        assert_eq!(s.status, "incomplete");
+        assert!(s.statement.contains("max_time_s"), "{}", s.statement);
+        assert!(s.coverage > 0.0 && s.coverage < 1.0, "{}", s.coverage);
+        assert_eq!(json["status"], "incomplete");
+    }
+
+    #[test]
+    fn a_failing_step_aborts_and_keeps_what_was_mapped() {
+        let script = Script {
+            fail_step_at: Some(WARMUP_S + 100.0),
+            ..Script::default()
+        };
+        let (res, json, dir) = run_fake(|_| {}, script);
+        let e = res.expect_err("the step fails").to_string();
+        assert!(e.contains("scripted failure"), "{e}");
+        assert_eq!(json["status"], "aborted");
+        let statement = json["statement"].as_str().unwrap_or_default();
+        assert!(
+            statement.contains("aborted at t=120s") && statement.contains("scripted failure"),
+            "{statement}"
+        );
+        let coverage = json["coverage"].as_f64().unwrap_or(-1.0);
+        assert!(coverage > 0.0 && coverage < 1.0, "{coverage}");
+        let routes = std::fs::read_to_string(dir.path().join("routes.csv")).expect("routes");
+        assert!(routes.lines().count() > 3, "{routes}");
     }
 }

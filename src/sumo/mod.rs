@@ -1,6 +1,7 @@
 //! SUMO co-simulation (SPEC §9): the region as a SUMO network ([`net`]), background traffic
-//! ([`demand`]), the co-simulation loop that dispatches fleet vehicles by a [`Policy`]
-//! ([`cosim`]), and the result folder ([`report`]).
+//! ([`demand`]), and the co-simulation loop that dispatches fleet vehicles by a [`Policy`]
+//! ([`cosim`]); the result folder is the scenario's ([`crate::scenario::result`]), the same
+//! whichever traffic model ran.
 //!
 //! SUMO itself is reached through the `marvin-bridge` crate (libsumo in an embedded CPython);
 //! its Python packages live in a virtual environment the project creates (`marvin sumo setup`).
@@ -9,8 +10,10 @@
 
 pub mod cosim;
 pub mod demand;
+#[cfg(test)]
+mod fake;
 pub mod net;
-pub mod report;
+pub mod simulation;
 
 use crate::error::{Error, Result};
 pub use marvin_bridge::{Install, ReadMode, Versions, SUMO_VERSION};
@@ -58,6 +61,51 @@ pub(crate) fn tool_output(out: &Output) -> String {
     lines[lines.len().saturating_sub(8)..].join("\n")
 }
 
+/// Sets the environment libsumo reads (SUMO_HOME, PROJ_LIB, PROJ_DATA) for the project's venv,
+/// if it is set up. Call it before any thread starts: libsumo's import would otherwise set them
+/// from Python while rayon's threads run, and changing the environment of a multi-threaded
+/// process is undefined behaviour in C. `SUMO_HOME` always names the pinned install; the
+/// projection paths are left alone where the user set them.
+///
+/// # Safety
+/// No other thread may be running (or reading the environment) when this is called.
+pub unsafe fn prepare_process_environment() {
+    let Ok(install) = Install::locate(&venv_path(&project_root())) else {
+        return;
+    };
+    for (key, value) in install.environment() {
+        if key == "SUMO_HOME" || std::env::var_os(key).is_none() {
+            std::env::set_var(key, value);
+        }
+    }
+}
+
+/// Imports libsumo from `venv` in the embedded interpreter and reports the versions, without
+/// starting a simulation.
+#[cfg(feature = "sumo")]
+pub fn probe(venv: &Path) -> Result<(Install, Versions)> {
+    marvin_bridge::probe(venv).map_err(bridge_err)
+}
+
+/// Without the `sumo` feature there is no interpreter to import libsumo into.
+#[cfg(not(feature = "sumo"))]
+pub fn probe(_venv: &Path) -> Result<(Install, Versions)> {
+    Err(without_feature())
+}
+
+/// Whether this marvin was built with the `sumo` feature (the embedded Python for libsumo).
+pub const AVAILABLE: bool = cfg!(feature = "sumo");
+
+/// The error of a SUMO co-simulation asked of a marvin built without the `sumo` feature.
+pub fn without_feature() -> Error {
+    sumo_err(
+        "this marvin was built without the `sumo` feature (cargo build --no-default-features), \
+         so it has no embedded Python to run libsumo in: build it with the default features \
+         (`cargo build --release`, or `--features sumo`) to co-simulate with SUMO, or run the \
+         scenario with `--traffic macro`",
+    )
+}
+
 /// True if the venv holds the pinned SUMO (checked without starting the interpreter).
 pub fn venv_ready(venv: &Path) -> bool {
     Install::locate(venv).is_ok()
@@ -102,7 +150,7 @@ pub fn setup(venv: &Path, python: &str) -> Result<()> {
             .arg(&req),
         "pip install",
     )?;
-    let (_, v) = marvin_bridge::probe(venv).map_err(bridge_err)?;
+    let (_, v) = probe(venv)?;
     if v.libsumo != SUMO_VERSION {
         return Err(sumo_err(format!(
             "installed libsumo {} but marvin needs {SUMO_VERSION}",

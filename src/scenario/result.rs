@@ -1,14 +1,15 @@
-//! The result folder of a run: `summary.json`, `routes.csv`, `coverage.csv` and
+//! The result folder of a run, whichever traffic model ran it: `summary.json`, `routes.csv`, `coverage.csv` and
 //! `coverage.png`, `map.png`; SUMO's own `tripinfo.xml` and `sumo-summary.xml` sit beside them.
 //! Every file is written atomically, and the coverage CSV is rewritten as the run goes, so an
 //! aborted run still leaves what it had simulated.
 
-use super::demand::DemandReport;
-use super::net::NetReport;
 use crate::env::Env;
 use crate::error::{Error, Result};
 use crate::fsutil::write_atomic;
+use crate::objective::Objective;
 use crate::scenario::{Region, Scenario};
+use crate::sumo::demand::DemandReport;
+use crate::sumo::net::NetReport;
 use crate::viz::map::{self, ImageFormat, Line, MapSpec, Marker};
 use plotters::prelude::*;
 use serde::Serialize;
@@ -88,7 +89,7 @@ impl From<marvin_bridge::Versions> for VersionInfo {
 }
 
 /// `summary.json`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct Summary {
     /// Scenario name.
     pub scenario: String,
@@ -168,6 +169,44 @@ pub struct Summary {
     pub network: NetReport,
     /// SUMO versions.
     pub versions: Option<VersionInfo>,
+}
+
+impl Summary {
+    /// What every run's summary says, whichever traffic model ran it: the scenario, the policy,
+    /// what the fleet mapped (from `env`'s knowledge at the end) and what its agents cost. The
+    /// caller sets the status, the statement and what only its traffic model measures.
+    pub fn of_run(
+        scenario: &Scenario,
+        traffic: &str,
+        policy: &str,
+        env: &Env<'_>,
+        keys: &[String],
+        agents: Vec<AgentSummary>,
+    ) -> Result<Summary> {
+        let n = env.graph().n;
+        let unmapped: Vec<String> = env.unmapped().map(|v| keys[v].clone()).collect();
+        let times: Vec<f64> = agents.iter().map(|a| a.time_s).collect();
+        Ok(Summary {
+            scenario: scenario.name.clone(),
+            traffic: traffic.into(),
+            policy: policy.into(),
+            weights: scenario
+                .weights_path()?
+                .map_or(String::new(), |p| p.display().to_string()),
+            seed: scenario.seed,
+            segments: n,
+            transitions: env.graph().edge_count(),
+            coverage: (n - unmapped.len()) as f64 / n as f64,
+            unmapped,
+            fleet_cost_h: Objective::FleetHours.cost(&times) / 3600.0,
+            makespan_h: Objective::Makespan.cost(&times) / 3600.0,
+            objective: scenario.fleet.objective.name().into(),
+            gini: crate::env::gini(&times),
+            warmup_s: scenario.traffic.warmup_s,
+            agents,
+            ..Summary::default()
+        })
+    }
 }
 
 /// Rewrites `coverage.csv`.
