@@ -15,6 +15,7 @@ pub mod osm;
 pub mod policy;
 pub mod report;
 pub mod scenario;
+pub mod seed;
 pub mod solver;
 pub mod sumo;
 pub mod traffic;

@@ -1,4 +1,5 @@
-//! All-pairs shortest travel times and next hops of a small directed graph.
+//! All-pairs shortest travel times and next hops of a small directed graph, and the Dijkstra
+//! search ([`dijkstra`]) that every shortest-path search in marvin shares.
 //!
 //! The time from i to j is the sum of the weights of the edges on the path, and an edge weight is
 //! the time to drive its target, so it counts every segment entered after i up to and including j;
@@ -132,6 +133,51 @@ impl<N: Ord> PartialOrd for HeapEntry<N> {
     }
 }
 
+/// Dijkstra's search, the one copy every shortest-path search in marvin runs (all pairs here,
+/// the environment's drives and distances, SUMO's background routes).
+///
+/// `sources` are (node, distance, via) pairs to start from; `edges(v)` lists v's successors with
+/// the cost of the step; `reached(u, via)` is told each time u's distance improves, coming from
+/// `via` (a source's own `via` for a source), so that a caller keeps predecessors, first hops or
+/// nothing. `dist` must hold infinity wherever the search may go; the search stops when `stop`
+/// is settled. `heap` is the caller's, so that repeated searches allocate nothing.
+pub fn dijkstra<I>(
+    dist: &mut [f64],
+    heap: &mut BinaryHeap<HeapEntry<usize>>,
+    sources: impl IntoIterator<Item = (usize, f64, usize)>,
+    edges: impl Fn(usize) -> I,
+    stop: Option<usize>,
+    mut reached: impl FnMut(usize, usize),
+) where
+    I: IntoIterator<Item = (usize, f64)>,
+{
+    heap.clear();
+    for (v, d, via) in sources {
+        if d < dist[v] {
+            dist[v] = d;
+            reached(v, via);
+            heap.push(HeapEntry(d, v));
+        }
+    }
+    while let Some(HeapEntry(d, v)) = heap.pop() {
+        // Entries are pushed only on a strict improvement, so a stale one has a larger time.
+        if d > dist[v] {
+            continue;
+        }
+        if Some(v) == stop {
+            break;
+        }
+        for (u, w) in edges(v) {
+            let nd = d + w;
+            if nd < dist[u] {
+                dist[u] = nd;
+                reached(u, v);
+                heap.push(HeapEntry(nd, u));
+            }
+        }
+    }
+}
+
 /// Row-major (dist, next) by Dijkstra from every source, rows in parallel.
 fn dijkstra_all(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
     // Compressed adjacency: the hot loop reads contiguous memory.
@@ -153,27 +199,17 @@ fn dijkstra_all(n: usize, edges: &[Edge]) -> (Vec<f64>, Vec<u32>) {
         .map(|s| {
             let mut dist = vec![f64::INFINITY; n];
             let mut first = vec![NO_PATH; n];
-            let mut done = vec![false; n];
             let mut heap = BinaryHeap::new();
-            dist[s] = 0.0;
-            first[s] = s as u32;
-            heap.push(HeapEntry(0.0, s as u32));
-            while let Some(HeapEntry(du, u)) = heap.pop() {
-                let u = u as usize;
-                if done[u] {
-                    continue;
-                }
-                done[u] = true;
-                for &(v, w) in &adj[start[u]..start[u + 1]] {
-                    let v = v as usize;
-                    let nd = du + w;
-                    if nd < dist[v] {
-                        dist[v] = nd;
-                        first[v] = if u == s { v as u32 } else { first[u] };
-                        heap.push(HeapEntry(nd, v as u32));
-                    }
-                }
-            }
+            let edges = |u: usize| {
+                adj[start[u]..start[u + 1]]
+                    .iter()
+                    .map(|&(v, w)| (v as usize, w))
+            };
+            // The first hop of a path from s: the node itself next to s, else its via's.
+            let reached = |v: usize, via: usize| {
+                first[v] = if via == s { v as u32 } else { first[via] };
+            };
+            dijkstra(&mut dist, &mut heap, [(s, 0.0, s)], edges, None, reached);
             (dist, first)
         })
         .collect();

@@ -491,11 +491,8 @@ struct Drawn {
 }
 
 /// Mixes 64 bits (splitmix64 finaliser).
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+fn mix(z: u64) -> u64 {
+    crate::seed::splitmix64(z.wrapping_add(crate::seed::GOLDEN))
 }
 
 /// FNV-1a of a byte stream: a name's hash that is stable across Rust releases (std's hashers

@@ -11,7 +11,7 @@
 pub mod graph;
 pub mod passes;
 
-use crate::dataset::apsp::HeapEntry;
+use crate::dataset::apsp::{dijkstra, HeapEntry};
 use crate::error::{Error, Result};
 use crate::objective::Objective;
 use crate::policy::Policy;
@@ -328,21 +328,14 @@ impl<'g> Env<'g> {
         let mut heap = BinaryHeap::new();
         out.clear();
         out.resize(self.g.n, f64::INFINITY);
-        seed_successors(
-            self.g,
-            self.pos[agent],
-            |v| self.believed_time(v),
+        let time = |v: usize| self.believed_time(v);
+        dijkstra(
             out,
             &mut heap,
+            leaving(self.g, self.pos[agent], time),
+            |v| successors(self.g, v, time),
             None,
-        );
-        run_dijkstra(
-            self.g,
-            |v| self.believed_time(v),
-            out,
-            &mut heap,
-            None,
-            None,
+            |_, _| {},
         );
     }
 
@@ -378,21 +371,14 @@ impl<'g> Env<'g> {
                 self.believed_time(v)
             }
         };
-        seed_successors(
-            self.g,
-            from,
-            time,
+        let prev = &mut s.prev;
+        dijkstra(
             &mut s.dist,
             &mut s.heap,
-            Some(&mut s.prev),
-        );
-        run_dijkstra(
-            self.g,
-            time,
-            &mut s.dist,
-            &mut s.heap,
-            Some(&mut s.prev),
+            leaving(self.g, from, time),
+            |v| successors(self.g, v, time),
             Some(target),
+            |v, via| prev[v] = via,
         );
         s.path.clear();
         let mut v = target;
@@ -580,50 +566,20 @@ impl<'g> Env<'g> {
     }
 }
 
-fn seed_successors(
-    g: &EnvGraph,
+/// The segments an agent on `from` can enter next, with the time to enter each.
+fn successors<'a>(
+    g: &'a EnvGraph,
     from: usize,
-    time: impl Fn(usize) -> f64,
-    dist: &mut [f64],
-    heap: &mut BinaryHeap<HeapItem>,
-    mut prev: Option<&mut Vec<usize>>,
-) {
-    for &(u, _) in &g.out_edges[from] {
-        let d = time(u);
-        if d < dist[u] {
-            dist[u] = d;
-            if let Some(p) = prev.as_deref_mut() {
-                p[u] = from;
-            }
-            heap.push(HeapEntry(d, u));
-        }
-    }
+    time: impl Fn(usize) -> f64 + 'a,
+) -> impl Iterator<Item = (usize, f64)> + 'a {
+    g.out_edges[from].iter().map(move |&(u, _)| (u, time(u)))
 }
 
-fn run_dijkstra(
-    g: &EnvGraph,
-    time: impl Fn(usize) -> f64,
-    dist: &mut [f64],
-    heap: &mut BinaryHeap<HeapItem>,
-    mut prev: Option<&mut Vec<usize>>,
-    target: Option<usize>,
-) {
-    while let Some(HeapEntry(d, v)) = heap.pop() {
-        if d > dist[v] {
-            continue;
-        }
-        if Some(v) == target {
-            break;
-        }
-        for &(u, _) in &g.out_edges[v] {
-            let nd = d + time(u);
-            if nd < dist[u] {
-                dist[u] = nd;
-                if let Some(p) = prev.as_deref_mut() {
-                    p[u] = v;
-                }
-                heap.push(HeapEntry(nd, u));
-            }
-        }
-    }
+/// A search from the end of `from`: its successors, reached from it.
+fn leaving<'a>(
+    g: &'a EnvGraph,
+    from: usize,
+    time: impl Fn(usize) -> f64 + 'a,
+) -> impl Iterator<Item = (usize, f64, usize)> + 'a {
+    successors(g, from, time).map(move |(u, d)| (u, d, from))
 }

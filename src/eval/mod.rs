@@ -181,11 +181,9 @@ pub fn select_graphs(ds: &Dataset, split: Split, max_size: usize) -> Result<Vec<
 
 /// Seed of one episode (and, with `salt`, of one method in it).
 fn mix(seed: u64, episode: u64, salt: u64) -> u64 {
-    // SplitMix64 finaliser: decorrelates neighbouring indices.
-    let mut z = seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ salt.rotate_left(32);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+    // Not train::mix: the salt's rotation differs, and every published evaluation drew its
+    // episodes with this one.
+    crate::seed::splitmix64(seed ^ episode.wrapping_mul(crate::seed::GOLDEN) ^ salt.rotate_left(32))
 }
 
 /// Per-episode outcome of one method.

@@ -1,7 +1,6 @@
 //! The dataset experiments of the report (Table 1, Table 3, the agents and K sweeps, load
 //! balance, runtime) and the dispatch to the others.
 
-use super::chart::{self, Curve};
 use super::{paper, Ctx, Section};
 use crate::dataset::Split;
 use crate::env::{Env, EpisodeSetup, Execution};
@@ -9,11 +8,15 @@ use crate::error::{Error, Result};
 use crate::eval::{self, MethodRow, Setting, TrafficKind};
 use crate::model::{Marvin, ModelConfig};
 use crate::objective::Objective;
+use crate::viz::chart::{Chart, Curve};
 use indicatif::ProgressBar;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
+
+/// Size of the report's charts, pixels.
+const CHART_SIZE: (u32, u32) = (900, 520);
 
 /// The four settings of Table 1: (label, size bound, agents).
 pub const SETTINGS: [(&str, usize, usize); 4] = [
@@ -437,10 +440,7 @@ fn curves(s: &Sweep, methods: &[&str]) -> Vec<Curve> {
                     .zip(&s.evals)
                     .filter_map(|(&x, e)| e.row(m).map(|r| (x as f64, r.mean_cost_h)))
                     .collect();
-            (!pts.is_empty()).then(|| Curve {
-                label: display_name(m),
-                points: pts,
-            })
+            (!pts.is_empty()).then(|| Curve::new(display_name(m), pts))
         })
         .collect()
 }
@@ -480,14 +480,11 @@ fn sweep_section(
             bar,
         )?);
     }
-    chart::line_chart(
-        &ctx.cfg.out.join(plot),
-        title,
-        xlabel,
-        "fleet cost (h)",
-        &curves(&s, methods),
-        false,
-    )?;
+    let chart = Chart {
+        markers: true,
+        ..Chart::new(title, xlabel, "fleet cost (h)", curves(&s, methods))
+    };
+    chart.write_png(&ctx.cfg.out.join(plot), CHART_SIZE)?;
     let md = sweep_markdown(ctx, &s, methods, plot, what);
     Ok(section(md, vec![plot.into()], to_json(&s.evals)))
 }
@@ -656,23 +653,26 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
     let plot = "runtime.png";
     let cs: Vec<Curve> = ["re-planning", mname.as_str()]
         .iter()
-        .map(|name| Curve {
-            label: (*name).to_string(),
-            points: points
+        .map(|name| {
+            let pts = points
                 .iter()
                 .filter(|p| p.method == *name)
                 .map(|p| (p.n as f64, p.runtime_ms))
-                .collect(),
+                .collect();
+            Curve::new(*name, pts)
         })
         .collect();
-    chart::line_chart(
-        &ctx.cfg.out.join(plot),
-        "runtime per episode against graph size (2 agents)",
-        "segments",
-        "ms per episode (log)",
-        &cs,
-        true,
-    )?;
+    let chart = Chart {
+        log_y: true,
+        markers: true,
+        ..Chart::new(
+            "runtime per episode against graph size (2 agents)",
+            "segments",
+            "ms per episode (log)",
+            cs,
+        )
+    };
+    chart.write_png(&ctx.cfg.out.join(plot), CHART_SIZE)?;
     let mut md = format!(
         "Synthetic ring-with-chords street graphs (not the test city), 2 agents, uniform:3 \
          passes, macro traffic · episodes: {} per size · seed {} · MARVIN: `{mname}`, {origin}. \

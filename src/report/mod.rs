@@ -11,9 +11,9 @@
 //! default under `--quick`) the report trains the missing ones itself by imitation into
 //! `OUT/trained/` and labels them as report-trained.
 
-pub mod chart;
 mod city;
 mod experiments;
+pub mod html;
 pub mod paper;
 pub mod tsp;
 mod variants;
@@ -435,7 +435,7 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
     let md_path = cfg.out.join("report.md");
     write_atomic(&md_path, md.as_bytes())?;
     let html_path = cfg.out.join("report.html");
-    let html = chart::html_page("marvin evaluation report", &md, &cfg.out);
+    let html = html::html_page("marvin evaluation report", &md, &cfg.out);
     write_atomic(&html_path, html.as_bytes())?;
     Ok(Outcome {
         ran,

@@ -10,6 +10,7 @@ use crate::objective::Objective;
 use crate::scenario::{Region, Scenario};
 use crate::sumo::demand::DemandReport;
 use crate::sumo::net::NetReport;
+use crate::viz::chart::{Chart, Curve};
 use crate::viz::map::{self, ImageFormat, Line, MapSpec, Marker};
 use plotters::prelude::*;
 use serde::Serialize;
@@ -224,32 +225,21 @@ pub fn write_coverage(dir: &Path, pts: &[CoveragePoint]) -> Result<()> {
 
 /// Draws coverage over time as a PNG.
 pub fn plot_coverage(path: &Path, pts: &[CoveragePoint], title: &str) -> Result<()> {
-    let t0 = pts.first().map(|p| p.time_s).unwrap_or(0.0);
-    let t1 = pts.last().map(|p| p.time_s).unwrap_or(1.0).max(t0 + 1.0);
-    crate::viz::png::write(path, (900, 500), |root| {
-        let e = |x: &dyn std::fmt::Display| x.to_string();
-        let mut chart = ChartBuilder::on(root)
-            .caption(title, ("sans-serif", 20))
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(0.0..(t1 - t0) / 60.0, 0.0..100.0)
-            .map_err(|x| e(&x))?;
-        chart
-            .configure_mesh()
-            .x_desc("minutes since the fleet started")
-            .y_desc("segments mapped, %")
-            .draw()
-            .map_err(|x| e(&x))?;
-        chart
-            .draw_series(LineSeries::new(
-                pts.iter()
-                    .map(|p| ((p.time_s - t0) / 60.0, 100.0 * p.coverage)),
-                RGBColor(30, 90, 200).stroke_width(2),
-            ))
-            .map_err(|x| e(&x))?;
-        Ok(())
-    })
+    let t0 = pts.first().map_or(0.0, |p| p.time_s);
+    let curve = pts
+        .iter()
+        .map(|p| ((p.time_s - t0) / 60.0, 100.0 * p.coverage))
+        .collect();
+    let chart = Chart {
+        y_range: Some((0.0, 100.0)),
+        ..Chart::new(
+            title,
+            "minutes since the fleet started",
+            "segments mapped, %",
+            vec![Curve::new("coverage", curve).colored(RGBColor(30, 90, 200))],
+        )
+    };
+    chart.write_png(path, (900, 500))
 }
 
 /// A distinct colour per vehicle (the shared palette of every picture).

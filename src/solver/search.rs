@@ -169,10 +169,7 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
 
 /// Seed of restart r: splitmix64 of the pair, so that nearby seeds give unrelated streams.
 fn restart_seed(seed: u64, r: u64) -> u64 {
-    let mut z = seed ^ r.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::seed::splitmix64(seed ^ r.wrapping_mul(crate::seed::GOLDEN))
 }
 
 /// One restart: construction (into vehicle `only` if given), local search, then annealed ruin

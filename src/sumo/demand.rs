@@ -30,7 +30,7 @@ pub struct DemandReport {
     pub mean_route_m: f64,
 }
 
-use crate::dataset::apsp::HeapEntry as Item;
+use crate::dataset::apsp::dijkstra;
 
 /// Dijkstra over segments from the end of `from` (the cost of a segment is paid on entering
 /// it): distances and predecessors, stopping once `stop` is settled.
@@ -43,31 +43,16 @@ fn tree(
     let n = out.len();
     let mut dist = vec![f64::INFINITY; n];
     let mut prev = vec![usize::MAX; n];
-    let mut heap = BinaryHeap::new();
-    for &u in &out[from] {
-        let d = cost(u);
-        if d < dist[u] {
-            dist[u] = d;
-            prev[u] = from;
-            heap.push(Item(d, u));
-        }
-    }
-    while let Some(Item(d, v)) = heap.pop() {
-        if d > dist[v] {
-            continue;
-        }
-        if Some(v) == stop {
-            break;
-        }
-        for &u in &out[v] {
-            let nd = d + cost(u);
-            if nd < dist[u] {
-                dist[u] = nd;
-                prev[u] = v;
-                heap.push(Item(nd, u));
-            }
-        }
-    }
+    let step = |v: usize| out[v].iter().map(|&u| (u, cost(u)));
+    let sources = step(from).map(|(u, d)| (u, d, from));
+    dijkstra(
+        &mut dist,
+        &mut BinaryHeap::new(),
+        sources,
+        step,
+        stop,
+        |v, via| prev[v] = via,
+    );
     (dist, prev)
 }
 

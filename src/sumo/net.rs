@@ -15,6 +15,7 @@ use crate::graph::road::HighwayClass;
 use crate::graph::Segment;
 use crate::scenario::Region;
 use marvin_bridge::Install;
+use quick_xml::escape::escape;
 use quick_xml::events::Event;
 use serde::Serialize;
 use std::collections::{HashMap, HashSet};
@@ -75,13 +76,6 @@ pub struct BuiltNet {
     pub traffic_lights: usize,
 }
 
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
-}
-
 /// SUMO's priority of a road class: higher wins at unsignalised junctions.
 fn priority(c: HighwayClass) -> u32 {
     match c {
@@ -139,7 +133,7 @@ pub fn write_plain(region: &Region, dir: &Path) -> Result<[PathBuf; 3]> {
         let _ = writeln!(
             edg,
             "  <edge id=\"{}\" from=\"{}\" to=\"{}\" numLanes=\"{}\" speed=\"{:.2}\" priority=\"{}\" shape=\"{}\"{}/>",
-            esc(&s.key()),
+            escape(&s.key()),
             node_id(s.from_node),
             node_id(s.to_node),
             s.lanes.max(1),
@@ -148,7 +142,7 @@ pub fn write_plain(region: &Region, dir: &Path) -> Result<[PathBuf; 3]> {
             shape.join(" "),
             s.name
                 .as_deref()
-                .map(|n| format!(" name=\"{}\"", esc(n)))
+                .map(|n| format!(" name=\"{}\"", escape(n)))
                 .unwrap_or_default(),
         );
     }
@@ -159,8 +153,8 @@ pub fn write_plain(region: &Region, dir: &Path) -> Result<[PathBuf; 3]> {
         let _ = writeln!(
             con,
             "  <connection from=\"{}\" to=\"{}\"/>",
-            esc(&region.segments[a].key()),
-            esc(&region.segments[b].key())
+            escape(&region.segments[a].key()),
+            escape(&region.segments[b].key())
         );
     }
     con.push_str("</connections>\n");

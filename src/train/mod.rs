@@ -275,10 +275,7 @@ pub struct Summary {
 
 /// SplitMix64 of (seed, a, b): independent seeds for every epoch and slot.
 pub fn mix(seed: u64, a: u64, b: u64) -> u64 {
-    let mut z = seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.rotate_left(29);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+    crate::seed::splitmix64(seed ^ a.wrapping_mul(crate::seed::GOLDEN) ^ b.rotate_left(29))
 }
 
 /// Learning rate after `epoch` completed epochs.

@@ -1,5 +1,6 @@
 //! Pictures and exports: GeoJSON for GIS tools, and drawn maps (PNG or SVG) through plotters.
 
+pub mod chart;
 pub mod geojson;
 pub mod map;
 pub mod png;
