@@ -542,6 +542,16 @@ fn reference_export_round_trips_its_keys() {
     let out = tempfile::tempdir().expect("temp dir");
     let n = reference::export(ds(), out.path()).expect("export");
     assert_eq!(n, ds().graphs().count());
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.path().join("marvin/data/marvin-ref.json"))
+            .expect("version file"),
+    )
+    .expect("valid JSON");
+    assert_eq!(
+        manifest,
+        serde_json::json!({"format": "marvin-ref", "version": reference::REF_VERSION, "graphs": n})
+    );
+    assert_eq!(reference::REF_VERSION, 2);
     const KEYS: [&str; 9] = [
         "points",
         "speeds",
@@ -563,6 +573,7 @@ fn reference_export_round_trips_its_keys() {
         let text = std::fs::read_to_string(&path).expect("exported file");
         let v: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
         let obj = v.as_object().expect("an object");
+        assert_eq!(obj.len(), KEYS.len());
         let n = g.len();
         for k in KEYS {
             let a = obj
@@ -594,25 +605,126 @@ fn reference_export_round_trips_its_keys() {
         for i in 0..n {
             let row_sum: f64 = r.norm_trans[i].iter().sum();
             assert!(close(row_sum, 1.0));
+        }
+    }
+}
+
+/// Each key of the reference export against the original's `ProcessedGraph` (see
+/// `dataset::reference`): W = the dataset's edge weights (free-flow seconds to drive the target),
+/// `adj` = W / max(W), `transition_matrix` = 0/1 adjacency i -> j, `dense` = D / max(W) with the
+/// shortest cycle on the diagonal, `actual_distance` = dense * max(W) in W's seconds, `pred` the
+/// next hops (first hop of the cycle on the diagonal), `dense_norm` torch's z-score of `dense`.
+#[test]
+fn reference_export_matches_the_original_definitions() {
+    let out = tempfile::tempdir().expect("temp dir");
+    reference::export(ds(), out.path()).expect("export");
+    let mut asymmetric = 0;
+    for g in ds().graphs() {
+        let text = std::fs::read_to_string(reference::graph_file(out.path(), g)).expect("file");
+        let r: RefGraph = serde_json::from_str(&text).expect("reads as RefGraph");
+        let n = g.len();
+        let weight = |i: usize, j: usize| {
+            g.edges
+                .iter()
+                .find(|e| e.from as usize == i && e.to as usize == j)
+                .map(|e| e.weight_s)
+        };
+        let max_w = g.edges.iter().map(|e| e.weight_s).fold(0.0, f64::max);
+        assert!(max_w > 0.0);
+        for e in &g.edges {
+            // The weight of i -> j is the free-flow time of j (what the environment charges).
+            assert!(close(e.weight_s, g.free_flow_s[e.to as usize]));
+        }
+        // The shortest cycle through i by brute force: a self-loop (some segments end where
+        // they start), or out to some k and back.
+        let cycle = |i: usize| {
+            (0..n)
+                .filter(|&k| k != i)
+                .map(|k| g.dist_s[(i, k)] + g.dist_s[(k, i)])
+                .fold(weight(i, i).unwrap_or(f64::INFINITY), f64::min)
+        };
+        let max_actual = r
+            .actual_distance
+            .iter()
+            .flatten()
+            .fold(0.0, |a, &b| f64::max(a, b));
+        let max_dense = r.dense.iter().flatten().fold(0.0, |a, &b| f64::max(a, b));
+        // The original's `solution_matrix = adj * actual_distance.max() / dense.max()` must be W.
+        let scale = max_actual / max_dense;
+        assert!(
+            close(scale, max_w),
+            "graph {}: {scale} vs max W {max_w}",
+            g.id
+        );
+        let mut ones = 0;
+        let mut top = 0;
+        for i in 0..n {
             for j in 0..n {
-                assert!(close(r.dense[i][j], g.dist_s[(i, j)]));
-                assert!(close(r.dense_norm[i][j], g.dense_norm[(i, j)]));
-                assert_eq!(r.pred[i][j], g.next_hop[(i, j)]);
-                let edge = g
-                    .edges
-                    .iter()
-                    .find(|e| e.from as usize == i && e.to as usize == j);
-                assert_eq!(r.adj[i][j], if edge.is_some() { 1.0 } else { 0.0 });
-                assert!(close(
-                    r.transition_matrix[i][j],
-                    edge.map_or(0.0, |e| e.weight_s)
-                ));
-                let p = apsp::path(&g.next_hop, i, j).expect("path");
-                let m: f64 = p[1..].iter().map(|&v| g.lengths_m[v]).sum();
-                assert!(close(r.actual_distance[i][j], m));
+                let w = weight(i, j);
+                assert!(
+                    close(r.adj[i][j], w.map_or(0.0, |w| w / max_w)),
+                    "adj[{i}][{j}] of graph {}",
+                    g.id
+                );
+                top += usize::from(close(r.adj[i][j], 1.0));
+                assert!(close(r.adj[i][j] * scale, w.unwrap_or(0.0)));
+                let t = r.transition_matrix[i][j];
+                assert!(t == 0.0 || t == 1.0);
+                assert_eq!(t, if w.is_some() { 1.0 } else { 0.0 }, "direction i -> j");
+                ones += usize::from(t == 1.0);
+                let want = if i == j { cycle(i) } else { g.dist_s[(i, j)] };
+                assert!(want > 0.0 && want.is_finite());
+                assert!(
+                    close(r.actual_distance[i][j], want),
+                    "actual_distance[{i}][{j}] of graph {}: {} vs {want} s",
+                    g.id,
+                    r.actual_distance[i][j]
+                );
+                assert!(close(r.dense[i][j], want / max_w));
+                assert!(close(r.dense[i][j] * max_w, r.actual_distance[i][j]));
+                if i != j {
+                    assert_eq!(r.pred[i][j], g.next_hop[(i, j)]);
+                }
+                // Walking the next hops as the original's trainers do (at least one hop) costs
+                // actual_distance, hop by hop.
+                let (mut pos, mut walked, mut hops) = (i, 0.0, 0);
+                loop {
+                    let next = r.pred[pos][j] as usize;
+                    walked += weight(pos, next).expect("a next hop follows an edge");
+                    assert!(close(
+                        r.actual_distance[pos][next],
+                        weight(pos, next).unwrap()
+                    ));
+                    pos = next;
+                    hops += 1;
+                    assert!(hops <= n, "pred does not lead from {i} to {j}");
+                    if pos == j {
+                        break;
+                    }
+                }
+                assert!(close(walked, r.actual_distance[i][j]));
+            }
+        }
+        assert_eq!(ones, g.edges.len());
+        assert!(top >= 1);
+        asymmetric += usize::from(
+            g.edges
+                .iter()
+                .any(|e| weight(e.to as usize, e.from as usize).is_none()),
+        );
+        // torch's (dense - dense.mean()) / (1e-5 + dense.std()), unbiased std over n² entries.
+        let all: Vec<f64> = r.dense.iter().flatten().copied().collect();
+        let m = all.iter().sum::<f64>() / all.len() as f64;
+        let sd = (all.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (all.len() - 1) as f64).sqrt();
+        for i in 0..n {
+            for j in 0..n {
+                let want = (r.dense[i][j] - m) / (1e-5 + sd);
+                assert!((r.dense_norm[i][j] - want).abs() < 1e-9);
             }
         }
     }
+    // Transitions without their reverse exist, so a transposed matrix would fail above.
+    assert!(asymmetric > 0);
 }
 
 #[test]

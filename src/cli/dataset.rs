@@ -95,7 +95,8 @@ pub enum DatasetCmd {
 pub enum DatasetExport {
     /// One JSON document with the header and every graph.
     Json,
-    /// OUT/marvin/data/{train,val,test}_graphs/<n>_<id>.json, as the PyTorch code loads.
+    /// OUT/marvin/data/{train,val,test}_graphs/<n>_<id>.json, as the original PyTorch code loads
+    /// (keys defined in `marvin::dataset::reference`), and OUT/marvin/data/marvin-ref.json.
     MarvinRef,
 }
 

@@ -391,6 +391,20 @@ pub fn check_routes(inst: &Instance, routes: &[Vec<usize>]) -> Result<()> {
 /// Shortest cycle through every location: `cycle[v]` = min over out-edges v -> u of
 /// (w(v -> u) + cost[(u, v)]), where w is the time to enter u; infinite when v has no way back.
 pub fn shortest_cycles(cost: &DMatrix<f64>, out_edges: &[Vec<(usize, f64)>]) -> Result<Vec<f64>> {
+    Ok(shortest_cycle_hops(cost, out_edges)?
+        .into_iter()
+        .map(|(c, _)| c)
+        .collect())
+}
+
+/// [`shortest_cycles`] with the first hop of each cycle: `(cycle[v], u)` for the out-edge v -> u
+/// that attains the minimum (the first such edge in `out_edges[v]` on ties; `v` for a self-loop);
+/// `(infinity, None)` when v has no way back. Following shortest paths from u back to v closes
+/// the cycle.
+pub fn shortest_cycle_hops(
+    cost: &DMatrix<f64>,
+    out_edges: &[Vec<(usize, f64)>],
+) -> Result<Vec<(f64, Option<usize>)>> {
     let n = cost.nrows();
     if cost.ncols() != n || out_edges.len() != n {
         return Err(Error::Invalid(format!(
@@ -400,7 +414,7 @@ pub fn shortest_cycles(cost: &DMatrix<f64>, out_edges: &[Vec<(usize, f64)>]) -> 
             out_edges.len()
         )));
     }
-    let mut out = vec![f64::INFINITY; n];
+    let mut out = vec![(f64::INFINITY, None); n];
     for (v, edges) in out_edges.iter().enumerate() {
         for &(u, w) in edges {
             if u >= n {
@@ -410,7 +424,9 @@ pub fn shortest_cycles(cost: &DMatrix<f64>, out_edges: &[Vec<(usize, f64)>]) -> 
             }
             // A self-loop has cost[(v, v)] = 0 and is a cycle of its own weight.
             let back = if u == v { 0.0 } else { cost[(u, v)] };
-            out[v] = out[v].min(w + back);
+            if w + back < out[v].0 {
+                out[v] = (w + back, Some(u));
+            }
         }
     }
     Ok(out)
