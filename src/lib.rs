@@ -10,6 +10,7 @@ pub mod eval;
 pub mod fsutil;
 pub mod graph;
 pub mod model;
+pub mod names;
 pub mod objective;
 pub mod osm;
 pub mod policy;

@@ -84,8 +84,8 @@ pub enum DatasetCmd {
         /// Output: a .json file for `json`, a folder for `marvin-ref`.
         #[arg(long)]
         out: PathBuf,
-        /// Only this split (json only).
-        #[arg(long, value_enum)]
+        /// Only this split (json only): train, val or test.
+        #[arg(long)]
         split: Option<Split>,
     },
 }

@@ -14,8 +14,8 @@ pub struct EvalArgs {
     /// Dataset folder (from `marvin dataset generate`).
     #[arg(long)]
     dataset: PathBuf,
-    /// Split to evaluate on.
-    #[arg(long, value_enum, default_value = "test")]
+    /// Split to evaluate on: train, val or test.
+    #[arg(long, default_value = "test")]
     split: Split,
     /// Size bucket: test graphs of the bucket with this bound (25, 50, 100).
     #[arg(long, default_value_t = 25)]
@@ -34,8 +34,8 @@ pub struct EvalArgs {
     /// Pass distribution: uniform:K, tgauss[:MEAN:SD:MAX], 2or4, only:K, exp:MEAN.
     #[arg(long, default_value = "uniform:3")]
     passes: String,
-    /// Traffic model for the hidden congestion.
-    #[arg(long, value_enum, default_value = "macro")]
+    /// Traffic model for the hidden congestion: macro or none.
+    #[arg(long, default_value = "macro")]
     traffic: TrafficKind,
     /// Episodes (default: one per graph of the bucket); fewer are spread evenly over the graphs.
     #[arg(long)]

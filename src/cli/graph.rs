@@ -22,8 +22,8 @@ pub enum GraphCmd {
     Export {
         /// OSM extract (.osm.pbf, .osm, .osm.gz).
         file: PathBuf,
-        /// Output format (default: from the output's extension).
-        #[arg(long, value_enum)]
+        /// Output format: geojson, svg or png (default: from the output's extension).
+        #[arg(long)]
         format: Option<ExportFormat>,
         /// Output file.
         #[arg(short, long)]

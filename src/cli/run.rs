@@ -10,14 +10,6 @@ use std::path::PathBuf;
 use std::process::Command;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Traffic {
-    /// SUMO microscopic co-simulation.
-    Sumo,
-    /// The built-in macroscopic model.
-    Macro,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Read {
     /// One getter per vehicle inside the per-step bridge call.
     Poll,
@@ -30,9 +22,9 @@ pub struct RunArgs {
     /// Scenario files (`scenarios/<city>.toml`).
     #[arg(required = true)]
     scenarios: Vec<PathBuf>,
-    /// Traffic model (default: the scenario's).
-    #[arg(long, value_enum)]
-    traffic: Option<Traffic>,
+    /// Traffic model: sumo, macro or none (default: the scenario's).
+    #[arg(long)]
+    traffic: Option<TrafficKind>,
     /// Result folder (default: the scenario's `output.dir`, else `runs/<name>`); with several
     /// scenarios, one sub-folder per scenario.
     #[arg(long)]
@@ -87,17 +79,15 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(t) = a.time_to_teleport {
         marvin::scenario::check_time_to_teleport(t)?;
     }
-    let kind = match a.traffic {
-        Some(Traffic::Sumo) => TrafficKind::Sumo,
-        Some(Traffic::Macro) => TrafficKind::Macro,
-        None => sc.traffic.model,
-    };
+    let kind = a.traffic.unwrap_or(sc.traffic.model);
     let out = sc.output_dir(a.out.as_deref());
     let mut policy = sc.policy()?;
     // The run fills a hidden sibling of `out` that replaces it whole at the end, under a lock:
     // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
     let run = |dir: &std::path::Path| match kind {
-        TrafficKind::Macro => marvin::scenario::run_macro(&sc, policy.as_mut(), dir),
+        TrafficKind::Macro | TrafficKind::None => {
+            marvin::scenario::run_macro(&sc, kind, policy.as_mut(), dir)
+        }
         TrafficKind::Sumo if !sumo::AVAILABLE => Err(sumo::without_feature()),
         TrafficKind::Sumo => {
             let root = sumo::project_root();
@@ -191,8 +181,7 @@ fn child_command(exe: &std::path::Path, a: &RunArgs, scenario: &PathBuf) -> Comm
     let mut cmd = Command::new(exe);
     cmd.arg("run").arg(scenario);
     if let Some(t) = a.traffic {
-        cmd.arg("--traffic")
-            .arg(if t == Traffic::Sumo { "sumo" } else { "macro" });
+        cmd.arg("--traffic").arg(t.name());
     }
     if let Some(o) = &a.out {
         let name = scenario.file_stem().map(PathBuf::from).unwrap_or_default();

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 pub struct TrainArgs {
     /// il: imitate the oracle; rl: REINFORCE; dagger: imitate the re-planning solver on the
     /// network's own states.
-    #[arg(long, value_enum)]
+    #[arg(long)]
     mode: Mode,
     /// Dataset folder (from `marvin dataset generate`); the IL cache is written there.
     #[arg(long)]
@@ -28,11 +28,11 @@ pub struct TrainArgs {
     /// Fleet size in training.
     #[arg(long, default_value_t = 2)]
     agents: usize,
-    /// Network variant.
-    #[arg(long, value_enum, default_value = "marvin")]
+    /// Network variant: marvin, nolstm, gat or gvin.
+    #[arg(long, default_value = "marvin")]
     variant: Variant,
-    /// Communication module.
-    #[arg(long, value_enum, default_value = "att")]
+    /// Communication module: att, mean, max or none.
+    #[arg(long, default_value = "att")]
     comm: Comm,
     /// Value iterations K.
     #[arg(long, default_value_t = 5)]
@@ -66,7 +66,7 @@ pub struct TrainArgs {
     /// RL: advantage against the batch mean (SPEC §6), against the network's own greedy
     /// rollout on the same instance (self-critical), or against the mean of the other sampled
     /// rollouts of the same instance (`samples`: 5 rollouts per instance in each batch).
-    #[arg(long, value_enum, default_value = "batch")]
+    #[arg(long, default_value = "batch")]
     baseline: marvin::train::Baseline,
     /// Epochs between validations.
     #[arg(long, default_value_t = 100)]
@@ -83,8 +83,8 @@ pub struct TrainArgs {
     /// Pass distribution of the draws.
     #[arg(long, default_value = "uniform:3")]
     passes: String,
-    /// Traffic model of the draws.
-    #[arg(long, value_enum, default_value = "macro")]
+    /// Traffic model of the draws: macro or none.
+    #[arg(long, default_value = "macro")]
     traffic: TrafficKind,
     /// Start from these weights (e.g. RL fine-tuning of IL weights).
     #[arg(long)]

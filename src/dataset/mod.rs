@@ -77,19 +77,7 @@ pub const STATIC_FEATURE_NAMES: [&str; STATIC_FEATURES] = [
 ];
 
 /// The three splits of a dataset.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    PartialOrd,
-    Ord,
-    Hash,
-    Serialize,
-    Deserialize,
-    clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     /// Training graphs.
@@ -99,6 +87,8 @@ pub enum Split {
     /// Test graphs (held-out cities).
     Test,
 }
+
+crate::names::from_str_by_name!(Split);
 
 impl Split {
     /// All splits in file order.

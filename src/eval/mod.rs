@@ -12,33 +12,13 @@ use crate::env::{check_agents, Env, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::objective::Objective;
 use crate::policy::{self, Policy};
-use crate::traffic::{MacroModel, NoTraffic, TrafficModel};
+pub use crate::traffic::TrafficKind;
 use indicatif::ProgressBar;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
-
-/// Which traffic model supplies the hidden congestion.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum TrafficKind {
-    /// The built-in macroscopic node flow model.
-    Macro,
-    /// No congestion: free flow everywhere.
-    None,
-}
-
-impl TrafficKind {
-    /// The model behind the name.
-    pub fn model(self) -> Box<dyn TrafficModel> {
-        match self {
-            TrafficKind::Macro => Box::new(MacroModel::default()),
-            TrafficKind::None => Box::new(NoTraffic),
-        }
-    }
-}
 
 /// Everything that defines an evaluation; written into its JSON as `setting`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -235,7 +215,7 @@ pub fn run_with(
     for m in &setting.methods {
         factory(m, 0)?;
     }
-    let traffic = setting.traffic.model();
+    let traffic = setting.traffic.model()?;
     progress.set_length(episodes as u64);
     let results: Vec<Vec<Outcome>> = (0..episodes)
         .into_par_iter()

@@ -52,7 +52,7 @@ const NEG: f64 = -1e9;
 pub const PAIRS_PER_BLOCK: usize = 1 << 20;
 
 /// Which network (the ablations of paper Table 1).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Variant {
     /// Attention fused with the dense adjacency, LSTM update.
@@ -65,8 +65,10 @@ pub enum Variant {
     Gvin,
 }
 
+crate::names::from_str_by_name!(Variant, Comm);
+
 /// How an agent aggregates the fleet's messages.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Comm {
     /// Attention over agents per node.

@@ -605,7 +605,7 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
         ),
     };
     let passes: crate::env::passes::PassDist = "uniform:3".parse()?;
-    let traffic = TrafficKind::Macro.model();
+    let traffic = TrafficKind::Macro.model()?;
     let sizes = &ctx.sizes.runtime_sizes;
     bar.set_length((sizes.len() * ctx.sizes.runtime_episodes) as u64);
     let mut points = Vec::new();

@@ -6,21 +6,27 @@ use super::Scenario;
 use crate::env::{Env, EpisodeSetup, Execution};
 use crate::error::Result;
 use crate::policy::Policy;
-use crate::traffic::{MacroModel, TrafficModel};
+use crate::traffic::TrafficKind;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
 use std::time::Instant;
 
-/// Runs a scenario in the macroscopic model and writes the same result folder as a SUMO run.
-pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Result<Summary> {
+/// Runs a scenario in the built-in episode simulation, its congestion from `traffic` (`macro`,
+/// or `none` for free flow), and writes the same result folder as a SUMO run.
+pub fn run_macro(
+    scenario: &Scenario,
+    traffic: TrafficKind,
+    policy: &mut dyn Policy,
+    out: &Path,
+) -> Result<Summary> {
     let wall = Instant::now();
     let region = scenario.region()?;
     let g = region.env_graph();
     let (starts, passes) = scenario.fleet_draws(&region, &g)?;
     let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
-    let congestion = MacroModel::default().congestion(&g, &mut trng)?;
+    let congestion = traffic.model()?.congestion(&g, &mut trng)?;
     let setup = EpisodeSetup {
         starts: starts.clone(),
         passes,
@@ -83,7 +89,14 @@ pub fn run_macro(scenario: &Scenario, policy: &mut dyn Policy, out: &Path) -> Re
             ),
         )
     };
-    let mut summary = Summary::of_run(scenario, "macro", policy.name(), &env_done, &keys, agents)?;
+    let mut summary = Summary::of_run(
+        scenario,
+        traffic.name(),
+        policy.name(),
+        &env_done,
+        &keys,
+        agents,
+    )?;
     summary.status = status.into();
     summary.statement = statement;
     summary.passes_needed = passes_needed;

@@ -19,6 +19,7 @@ use crate::graph::geo::Projection;
 use crate::graph::road::RoadOptions;
 use crate::graph::{self, RoadGraph, Segment};
 use crate::objective::Objective;
+pub use crate::traffic::TrafficKind;
 use petgraph::graph::NodeIndex;
 use petgraph::visit::EdgeRef;
 use rand::SeedableRng;
@@ -64,6 +65,9 @@ pub struct Scenario {
     pub file: PathBuf,
 }
 
+fn default_model() -> TrafficKind {
+    TrafficKind::Sumo
+}
 fn default_seed() -> u64 {
     1
 }
@@ -99,30 +103,6 @@ pub struct FleetSpec {
     /// whatever it is.
     #[serde(default)]
     pub objective: Objective,
-}
-
-/// Which traffic model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum TrafficKind {
-    /// SUMO microscopic co-simulation.
-    #[default]
-    Sumo,
-    /// The built-in macroscopic model.
-    Macro,
-}
-
-impl std::str::FromStr for TrafficKind {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "sumo" => Ok(TrafficKind::Sumo),
-            "macro" => Ok(TrafficKind::Macro),
-            o => Err(Error::Invalid(format!(
-                "unknown traffic model {o:?}; known: sumo, macro"
-            ))),
-        }
-    }
 }
 
 /// Background demand: a level or vehicles per hour.
@@ -212,8 +192,8 @@ impl Demand {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrafficSpec {
-    /// `sumo` or `macro`.
-    #[serde(default)]
+    /// `sumo` (the default), `macro` or `none`.
+    #[serde(default = "default_model")]
     pub model: TrafficKind,
     /// Background demand.
     #[serde(default)]

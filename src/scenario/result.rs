@@ -94,7 +94,7 @@ impl From<marvin_bridge::Versions> for VersionInfo {
 pub struct Summary {
     /// Scenario name.
     pub scenario: String,
-    /// `sumo` or `macro`.
+    /// `sumo`, `macro` or `none`.
     pub traffic: String,
     /// Policy name.
     pub policy: String,

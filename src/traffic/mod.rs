@@ -12,6 +12,7 @@ use crate::error::{Error, Result};
 use good_lp::{constraint, variable, Expression, ProblemVariables, Solution, SolverModel};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 /// The exponent gamma of v = v_max (1 - rho^gamma) (paper: 3).
 pub const GAMMA: i32 = 3;
@@ -44,6 +45,65 @@ impl Congestion {
     /// Slowdown factor per segment.
     pub fn factors(&self) -> Vec<f64> {
         self.rho.iter().map(|&r| slowdown(r)).collect()
+    }
+}
+
+/// Where congestion comes from, wherever a run or an evaluation names it: none (free flow), the
+/// built-in macroscopic model, or SUMO's microscopic simulation (whole scenarios only, through
+/// the co-simulation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrafficKind {
+    /// No congestion: free flow everywhere.
+    None,
+    /// The built-in macroscopic node flow model.
+    Macro,
+    /// SUMO microscopic co-simulation.
+    Sumo,
+}
+
+impl TrafficKind {
+    /// The name in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            TrafficKind::None => "none",
+            TrafficKind::Macro => "macro",
+            TrafficKind::Sumo => "sumo",
+        }
+    }
+
+    /// The model that draws an episode's hidden congestion. SUMO is not one: its congestion
+    /// is the co-simulation itself, which runs whole scenarios (`marvin run`).
+    pub fn model(self) -> Result<Box<dyn TrafficModel>> {
+        match self {
+            TrafficKind::None => Ok(Box::new(NoTraffic)),
+            TrafficKind::Macro => Ok(Box::new(MacroModel::default())),
+            TrafficKind::Sumo => Err(Error::Invalid(
+                "SUMO traffic runs whole scenarios (`marvin run`); dataset episodes take \
+                 `none` or `macro`"
+                    .into(),
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for TrafficKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for TrafficKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "none" => Ok(TrafficKind::None),
+            "macro" => Ok(TrafficKind::Macro),
+            "sumo" => Ok(TrafficKind::Sumo),
+            o => Err(Error::Invalid(format!(
+                "unknown traffic model {o:?}; known: none, macro, sumo"
+            ))),
+        }
     }
 }
 

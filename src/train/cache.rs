@@ -112,7 +112,7 @@ pub fn solve_instance(
 ) -> Result<Solved> {
     let g = EnvGraph::from_record(record);
     let mut rng = ChaCha8Rng::seed_from_u64(instance_seed(seed, i));
-    let model = traffic.model();
+    let model = traffic.model()?;
     let setup = EpisodeSetup::draw(&g, agents, passes, model.as_ref(), &mut rng)?;
     let env = Env::new(&g, setup.clone())?.with_objective(objective);
     let inst = crate::policy::oracle_instance(&env)?;

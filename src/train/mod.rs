@@ -42,7 +42,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Imitation or reinforcement.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     /// Imitation of the oracle.
@@ -58,7 +58,7 @@ pub enum Mode {
 }
 
 /// What REINFORCE's advantage is measured against.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Baseline {
     /// The batch's mean cost (SPEC §6: reward normalised across the mini-batch).
@@ -74,6 +74,8 @@ pub enum Baseline {
     /// free"): no extra greedy rollouts, and the instance's difficulty cancels out exactly.
     Samples,
 }
+
+crate::names::from_str_by_name!(Mode, Baseline);
 
 /// Rollouts per instance with [`Baseline::Samples`].
 pub const SAMPLE_GROUP: usize = 5;
@@ -658,7 +660,7 @@ fn epoch_slots<'p>(
         .into_iter()
         .flat_map(|i| std::iter::repeat_n(i, group))
         .collect();
-    let traffic = cfg.traffic.model();
+    let traffic = cfg.traffic.model()?;
     let mut slots = Vec::with_capacity(picks.len());
     for (slot, &i) in picks.iter().enumerate() {
         let k = slot / group;

@@ -9,7 +9,8 @@ use crate::error::{Error, Result};
 use std::path::Path;
 
 /// Output formats of `marvin graph export`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ExportFormat {
     /// GeoJSON FeatureCollection of LineStrings (QGIS, kepler.gl).
     Geojson,
@@ -18,6 +19,8 @@ pub enum ExportFormat {
     /// Raster drawing.
     Png,
 }
+
+crate::names::from_str_by_name!(ExportFormat);
 
 impl ExportFormat {
     /// Guesses the format from a file extension.

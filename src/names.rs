@@ -1,0 +1,44 @@
+//! Names of the library's enums in files and on the command line: one spelling, serde's
+//! (lower case), parsed by [`parse`] so that the command line needs no derive of its own and the
+//! library does not depend on clap.
+
+use crate::error::{Error, Result};
+use serde::de::value::{Error as ValueError, StrDeserializer};
+use serde::de::DeserializeOwned;
+
+/// Parses `s` as the serde name of a `T`; the error lists the names there are.
+pub fn parse<T: DeserializeOwned>(s: &str) -> Result<T> {
+    T::deserialize(StrDeserializer::<ValueError>::new(s)).map_err(|e| Error::Invalid(e.to_string()))
+}
+
+/// `FromStr` by the serde name for each listed type.
+macro_rules! from_str_by_name {
+    ($($t:ty),* $(,)?) => {
+        $(
+            impl std::str::FromStr for $t {
+                type Err = crate::error::Error;
+                fn from_str(s: &str) -> crate::error::Result<Self> {
+                    crate::names::parse(s)
+                }
+            }
+        )*
+    };
+}
+pub(crate) use from_str_by_name;
+
+#[cfg(test)]
+mod tests {
+    use crate::dataset::Split;
+    use crate::model::Variant;
+
+    #[test]
+    fn names_parse_and_unknown_ones_list_the_known() {
+        assert_eq!("val".parse::<Split>().ok(), Some(Split::Val));
+        assert_eq!("gvin".parse::<Variant>().ok(), Some(Variant::Gvin));
+        let e = "lstm".parse::<Variant>().expect_err("unknown").to_string();
+        assert!(
+            e.contains("`lstm`") && e.contains("`nolstm`") && e.contains("`gat`"),
+            "{e}"
+        );
+    }
+}
