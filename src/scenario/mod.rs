@@ -309,6 +309,28 @@ fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
 
+/// The 1-based line of the key at `path` (`["policy", "name"]`) in the TOML `text`, from the
+/// parser's spans; 0 where the key is not in the file (its value is the default).
+fn key_line(text: &str, path: &[&str]) -> usize {
+    let Ok(doc) = toml_edit::ImDocument::parse(text) else {
+        return 0;
+    };
+    let mut table: &dyn toml_edit::TableLike = doc.as_table();
+    for (i, name) in path.iter().enumerate() {
+        let Some((key, item)) = table.get_key_value(name) else {
+            return 0;
+        };
+        if i + 1 == path.len() {
+            return key.span().map_or(0, |r| line_of(text, r.start));
+        }
+        let Some(t) = item.as_table_like() else {
+            return 0;
+        };
+        table = t;
+    }
+    0
+}
+
 impl Scenario {
     /// Reads and checks a scenario file.
     pub fn load(path: &Path) -> Result<Scenario> {
@@ -336,16 +358,13 @@ impl Scenario {
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "scenario".into());
         }
+        // `key` is the dotted path of the offending key (`policy.name`): the error names it and
+        // points at its line.
         let bad = |key: &str, message: String| {
-            // Point at the key's line when it can be found in the text.
-            let line = text
-                .lines()
-                .position(|l| l.trim_start().starts_with(key))
-                .map(|i| i + 1)
-                .unwrap_or(0);
+            let parts: Vec<&str> = key.split('.').collect();
             Error::Scenario {
                 path: path.to_path_buf(),
-                line,
+                line: key_line(text, &parts),
                 message: format!("{key}: {message}"),
             }
         };
@@ -364,7 +383,7 @@ impl Scenario {
         s.pass_dist().map_err(|e| bad("passes", e.to_string()))?;
         if s.fleet.size == 0 || s.fleet.size > MAX_FLEET {
             return Err(bad(
-                "size",
+                "fleet.size",
                 format!(
                     "the fleet needs 1 to {MAX_FLEET} vehicles, not {}",
                     s.fleet.size
@@ -373,7 +392,7 @@ impl Scenario {
         }
         if !s.fleet.starts.is_empty() && s.fleet.starts.len() != s.fleet.size {
             return Err(bad(
-                "starts",
+                "fleet.starts",
                 format!(
                     "{} start segments for a fleet of {}",
                     s.fleet.starts.len(),
@@ -382,28 +401,31 @@ impl Scenario {
             ));
         }
         if s.region.bbox.is_some() && s.region.segments.is_some() {
-            return Err(bad("bbox", "give either bbox or segments, not both".into()));
+            return Err(bad(
+                "region.bbox",
+                "give either bbox or segments, not both".into(),
+            ));
         }
         if let Some(b) = s.region.bbox {
             if !(b[0] < b[2] && b[1] < b[3]) {
                 return Err(bad(
-                    "bbox",
+                    "region.bbox",
                     "must be [lon_min, lat_min, lon_max, lat_max]".into(),
                 ));
             }
         }
         if s.region.segments == Some(0) {
-            return Err(bad("segments", "must be at least 1".into()));
+            return Err(bad("region.segments", "must be at least 1".into()));
         }
         s.traffic
             .demand
             .per_hour(1.0)
-            .map_err(|e| bad("demand", e.to_string()))?;
+            .map_err(|e| bad("traffic.demand", e.to_string()))?;
         let t = &s.traffic;
         // SUMO's own bounds: steps below a millisecond are refused by SUMO itself.
         if !(t.step_s >= 0.001 && t.step_s <= 10.0) {
             return Err(bad(
-                "step_s",
+                "traffic.step_s",
                 format!("must be in [0.001, 10] seconds, got {}", t.step_s),
             ));
         }
@@ -419,14 +441,16 @@ impl Scenario {
             if !(above && v <= hi) {
                 let open = if key == "warmup_s" { "[" } else { "(" };
                 return Err(bad(
-                    key,
+                    &format!("traffic.{key}"),
                     format!("must be in {open}{lo}, {hi}] seconds, got {v}"),
                 ));
             }
         }
         crate::policy::check_methods(std::slice::from_ref(&s.policy.name))
-            .map_err(|e| bad("name", e.to_string()))?;
-        s.policy.check_weights().map_err(|m| bad("weights", m))?;
+            .map_err(|e| bad("policy.name", e.to_string()))?;
+        s.policy
+            .check_weights()
+            .map_err(|m| bad("policy.weights", m))?;
         Ok(s)
     }
 
@@ -921,6 +945,33 @@ size = 2
         let msg = e.to_string();
         assert!(msg.contains("colour"), "{msg}");
         assert!(msg.starts_with("s.toml:5:"), "{msg}");
+    }
+
+    /// Issue 18: an error in `[policy] name` pointed at the top-level `name`, the first line
+    /// starting with the key's name; the parser's spans point at the key itself.
+    #[test]
+    fn errors_point_at_the_offending_key_not_a_namesake() {
+        let text = format!("name = \"x\"\n{OK}[traffic]\nstep_s = 0\n[policy]\nname = \"nope\"\n");
+        let lines: Vec<&str> = text.lines().collect();
+        let line_of = |needle: &str| 1 + lines.iter().position(|l| *l == needle).expect(needle);
+        let e = Scenario::parse(&text, Path::new("s.toml"))
+            .unwrap_err()
+            .to_string();
+        let step = line_of("step_s = 0");
+        assert!(
+            e.starts_with(&format!("s.toml:{step}: traffic.step_s")),
+            "{e}"
+        );
+        let text = text.replace("step_s = 0", "step_s = 1");
+        let e = Scenario::parse(&text, Path::new("s.toml"))
+            .unwrap_err()
+            .to_string();
+        let policy = line_of("name = \"nope\"");
+        assert!(policy > 1);
+        assert!(
+            e.starts_with(&format!("s.toml:{policy}: policy.name")),
+            "{e}"
+        );
     }
 
     #[test]
