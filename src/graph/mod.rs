@@ -281,23 +281,54 @@ pub fn build(path: &Path, data: &OsmData, format: Format, opts: RoadOptions) -> 
 
 /// Cuts drivable ways into pieces at junctions and at missing nodes; makes the directed segments.
 fn cut_pieces(data: &OsmData, opts: RoadOptions) -> Pieces {
-    let mut missing_refs = 0;
-    let mut clipped_ways = 0;
-    // Runs of consecutive present nodes per drivable way.
-    let mut runs: Vec<(usize, road::RoadInfo, Vec<Vec<i64>>)> = Vec::new();
-    for (wi, way) in data.ways.iter().enumerate() {
+    let runs = present_runs(data, opts);
+    let junctions = Junctions::find(data, &runs.ways, opts);
+    let segments = directed_segments(data, &runs.ways, &junctions);
+    Pieces {
+        segments,
+        missing_refs: runs.missing_refs,
+        clipped_ways: runs.clipped_ways,
+        drivable_ways: runs.ways.len(),
+        junctions: junctions.count(),
+    }
+}
+
+/// A drivable way and its runs of consecutive present nodes (at least two each).
+struct WayRuns<'d> {
+    way: &'d osm::Way,
+    info: road::RoadInfo,
+    runs: Vec<Vec<i64>>,
+}
+
+/// Every drivable way's runs, and what the extract's clipping cost.
+struct Runs<'d> {
+    ways: Vec<WayRuns<'d>>,
+    missing_refs: usize,
+    clipped_ways: usize,
+}
+
+/// Classifies every way and splits the drivable ones where they reference nodes the extract does
+/// not hold (a clipped extract), since no geometry can be drawn through a missing node. Repeated
+/// consecutive references are dropped.
+fn present_runs(data: &OsmData, opts: RoadOptions) -> Runs<'_> {
+    let mut out = Runs {
+        ways: Vec::new(),
+        missing_refs: 0,
+        clipped_ways: 0,
+    };
+    for way in &data.ways {
         let Some(info) = classify(way, opts) else {
             continue;
         };
-        let mut way_runs = Vec::new();
+        let mut runs = Vec::new();
         let mut cur: Vec<i64> = Vec::new();
         let mut clipped = false;
         for &r in &way.refs {
             if !data.nodes.contains_key(&r) {
-                missing_refs += 1;
+                out.missing_refs += 1;
                 clipped = true;
                 if cur.len() >= 2 {
-                    way_runs.push(std::mem::take(&mut cur));
+                    runs.push(std::mem::take(&mut cur));
                 }
                 cur.clear();
                 continue;
@@ -307,121 +338,170 @@ fn cut_pieces(data: &OsmData, opts: RoadOptions) -> Pieces {
             }
         }
         if cur.len() >= 2 {
-            way_runs.push(cur);
+            runs.push(cur);
         }
-        clipped_ways += usize::from(clipped);
-        runs.push((wi, info, way_runs));
+        out.clipped_ways += usize::from(clipped);
+        out.ways.push(WayRuns { way, info, runs });
     }
-    let drivable_ways = runs.len();
+    out
+}
 
-    // A node is a junction if two or more drivable way positions use it, or if it ends a run.
-    let mut uses: HashMap<i64, u32> = HashMap::new();
-    let mut ends: HashSet<i64> = HashSet::new();
-    for (_, _, way_runs) in &runs {
-        for run in way_runs {
-            for &n in run {
-                *uses.entry(n).or_insert(0) += 1;
+/// Where ways are cut into pieces: a node is a junction if two or more drivable way positions
+/// use it, or if it ends a run.
+struct Junctions {
+    uses: HashMap<i64, u32>,
+    ends: HashSet<i64>,
+}
+
+impl Junctions {
+    /// Counts the uses of every node of the runs (and, with `split_at_all_highways`, of the
+    /// non-drivable highway ways that touch them).
+    fn find(data: &OsmData, ways: &[WayRuns<'_>], opts: RoadOptions) -> Junctions {
+        let mut uses: HashMap<i64, u32> = HashMap::new();
+        let mut ends: HashSet<i64> = HashSet::new();
+        for w in ways {
+            for run in &w.runs {
+                for &n in run {
+                    *uses.entry(n).or_insert(0) += 1;
+                }
+                ends.insert(run[0]);
+                ends.insert(run[run.len() - 1]);
             }
-            ends.insert(run[0]);
-            ends.insert(run[run.len() - 1]);
         }
-    }
-    if opts.split_at_all_highways {
-        // Count each non-drivable highway way once per node, so that a footway crossing a road
-        // makes that node a junction.
-        let drivable: HashSet<i64> = runs.iter().map(|(wi, _, _)| data.ways[*wi].id).collect();
-        for w in data.ways.iter().filter(|w| !drivable.contains(&w.id)) {
-            let mut seen = HashSet::new();
-            for &n in &w.refs {
-                if seen.insert(n) {
-                    if let Some(c) = uses.get_mut(&n) {
-                        *c += 1;
+        if opts.split_at_all_highways {
+            // Count each non-drivable highway way once per node, so that a footway crossing a road
+            // makes that node a junction.
+            let drivable: HashSet<i64> = ways.iter().map(|w| w.way.id).collect();
+            for w in data.ways.iter().filter(|w| !drivable.contains(&w.id)) {
+                let mut seen = HashSet::new();
+                for &n in &w.refs {
+                    if seen.insert(n) {
+                        if let Some(c) = uses.get_mut(&n) {
+                            *c += 1;
+                        }
                     }
                 }
             }
         }
+        Junctions { uses, ends }
     }
-    let is_junction = |n: i64| ends.contains(&n) || uses.get(&n).is_some_and(|&c| c >= 2);
-    let junctions = uses.keys().filter(|&&n| is_junction(n)).count();
 
+    /// Whether pieces end at node `n`.
+    fn contains(&self, n: i64) -> bool {
+        self.ends.contains(&n) || self.uses.get(&n).is_some_and(|&c| c >= 2)
+    }
+
+    /// Junctions among the drivable nodes.
+    fn count(&self) -> usize {
+        self.uses.keys().filter(|&&n| self.contains(n)).count()
+    }
+}
+
+/// Cuts every run at its junctions and makes one segment per open direction of each piece, in
+/// way order (so that segment ids are stable for the same file and options).
+fn directed_segments(data: &OsmData, ways: &[WayRuns<'_>], junctions: &Junctions) -> Vec<Segment> {
     let coord = |n: i64| {
         data.nodes
             .get(&n)
             .map_or([0.0, 0.0], |c| [c.lon_deg(), c.lat_deg()])
     };
     let mut segments: Vec<Segment> = Vec::new();
-    for (wi, info, way_runs) in &runs {
-        let way = &data.ways[*wi];
-        let name = way
+    for w in ways {
+        let name = w
+            .way
             .tag("name")
-            .or_else(|| way.tag("ref"))
+            .or_else(|| w.way.tag("ref"))
             .map(str::to_string);
         let mut piece = 0u32;
-        for run in way_runs {
-            let mut start = 0;
-            for i in 1..run.len() {
-                if i + 1 < run.len() && !is_junction(run[i]) {
-                    continue;
-                }
-                let nodes = &run[start..=i];
-                start = i;
+        for run in &w.runs {
+            for nodes in cut_at(run, junctions) {
                 let geometry: Vec<[f64; 2]> = nodes.iter().map(|&n| coord(n)).collect();
-                let length_m = polyline_length_m(&geometry).max(MIN_SEGMENT_LENGTH_M);
-                let mut make = |forward: bool| {
-                    let mut g = geometry.clone();
-                    if !forward {
-                        g.reverse();
-                    }
-                    let id = segments.len() as u32;
-                    segments.push(Segment {
-                        id,
-                        way_id: way.id,
-                        piece,
-                        forward,
-                        from_node: if forward {
-                            nodes[0]
-                        } else {
-                            nodes[nodes.len() - 1]
-                        },
-                        to_node: if forward {
-                            nodes[nodes.len() - 1]
-                        } else {
-                            nodes[0]
-                        },
-                        length_m,
-                        speed_mps: if forward {
-                            info.speed_forward
-                        } else {
-                            info.speed_backward
-                        },
-                        lanes: if forward {
-                            info.lanes_forward
-                        } else {
-                            info.lanes_backward
-                        },
-                        class: info.class,
-                        name: name.clone(),
-                        midpoint: polyline_midpoint(&g),
-                        geometry: g,
-                        twin: None,
-                    });
-                    id
+                let p = Piece {
+                    way: w,
+                    piece,
+                    name: &name,
+                    nodes,
+                    length_m: polyline_length_m(&geometry).max(MIN_SEGMENT_LENGTH_M),
+                    geometry,
                 };
-                let f = info.directions.forward.then(|| make(true));
-                let b = info.directions.backward.then(|| make(false));
-                if let (Some(f), Some(b)) = (f, b) {
-                    segments[f as usize].twin = Some(b);
-                    segments[b as usize].twin = Some(f);
-                }
+                push_piece(&mut segments, &p);
                 piece += 1;
             }
         }
     }
-    Pieces {
-        segments,
-        missing_refs,
-        clipped_ways,
-        drivable_ways,
-        junctions,
+    segments
+}
+
+/// The pieces of a run: from junction to junction (the run's ends count as junctions).
+fn cut_at<'r>(run: &'r [i64], junctions: &Junctions) -> Vec<&'r [i64]> {
+    let mut pieces = Vec::new();
+    let mut start = 0;
+    for i in 1..run.len() {
+        if i + 1 < run.len() && !junctions.contains(run[i]) {
+            continue;
+        }
+        pieces.push(&run[start..=i]);
+        start = i;
+    }
+    pieces
+}
+
+/// One piece of a way, before it is made into directed segments.
+struct Piece<'a> {
+    way: &'a WayRuns<'a>,
+    piece: u32,
+    name: &'a Option<String>,
+    nodes: &'a [i64],
+    length_m: f64,
+    geometry: Vec<[f64; 2]>,
+}
+
+/// Adds the piece's forward and backward segments (those its way allows), each other's twins.
+fn push_piece(segments: &mut Vec<Segment>, p: &Piece<'_>) {
+    let directions = p.way.info.directions;
+    let mut add = |forward: bool| {
+        let id = segments.len() as u32;
+        segments.push(directed(p, id, forward));
+        id
+    };
+    let f = directions.forward.then(|| add(true));
+    let b = directions.backward.then(|| add(false));
+    if let (Some(f), Some(b)) = (f, b) {
+        segments[f as usize].twin = Some(b);
+        segments[b as usize].twin = Some(f);
+    }
+}
+
+/// The segment of a piece driven along (`forward`) or against its way.
+fn directed(p: &Piece<'_>, id: u32, forward: bool) -> Segment {
+    let info = &p.way.info;
+    let (first, last) = (p.nodes[0], p.nodes[p.nodes.len() - 1]);
+    let mut g = p.geometry.clone();
+    if !forward {
+        g.reverse();
+    }
+    Segment {
+        id,
+        way_id: p.way.way.id,
+        piece: p.piece,
+        forward,
+        from_node: if forward { first } else { last },
+        to_node: if forward { last } else { first },
+        length_m: p.length_m,
+        speed_mps: if forward {
+            info.speed_forward
+        } else {
+            info.speed_backward
+        },
+        lanes: if forward {
+            info.lanes_forward
+        } else {
+            info.lanes_backward
+        },
+        class: info.class,
+        name: p.name.clone(),
+        midpoint: polyline_midpoint(&g),
+        geometry: g,
+        twin: None,
     }
 }
