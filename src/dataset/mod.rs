@@ -697,6 +697,27 @@ fn build_record(
 /// (its length is set here); pass `ProgressBar::hidden()` for none.
 pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Dataset> {
     params.validate()?;
+    let cities = load_cities(params)?;
+    let roles = Roles::split(params, &cities)?;
+    let mut warnings = roles.small_city_warnings(params);
+    let pool_target = pool_target(params);
+    progress.set_length((pool_target + params.test_graphs * params.test_buckets.len()) as u64);
+    progress.set_message("sampling");
+    let pool = draw_pool(params, &roles, pool_target, progress, &mut warnings)?;
+    let tests = draw_tests(params, &roles, progress, &mut warnings)?;
+    let jobs = record_jobs(params, &roles, &pool, pool_target, &tests);
+    let records = build_records(&jobs, progress);
+    let mut ds = assemble(params, records, warnings);
+    ds.header.cities = cities
+        .iter()
+        .map(|c| city_info(c, &roles, &pool, &tests, &ds))
+        .collect();
+    Ok(ds)
+}
+
+/// Imports every extract of the networks folder (in parallel), after checking that the test
+/// cities are among them, so that a misspelt name fails before minutes of importing.
+fn load_cities(params: &GenerateParams) -> Result<Vec<City>> {
     let files = city_files(&params.networks)?;
     let names: Vec<String> = files.iter().filter_map(|f| city_name(f)).collect();
     for t in &params.test_cities {
@@ -708,41 +729,85 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
             )));
         }
     }
-    let cities: Vec<City> = files
+    files
         .par_iter()
         .map(|f| City::load(f))
-        .collect::<Result<_>>()?;
-    let is_test = |c: &City| params.test_cities.contains(&c.name);
-    let train_cities: Vec<&City> = cities.iter().filter(|c| !is_test(c)).collect();
-    let test_cities: Vec<&City> = cities.iter().filter(|c| is_test(c)).collect();
-    if train_cities.is_empty() {
-        return Err(Error::Invalid(format!(
-            "every city in {} is a test city; no city is left for training",
-            params.networks.display()
-        )));
-    }
-    let mut warnings = Vec::new();
-    for c in &train_cities {
-        if c.index.len() < params.min_size {
-            warnings.push(format!(
-                "{}: largest SCC has {} segments, fewer than --min-size {}; it gives no graphs",
-                c.name,
-                c.index.len(),
-                params.min_size
-            ));
+        .collect::<Result<_>>()
+}
+
+/// The cities by role, each in name order (the order of the sampling streams).
+struct Roles<'c> {
+    train: Vec<&'c City>,
+    test: Vec<&'c City>,
+}
+
+impl<'c> Roles<'c> {
+    /// Splits the cities into held-out test cities and the training cities, of which there must
+    /// be at least one.
+    fn split(params: &GenerateParams, cities: &'c [City]) -> Result<Roles<'c>> {
+        let (test, train): (Vec<&City>, Vec<&City>) = cities
+            .iter()
+            .partition(|c| params.test_cities.contains(&c.name));
+        if train.is_empty() {
+            return Err(Error::Invalid(format!(
+                "every city in {} is a test city; no city is left for training",
+                params.networks.display()
+            )));
         }
+        Ok(Roles { train, test })
     }
 
+    /// Warns of training cities too small to give any graph, which would otherwise silently
+    /// contribute nothing.
+    fn small_city_warnings(&self, params: &GenerateParams) -> Vec<String> {
+        self.train
+            .iter()
+            .filter(|c| c.index.len() < params.min_size)
+            .map(|c| {
+                format!(
+                    "{}: largest SCC has {} segments, fewer than --min-size {}; it gives no graphs",
+                    c.name,
+                    c.index.len(),
+                    params.min_size
+                )
+            })
+            .collect()
+    }
+
+    /// Whether a city is held out for testing.
+    fn is_test(&self, c: &City) -> bool {
+        self.test.iter().any(|t| t.name == c.name)
+    }
+}
+
+/// Graphs of the train+val pool: enough that `train_graphs` remain after the validation share.
+fn pool_target(params: &GenerateParams) -> usize {
     // The small slack keeps e.g. 20000 / 0.8 from rounding up to 25001.
     let pool_target =
         ((params.train_graphs as f64 / (1.0 - params.val_fraction)) - 1e-6).ceil() as usize;
-    let pool_target = pool_target.max(params.train_graphs);
-    let buckets = params.bucket_ranges();
-    progress.set_length((pool_target + params.test_graphs * buckets.len()) as u64);
-    progress.set_message("sampling");
+    pool_target.max(params.train_graphs)
+}
+
+/// Each city with the size of its largest SCC, for errors that say why nothing could be drawn.
+fn describe(set: &[&City]) -> String {
+    set.iter()
+        .map(|c| format!("{} {}", c.name, c.index.len()))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Draws the train+val pool from the training cities. Nothing drawn is an error (no training
+/// city has graphs of those sizes); a shortfall is a warning.
+fn draw_pool(
+    params: &GenerateParams,
+    roles: &Roles<'_>,
+    pool_target: usize,
+    progress: &ProgressBar,
+    warnings: &mut Vec<String>,
+) -> Result<Drawn> {
     let range = (params.min_size, params.max_size);
     let pool = draw_set(
-        &train_cities,
+        &roles.train,
         pool_target,
         range,
         "train",
@@ -750,12 +815,6 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
         progress,
     );
     let drawn: usize = pool.per_city.iter().map(Vec::len).sum();
-    let describe = |set: &[&City]| -> String {
-        set.iter()
-            .map(|c| format!("{} {}", c.name, c.index.len()))
-            .collect::<Vec<_>>()
-            .join(", ")
-    };
     if drawn == 0 {
         return Err(Error::Invalid(format!(
             "no training city can give strongly connected graphs of {}..={} segments: 0 of {} drawn \
@@ -764,7 +823,7 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
             range.1,
             pool_target,
             pool.attempts.iter().sum::<u64>(),
-            describe(&train_cities)
+            describe(&roles.train)
         )));
     }
     if drawn < pool_target {
@@ -774,10 +833,21 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
             range.0, range.1
         ));
     }
+    Ok(pool)
+}
+
+/// Draws each test bucket from the test cities, in its own stream, with the bucket's bound.
+/// An empty bucket is an error, a shortfall a warning.
+fn draw_tests(
+    params: &GenerateParams,
+    roles: &Roles<'_>,
+    progress: &ProgressBar,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<(usize, Drawn)>> {
     let mut tests = Vec::new();
-    for (&(lo, hi), &bound) in buckets.iter().zip(&params.test_buckets) {
+    for (&(lo, hi), &bound) in params.bucket_ranges().iter().zip(&params.test_buckets) {
         let d = draw_set(
-            &test_cities,
+            &roles.test,
             params.test_graphs,
             (lo, hi),
             &format!("test-{bound}"),
@@ -791,7 +861,7 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
                  cities (largest SCC per city: {})",
                 params.test_graphs,
                 d.attempts.iter().sum::<u64>(),
-                describe(&test_cities)
+                describe(&roles.test)
             )));
         }
         if got < params.test_graphs {
@@ -802,9 +872,21 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
         }
         tests.push((bound, d));
     }
+    Ok(tests)
+}
 
-    // Validation: a seeded random subset of the pool, so that every training city contributes
-    // roughly its share.
+/// One graph to build: its city, the accepted candidate, its split and its test bucket.
+type Job<'a> = (&'a City, &'a Candidate, Split, Option<u32>);
+
+/// Every graph to build, in dataset id order: train, then val, then test. Validation is a
+/// seeded random subset of the pool, so that every training city contributes roughly its share.
+fn record_jobs<'a>(
+    params: &GenerateParams,
+    roles: &Roles<'a>,
+    pool: &'a Drawn,
+    pool_target: usize,
+    tests: &'a [(usize, Drawn)],
+) -> Vec<Job<'a>> {
     let flat: Vec<(usize, &Candidate)> = pool
         .per_city
         .iter()
@@ -829,35 +911,43 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
     for &k in order.iter().take(n_val) {
         is_val[k] = true;
     }
-    let mut jobs: Vec<(&City, &Candidate, Split, Option<u32>)> = Vec::new();
+    let mut jobs: Vec<Job<'a>> = Vec::new();
     for want_val in [false, true] {
         for (k, &(ci, c)) in flat.iter().enumerate() {
             if is_val[k] == want_val {
                 let split = if want_val { Split::Val } else { Split::Train };
-                jobs.push((train_cities[ci], c, split, None));
+                jobs.push((roles.train[ci], c, split, None));
             }
         }
     }
-    for (bound, d) in &tests {
+    for (bound, d) in tests {
         for (ci, v) in d.per_city.iter().enumerate() {
             for c in v {
-                jobs.push((test_cities[ci], c, Split::Test, Some(*bound as u32)));
+                jobs.push((roles.test[ci], c, Split::Test, Some(*bound as u32)));
             }
         }
     }
+    jobs
+}
+
+/// Computes every graph's matrices in parallel (the slow part), ids in job order.
+fn build_records(jobs: &[Job<'_>], progress: &ProgressBar) -> Vec<GraphRecord> {
     progress.set_position(0);
     progress.set_length(jobs.len() as u64);
     progress.set_message("all-pairs times");
-    let records: Vec<GraphRecord> = jobs
-        .par_iter()
+    jobs.par_iter()
         .enumerate()
         .map(|(id, &(city, cand, split, bucket))| {
             let r = build_record(city, cand, id as u32, split, bucket);
             progress.inc(1);
             r
         })
-        .collect();
+        .collect()
+}
 
+/// The dataset of the built graphs, sorted into their splits, with a header still without its
+/// cities.
+fn assemble(params: &GenerateParams, records: Vec<GraphRecord>, warnings: Vec<String>) -> Dataset {
     let mut ds = Dataset {
         header: Header {
             format_version: FORMAT_VERSION,
@@ -883,31 +973,40 @@ pub fn generate(params: &GenerateParams, progress: &ProgressBar) -> Result<Datas
         val: ds.val.len(),
         test: ds.test.len(),
     };
-    for c in &cities {
-        let test = is_test(c);
-        let attempts = if test {
-            let i = test_cities.iter().position(|t| t.name == c.name);
-            tests
-                .iter()
-                .map(|(_, d)| i.map_or(0, |i| d.attempts[i]))
-                .sum()
-        } else {
-            let i = train_cities.iter().position(|t| t.name == c.name);
-            i.map_or(0, |i| pool.attempts[i])
-        };
-        let count = |s: &[GraphRecord]| s.iter().filter(|g| g.city == c.name).count();
-        ds.header.cities.push(CityInfo {
-            name: c.name.clone(),
-            file: c.file.display().to_string(),
-            role: if test { Role::Test } else { Role::Train },
-            scc_segments: c.index.len(),
-            attempts,
-            train: count(&ds.train),
-            val: count(&ds.val),
-            test: count(&ds.test),
-        });
+    ds
+}
+
+/// What one city was used for and gave: its attempts over every stream it was drawn in, and
+/// its graphs per split.
+fn city_info(
+    c: &City,
+    roles: &Roles<'_>,
+    pool: &Drawn,
+    tests: &[(usize, Drawn)],
+    ds: &Dataset,
+) -> CityInfo {
+    let test = roles.is_test(c);
+    let attempts = if test {
+        let i = roles.test.iter().position(|t| t.name == c.name);
+        tests
+            .iter()
+            .map(|(_, d)| i.map_or(0, |i| d.attempts[i]))
+            .sum()
+    } else {
+        let i = roles.train.iter().position(|t| t.name == c.name);
+        i.map_or(0, |i| pool.attempts[i])
+    };
+    let count = |s: &[GraphRecord]| s.iter().filter(|g| g.city == c.name).count();
+    CityInfo {
+        name: c.name.clone(),
+        file: c.file.display().to_string(),
+        role: if test { Role::Test } else { Role::Train },
+        scc_segments: c.index.len(),
+        attempts,
+        train: count(&ds.train),
+        val: count(&ds.val),
+        test: count(&ds.test),
     }
-    Ok(ds)
 }
 
 #[cfg(test)]
