@@ -376,8 +376,7 @@ pub fn load_checkpoint(path: &Path) -> Result<(TrainConfig, State)> {
 }
 
 /// Everything prepared once per run.
-struct Prepared<'d> {
-    train: &'d [GraphRecord],
+struct Prepared {
     graphs: Vec<EnvGraph>,
     inputs: Vec<GraphInput>,
     solved: Vec<cache::Solved>,
@@ -643,7 +642,7 @@ fn scalar(t: &Tensor) -> Result<f64> {
 /// RL: fresh draws seeded by (seed, epoch, slot)).
 fn epoch_slots<'p>(
     cfg: &TrainConfig,
-    p: &'p Prepared<'_>,
+    p: &'p Prepared,
     epoch: usize,
     passes: PassDist,
 ) -> Result<(Vec<Slot<'p>>, Vec<usize>)> {
@@ -825,52 +824,94 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
         ..cfg.clone()
     };
     let resume = prepare_run_folder(cfg, launch)?;
-    let ckpt_path = cfg.out.join("checkpoint.safetensors");
-    let mut st = if resume {
-        let (stored, st) = load_checkpoint(&ckpt_path)?;
-        check_resume(&stored, cfg)?;
-        st
-    } else {
-        let model = match &cfg.init {
-            Some(p) => {
-                let (m, _) = model::load(p)?;
-                if m.config.variant != cfg.model.variant || m.config.comm != cfg.model.comm {
-                    return Err(Error::Invalid(format!(
-                        "--init {}: its variant/communication differ from the requested ones",
-                        p.display()
-                    )));
-                }
-                if cfg.model.retire && !m.has_retire() {
-                    // Fine-tuning weights trained without the retire head: every shared
-                    // parameter is copied, the new head starts from its seeded initialisation.
-                    let mut c = m.config.clone();
-                    c.retire = true;
-                    c.seed = cfg.model.seed;
-                    let fresh = Marvin::new(c, DType::F32, &Device::Cpu)?;
-                    fresh.copy_shared(&m)?;
-                    fresh
-                } else {
-                    m
-                }
-            }
-            None => Marvin::new(cfg.model.clone(), DType::F32, &Device::Cpu)?,
-        };
-        let adam = Adam::new(&model)?;
-        State {
-            model,
-            adam,
-            epoch: 0,
-            best_val: None,
-        }
+    let mut st = initial_state(cfg, resume)?;
+    write_train_json(cfg)?;
+    let ds = dataset::read(&cfg.dataset)?;
+    let prep = prepare(cfg, &ds, progress)?;
+    let run = Run {
+        cfg,
+        ds: &ds,
+        prep: &prep,
+        passes,
+        validation: oracle_validation(cfg, &ds)?,
     };
+    let metrics = run.epochs(&mut st, progress)?;
+    if run.validation.is_none() {
+        // Without validation the last weights are the best we know.
+        model::save(
+            &st.model,
+            &cfg.out.join("best.safetensors"),
+            &provenance(cfg, st.epoch, None, run.oracle_val()),
+        )?;
+    }
+    progress.finish();
+    Ok(Summary {
+        epochs: st.epoch,
+        best_val_cost_h: st.best_val,
+        oracle_val_cost_h: run.oracle_val(),
+        metrics,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The state the run starts from: the checkpoint's when resuming (refused if it was started
+/// with other settings), else a fresh network or the `--init` weights with zero Adam moments.
+fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
+    if resume {
+        let (stored, st) = load_checkpoint(&cfg.out.join("checkpoint.safetensors"))?;
+        check_resume(&stored, cfg)?;
+        return Ok(st);
+    }
+    let model = match &cfg.init {
+        Some(p) => init_model(cfg, p)?,
+        None => Marvin::new(cfg.model.clone(), DType::F32, &Device::Cpu)?,
+    };
+    let adam = Adam::new(&model)?;
+    Ok(State {
+        model,
+        adam,
+        epoch: 0,
+        best_val: None,
+    })
+}
+
+/// The `--init` weights, which must be of the requested variant and communication; given a
+/// retire head they lack, they are copied into a network that has one.
+fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
+    let (m, _) = model::load(p)?;
+    if m.config.variant != cfg.model.variant || m.config.comm != cfg.model.comm {
+        return Err(Error::Invalid(format!(
+            "--init {}: its variant/communication differ from the requested ones",
+            p.display()
+        )));
+    }
+    if !cfg.model.retire || m.has_retire() {
+        return Ok(m);
+    }
+    // Fine-tuning weights trained without the retire head: every shared parameter is copied,
+    // the new head starts from its seeded initialisation.
+    let mut c = m.config.clone();
+    c.retire = true;
+    c.seed = cfg.model.seed;
+    let fresh = Marvin::new(c, DType::F32, &Device::Cpu)?;
+    fresh.copy_shared(&m)?;
+    Ok(fresh)
+}
+
+/// Writes `train.json`, the run's configuration, into the (created) run folder.
+fn write_train_json(cfg: &TrainConfig) -> Result<()> {
     std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, e))?;
     let cfg_json = serde_json::to_vec_pretty(cfg).map_err(|e| Error::Json {
         path: cfg.out.join("train.json"),
         source: e,
     })?;
-    write_atomic(&cfg.out.join("train.json"), &cfg_json)?;
+    write_atomic(&cfg.out.join("train.json"), &cfg_json)
+}
 
-    let ds = dataset::read(&cfg.dataset)?;
+/// The training graphs (the first `--train-graphs`) as the network and the environment read
+/// them, checked against the fleet size; for IL also their oracle solutions, from the
+/// dataset's cache or solved now.
+fn prepare(cfg: &TrainConfig, ds: &Dataset, progress: &ProgressBar) -> Result<Prepared> {
     let all_train = ds.split(Split::Train);
     let count = cfg
         .train_graphs
@@ -900,38 +941,87 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
     }
     let graphs: Vec<EnvGraph> = train.iter().map(EnvGraph::from_record).collect();
     let inputs: Vec<GraphInput> = graphs.iter().map(GraphInput::from_env_graph).collect();
-    let prep = Prepared {
-        train,
+    Ok(Prepared {
         graphs,
         inputs,
         solved,
-    };
-    let _ = prep.train;
+    })
+}
 
+/// The oracle's mean validation cost, hours, which validation gaps are measured against;
+/// `None` when the run does not validate (no episodes asked for, or no validation graphs).
+fn oracle_validation(cfg: &TrainConfig, ds: &Dataset) -> Result<Option<f64>> {
+    if cfg.val_episodes == 0 || ds.val.is_empty() {
+        return Ok(None);
+    }
     let val_max = ds.val.iter().map(GraphRecord::len).max().unwrap_or(0);
-    let do_val = cfg.val_episodes > 0 && !ds.val.is_empty();
-    let oracle_val = if do_val {
-        let setting = val_setting(cfg, val_max, "oracle");
-        eval::run(&ds, &setting, &ProgressBar::hidden())?.methods[0].mean_cost_h
-    } else {
-        0.0
-    };
+    let setting = val_setting(cfg, val_max, "oracle");
+    Ok(Some(
+        eval::run(ds, &setting, &ProgressBar::hidden())?.methods[0].mean_cost_h,
+    ))
+}
 
-    let metrics_path = cfg.out.join("metrics.csv");
-    let mut metrics = read_metrics(&metrics_path, st.epoch);
-    progress.set_length(cfg.epochs as u64);
-    progress.set_position(st.epoch as u64);
-    progress.reset_eta();
-    while st.epoch < cfg.epochs {
+/// What the epoch loop reads: the run's configuration, its data and its validation baseline.
+struct Run<'a> {
+    cfg: &'a TrainConfig,
+    ds: &'a Dataset,
+    prep: &'a Prepared,
+    passes: PassDist,
+    /// The oracle's validation cost, hours, if the run validates.
+    validation: Option<f64>,
+}
+
+impl Run<'_> {
+    /// The oracle's validation cost as written into weights files (0 without validation).
+    fn oracle_val(&self) -> f64 {
+        self.validation.unwrap_or(0.0)
+    }
+
+    /// Runs the epochs left, validating, checkpointing and reporting progress as configured;
+    /// returns every metrics row of the run (those of earlier invocations included).
+    fn epochs(&self, st: &mut State, progress: &ProgressBar) -> Result<Vec<Metrics>> {
+        let cfg = self.cfg;
+        let metrics_path = cfg.out.join("metrics.csv");
+        let mut metrics = read_metrics(&metrics_path, st.epoch);
+        progress.set_length(cfg.epochs as u64);
+        progress.set_position(st.epoch as u64);
+        progress.reset_eta();
+        while st.epoch < cfg.epochs {
+            let (mut row, out) = self.epoch(st)?;
+            let last = st.epoch == cfg.epochs;
+            if st.epoch.is_multiple_of(cfg.val_every.max(1)) || last {
+                self.validate(st, &mut row)?;
+            }
+            progress.set_message(format!(
+                "loss {:.3} ({:.3}/decision), cost {:.3} h{}",
+                out.loss,
+                out.per_decision,
+                out.cost_h,
+                st.best_val
+                    .map_or(String::new(), |b| format!(", best val {b:.3} h"))
+            ));
+            progress.inc(1);
+            metrics.push(row);
+            if st.epoch.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
+                self.save(st, &metrics)?;
+            }
+        }
+        Ok(metrics)
+    }
+
+    /// One epoch: its batch (seeded by the epoch, so that a resumed run continues exactly), one
+    /// optimisation step, and the row it adds to `metrics.csv` (without validation).
+    fn epoch(&self, st: &mut State) -> Result<(Metrics, StepOutcome)> {
+        let cfg = self.cfg;
         let t0 = Instant::now();
-        let (slots, picks) = epoch_slots(cfg, &prep, st.epoch, passes)?;
-        let ins: Vec<&GraphInput> = picks.iter().map(|&i| &prep.inputs[i]).collect();
+        let (slots, picks) = epoch_slots(cfg, self.prep, st.epoch, self.passes)?;
+        let ins: Vec<&GraphInput> = picks.iter().map(|&i| &self.prep.inputs[i]).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, st.epoch as u64, 2));
-        let out = train_step(cfg, &mut st, &slots, &ins, &mut rng)?;
+        let out = train_step(cfg, st, &slots, &ins, &mut rng)?;
         let lr = learning_rate(cfg, st.epoch);
         st.epoch += 1;
         let secs = t0.elapsed().as_secs_f64();
-        let mut row = Metrics {
+        let row = Metrics {
             epoch: st.epoch,
             loss: out.loss,
             per_decision: out.per_decision,
@@ -942,57 +1032,42 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
             val_gap: None,
             graphs_per_s: slots.len() as f64 / secs.max(1e-9),
         };
-        let last = st.epoch == cfg.epochs;
-        if do_val && (st.epoch % cfg.val_every.max(1) == 0 || last) {
-            let v = validate(cfg, &ds, &st.model)?;
-            row.val_cost_h = Some(v);
-            row.val_gap = Some(v / oracle_val - 1.0);
-            if st.best_val.is_none_or(|b| v < b) {
-                st.best_val = Some(v);
-                model::save(
-                    &st.model,
-                    &cfg.out.join("best.safetensors"),
-                    &provenance(cfg, st.epoch, Some(v), oracle_val),
-                )?;
-            }
-        }
-        progress.set_message(format!(
-            "loss {:.3} ({:.3}/decision), cost {:.3} h{}",
-            out.loss,
-            out.per_decision,
-            out.cost_h,
-            st.best_val
-                .map_or(String::new(), |b| format!(", best val {b:.3} h"))
-        ));
-        progress.inc(1);
-        metrics.push(row);
-        if st.epoch % cfg.checkpoint_every.max(1) == 0 || last {
-            save_checkpoint(&ckpt_path, cfg, &st)?;
+        Ok((row, out))
+    }
+
+    /// Validates the network (if the run validates) into `row`, and keeps it as
+    /// `best.safetensors` when it is the best so far.
+    fn validate(&self, st: &mut State, row: &mut Metrics) -> Result<()> {
+        let Some(oracle_val) = self.validation else {
+            return Ok(());
+        };
+        let v = validate(self.cfg, self.ds, &st.model)?;
+        row.val_cost_h = Some(v);
+        row.val_gap = Some(v / oracle_val - 1.0);
+        if st.best_val.is_none_or(|b| v < b) {
+            st.best_val = Some(v);
             model::save(
                 &st.model,
-                &cfg.out.join("last.safetensors"),
-                &provenance(cfg, st.epoch, st.best_val, oracle_val),
+                &self.cfg.out.join("best.safetensors"),
+                &provenance(self.cfg, st.epoch, Some(v), oracle_val),
             )?;
-            write_metrics(&metrics_path, &metrics)?;
-            plot::curves(&cfg.out, &metrics)?;
         }
+        Ok(())
     }
-    if !do_val {
-        // Without validation the last weights are the best we know.
+
+    /// Writes what a resumed run continues from (checkpoint, metrics) and what a stopped one
+    /// leaves to look at (last weights, curves).
+    fn save(&self, st: &State, metrics: &[Metrics]) -> Result<()> {
+        let cfg = self.cfg;
+        save_checkpoint(&cfg.out.join("checkpoint.safetensors"), cfg, st)?;
         model::save(
             &st.model,
-            &cfg.out.join("best.safetensors"),
-            &provenance(cfg, st.epoch, None, oracle_val),
+            &cfg.out.join("last.safetensors"),
+            &provenance(cfg, st.epoch, st.best_val, self.oracle_val()),
         )?;
+        write_metrics(&cfg.out.join("metrics.csv"), metrics)?;
+        plot::curves(&cfg.out, metrics)
     }
-    progress.finish();
-    Ok(Summary {
-        epochs: st.epoch,
-        best_val_cost_h: st.best_val,
-        oracle_val_cost_h: oracle_val,
-        metrics,
-        seconds: start.elapsed().as_secs_f64(),
-    })
 }
 
 /// Metadata written into weights files: how they were trained.
