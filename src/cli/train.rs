@@ -4,7 +4,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use marvin::eval::TrafficKind;
 use marvin::model::{Comm, ModelConfig, Variant};
-use marvin::train::{self, Mode, TrainConfig};
+use marvin::train::{self, bench, Mode, TrainConfig};
 use std::path::PathBuf;
 
 #[derive(Debug, Args)]
@@ -179,24 +179,10 @@ pub struct BenchModelArgs {
     candle: bool,
 }
 
-/// The process's peak resident memory (Linux `VmHWM`), megabytes: the graph, its all-pairs
-/// matrices and the network's buffers together, which is what the 5,000-segment target bounds.
-fn peak_rss_mb() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
-}
-
 pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
-    use marvin::env::{Env, EpisodeSetup};
-    use marvin::model::{Marvin, MarvinPolicy, PolicyOptions};
-    use marvin::policy::Policy;
-    use marvin::traffic::Congestion;
-    use std::time::Instant;
     let model = match &a.weights {
         Some(p) => marvin::model::load(p)?.0,
-        None => Marvin::new(
+        None => marvin::model::Marvin::new(
             ModelConfig::default(),
             candle_core::DType::F32,
             &candle_core::Device::Cpu,
@@ -207,112 +193,38 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
         model.parameter_count(),
         model.parameter_count() as f64 * 4e-6
     );
-    let setup = |g: &marvin::env::graph::EnvGraph| EpisodeSetup {
-        starts: vec![0, g.n / 2],
-        passes: vec![2; g.n],
-        congestion: Congestion::free_flow(g.n),
+    let opts = bench::BenchOptions {
+        sizes: a.sizes,
+        decisions: a.decisions,
+        candle: a.candle,
+        train_batches: a.train_batches,
+        batch: a.batch,
+        train_size: a.train_size,
     };
+    let bar = ProgressBar::new_spinner();
+    let r = bench::bench(&model, &opts, &bar)?;
     println!("| n | path | ms / decision | reset ms | peak memory so far (MB) |");
     println!("|---|---|---|---|---|");
-    for &n in &a.sizes {
-        let g = marvin::env::graph::synthetic(n, n as u64);
-        for fast in [true, false] {
-            if !fast && !a.candle {
-                continue;
-            }
-            let mut p = MarvinPolicy::new(
-                model.clone(),
-                PolicyOptions {
-                    fast,
-                    ..PolicyOptions::default()
-                },
-            );
-            let env = Env::new(&g, setup(&g))?;
-            let t = Instant::now();
-            p.reset(&env)?;
-            let reset_ms = t.elapsed().as_secs_f64() * 1e3;
-            p.act(&env, 0)?; // warm-up
-            let t = Instant::now();
-            let mut k = 0;
-            while k < a.decisions || t.elapsed().as_secs_f64() < 0.5 {
-                p.act(&env, k % 2)?;
-                p.observe(&env, k % 2);
-                k += 1;
-                if t.elapsed().as_secs_f64() > 20.0 {
-                    break;
-                }
-            }
-            let ms = t.elapsed().as_secs_f64() * 1e3 / k as f64;
-            println!(
-                "| {n} | {} | {ms:.3} | {reset_ms:.1} | {} |",
-                if fast { "hand-written f32" } else { "candle" },
-                peak_rss_mb().map_or("n/a".into(), |m| format!("{m:.0}"))
-            );
-        }
+    for t in &r.inference {
+        println!(
+            "| {} | {} | {:.3} | {:.1} | {} |",
+            t.n,
+            if t.fast { "hand-written f32" } else { "candle" },
+            t.ms_per_decision,
+            t.reset_ms,
+            t.peak_rss_mb.map_or("n/a".into(), |m| format!("{m:.0}"))
+        );
     }
-    if a.train_batches > 0 {
-        let graphs: Vec<_> = (0..a.batch)
-            .map(|i| marvin::env::graph::synthetic(a.train_size, 1000 + i as u64))
-            .collect();
-        let inputs: Vec<_> = graphs
-            .iter()
-            .map(marvin::model::GraphInput::from_env_graph)
-            .collect();
-        let mut rngs = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-        for mode in [Mode::Il, Mode::Rl] {
-            let cfg = TrainConfig {
-                mode: Mode::Rl,
-                ..TrainConfig::default()
-            };
-            let mut st = marvin::train::State {
-                adam: marvin::train::adam::Adam::new(&model)?,
-                model: Marvin::new(
-                    ModelConfig::default(),
-                    candle_core::DType::F32,
-                    &candle_core::Device::Cpu,
-                )?,
-                epoch: 0,
-                best_val: None,
-            };
-            // IL timing uses greedy-nearest teacher tours: same shapes of work as oracle tours.
-            let slots: Vec<_> = graphs
-                .iter()
-                .map(|g| marvin::train::rollout::Slot {
-                    objective: marvin::objective::Objective::FleetHours,
-                    graph: g,
-                    setup: setup(g),
-                    teacher: if mode == Mode::Il {
-                        marvin::train::rollout::Teacher::Tours(
-                            (0..2)
-                                .map(|a| {
-                                    (0..g.n)
-                                        .filter(|v| v % 2 == a)
-                                        .flat_map(|v| [v, v])
-                                        .collect()
-                                })
-                                .collect(),
-                        )
-                    } else {
-                        marvin::train::rollout::Teacher::None
-                    },
-                })
-                .collect();
-            let refs: Vec<_> = inputs.iter().collect();
-            let cfg = TrainConfig { mode, ..cfg };
-            let t = Instant::now();
-            for _ in 0..a.train_batches {
-                marvin::train::train_step(&cfg, &mut st, &slots, &refs, &mut rngs)?;
-            }
-            let s = t.elapsed().as_secs_f64();
-            println!(
-                "training ({mode:?}): {:.1} graphs/s ({} batches of {} graphs, n = {}, 2 agents, {:.2} s per batch)",
-                (a.train_batches * a.batch) as f64 / s,
-                a.train_batches,
-                a.batch,
-                a.train_size,
-                s / a.train_batches as f64
-            );
-        }
+    for t in &r.training {
+        println!(
+            "training ({:?}): {:.1} graphs/s ({} batches of {} graphs, n = {}, 2 agents, {:.2} s per batch)",
+            t.mode,
+            t.graphs_per_s(),
+            t.batches,
+            t.batch,
+            t.n,
+            t.seconds_per_batch()
+        );
     }
     Ok(())
 }

@@ -13,6 +13,7 @@
 //! `metrics.csv`, `loss.png`, `validation.png`, `train.json` (the configuration).
 
 pub mod adam;
+pub mod bench;
 pub mod cache;
 mod plot;
 pub mod rollout;
