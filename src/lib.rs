@@ -1,7 +1,10 @@
 //! marvin: routing a fleet of mapping vehicles across real cities.
 //!
-//! The data flows OSM extract ([`osm`]) -> directed segment graph ([`graph`]) -> pictures and
-//! exports ([`viz`]). See ARCHITECTURE.md for the whole map.
+//! The data flows OSM extract ([`osm`]) -> directed segment graph ([`graph`]) -> datasets of
+//! small city graphs ([`dataset`]) -> fleet episodes ([`env`](mod@env), with [`traffic`], the
+//! baseline [`policy`]s and the tour [`solver`]) -> the learned network ([`model`], [`train`])
+//! -> evaluation, scenario runs and the paper's report ([`eval`], [`scenario`], [`sumo`],
+//! [`report`]); [`viz`] draws and exports along the way. See ARCHITECTURE.md for the whole map.
 
 pub mod dataset;
 pub mod env;

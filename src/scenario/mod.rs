@@ -143,14 +143,11 @@ impl Default for Demand {
 /// Vehicles per hour per lane-kilometre of the region at each named level (trips of at most
 /// [`crate::sumo::demand::MAX_TRIP_S`] free-flow seconds).
 ///
-/// Measured on the 2,000-segment Monaco region (monaco.toml): 40 slowly gridlocks it (vehicles
-/// in the network 650 → 2,000 and mean speed 10 → 3.7 m/s within 3,000 s), 20 stays stable
-/// (about 700 vehicles at 6–7 m/s for hours). So "medium" is 20 and "heavy" 40, where queues
-/// grow at junctions but traffic still moves for the length of a run; "light" barely slows
-/// the fleet. Manhattan (new-york.toml, 175 segments) takes more before it locks: fleet travel
-/// time over SUMO's own no-traffic run +4% at 40, +6% at 80, gridlock (3,800 teleports) at 120.
-/// The onset is sharp and city-dependent, so the levels are set by the densest shipped network;
-/// give vehicles per hour for more.
+/// Calibrated under SUMO on the densest shipped network, the Monaco region of monaco.toml: at
+/// "heavy" queues grow at junctions and the region slowly fills up, but traffic still moves for
+/// the length of a run; "medium" stays stable for hours; "light" barely slows the fleet. The
+/// onset of gridlock is sharp and city-dependent (sparser networks such as Manhattan's take
+/// more), so give vehicles per hour for more.
 pub const DEMAND_LEVELS: [(&str, f64); 4] = [
     ("none", 0.0),
     ("light", 10.0),

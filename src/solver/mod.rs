@@ -32,12 +32,10 @@
 //!   right move for asymmetric costs), Or-opt (chains of 1–3 moved within or between routes, in
 //!   either orientation), 1–1 exchange, and intra-route 2-opt whose reversal is priced edge by
 //!   edge in the reversed direction.
-//!
 //! - *restarts*: which vehicles serve the sites is the stickiest decision (handing a whole tour
 //!   to another vehicle is a long uphill walk for every move above), so the first restart
 //!   constructs freely and the following ones start from a single vehicle serving everything,
-//!   vehicles ordered by the cost of a greedy solo tour; the best restart wins. On Monaco regions
-//!   this took the worst gap to the long-run reference from 7.4% to 0.
+//!   vehicles ordered by the cost of a greedy solo tour; the best restart wins.
 //!
 //! Under `paper` the balance rule holds throughout: recreate only grows a route while the rule
 //! still lets every other route reach its share, and local-search moves that would break it are

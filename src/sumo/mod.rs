@@ -58,7 +58,9 @@ pub(crate) fn tool_output(out: &Output) -> String {
     lines[lines.len().saturating_sub(8)..].join("\n")
 }
 
-/// True if the venv holds the pinned SUMO (checked without starting the interpreter).
+/// True if the venv holds an eclipse-sumo installation (`site-packages/sumo/bin`), found without
+/// starting the interpreter. Its version is not checked here: [`setup`] checks it, and so does
+/// the bridge when it starts SUMO.
 pub fn venv_ready(venv: &Path) -> bool {
     Install::locate(venv).is_ok()
 }
