@@ -106,7 +106,9 @@ pub fn without_feature() -> Error {
     )
 }
 
-/// True if the venv holds the pinned SUMO (checked without starting the interpreter).
+/// True if the venv holds an eclipse-sumo installation (`site-packages/sumo/bin`), found without
+/// starting the interpreter. Its version is not checked here: [`setup`] checks it, and so does
+/// the bridge when it starts SUMO.
 pub fn venv_ready(venv: &Path) -> bool {
     Install::locate(venv).is_ok()
 }
