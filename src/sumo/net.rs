@@ -133,7 +133,7 @@ pub fn write_plain(region: &Region, dir: &Path) -> Result<[PathBuf; 3]> {
         let _ = writeln!(
             edg,
             "  <edge id=\"{}\" from=\"{}\" to=\"{}\" numLanes=\"{}\" speed=\"{:.2}\" priority=\"{}\" shape=\"{}\"{}/>",
-            escape(&s.key()),
+            escape(s.key()),
             node_id(s.from_node),
             node_id(s.to_node),
             s.lanes.max(1),
@@ -153,8 +153,8 @@ pub fn write_plain(region: &Region, dir: &Path) -> Result<[PathBuf; 3]> {
         let _ = writeln!(
             con,
             "  <connection from=\"{}\" to=\"{}\"/>",
-            escape(&region.segments[a].key()),
-            escape(&region.segments[b].key())
+            escape(region.segments[a].key()),
+            escape(region.segments[b].key())
         );
     }
     con.push_str("</connections>\n");
