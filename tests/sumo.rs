@@ -2,9 +2,10 @@
 //! SUMO co-simulation with real SUMO (the venv at `<repo>/.venv`, made by
 //! `scripts/setup-sumo.sh` or `marvin sumo setup`).
 //!
-//! libsumo allows one simulation per process and the test harness runs tests on threads, so the
-//! tests that start SUMO take a lock; the end-to-end runs go through the binary (one process
-//! each), which also exercises the CLI.
+//! libsumo allows one simulation per process and the test harness runs tests on threads, so every
+//! test that runs SUMO does it through the binary (one process each), which also exercises the
+//! CLI; the rest (netconvert's round trip, scenario checks) needs no simulation. The loop's fault
+//! paths are unit tests against a scripted fake (`sumo::cosim`).
 
 use marvin::scenario::Scenario;
 use marvin::sumo::{self, net};
