@@ -17,6 +17,7 @@ pub mod names;
 pub mod objective;
 pub mod osm;
 pub mod policy;
+pub mod process;
 pub mod report;
 pub mod scenario;
 pub mod seed;

@@ -47,6 +47,9 @@ pub enum BenchCmd {
     },
     /// MARVIN network: inference ms per decision by graph size, and training graphs per second.
     Model(super::train::BenchModelArgs),
+    /// Scenarios × policies × traffic models × seeds, each a `marvin run` of its own (in
+    /// parallel processes); writes results.{md,csv,json,png} into --out.
+    Scenarios(ScenariosArgs),
 }
 
 /// Every OSM extract in a folder and its direct subfolders, sorted.
@@ -77,6 +80,7 @@ pub fn extracts(dir: &std::path::Path) -> anyhow::Result<Vec<PathBuf>> {
 pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
     match cmd {
         BenchCmd::Model(a) => super::train::bench_model(a),
+        BenchCmd::Scenarios(a) => scenarios(a),
         BenchCmd::Solver {
             network,
             instances,
@@ -219,4 +223,137 @@ fn bench_solver(opts: marvin::solver::QualityOptions, json: bool) -> anyhow::Res
         );
     }
     Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ScenariosArgs {
+    /// Scenario files.
+    #[arg(long, num_args = 1.., default_value = "scenarios/*.toml")]
+    scenarios: Vec<String>,
+    /// Policies (as `marvin run --policy`).
+    #[arg(long, value_delimiter = ',', default_value = "greedy,replan,marvin-rl")]
+    policies: Vec<String>,
+    /// Traffic models: sumo, macro or both.
+    #[arg(long, default_value = "both")]
+    traffic: String,
+    /// Seeds; each overrides the scenario's seed (starts, pass counts, background traffic).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Runs at once (separate processes).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Output folder: cells/<scenario>/<policy>-<traffic>-s<seed>/ and results.*; cells that
+    /// already finished there are not run again.
+    #[arg(long, default_value = "runs/bench-scenarios")]
+    out: PathBuf,
+}
+
+/// `marvin bench scenarios`.
+fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
+    use marvin::scenario::bench::{table, Grid};
+    use marvin::scenario::TrafficKind;
+    let traffic = match a.traffic.as_str() {
+        "both" => vec![TrafficKind::Macro, TrafficKind::Sumo],
+        t => vec![t.parse::<TrafficKind>()?],
+    };
+    let grid = Grid {
+        scenarios: expand(&a.scenarios)?,
+        policies: a.policies,
+        traffic,
+        seeds: a.seeds,
+    };
+    let cells = grid.cells(&a.out)?;
+    let exe = std::env::current_exe().context("finding the marvin binary")?;
+    let todo: Vec<usize> = (0..cells.len())
+        .filter(|&i| cells[i].finished().is_none())
+        .collect();
+    eprintln!(
+        "{} cells, {} already finished in {}; running {} with {} at a time",
+        cells.len(),
+        cells.len() - todo.len(),
+        a.out.display(),
+        todo.len(),
+        a.jobs
+    );
+    let bar = ProgressBar::new(todo.len() as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} cells {elapsed} (eta {eta}) {msg}")
+            .context("progress style")?,
+    );
+    let commands = todo
+        .iter()
+        .map(|&i| {
+            let mut c = std::process::Command::new(&exe);
+            c.args(cells[i].args());
+            c
+        })
+        .collect();
+    let mut failed = Vec::new();
+    marvin::process::pool(commands, a.jobs, |k, out| {
+        let cell = &cells[todo[k]];
+        bar.inc(1);
+        bar.set_message(format!(
+            "{} {} {}",
+            cell.scenario, cell.policy, cell.traffic
+        ));
+        let why = match out {
+            Ok(o) if o.status.success() => None,
+            Ok(o) => Some(format!(
+                "{}: {}",
+                o.status,
+                marvin::process::stderr_tail(&o, 3)
+            )),
+            Err(e) => Some(format!("cannot start: {e}")),
+        };
+        if let Some(why) = why {
+            bar.suspend(|| eprintln!("{}: {why}", cell.dir.display()));
+            failed.push((cell.dir.clone(), why));
+        }
+    });
+    bar.finish_and_clear();
+    let t = table(cells, failed);
+    t.write(&a.out)?;
+    print!("{}", t.markdown());
+    eprintln!("results in {}", a.out.join("results.md").display());
+    if !t.failed.is_empty() {
+        bail!("{} cell(s) failed (listed in results.md)", t.failed.len());
+    }
+    Ok(())
+}
+
+/// Expands `*` patterns in file names (one level, in the pattern's folder), so that the
+/// default works without a shell.
+fn expand(patterns: &[String]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in patterns {
+        let path = PathBuf::from(p);
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let Some((pre, post)) = name.split_once('*') else {
+            out.push(path);
+            continue;
+        };
+        let dir = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("{}: cannot list", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|f| {
+                f.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .is_some_and(|n| {
+                        n.starts_with(pre) && n.ends_with(post) && n.len() >= pre.len() + post.len()
+                    })
+            })
+            .collect();
+        found.sort();
+        if found.is_empty() {
+            bail!("{p}: no file matches");
+        }
+        out.extend(found);
+    }
+    Ok(out)
 }

@@ -136,40 +136,30 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
 
 fn run_many(a: &RunArgs) -> anyhow::Result<()> {
     let exe = std::env::current_exe().context("finding the marvin binary")?;
-    let jobs = a.jobs.max(1);
-    let mut queue: Vec<&PathBuf> = a.scenarios.iter().collect();
-    queue.reverse();
-    // Each child's output is collected whole by a thread of its own and printed when the child
-    // ends, so two children never interleave their lines or their JSON.
-    let (tx, rx) = std::sync::mpsc::channel::<(PathBuf, std::io::Result<std::process::Output>)>();
-    let mut running = 0usize;
+    let commands = a
+        .scenarios
+        .iter()
+        .map(|p| child_command(&exe, a, p))
+        .collect();
+    // Each child's output is printed whole when it ends, so two never interleave.
     let mut failed = Vec::new();
-    while !queue.is_empty() || running > 0 {
-        while running < jobs {
-            let Some(p) = queue.pop() else { break };
-            let child = child_command(&exe, a, p)
-                .stdout(std::process::Stdio::piped())
-                .stderr(std::process::Stdio::piped())
-                .spawn()
-                .with_context(|| format!("starting a run of {}", p.display()))?;
-            let tx = tx.clone();
-            let p = p.clone();
-            std::thread::spawn(move || {
-                // The receiver lives until every child has reported.
-                let _ = tx.send((p, child.wait_with_output()));
-            });
-            running += 1;
+    marvin::process::pool(commands, a.jobs, |i, out| {
+        let p = a.scenarios[i].display().to_string();
+        match out {
+            Ok(out) => {
+                use std::io::Write;
+                let _ = std::io::stdout().write_all(&out.stdout);
+                let _ = std::io::stderr().write_all(&out.stderr);
+                if !out.status.success() {
+                    failed.push(p);
+                }
+            }
+            Err(e) => {
+                eprintln!("{p}: cannot start a run: {e}");
+                failed.push(p);
+            }
         }
-        let (p, out) = rx.recv().context("waiting for a run")?;
-        running -= 1;
-        let out = out.with_context(|| format!("waiting for the run of {}", p.display()))?;
-        use std::io::Write;
-        std::io::stdout().write_all(&out.stdout)?;
-        std::io::stderr().write_all(&out.stderr)?;
-        if !out.status.success() {
-            failed.push(p.display().to_string());
-        }
-    }
+    });
     if !failed.is_empty() {
         anyhow::bail!("{} scenario(s) failed: {}", failed.len(), failed.join(", "));
     }

@@ -4,6 +4,7 @@
 //! network can be moved together. Every table rejects unknown keys; errors name the file, the key
 //! and its line.
 
+pub mod bench;
 pub mod compare;
 mod macro_run;
 pub mod result;

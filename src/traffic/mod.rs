@@ -51,7 +51,7 @@ impl Congestion {
 /// Where congestion comes from, wherever a run or an evaluation names it: none (free flow), the
 /// built-in macroscopic model, or SUMO's microscopic simulation (whole scenarios only, through
 /// the co-simulation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TrafficKind {
     /// No congestion: free flow everywhere.

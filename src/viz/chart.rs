@@ -54,6 +54,9 @@ pub struct Chart {
     pub markers: bool,
     /// Fixed y range instead of the data's (padded) range.
     pub y_range: Option<(f64, f64)>,
+    /// Dots without lines, for categories along x (the x axis then has one label per whole
+    /// number): a line between two categories would mean nothing.
+    pub dots_only: bool,
 }
 
 impl Chart {
@@ -104,6 +107,16 @@ impl Chart {
         }
     }
 
+    /// The largest x of any point, rounded: the number of categories of a dots-only chart.
+    fn categories(&self) -> usize {
+        let most = self
+            .curves
+            .iter()
+            .flat_map(|c| c.points.iter().map(|p| p.0))
+            .fold(0.0f64, f64::max);
+        most.round() as usize
+    }
+
     fn drawn(&self, y: f64) -> bool {
         y.is_finite() && (!self.log_y || y > 0.0)
     }
@@ -123,7 +136,7 @@ impl Chart {
         if x0 > x1 {
             return None;
         }
-        if x1 <= x0 {
+        if x1 <= x0 || self.dots_only {
             x0 -= 0.5;
             x1 += 0.5;
         }
@@ -147,13 +160,15 @@ impl Chart {
         Y: Ranged<ValueType = f64> + ValueFormatter<f64>,
     {
         let e = |x: &dyn std::fmt::Display| x.to_string();
-        chart
-            .configure_mesh()
-            .x_desc(self.xlabel.as_str())
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc(self.xlabel.as_str())
             .y_desc(self.ylabel.as_str())
-            .label_style(("sans-serif", 13))
-            .draw()
-            .map_err(|x| e(&x))?;
+            .label_style(("sans-serif", 13));
+        if self.dots_only {
+            mesh.x_labels(self.categories() + 2)
+                .x_label_formatter(&|x| format!("{x:.0}"));
+        }
+        mesh.draw().map_err(|x| e(&x))?;
         for (i, c) in self.curves.iter().enumerate() {
             let col = c
                 .color
@@ -164,6 +179,14 @@ impl Chart {
                 .copied()
                 .filter(|&(_, y)| self.drawn(y))
                 .collect();
+            if self.dots_only {
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 6, col.filled())))
+                    .map_err(|x| e(&x))?
+                    .label(c.label.clone())
+                    .legend(move |(x, y)| Circle::new((x + 10, y), 6, col.filled()));
+                continue;
+            }
             chart
                 .draw_series(LineSeries::new(pts.iter().copied(), col.stroke_width(2)))
                 .map_err(|x| e(&x))?
