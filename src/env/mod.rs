@@ -403,13 +403,47 @@ impl<'g> Env<'g> {
     }
 
     /// Runs the episode to full coverage and the return home.
-    pub fn run(mut self, policy: &mut dyn Policy, mode: Execution) -> Result<EpisodeResult> {
-        policy.reset(&self)?;
+    pub fn run(self, policy: &mut dyn Policy, mode: Execution) -> Result<EpisodeResult> {
+        match self.run_partial(policy, mode) {
+            (result, None) => Ok(result),
+            (_, Some(e)) => Err(e),
+        }
+    }
+
+    /// As [`Env::run`], but a policy that fails part-way still gives the episode as far as it
+    /// got (nobody driven home, `unmapped` counting what is left), with the error beside it:
+    /// a scenario run then records what was mapped before it stopped.
+    pub fn run_partial(
+        mut self,
+        policy: &mut dyn Policy,
+        mode: Execution,
+    ) -> (EpisodeResult, Option<Error>) {
+        let mut stopped = vec![false; self.agents()];
+        match self.explore(policy, mode, &mut stopped) {
+            Ok(()) => {
+                let full_info = policy.full_information();
+                for a in (0..self.agents()).filter(|&a| !stopped[a]) {
+                    let home = self.setup.starts[a];
+                    self.drive(a, home, false, full_info);
+                }
+                (self.result(stopped), None)
+            }
+            Err(e) => (self.result(stopped), Some(e)),
+        }
+    }
+
+    /// Decisions until every segment is mapped (or the time limit stops every working agent).
+    fn explore(
+        &mut self,
+        policy: &mut dyn Policy,
+        mode: Execution,
+        stopped: &mut [bool],
+    ) -> Result<()> {
+        policy.reset(self)?;
         let total_passes: u64 = self.setup.passes.iter().map(|&p| u64::from(p)).sum();
         // Every decision targets an unmapped segment and so makes at least one pass.
         let limit = total_passes as usize + self.agents() * 2 + 10;
         let mut turn = 0usize;
-        let mut stopped = vec![false; self.agents()];
         while self.unmapped > 0 {
             if let Some(limit) = self.time_limit {
                 for (a, s) in stopped.iter_mut().enumerate() {
@@ -438,7 +472,7 @@ impl<'g> Env<'g> {
                 )));
             };
             turn = agent + 1;
-            match policy.act(&self, agent)? {
+            match policy.act(self, agent)? {
                 Some(target) => {
                     if target >= self.g.n || self.mapped[target] {
                         return Err(Error::Invalid(format!(
@@ -452,7 +486,7 @@ impl<'g> Env<'g> {
                         )));
                     }
                     self.drive(agent, target, true, policy.full_information());
-                    policy.observe(&self, agent);
+                    policy.observe(self, agent);
                 }
                 None => self.retired[agent] = true,
             }
@@ -465,13 +499,13 @@ impl<'g> Env<'g> {
                 )));
             }
         }
-        let full_info = policy.full_information();
-        for a in (0..self.agents()).filter(|&a| !stopped[a]) {
-            let home = self.setup.starts[a];
-            self.drive(a, home, false, full_info);
-        }
+        Ok(())
+    }
+
+    /// The episode's outcome as it stands.
+    fn result(self, stopped: Vec<bool>) -> EpisodeResult {
         let cost_h = self.clock.iter().sum::<f64>() / 3600.0;
-        Ok(EpisodeResult {
+        EpisodeResult {
             objective: self.objective,
             cost_h,
             makespan_h: Objective::Makespan.cost(&self.clock) / 3600.0,
@@ -483,7 +517,7 @@ impl<'g> Env<'g> {
             route_times_s: self.route_times,
             unmapped: self.unmapped,
             stopped,
-        })
+        }
     }
 
     /// Externally driven episodes (SUMO co-simulation): `agent` entered `v` with its clock at

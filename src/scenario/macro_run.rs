@@ -36,7 +36,8 @@ pub fn run_macro(
         .with_objective(scenario.fleet.objective)
         .with_time_limit(scenario.traffic.max_time_s);
     let t0 = Instant::now();
-    let res = env.clone().run(policy, Execution::Async)?;
+    // A policy that fails part-way still leaves a result folder with what was mapped.
+    let (res, failure) = env.clone().run_partial(policy, Execution::Async);
     let policy_s = t0.elapsed().as_secs_f64();
     let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
     let agents: Vec<AgentSummary> = res
@@ -48,6 +49,8 @@ pub fn run_macro(
             start: keys[starts[a]].clone(),
             status: if res.stopped[a] {
                 "out at the time limit"
+            } else if failure.is_some() {
+                "out when the run aborted"
             } else {
                 "home"
             }
@@ -72,7 +75,15 @@ pub fn run_macro(
     let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
     let wall_s = wall.elapsed().as_secs_f64();
     let unmapped = env_done.unmapped_count();
-    let (status, statement) = if unmapped == 0 {
+    let (status, statement) = if let Some(e) = &failure {
+        (
+            "aborted",
+            format!(
+                "macro run aborted with {unmapped} of {} segments unmapped: {e}",
+                g.n
+            ),
+        )
+    } else if unmapped == 0 {
         (
             "complete",
             format!(
@@ -110,7 +121,10 @@ pub fn run_macro(
     summary.observed_over_free_flow = observed_over_free_flow(&res, &env_done);
     std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
     result::write_all(out, &summary, &coverage, &region, &env_done, scenario)?;
-    Ok(summary)
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
 }
 
 /// The coverage curve of a finished episode: every pass in time order (the starts at 0), a
@@ -164,5 +178,60 @@ fn observed_over_free_flow(res: &crate::env::EpisodeResult, env: &Env<'_>) -> f6
         observed / free
     } else {
         1.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Env;
+    use crate::error::Error;
+
+    /// Greedy for `left` decisions, then an error, as a policy that breaks mid-run.
+    struct Breaks {
+        inner: Box<dyn Policy>,
+        left: usize,
+    }
+
+    impl Policy for Breaks {
+        fn name(&self) -> &str {
+            "breaks"
+        }
+        fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+            self.inner.reset(env)
+        }
+        fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+            if self.left == 0 {
+                return Err(Error::Model {
+                    message: "the network failed".into(),
+                });
+            }
+            self.left -= 1;
+            self.inner.act(env, agent)
+        }
+    }
+
+    /// A policy that fails mid-run leaves a result folder that says `aborted`, with the passes
+    /// made so far in its routes and coverage, not nothing.
+    #[test]
+    fn a_policy_failing_mid_run_leaves_an_aborted_folder_with_what_was_mapped() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/bautzen.toml");
+        let sc = Scenario::load(&path).expect("bautzen scenario");
+        let mut policy = Breaks {
+            inner: sc.policy().expect("greedy"),
+            left: 15,
+        };
+        let dir = tempfile::tempdir().expect("tempdir");
+        let e = run_macro(&sc, TrafficKind::Macro, &mut policy, dir.path())
+            .expect_err("the policy fails");
+        assert!(e.to_string().contains("the network failed"), "{e}");
+        let text = std::fs::read_to_string(dir.path().join("summary.json")).expect("summary");
+        let s: serde_json::Value = serde_json::from_str(&text).expect("json");
+        assert_eq!(s["status"], "aborted");
+        assert!(s["statement"].as_str().is_some_and(|t| t.contains("the network failed")));
+        let coverage = s["coverage"].as_f64().expect("coverage");
+        assert!(coverage > 0.0 && coverage < 1.0, "{coverage}");
+        let routes = std::fs::read_to_string(dir.path().join("routes.csv")).expect("routes");
+        assert!(routes.lines().count() > 15, "{routes}");
     }
 }

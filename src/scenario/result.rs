@@ -247,31 +247,53 @@ pub fn vehicle_color(i: usize) -> RGBColor {
     crate::viz::map::distinct_color(i, 10)
 }
 
-/// The map of the routes: the region in light grey, each vehicle's driven segments in its colour.
+/// The map of the routes: the rest of the city in faint grey, the region in light grey, each
+/// vehicle's driven segments in its colour. Every segment is drawn a little to the right of its
+/// centre line, so the two directions of a street are two lines and two vehicles on the same
+/// street in opposite directions are both visible.
 pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpec {
     let p = &region.projection;
     let proj = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
         s.geometry.iter().map(|&q| p.project(q)).collect()
     };
+    let drawn: Vec<Vec<[f64; 2]>> = region.segments.iter().map(proj).collect();
+    let (lo, hi) = extent(drawn.iter().flatten());
+    // Three pixels of a 1400-pixel-wide map, in metres.
+    let offset = 3.0 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0) / 1400.0;
+    let right: Vec<Vec<[f64; 2]>> = drawn.iter().map(|l| offset_right(l, offset)).collect();
+    // The city around the region, within a fifth of its size beyond its edges.
+    let pad = [0.2 * (hi[0] - lo[0]), 0.2 * (hi[1] - lo[1])];
+    let near = |pts: &[[f64; 2]]| {
+        pts.iter().all(|q| {
+            (0..2).all(|k| q[k] >= lo[k] - pad[k] && q[k] <= hi[k] + pad[k])
+        })
+    };
     let mut lines: Vec<Line> = region
-        .segments
+        .outside
         .iter()
-        .map(|s| Line {
-            points: proj(s),
-            color: RGBColor(205, 205, 205),
-            width: 5,
+        .map(proj)
+        .filter(|pts| near(pts))
+        .map(|points| Line {
+            points,
+            color: RGBColor(232, 232, 232),
+            width: 2,
         })
         .collect();
+    lines.extend(right.iter().map(|points| Line {
+        points: points.clone(),
+        color: RGBColor(200, 200, 200),
+        width: 3,
+    }));
     let mut markers = Vec::new();
     let mut legend = Vec::new();
-    // Later vehicles are drawn thinner on top so that shared streets show both colours.
+    // Later vehicles are drawn thinner on top so that shared segments show both colours.
     for (i, r) in routes.iter().enumerate() {
         let width = (4u32).saturating_sub((i as u32).min(2)).max(2);
         let mut seen = std::collections::HashSet::new();
         for &v in r {
             if seen.insert(v) {
                 lines.push(Line {
-                    points: proj(&region.segments[v]),
+                    points: right[v].clone(),
                     color: vehicle_color(i),
                     width,
                 });
@@ -279,7 +301,7 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
         }
         if let Some(&s) = r.first() {
             markers.push(Marker {
-                at: p.project(region.segments[s].geometry[0]),
+                at: right[s][0],
                 color: vehicle_color(i),
                 radius: 6,
                 label: Some(format!("{i}")),
@@ -298,6 +320,40 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
         legend,
         width: 1400,
     }
+}
+
+/// The bounding box of some points: (lower left, upper right).
+fn extent<'a>(pts: impl Iterator<Item = &'a [f64; 2]>) -> ([f64; 2], [f64; 2]) {
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    for q in pts {
+        for k in 0..2 {
+            lo[k] = lo[k].min(q[k]);
+            hi[k] = hi[k].max(q[k]);
+        }
+    }
+    if lo[0] > hi[0] {
+        return ([0.0; 2], [1.0; 2]);
+    }
+    (lo, hi)
+}
+
+/// A polyline moved `d` metres to the right of its direction of travel (each vertex along the
+/// normal of the polyline around it).
+fn offset_right(pts: &[[f64; 2]], d: f64) -> Vec<[f64; 2]> {
+    let n = pts.len();
+    (0..n)
+        .map(|i| {
+            let a = pts[i.saturating_sub(1)];
+            let b = pts[(i + 1).min(n - 1)];
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len = dx.hypot(dy);
+            if len < 1e-9 {
+                return pts[i];
+            }
+            [pts[i][0] + d * dy / len, pts[i][1] - d * dx / len]
+        })
+        .collect()
 }
 
 /// Writes the summary JSON alone (also used mid-run).
@@ -345,4 +401,18 @@ pub fn write_all(
         s.teleports
     );
     map::render(&spec, &dir.join("map.png"), ImageFormat::Png)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::offset_right;
+
+    /// Eastbound is moved south, westbound north: the two directions of a street part.
+    #[test]
+    fn the_two_directions_of_a_street_part() {
+        let east = offset_right(&[[0.0, 0.0], [10.0, 0.0]], 2.0);
+        let west = offset_right(&[[10.0, 0.0], [0.0, 0.0]], 2.0);
+        assert_eq!(east, vec![[0.0, -2.0], [10.0, -2.0]]);
+        assert_eq!(west, vec![[10.0, 2.0], [0.0, 2.0]]);
+    }
 }
