@@ -23,6 +23,7 @@ pub mod scenario;
 pub mod seed;
 pub mod solver;
 pub mod sumo;
+pub mod sweep;
 pub mod traffic;
 pub mod train;
 pub mod viz;

@@ -7,6 +7,7 @@ mod graph;
 mod report;
 mod run;
 mod sumo;
+mod sweep;
 pub(crate) mod train;
 
 use clap::{Parser, Subcommand};
@@ -43,6 +44,11 @@ enum Command {
     Compare(run::CompareArgs),
     /// The paper's evaluation suite on the test city: report.md, report.html, JSON, plots.
     Report(report::ReportArgs),
+    /// A sweep file's grid of eval, run or train cells, on this machine or a Ray cluster.
+    Sweep(sweep::SweepArgs),
+    /// One attempt of one sweep cell (what `marvin sweep` runs in each cell's folder).
+    #[command(hide = true)]
+    SweepCell(sweep::SweepCellArgs),
 }
 
 /// Runs one parsed command line.
@@ -57,5 +63,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(a) => run::run(a),
         Command::Report(a) => report::run(a),
         Command::Compare(a) => run::compare(a),
+        Command::Sweep(a) => sweep::run(a),
+        Command::SweepCell(a) => sweep::cell(a),
     }
 }

@@ -299,7 +299,8 @@ impl Table {
 
     /// Per scenario and traffic model: the best baseline on the scenario's objective, and how
     /// each learned policy does against it, seed by seed (the same seed is the same starts,
-    /// passes and background traffic for every policy).
+    /// passes and background traffic for every policy). Only runs that completed are compared:
+    /// the cost of a run cut off by its time limit says nothing about the policy.
     pub fn verdicts(&self) -> Vec<Verdict> {
         let mut out = Vec::new();
         for s in self.scenarios() {
@@ -313,7 +314,7 @@ impl Table {
                     .iter()
                     .filter(|b| b.scenario == s && b.traffic == g.traffic && !learned(&b.policy));
                 let Some(best) = baselines
-                    .filter(|b| b.finished == b.seeds)
+                    .filter(|b| b.complete == b.seeds)
                     .min_by(|a, b| a.cost_h.mean.total_cmp(&b.cost_h.mean))
                 else {
                     continue;
@@ -333,7 +334,7 @@ impl Table {
                     best_baseline: best.policy.clone(),
                     difference_h: d,
                     relative: d.mean / best.cost_h.mean,
-                    wins: g.finished == g.seeds && d.mean <= 0.0,
+                    wins: g.complete == g.seeds && d.mean <= 0.0,
                 });
             }
         }
@@ -411,6 +412,27 @@ impl Table {
                     if v.wins { "yes" } else { "no" }
                 );
             }
+        }
+        let judged: Vec<(&str, TrafficKind)> = verdicts
+            .iter()
+            .map(|v| (v.scenario.as_str(), v.traffic))
+            .collect();
+        let mut unjudged: Vec<String> = Vec::new();
+        for g in &self.groups {
+            let key = format!("{} ({})", g.scenario, g.traffic);
+            if learned(&g.policy)
+                && !judged.contains(&(g.scenario.as_str(), g.traffic))
+                && !unjudged.contains(&key)
+            {
+                unjudged.push(key);
+            }
+        }
+        if !unjudged.is_empty() {
+            let _ = writeln!(
+                md,
+                "\nNot judged, no baseline completed every seed: {}.",
+                unjudged.join(", ")
+            );
         }
         let mvs = self.macro_vs_sumo();
         if !mvs.is_empty() {
@@ -542,6 +564,6 @@ pub struct Verdict {
     pub difference_h: Stat,
     /// The mean difference over the baseline's mean cost.
     pub relative: f64,
-    /// Every seed finished and the mean difference is not positive.
+    /// Every seed of the learned policy completed and the mean difference is not positive.
     pub wins: bool,
 }

@@ -218,7 +218,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/bautzen.toml");
         let sc = Scenario::load(&path).expect("bautzen scenario");
         let mut policy = Breaks {
-            inner: sc.policy().expect("greedy"),
+            inner: crate::policy::baseline("greedy", 0).expect("greedy"),
             left: 15,
         };
         let dir = tempfile::tempdir().expect("tempdir");
@@ -228,7 +228,9 @@ mod tests {
         let text = std::fs::read_to_string(dir.path().join("summary.json")).expect("summary");
         let s: serde_json::Value = serde_json::from_str(&text).expect("json");
         assert_eq!(s["status"], "aborted");
-        assert!(s["statement"].as_str().is_some_and(|t| t.contains("the network failed")));
+        assert!(s["statement"]
+            .as_str()
+            .is_some_and(|t| t.contains("the network failed")));
         let coverage = s["coverage"].as_f64().expect("coverage");
         assert!(coverage > 0.0 && coverage < 1.0, "{coverage}");
         let routes = std::fs::read_to_string(dir.path().join("routes.csv")).expect("routes");

@@ -303,13 +303,13 @@ pub struct OutputSpec {
     pub dir: Option<PathBuf>,
 }
 
-fn line_of(text: &str, offset: usize) -> usize {
+pub(crate) fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
 
 /// The 1-based line of the key at `path` (`["policy", "name"]`) in the TOML `text`, from the
 /// parser's spans; 0 where the key is not in the file (its value is the default).
-fn key_line(text: &str, path: &[&str]) -> usize {
+pub(crate) fn key_line(text: &str, path: &[&str]) -> usize {
     let Ok(doc) = toml_edit::ImDocument::parse(text) else {
         return 0;
     };

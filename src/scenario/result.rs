@@ -264,9 +264,8 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
     // The city around the region, within a fifth of its size beyond its edges.
     let pad = [0.2 * (hi[0] - lo[0]), 0.2 * (hi[1] - lo[1])];
     let near = |pts: &[[f64; 2]]| {
-        pts.iter().all(|q| {
-            (0..2).all(|k| q[k] >= lo[k] - pad[k] && q[k] <= hi[k] + pad[k])
-        })
+        pts.iter()
+            .all(|q| (0..2).all(|k| q[k] >= lo[k] - pad[k] && q[k] <= hi[k] + pad[k]))
     };
     let mut lines: Vec<Line> = region
         .outside

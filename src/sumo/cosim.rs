@@ -1074,7 +1074,7 @@ mod tests {
 
     const WARMUP_S: f64 = 20.0;
 
-    /// Runs the shipped Bautzen scenario (47 segments, 2 vehicles, greedy) against the fake,
+    /// Runs the shipped Bautzen scenario (47 segments, 2 vehicles) with greedy against the fake,
     /// with `edit` applied to the scenario; returns the run's result and the summary it wrote.
     fn run_fake(
         edit: impl FnOnce(&mut Scenario),
@@ -1100,7 +1100,7 @@ mod tests {
             demand: DemandReport::default(),
         };
         let fake = FakeSumo::new(edges, sc.traffic.step_s, 12.0, script);
-        let mut policy = sc.policy().expect("policy");
+        let mut policy = crate::policy::baseline("greedy", 0).expect("greedy");
         let res = co_simulate(fake, prepared, &sc, policy.as_mut(), &opts, Instant::now());
         let text = std::fs::read_to_string(dir.path().join("summary.json")).expect("summary");
         let json = serde_json::from_str(&text).expect("summary json");

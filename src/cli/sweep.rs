@@ -1,0 +1,247 @@
+//! `marvin sweep`: a sweep file's grid of eval, run or train cells on this machine or a Ray
+//! cluster; `marvin sweep-cell`: one attempt of one cell (what either engine runs).
+
+use anyhow::{bail, Context};
+use clap::{Args, ValueEnum};
+use marvin::sweep::{self, Cell, SweepFile};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Engine {
+    /// A process pool on this machine.
+    Local,
+    /// Every cell a Ray task, on whichever node Ray picks (driver: scripts/ray_sweep.py).
+    Ray,
+}
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    /// Sweep file (`sweeps/*.toml`).
+    file: PathBuf,
+    /// Where the cells run.
+    #[arg(long, value_enum, default_value = "local")]
+    engine: Engine,
+    /// Ray cluster to join (`ray start --head` prints it); without it a local cluster is started
+    /// and stopped.
+    #[arg(long)]
+    address: Option<String>,
+    /// Output folder: cells/<id>/ and results.{csv,json,md,png} (default runs/sweeps/<name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue a sweep whose folder already holds finished cells (they are never run again).
+    #[arg(long)]
+    resume: bool,
+    /// Cells at once (local engine).
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// CPUs of the local Ray cluster started without --address (default: all).
+    #[arg(long)]
+    ray_cpus: Option<usize>,
+    /// Copy the best cell's weights (`out/best.safetensors` of a train cell) to this file.
+    #[arg(long)]
+    copy_best: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct SweepCellArgs {
+    /// The cell's folder (holding cell.json).
+    dir: PathBuf,
+}
+
+pub fn cell(a: SweepCellArgs) -> anyhow::Result<()> {
+    let exe = std::env::current_exe().context("finding the marvin binary")?;
+    let d = sweep::run_cell(&exe, &a.dir)?;
+    println!(
+        "{} done (attempt {}, {:.1} s)",
+        d.cell.id, d.attempt, d.wall_s
+    );
+    Ok(())
+}
+
+pub fn run(a: SweepArgs) -> anyhow::Result<()> {
+    let sw = SweepFile::load(&a.file)?;
+    let name = a
+        .file
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "sweep".into());
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/sweeps").join(&name));
+    let cwd = std::env::current_dir().context("the current folder")?;
+    let out = if out.is_absolute() {
+        out
+    } else {
+        cwd.join(out)
+    };
+    let cells = sw.cells(&cwd);
+    let finished = cells
+        .iter()
+        .filter(|c| sweep::done(&c.dir(&out)).is_some())
+        .count();
+    if finished > 0 && !a.resume {
+        bail!(
+            "{}: {finished} of its {} cells already finished; --resume continues the sweep \
+             (finished cells are never run again), or choose another --out",
+            out.display(),
+            cells.len()
+        );
+    }
+    for c in &cells {
+        sweep::prepare_cell(c, &out)?;
+        // A retry after an earlier sweep gave up starts afresh.
+        let _ = std::fs::remove_file(c.dir(&out).join("failed.json"));
+    }
+    eprintln!(
+        "{}: {} cells ({finished} finished) with the {:?} engine; results in {}",
+        a.file.display(),
+        cells.len(),
+        a.engine,
+        out.display()
+    );
+    let exe = std::env::current_exe().context("finding the marvin binary")?;
+    let t0 = std::time::Instant::now();
+    match a.engine {
+        Engine::Local => local(&sw, &cells, &out, &exe, a.jobs)?,
+        Engine::Ray => ray(&sw, &cells, &out, &exe, a.address.as_deref(), a.ray_cpus)?,
+    }
+    let results = sweep::collect(&sw, &cells, &out);
+    results.write(&out)?;
+    print!("{}", results.markdown());
+    eprintln!(
+        "{} cells in {:.1} s; results in {}",
+        cells.len(),
+        t0.elapsed().as_secs_f64(),
+        out.join("results.md").display()
+    );
+    if let Some(best) = results.best() {
+        eprintln!(
+            "best: cell {} ({}{}) {} = {}",
+            best.cell,
+            best.axes
+                .iter()
+                .map(|(k, v)| format!("{k}={v}"))
+                .collect::<Vec<_>>()
+                .join(" "),
+            best.method
+                .as_deref()
+                .map(|m| format!(" method={m}"))
+                .unwrap_or_default(),
+            results.metric,
+            best.value
+        );
+        if let Some(dest) = &a.copy_best {
+            let src = out
+                .join("cells")
+                .join(&best.cell)
+                .join("out/best.safetensors");
+            std::fs::copy(&src, dest)
+                .with_context(|| format!("copying {} to {}", src.display(), dest.display()))?;
+            eprintln!("copied {} to {}", src.display(), dest.display());
+        }
+    }
+    if !results.failed.is_empty() {
+        bail!("{} cell(s) failed (see results.md)", results.failed.len());
+    }
+    Ok(())
+}
+
+/// The local engine: `marvin sweep-cell` processes, `jobs` at a time, each failed cell retried
+/// up to the sweep's limit; the results are rewritten as cells finish.
+fn local(
+    sw: &SweepFile,
+    cells: &[Cell],
+    out: &Path,
+    exe: &Path,
+    jobs: usize,
+) -> anyhow::Result<()> {
+    let mut attempts = vec![0u32; cells.len()];
+    let mut todo: Vec<usize> = (0..cells.len())
+        .filter(|&i| sweep::done(&cells[i].dir(out)).is_none())
+        .collect();
+    while !todo.is_empty() {
+        let commands = todo
+            .iter()
+            .map(|&i| {
+                let mut c = Command::new(exe);
+                c.arg("sweep-cell").arg(cells[i].dir(out));
+                c
+            })
+            .collect();
+        let mut again = Vec::new();
+        marvin::process::pool(commands, jobs, |k, res| {
+            let i = todo[k];
+            attempts[i] += 1;
+            let why = match res {
+                Ok(o) if o.status.success() => None,
+                Ok(o) => Some(marvin::process::stderr_tail(&o, 3)),
+                Err(e) => Some(format!("cannot start: {e}")),
+            };
+            match why {
+                None => {
+                    let _ = sweep::collect(sw, cells, out).write(out);
+                }
+                Some(w) if attempts[i] <= sw.resources.retries => {
+                    eprintln!("cell {} failed ({w}); retrying", cells[i].id);
+                    again.push(i);
+                }
+                Some(w) => {
+                    eprintln!(
+                        "cell {} failed after {} attempts: {w}",
+                        cells[i].id, attempts[i]
+                    );
+                    let _ = sweep::record_failure(&cells[i], out, attempts[i], &w);
+                }
+            }
+        });
+        todo = again;
+    }
+    Ok(())
+}
+
+/// The Ray engine: writes the plan and runs the project's driver in the venv's Python.
+fn ray(
+    sw: &SweepFile,
+    cells: &[Cell],
+    out: &Path,
+    exe: &Path,
+    address: Option<&str>,
+    cpus: Option<usize>,
+) -> anyhow::Result<()> {
+    let root = marvin::sumo::project_root();
+    let python = marvin::sumo::venv_path(&root).join("bin/python");
+    let driver = root.join("scripts/ray_sweep.py");
+    if !python.is_file() {
+        bail!(
+            "{} is missing: run scripts/setup-sumo.sh (it installs Ray into the venv)",
+            python.display()
+        );
+    }
+    let plan = serde_json::json!({
+        "exe": exe,
+        "num_cpus": sw.resources.num_cpus,
+        "num_gpus": sw.resources.num_gpus,
+        "retries": sw.resources.retries,
+        "local_cpus": cpus,
+        "cells": cells.iter().map(|c| serde_json::json!({
+            "id": c.id,
+            "dir": c.dir(out),
+        })).collect::<Vec<_>>(),
+    });
+    let plan_path = out.join("plan.json");
+    marvin::fsutil::write_atomic(&plan_path, serde_json::to_string_pretty(&plan)?.as_bytes())?;
+    let mut cmd = Command::new(&python);
+    cmd.arg(&driver).arg(&plan_path);
+    if let Some(a) = address {
+        cmd.arg("--address").arg(a);
+    }
+    let status = cmd
+        .status()
+        .with_context(|| format!("running {}", driver.display()))?;
+    if !status.success() {
+        bail!("the Ray driver {} failed ({status})", driver.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,663 @@
+//! `marvin sweep`: a grid of `marvin eval`, `marvin run` or `marvin train` commands from one
+//! sweep file, each cell a process of its own with its own folder, run on this machine
+//! (`--engine local`, a process pool) or as Ray tasks on a cluster (`--engine ray`, the driver
+//! `scripts/ray_sweep.py`).
+//!
+//! A sweep file names the kind, the options every cell shares (`[fixed]`), the axes whose
+//! product is the grid (`[axes]`, lists), the metric to rank by and the resources a cell needs:
+//!
+//! ```toml
+//! kind = "eval"
+//! metric = "mean_cost_h"
+//! [resources]
+//! num_cpus = 1
+//! retries = 2
+//! [fixed]
+//! dataset = "data/default"
+//! episodes = 100
+//! [axes]
+//! seed = [1, 2, 3]
+//! methods = ["greedy", "replan"]
+//! ```
+//!
+//! Whatever the engine, a cell is one `marvin sweep-cell DIR/cells/<id>` process ([`run_cell`]):
+//! it runs the cell's command as its child (logs in the cell folder), reads the metrics the
+//! command wrote, and writes `done.json` last, atomically — the cell's complete marker. A cell
+//! with that marker is never run again, so nothing a finished cell wrote is overwritten; a cell
+//! whose process dies (killed, node lost) has none, and is retried or, once the retries are
+//! spent, recorded in `failed.json` with the tail of its stderr. The id is a stable hash of the
+//! cell's kind and options, so the same cell has the same folder in every sweep that holds it.
+
+use crate::error::{Error, Result};
+use crate::fsutil::write_atomic;
+use crate::viz::chart::{Chart, Curve};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// What the cells run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// `marvin eval`: one row per method of the cell.
+    Eval,
+    /// `marvin run SCENARIO`: the scenario is the option `scenario`.
+    Run,
+    /// `marvin train`: the cell's best validation point.
+    Train,
+}
+
+impl Kind {
+    fn name(self) -> &'static str {
+        match self {
+            Kind::Eval => "eval",
+            Kind::Run => "run",
+            Kind::Train => "train",
+        }
+    }
+}
+
+/// What a cell needs of a node.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Resources {
+    /// CPUs a cell occupies (Ray's `num_cpus`).
+    #[serde(default = "one")]
+    pub num_cpus: f64,
+    /// GPUs a cell occupies (Ray's `num_gpus`).
+    #[serde(default)]
+    pub num_gpus: f64,
+    /// Times a failed cell is run again before it is recorded as failed.
+    #[serde(default = "two")]
+    pub retries: u32,
+}
+
+fn one() -> f64 {
+    1.0
+}
+fn two() -> u32 {
+    2
+}
+
+impl Default for Resources {
+    fn default() -> Self {
+        Resources {
+            num_cpus: 1.0,
+            num_gpus: 0.0,
+            retries: 2,
+        }
+    }
+}
+
+/// A parsed sweep file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    /// What every cell runs.
+    pub kind: Kind,
+    /// The metric results are ranked by (a key of the cell's metrics).
+    pub metric: String,
+    /// Rank the largest metric first (default: the smallest, as for costs).
+    #[serde(default)]
+    pub maximize: bool,
+    /// What a cell needs.
+    #[serde(default)]
+    pub resources: Resources,
+    /// Options of every cell (`key = value` becomes `--key value`; `true` a bare flag; a list is
+    /// joined with commas).
+    #[serde(default)]
+    pub fixed: BTreeMap<String, toml::Value>,
+    /// Options that vary: the grid is the product of these lists. A value may be a table of
+    /// options that go together (`setting = [{ max_size = 25, agents = 2 }, ...]`).
+    #[serde(default)]
+    pub axes: BTreeMap<String, Vec<toml::Value>>,
+}
+
+/// The stored description of one cell (`cell.json` in its folder).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// Stable hash of the kind and the options.
+    pub id: String,
+    /// What it runs.
+    pub kind: Kind,
+    /// Its options, fixed and varied, as text.
+    pub options: BTreeMap<String, String>,
+    /// The values of the sweep's axes for this cell (the columns of the results).
+    pub axes: BTreeMap<String, String>,
+    /// Folder the paths of the options are relative to (the sweep file's working directory).
+    pub cwd: PathBuf,
+}
+
+fn text(v: &toml::Value) -> String {
+    match v {
+        toml::Value::String(s) => s.clone(),
+        toml::Value::Array(a) => a.iter().map(text).collect::<Vec<_>>().join(","),
+        toml::Value::Table(t) => t
+            .iter()
+            .map(|(k, v)| format!("{k}={}", text(v)))
+            .collect::<Vec<_>>()
+            .join(" "),
+        other => other.to_string(),
+    }
+}
+
+/// The options one axis value sets: itself under the axis's name, or, for a table (settings
+/// that go together, such as `{ max_size = 100, agents = 5 }`), each of its entries.
+fn options_of(axis: &str, v: &toml::Value) -> Vec<(String, String)> {
+    match v {
+        toml::Value::Table(t) => t.iter().map(|(k, v)| (k.clone(), text(v))).collect(),
+        _ => vec![(axis.to_string(), text(v))],
+    }
+}
+
+impl SweepFile {
+    /// Reads a sweep file; errors name the file, the key and its line.
+    pub fn load(path: &Path) -> Result<SweepFile> {
+        let text = crate::fsutil::read_input_text(path)?;
+        let bad = |key: &str, message: String| Error::Scenario {
+            path: path.to_path_buf(),
+            line: crate::scenario::key_line(&text, &key.split('.').collect::<Vec<_>>()),
+            message: format!("{key}: {message}"),
+        };
+        let s: SweepFile = toml::from_str(&text).map_err(|e| Error::Scenario {
+            path: path.to_path_buf(),
+            line: e
+                .span()
+                .map(|r| crate::scenario::line_of(&text, r.start))
+                .unwrap_or(0),
+            message: e.message().trim().to_string(),
+        })?;
+        for (k, v) in &s.axes {
+            if v.is_empty() {
+                return Err(bad(
+                    &format!("axes.{k}"),
+                    "an axis needs at least one value".into(),
+                ));
+            }
+            if s.fixed.contains_key(k) {
+                return Err(bad(&format!("axes.{k}"), "is also in [fixed]".into()));
+            }
+        }
+        for k in s.fixed.keys().chain(s.axes.keys()) {
+            if ["out", "json", "quiet"].contains(&k.as_str()) {
+                return Err(bad(
+                    k,
+                    "is set by the sweep itself (each cell's own folder)".into(),
+                ));
+            }
+        }
+        if s.kind == Kind::Run
+            && !s.fixed.contains_key("scenario")
+            && !s.axes.contains_key("scenario")
+        {
+            return Err(bad(
+                "kind",
+                "a `run` sweep needs the option `scenario`".into(),
+            ));
+        }
+        let cells: usize = s.axes.values().map(Vec::len).product();
+        if cells > MAX_CELLS {
+            return Err(bad("axes", format!("{cells} cells; at most {MAX_CELLS}")));
+        }
+        if !(s.resources.num_cpus > 0.0 && s.resources.num_gpus >= 0.0) {
+            return Err(bad(
+                "resources",
+                "num_cpus must be positive, num_gpus not negative".into(),
+            ));
+        }
+        Ok(s)
+    }
+
+    /// Every cell of the grid, in the order of the axes (the last varies fastest).
+    pub fn cells(&self, cwd: &Path) -> Vec<Cell> {
+        let axes: Vec<(&String, &Vec<toml::Value>)> = self.axes.iter().collect();
+        let total: usize = axes.iter().map(|(_, v)| v.len()).product();
+        (0..total)
+            .map(|mut k| {
+                let mut chosen = BTreeMap::new();
+                let mut options: BTreeMap<String, String> = self
+                    .fixed
+                    .iter()
+                    .map(|(k, v)| (k.clone(), text(v)))
+                    .collect();
+                for (name, values) in axes.iter().rev() {
+                    let v = &values[k % values.len()];
+                    chosen.insert((*name).clone(), text(v));
+                    options.extend(options_of(name, v));
+                    k /= values.len();
+                }
+                Cell {
+                    id: cell_id(self.kind, &options),
+                    kind: self.kind,
+                    options,
+                    axes: chosen,
+                    cwd: cwd.to_path_buf(),
+                }
+            })
+            .collect()
+    }
+}
+
+/// Largest grid a sweep file may ask for.
+pub const MAX_CELLS: usize = 100_000;
+
+/// The stable id of a cell: FNV-1a of its kind and options, as 16 hex digits.
+pub fn cell_id(kind: Kind, options: &BTreeMap<String, String>) -> String {
+    let mut key = kind.name().to_string();
+    for (k, v) in options {
+        let _ = write!(key, "\u{1f}{k}\u{1e}{v}");
+    }
+    format!("{:016x}", crate::dataset::fnv1a(key.bytes()))
+}
+
+impl Cell {
+    /// The cell's folder in a sweep's output folder.
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join("cells").join(&self.id)
+    }
+
+    /// The `marvin` arguments of the cell's command, its output going to `dir/out`.
+    pub fn command_args(&self, dir: &Path) -> Vec<String> {
+        let mut a = vec![self.kind.name().to_string()];
+        if self.kind == Kind::Run {
+            if let Some(s) = self.options.get("scenario") {
+                a.push(s.clone());
+            }
+        }
+        for (k, v) in &self.options {
+            if self.kind == Kind::Run && k == "scenario" {
+                continue;
+            }
+            let flag = format!("--{}", k.replace('_', "-"));
+            match v.as_str() {
+                "true" => a.push(flag),
+                "false" => {}
+                _ => {
+                    a.push(flag);
+                    a.push(v.clone());
+                }
+            }
+        }
+        let out = dir.join("out");
+        match self.kind {
+            Kind::Eval => {
+                a.push("--json".into());
+                a.push(out.join("eval.json").display().to_string());
+            }
+            Kind::Run => {
+                a.push("--out".into());
+                a.push(out.display().to_string());
+                a.push("--quiet".into());
+            }
+            Kind::Train => {
+                a.push("--out".into());
+                a.push(out.display().to_string());
+            }
+        }
+        a
+    }
+}
+
+/// The complete marker of a cell: what it measured, written last.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Done {
+    /// The cell.
+    pub cell: Cell,
+    /// One row of metrics per result the cell produced (an eval cell: one per method).
+    pub rows: Vec<BTreeMap<String, Value>>,
+    /// Wall time of the command, s.
+    pub wall_s: f64,
+    /// Which attempt finished it (1 = the first).
+    pub attempt: u32,
+}
+
+/// A cell given up after its retries.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Failed {
+    /// The cell.
+    pub cell: Cell,
+    /// Attempts made.
+    pub attempts: u32,
+    /// What the last attempt printed last on stderr.
+    pub stderr_tail: String,
+}
+
+/// Writes a cell's description into its folder, so that `marvin sweep-cell DIR` needs nothing
+/// else; a finished cell is left alone.
+pub fn prepare_cell(cell: &Cell, out: &Path) -> Result<PathBuf> {
+    let dir = cell.dir(out);
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    if !dir.join("done.json").exists() {
+        write_json(&dir.join("cell.json"), cell)?;
+    }
+    Ok(dir)
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
+    let json = serde_json::to_vec_pretty(v).map_err(|e| Error::Json {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    write_atomic(path, &json)
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| Error::Json {
+        path: path.to_path_buf(),
+        source: e,
+    })
+}
+
+/// The cell's complete marker, if it finished.
+pub fn done(dir: &Path) -> Option<Done> {
+    read_json(&dir.join("done.json")).ok()
+}
+
+/// One attempt of a cell (the body of `marvin sweep-cell DIR`): runs its command with `exe` as
+/// a child (stdout and stderr into the folder, the child's pid in `attempt.pid` while it runs),
+/// reads its metrics and writes `done.json`. A cell already done is not run again.
+pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
+    if let Some(d) = done(dir) {
+        return Ok(d);
+    }
+    let cell: Cell = read_json(&dir.join("cell.json"))?;
+    let attempt = next_attempt(dir);
+    let log = |name: &str| -> Result<std::fs::File> {
+        let p = dir.join(format!("{name}-{attempt}.log"));
+        std::fs::File::create(&p).map_err(|e| Error::io(&p, e))
+    };
+    let t0 = std::time::Instant::now();
+    // A killed attempt may have left a partial output: each attempt starts from a clean folder.
+    let _ = std::fs::remove_dir_all(dir.join("out"));
+    std::fs::create_dir_all(dir.join("out")).map_err(|e| Error::io(dir, e))?;
+    let mut child = std::process::Command::new(exe)
+        .args(cell.command_args(dir))
+        .current_dir(&cell.cwd)
+        .stdin(std::process::Stdio::null())
+        .stdout(log("stdout")?)
+        .stderr(log("stderr")?)
+        .spawn()
+        .map_err(|e| Error::io(exe, e))?;
+    write_atomic(&dir.join("attempt.pid"), child.id().to_string().as_bytes())?;
+    let status = child.wait().map_err(|e| Error::io(exe, e))?;
+    let _ = std::fs::remove_file(dir.join("attempt.pid"));
+    if !status.success() {
+        let tail =
+            std::fs::read_to_string(dir.join(format!("stderr-{attempt}.log"))).unwrap_or_default();
+        let lines: Vec<&str> = tail.lines().filter(|l| !l.trim().is_empty()).collect();
+        return Err(Error::Invalid(format!(
+            "cell {} attempt {attempt}: marvin {} exited with {status}: {}",
+            cell.id,
+            cell.kind.name(),
+            lines[lines.len().saturating_sub(3)..].join(" | ")
+        )));
+    }
+    let d = Done {
+        rows: metrics(&cell, &dir.join("out"))?,
+        wall_s: t0.elapsed().as_secs_f64(),
+        attempt,
+        cell,
+    };
+    write_json(&dir.join("done.json"), &d)?;
+    Ok(d)
+}
+
+/// Attempts are numbered by the logs already in the folder.
+fn next_attempt(dir: &Path) -> u32 {
+    (1..)
+        .find(|k| !dir.join(format!("stderr-{k}.log")).exists())
+        .unwrap_or(1)
+}
+
+/// The metric rows a finished command left in `out`.
+fn metrics(cell: &Cell, out: &Path) -> Result<Vec<BTreeMap<String, Value>>> {
+    let object = |v: Value| -> BTreeMap<String, Value> {
+        match v {
+            Value::Object(m) => m
+                .into_iter()
+                .filter(|(_, x)| x.is_number() || x.is_string() || x.is_boolean())
+                .collect(),
+            _ => BTreeMap::new(),
+        }
+    };
+    match cell.kind {
+        Kind::Eval => {
+            let v: Value = read_json(&out.join("eval.json"))?;
+            let rows = v["methods"].as_array().cloned().unwrap_or_default();
+            Ok(rows
+                .into_iter()
+                .map(|r| {
+                    let mut m = object(r);
+                    if let Some(name) = m.remove("name") {
+                        m.insert("method".into(), name);
+                    }
+                    m
+                })
+                .collect())
+        }
+        Kind::Run => {
+            let v: Value = read_json(&out.join("summary.json"))?;
+            Ok(vec![object(v)])
+        }
+        Kind::Train => Ok(vec![best_validation(&out.join("metrics.csv"))?]),
+    }
+}
+
+/// The row of a training run's `metrics.csv` with the lowest validation cost (the last row if
+/// it never validated).
+pub fn best_validation(path: &Path) -> Result<BTreeMap<String, Value>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let mut best: Option<(f64, BTreeMap<String, Value>)> = None;
+    for line in lines {
+        let mut row = BTreeMap::new();
+        for (k, v) in header.iter().zip(line.split(',')) {
+            let value = v
+                .parse::<f64>()
+                .ok()
+                .and_then(|x| serde_json::Number::from_f64(x).map(Value::Number))
+                .unwrap_or_else(|| Value::String(v.to_string()));
+            row.insert((*k).to_string(), value);
+        }
+        let val = row
+            .get("val_cost_h")
+            .and_then(Value::as_f64)
+            .unwrap_or(f64::INFINITY);
+        if best.as_ref().is_none_or(|(b, _)| val <= *b) {
+            best = Some((val, row));
+        }
+    }
+    best.map(|(_, r)| r)
+        .ok_or_else(|| Error::Invalid(format!("{}: no rows", path.display())))
+}
+
+/// A sweep's results as they stand: finished rows, failed cells, cells still to run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Results {
+    /// The sweep's metric.
+    pub metric: String,
+    /// Largest first.
+    pub maximize: bool,
+    /// The axes (result columns).
+    pub axes: Vec<String>,
+    /// One row per result of a finished cell, best first.
+    pub rows: Vec<ResultRow>,
+    /// Cells given up.
+    pub failed: Vec<Failed>,
+    /// Cells neither finished nor failed.
+    pub pending: usize,
+}
+
+/// One result of a finished cell.
+#[derive(Debug, Clone, Serialize)]
+pub struct ResultRow {
+    /// Cell id.
+    pub cell: String,
+    /// The cell's axis values.
+    pub axes: BTreeMap<String, String>,
+    /// The eval method, for eval cells.
+    pub method: Option<String>,
+    /// The sweep's metric.
+    pub value: f64,
+    /// Every metric of the row.
+    pub metrics: BTreeMap<String, Value>,
+}
+
+/// Reads every cell's folder.
+pub fn collect(sweep: &SweepFile, cells: &[Cell], out: &Path) -> Results {
+    let mut rows = Vec::new();
+    let mut failed = Vec::new();
+    let mut pending = 0;
+    for c in cells {
+        let dir = c.dir(out);
+        if let Some(d) = done(&dir) {
+            for m in d.rows {
+                rows.push(ResultRow {
+                    cell: c.id.clone(),
+                    axes: c.axes.clone(),
+                    method: m.get("method").and_then(Value::as_str).map(str::to_string),
+                    value: m
+                        .get(&sweep.metric)
+                        .and_then(Value::as_f64)
+                        .unwrap_or(f64::NAN),
+                    metrics: m,
+                });
+            }
+        } else if let Ok(f) = read_json::<Failed>(&dir.join("failed.json")) {
+            failed.push(f);
+        } else {
+            pending += 1;
+        }
+    }
+    let sign = if sweep.maximize { -1.0 } else { 1.0 };
+    rows.sort_by(|a, b| {
+        let (x, y) = (sign * a.value, sign * b.value);
+        x.is_nan()
+            .cmp(&y.is_nan())
+            .then(x.total_cmp(&y))
+            .then(a.cell.cmp(&b.cell))
+            .then(a.method.cmp(&b.method))
+    });
+    Results {
+        metric: sweep.metric.clone(),
+        maximize: sweep.maximize,
+        axes: sweep.axes.keys().cloned().collect(),
+        rows,
+        failed,
+        pending,
+    }
+}
+
+/// Records a cell given up after its retries.
+pub fn record_failure(cell: &Cell, out: &Path, attempts: u32, stderr_tail: &str) -> Result<()> {
+    let f = Failed {
+        cell: cell.clone(),
+        attempts,
+        stderr_tail: stderr_tail.to_string(),
+    };
+    write_json(&cell.dir(out).join("failed.json"), &f)
+}
+
+impl Results {
+    /// The best row (the first after sorting), if any finished.
+    pub fn best(&self) -> Option<&ResultRow> {
+        self.rows.first().filter(|r| r.value.is_finite())
+    }
+
+    /// `results.csv`: axes, method, the metric; identical for the same cells whatever engine
+    /// ran them (no timings).
+    pub fn csv(&self) -> String {
+        let mut csv = format!("cell,{},method,{}\n", self.axes.join(","), self.metric);
+        for r in &self.rows {
+            let axes: Vec<&str> = self
+                .axes
+                .iter()
+                .map(|a| r.axes.get(a).map_or("", String::as_str))
+                .collect();
+            let _ = writeln!(
+                csv,
+                "{},{},{},{}",
+                r.cell,
+                axes.join(","),
+                r.method.as_deref().unwrap_or(""),
+                r.value
+            );
+        }
+        csv
+    }
+
+    /// `results.md`.
+    pub fn markdown(&self) -> String {
+        let mut md = format!(
+            "{} results ({} first), {} failed, {} pending.\n\n| rank | cell | {} | method | {} |\n|---:|---|{}---|---:|\n",
+            self.rows.len(),
+            if self.maximize { "largest" } else { "smallest" },
+            self.failed.len(),
+            self.pending,
+            self.axes.join(" | "),
+            self.metric,
+            "---|".repeat(self.axes.len()),
+        );
+        for (i, r) in self.rows.iter().enumerate() {
+            let axes: Vec<&str> = self
+                .axes
+                .iter()
+                .map(|a| r.axes.get(a).map_or("", String::as_str))
+                .collect();
+            let _ = writeln!(
+                md,
+                "| {} | `{}` | {} | {} | {:.6} |",
+                i + 1,
+                r.cell,
+                axes.join(" | "),
+                r.method.as_deref().unwrap_or(""),
+                r.value
+            );
+        }
+        for f in &self.failed {
+            let _ = writeln!(
+                md,
+                "\nFailed: `{}` after {} attempts: {}",
+                f.cell.id,
+                f.attempts,
+                f.stderr_tail.replace('\n', " ")
+            );
+        }
+        md
+    }
+
+    /// The metric of every row in rank order.
+    pub fn chart(&self) -> Chart {
+        let pts = self
+            .rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| ((i + 1) as f64, r.value))
+            .collect();
+        Chart {
+            dots_only: true,
+            ..Chart::new(
+                &format!("{} by rank", self.metric),
+                "rank",
+                &self.metric,
+                vec![Curve::new(self.metric.clone(), pts)],
+            )
+        }
+    }
+
+    /// Writes `results.{csv,json,md,png}` into `out`.
+    pub fn write(&self, out: &Path) -> Result<()> {
+        write_atomic(&out.join("results.csv"), self.csv().as_bytes())?;
+        write_atomic(&out.join("results.md"), self.markdown().as_bytes())?;
+        write_json(&out.join("results.json"), self)?;
+        if !self.rows.is_empty() {
+            self.chart()
+                .write_png(&out.join("results.png"), (900, 500))?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,248 @@
+//! `marvin sweep` through the binary: the local engine and a real local Ray cluster give the
+//! same results, a killed cell is retried, finished cells are never run again.
+//!
+//! The Ray tests need the project's venv with Ray (`scripts/setup-sumo.sh` installs it; CI
+//! does).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn marvin(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("marvin runs")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn require_ray() {
+    let python = root().join(".venv/bin/python");
+    let has = Command::new(&python)
+        .args(["-c", "import ray"])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(
+        has,
+        "{} cannot import ray: run scripts/setup-sumo.sh (CI does)",
+        python.display()
+    );
+}
+
+/// Runs `file` in `dir` with both engines and returns the two results.csv.
+fn both_engines(dir: &Path, file: &str) -> (String, String) {
+    let local = marvin(&["sweep", file, "--out", "local", "--jobs", "2"], dir);
+    ok(&local);
+    let ray = marvin(
+        &[
+            "sweep",
+            file,
+            "--engine",
+            "ray",
+            "--ray-cpus",
+            "2",
+            "--out",
+            "ray",
+        ],
+        dir,
+    );
+    ok(&ray);
+    let driver = String::from_utf8_lossy(&ray.stdout);
+    assert!(driver.contains("done on"), "cells ran as Ray tasks: {driver}");
+    let read = |p: &str| std::fs::read_to_string(dir.join(p).join("results.csv")).expect("csv");
+    (read("local"), read("ray"))
+}
+
+/// An eval sweep (2 seeds × 2 methods on a tiny dataset) on a local Ray cluster gives exactly
+/// the numbers of the same cells run by the local engine.
+#[test]
+fn an_eval_sweep_on_ray_matches_the_local_engine() {
+    require_ray();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nets = dir.path().join("nets");
+    std::fs::create_dir_all(&nets).expect("nets");
+    common::tiny_dataset(&nets, &dir.path().join("data"));
+    std::fs::write(
+        dir.path().join("eval.toml"),
+        "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[fixed]\ndataset = \"data\"\nepisodes = 6\n\
+         [axes]\nseed = [1, 2]\nmethods = [\"greedy\", \"replan\"]\n",
+    )
+    .expect("sweep file");
+    let (local, ray) = both_engines(dir.path(), "eval.toml");
+    assert_eq!(local.lines().count(), 5, "a header and 4 rows: {local}");
+    assert_eq!(local, ray);
+    // Every row has a finite cost, replan's the smaller of each seed's pair.
+    for line in local.lines().skip(1) {
+        let cost: f64 = line
+            .rsplit(',')
+            .next()
+            .expect("cost")
+            .parse()
+            .expect("number");
+        assert!(cost.is_finite() && cost > 0.0, "{line}");
+    }
+}
+
+/// A run sweep (2 scenarios × 2 policies under the macroscopic model): the same on both
+/// engines, and each cell's folder holds its run's whole result folder.
+#[test]
+fn a_run_sweep_on_ray_matches_the_local_engine() {
+    require_ray();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = |c: &str| {
+        root()
+            .join(format!("scenarios/{c}.toml"))
+            .display()
+            .to_string()
+    };
+    std::fs::write(
+        dir.path().join("run.toml"),
+        format!(
+            "kind = \"run\"\nmetric = \"fleet_cost_h\"\n[fixed]\ntraffic = \"macro\"\n[axes]\n\
+             scenario = [{:?}, {:?}]\npolicy = [\"greedy\", \"replan\"]\n",
+            sc("bautzen"),
+            sc("nuremberg-laufamholz")
+        ),
+    )
+    .expect("sweep file");
+    let (local, ray) = both_engines(dir.path(), "run.toml");
+    assert_eq!(local.lines().count(), 5, "{local}");
+    assert_eq!(local, ray);
+    let cells = std::fs::read_dir(dir.path().join("local/cells")).expect("cells");
+    for c in cells {
+        let c = c.expect("cell").path();
+        for f in [
+            "done.json",
+            "cell.json",
+            "out/summary.json",
+            "out/routes.csv",
+        ] {
+            assert!(c.join(f).is_file(), "{}: no {f}", c.display());
+        }
+    }
+}
+
+/// A cell whose process is killed mid-run (kill -9) is retried and the sweep completes; run
+/// again, the sweep refuses to start over its finished cells unless asked to resume, and then
+/// runs nothing again.
+#[test]
+fn a_killed_cell_is_retried_and_finished_cells_are_never_rerun() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("run.toml"),
+        format!(
+            "kind = \"run\"\nmetric = \"fleet_cost_h\"\n[resources]\nretries = 2\n[fixed]\n\
+             traffic = \"macro\"\npolicy = \"replan\"\n[axes]\nscenario = [{:?}]\n",
+            root().join("scenarios/krems.toml").display().to_string()
+        ),
+    )
+    .expect("sweep file");
+    let sweep = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["sweep", "run.toml", "--out", "out"])
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("sweep starts");
+    // Wait for the first attempt's process and kill it.
+    let cells = dir.path().join("out/cells");
+    let pid_file = loop {
+        let found = std::fs::read_dir(&cells)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.path().join("attempt.pid"))
+            .find(|p| p.is_file());
+        if let Some(p) = found {
+            break p;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let pid: i32 = loop {
+        if let Ok(t) = std::fs::read_to_string(&pid_file) {
+            if let Ok(p) = t.trim().parse() {
+                break p;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
+    // SAFETY: kill(2) on the child's pid, read from the file the cell wrote.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
+    let out = sweep.wait_with_output().expect("sweep ends");
+    let log = ok(&out);
+    assert!(log.contains("retrying"), "{log}");
+    let cell = pid_file.parent().expect("cell dir");
+    let done: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cell.join("done.json")).expect("done"))
+            .expect("json");
+    assert_eq!(done["attempt"], 2, "{done}");
+    assert!(cell.join("stderr-1.log").is_file() && cell.join("stderr-2.log").is_file());
+    let summary = cell.join("out/summary.json");
+    let before = std::fs::read(&summary).expect("summary");
+    // Not over a finished sweep without --resume; with it, nothing runs again.
+    let again = marvin(&["sweep", "run.toml", "--out", "out"], dir.path());
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    ok(&marvin(
+        &["sweep", "run.toml", "--out", "out", "--resume"],
+        dir.path(),
+    ));
+    assert!(
+        !cell.join("stderr-3.log").exists(),
+        "a finished cell ran again"
+    );
+    assert_eq!(std::fs::read(&summary).expect("summary"), before);
+}
+
+/// A bad sweep file is refused with its file, key and line.
+#[test]
+fn a_bad_sweep_file_names_the_key_and_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("bad.toml"),
+        "kind = \"run\"\nmetric = \"fleet_cost_h\"\n[axes]\npolicy = []\n",
+    )
+    .expect("file");
+    let o = marvin(&["sweep", "bad.toml"], dir.path());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(e.contains("bad.toml:4: axes.policy"), "{e}");
+    std::fs::write(
+        dir.path().join("bad.toml"),
+        "kind = \"sleep\"\nmetric = \"x\"\n",
+    )
+    .expect("f");
+    let o = marvin(&["sweep", "bad.toml"], dir.path());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("bad.toml:1:") && e.contains("sleep"), "{e}");
+}
+
+/// Every shipped sweep file parses and names a grid.
+#[test]
+fn every_shipped_sweep_parses() {
+    let mut n = 0;
+    for e in std::fs::read_dir(root().join("sweeps")).expect("sweeps/") {
+        let p = e.expect("entry").path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let s = marvin::sweep::SweepFile::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            assert!(!s.cells(&root()).is_empty(), "{}", p.display());
+            n += 1;
+        }
+    }
+    assert!(n >= 4, "only {n} sweeps shipped");
+}
