@@ -63,7 +63,10 @@ fn both_engines(dir: &Path, file: &str) -> (String, String) {
     );
     ok(&ray);
     let driver = String::from_utf8_lossy(&ray.stdout);
-    assert!(driver.contains("done on"), "cells ran as Ray tasks: {driver}");
+    assert!(
+        driver.contains("done on"),
+        "cells ran as Ray tasks: {driver}"
+    );
     let read = |p: &str| std::fs::read_to_string(dir.join(p).join("results.csv")).expect("csv");
     (read("local"), read("ray"))
 }

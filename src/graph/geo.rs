@@ -31,26 +31,32 @@ pub struct Projection {
     pub lat0: f64,
 }
 
+/// The bounding box of some points, (lower left, upper right); `None` for no points. Degrees or
+/// metres alike: every picture and projection takes its box from here.
+pub fn bbox<'a>(points: impl IntoIterator<Item = &'a [f64; 2]>) -> Option<([f64; 2], [f64; 2])> {
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    for p in points {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    lo[0].is_finite().then_some((lo, hi))
+}
+
 impl Projection {
     /// Projection centred on the middle of a set of (lon, lat) points.
     pub fn centred_on<'a>(points: impl IntoIterator<Item = &'a [f64; 2]>) -> Self {
-        let mut lo = [f64::INFINITY; 2];
-        let mut hi = [f64::NEG_INFINITY; 2];
-        for p in points {
-            for k in 0..2 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        if !lo[0].is_finite() {
-            return Projection {
+        match bbox(points) {
+            Some((lo, hi)) => Projection {
+                lon0: (lo[0] + hi[0]) / 2.0,
+                lat0: (lo[1] + hi[1]) / 2.0,
+            },
+            None => Projection {
                 lon0: 0.0,
                 lat0: 0.0,
-            };
-        }
-        Projection {
-            lon0: (lo[0] + hi[0]) / 2.0,
-            lat0: (lo[1] + hi[1]) / 2.0,
+            },
         }
     }
 

@@ -257,7 +257,7 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
         s.geometry.iter().map(|&q| p.project(q)).collect()
     };
     let drawn: Vec<Vec<[f64; 2]>> = region.segments.iter().map(proj).collect();
-    let (lo, hi) = extent(drawn.iter().flatten());
+    let (lo, hi) = crate::graph::geo::bbox(drawn.iter().flatten()).unwrap_or(([0.0; 2], [1.0; 2]));
     // Three pixels of a 1400-pixel-wide map, in metres.
     let offset = 3.0 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0) / 1400.0;
     let right: Vec<Vec<[f64; 2]>> = drawn.iter().map(|l| offset_right(l, offset)).collect();
@@ -319,22 +319,6 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
         legend,
         width: 1400,
     }
-}
-
-/// The bounding box of some points: (lower left, upper right).
-fn extent<'a>(pts: impl Iterator<Item = &'a [f64; 2]>) -> ([f64; 2], [f64; 2]) {
-    let mut lo = [f64::INFINITY; 2];
-    let mut hi = [f64::NEG_INFINITY; 2];
-    for q in pts {
-        for k in 0..2 {
-            lo[k] = lo[k].min(q[k]);
-            hi[k] = hi[k].max(q[k]);
-        }
-    }
-    if lo[0] > hi[0] {
-        return ([0.0; 2], [1.0; 2]);
-    }
-    (lo, hi)
 }
 
 /// A polyline moved `d` metres to the right of its direction of travel (each vertex along the

@@ -568,16 +568,20 @@ impl Results {
         self.rows.first().filter(|r| r.value.is_finite())
     }
 
+    /// A row's value of each axis, in the axes' order.
+    fn axis_values<'a>(&self, r: &'a ResultRow) -> Vec<&'a str> {
+        self.axes
+            .iter()
+            .map(|a| r.axes.get(a).map_or("", String::as_str))
+            .collect()
+    }
+
     /// `results.csv`: axes, method, the metric; identical for the same cells whatever engine
     /// ran them (no timings).
     pub fn csv(&self) -> String {
         let mut csv = format!("cell,{},method,{}\n", self.axes.join(","), self.metric);
         for r in &self.rows {
-            let axes: Vec<&str> = self
-                .axes
-                .iter()
-                .map(|a| r.axes.get(a).map_or("", String::as_str))
-                .collect();
+            let axes = self.axis_values(r);
             let _ = writeln!(
                 csv,
                 "{},{},{},{}",
@@ -603,11 +607,7 @@ impl Results {
             "---|".repeat(self.axes.len()),
         );
         for (i, r) in self.rows.iter().enumerate() {
-            let axes: Vec<&str> = self
-                .axes
-                .iter()
-                .map(|a| r.axes.get(a).map_or("", String::as_str))
-                .collect();
+            let axes = self.axis_values(r);
             let _ = writeln!(
                 md,
                 "| {} | `{}` | {} | {} | {:.6} |",

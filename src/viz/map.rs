@@ -216,23 +216,12 @@ pub fn render(spec: &MapSpec, path: &Path, format: ImageFormat) -> Result<()> {
 }
 
 fn bounds(spec: &MapSpec) -> ([f64; 2], [f64; 2]) {
-    let mut lo = [f64::INFINITY; 2];
-    let mut hi = [f64::NEG_INFINITY; 2];
     let pts = spec
         .lines
         .iter()
         .flat_map(|l| l.points.iter())
         .chain(spec.markers.iter().map(|m| &m.at));
-    for p in pts {
-        for k in 0..2 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    if !lo[0].is_finite() {
-        return ([0.0, 0.0], [1.0, 1.0]);
-    }
-    (lo, hi)
+    crate::graph::geo::bbox(pts).unwrap_or(([0.0, 0.0], [1.0, 1.0]))
 }
 
 /// A round length (1, 2 or 5 times a power of ten) close to `x`.
