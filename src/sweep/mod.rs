@@ -24,8 +24,9 @@
 //! it runs the cell's command as its child (logs in the cell folder), reads the metrics the
 //! command wrote, and writes `done.json` last, atomically — the cell's complete marker. A cell
 //! with that marker is never run again, so nothing a finished cell wrote is overwritten; a cell
-//! whose process dies (killed, node lost) has none, and is retried or, once the retries are
-//! spent, recorded in `failed.json` with the tail of its stderr. The id is a stable hash of the
+//! whose process dies (killed, node lost) has none, and is retried (a training cell from its
+//! last checkpoint) or, once the retries are spent, recorded in `failed.json` with the tail of
+//! its stderr. The id is a stable hash of the
 //! cell's kind and options, so the same cell has the same folder in every sweep that holds it.
 
 use crate::error::{Error, Result};
@@ -370,11 +371,19 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
         std::fs::File::create(&p).map_err(|e| Error::io(&p, e))
     };
     let t0 = std::time::Instant::now();
-    // A killed attempt may have left a partial output: each attempt starts from a clean folder.
-    let _ = std::fs::remove_dir_all(dir.join("out"));
-    std::fs::create_dir_all(dir.join("out")).map_err(|e| Error::io(dir, e))?;
+    // A killed training attempt continues from its last checkpoint; anything else a killed
+    // attempt left is partial, and the next attempt starts from a clean folder.
+    let resume = cell.kind == Kind::Train && dir.join("out/checkpoint.safetensors").is_file();
+    if !resume {
+        let _ = std::fs::remove_dir_all(dir.join("out"));
+        std::fs::create_dir_all(dir.join("out")).map_err(|e| Error::io(dir, e))?;
+    }
+    let mut args = cell.command_args(dir);
+    if resume {
+        args.push("--resume".into());
+    }
     let mut child = std::process::Command::new(exe)
-        .args(cell.command_args(dir))
+        .args(args)
         .current_dir(&cell.cwd)
         .stdin(std::process::Stdio::null())
         .stdout(log("stdout")?)
