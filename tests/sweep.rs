@@ -212,6 +212,63 @@ fn a_killed_cell_is_retried_and_finished_cells_are_never_rerun() {
     assert_eq!(std::fs::read(&summary).expect("summary"), before);
 }
 
+/// Killing a cell's `marvin sweep-cell` (as Ray does to a cancelled task) also ends the command
+/// it runs: nothing goes on writing into the cell's folder.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_killed_sweep_cell_takes_its_command_with_it() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("run.toml"),
+        format!(
+            "kind = \"run\"\nmetric = \"fleet_cost_h\"\n[fixed]\ntraffic = \"macro\"\n\
+             policy = \"replan\"\n[axes]\nscenario = [{:?}]\n",
+            root().join("scenarios/krems.toml").display().to_string()
+        ),
+    )
+    .expect("sweep file");
+    let sw = marvin::sweep::SweepFile::load(&dir.path().join("run.toml")).expect("sweep");
+    let cell = &sw.cells(dir.path())[0];
+    let cell_dir = marvin::sweep::prepare_cell(cell, &dir.path().join("out")).expect("cell");
+    let mut runner = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .arg("sweep-cell")
+        .arg(&cell_dir)
+        .spawn()
+        .expect("sweep-cell starts");
+    let pid_file = cell_dir.join("attempt.pid");
+    let pid: i32 = loop {
+        if let Some(p) = std::fs::read_to_string(&pid_file)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+        {
+            break p;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    };
+    runner.kill().expect("kill sweep-cell");
+    runner.wait().expect("reaped");
+    // SAFETY: kill(pid, 0) only asks whether the process exists.
+    let alive = || unsafe { libc::kill(pid, 0) } == 0 && !zombie(pid);
+    let t0 = std::time::Instant::now();
+    while alive() && t0.elapsed().as_secs() < 5 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(!alive(), "the cell's command {pid} outlived its sweep-cell");
+    assert!(!cell_dir.join("done.json").exists());
+}
+
+/// An orphan that died is a zombie until init reaps it: dead for this test's purpose.
+#[cfg(target_os = "linux")]
+fn zombie(pid: i32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| {
+            s.rsplit(')')
+                .next()
+                .is_some_and(|r| r.trim_start().starts_with('Z'))
+        })
+        .unwrap_or(true)
+}
+
 /// A bad sweep file is refused with its file, key and line.
 #[test]
 fn a_bad_sweep_file_names_the_key_and_line() {

@@ -382,14 +382,14 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
     if resume {
         args.push("--resume".into());
     }
-    let mut child = std::process::Command::new(exe)
-        .args(args)
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(args)
         .current_dir(&cell.cwd)
         .stdin(std::process::Stdio::null())
         .stdout(log("stdout")?)
-        .stderr(log("stderr")?)
-        .spawn()
-        .map_err(|e| Error::io(exe, e))?;
+        .stderr(log("stderr")?);
+    die_with_parent(&mut cmd);
+    let mut child = cmd.spawn().map_err(|e| Error::io(exe, e))?;
     write_atomic(&dir.join("attempt.pid"), child.id().to_string().as_bytes())?;
     let status = child.wait().map_err(|e| Error::io(exe, e))?;
     let _ = std::fs::remove_file(dir.join("attempt.pid"));
@@ -413,6 +413,27 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
     write_json(&dir.join("done.json"), &d)?;
     Ok(d)
 }
+
+/// Makes the cell's command die with this process: when an engine stops a cell (Ray cancels or
+/// kills a task, a user kills `marvin sweep-cell`), its command does not run on as an orphan.
+#[cfg(target_os = "linux")]
+fn die_with_parent(cmd: &mut std::process::Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: prctl(PR_SET_PDEATHSIG) is async-signal-safe and touches no memory of the parent.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+}
+
+/// Elsewhere a stopped cell's command may run on until it ends.
+#[cfg(not(target_os = "linux"))]
+fn die_with_parent(_cmd: &mut std::process::Command) {}
 
 /// Attempts are numbered by the logs already in the folder.
 fn next_attempt(dir: &Path) -> u32 {
