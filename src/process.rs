@@ -55,7 +55,11 @@ pub fn pool(
 
 /// The last `lines` non-empty lines of a child's stderr, for error messages.
 pub fn stderr_tail(out: &Output, lines: usize) -> String {
-    let text = String::from_utf8_lossy(&out.stderr);
+    last_lines(&String::from_utf8_lossy(&out.stderr), lines)
+}
+
+/// The last `lines` non-empty lines of a tool's output, joined by newlines.
+pub fn last_lines(text: &str, lines: usize) -> String {
     let all: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
     all[all.len().saturating_sub(lines)..].join("\n")
 }

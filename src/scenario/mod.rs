@@ -303,13 +303,34 @@ pub struct OutputSpec {
     pub dir: Option<PathBuf>,
 }
 
-pub(crate) fn line_of(text: &str, offset: usize) -> usize {
+fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
+}
+
+/// Parses a TOML file's text into `T`; a syntax or schema error names the file and its line.
+/// Scenario and sweep files are read through it.
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
+    toml::from_str(text).map_err(|e| Error::Scenario {
+        path: path.to_path_buf(),
+        line: e.span().map(|r| line_of(text, r.start)).unwrap_or(0),
+        message: e.message().trim().to_string(),
+    })
+}
+
+/// A bad value in a TOML file: names the file, the dotted key (`policy.name`) and the key's own
+/// line.
+pub(crate) fn key_error(text: &str, path: &Path, key: &str, message: String) -> Error {
+    let parts: Vec<&str> = key.split('.').collect();
+    Error::Scenario {
+        path: path.to_path_buf(),
+        line: key_line(text, &parts),
+        message: format!("{key}: {message}"),
+    }
 }
 
 /// The 1-based line of the key at `path` (`["policy", "name"]`) in the TOML `text`, from the
 /// parser's spans; 0 where the key is not in the file (its value is the default).
-pub(crate) fn key_line(text: &str, path: &[&str]) -> usize {
+fn key_line(text: &str, path: &[&str]) -> usize {
     let Ok(doc) = toml_edit::ImDocument::parse(text) else {
         return 0;
     };
@@ -338,11 +359,7 @@ impl Scenario {
 
     /// Parses scenario text; `path` names the file in errors and anchors relative paths.
     pub fn parse(text: &str, path: &Path) -> Result<Scenario> {
-        let mut s: Scenario = toml::from_str(text).map_err(|e| Error::Scenario {
-            path: path.to_path_buf(),
-            line: e.span().map(|r| line_of(text, r.start)).unwrap_or(0),
-            message: e.message().trim().to_string(),
-        })?;
+        let mut s: Scenario = parse_toml(text, path)?;
         s.file = path.to_path_buf();
         s.base = path
             .parent()
@@ -358,14 +375,7 @@ impl Scenario {
         }
         // `key` is the dotted path of the offending key (`policy.name`): the error names it and
         // points at its line.
-        let bad = |key: &str, message: String| {
-            let parts: Vec<&str> = key.split('.').collect();
-            Error::Scenario {
-                path: path.to_path_buf(),
-                line: key_line(text, &parts),
-                message: format!("{key}: {message}"),
-            }
-        };
+        let bad = |key: &str, message: String| key_error(text, path, key, message);
         // The name becomes a folder under runs/: one plain path component only.
         let plain = |c: char| c.is_ascii_alphanumeric() || "._-".contains(c);
         if named && (!s.name.chars().all(plain) || s.name.starts_with('.') || s.name.len() > 100) {

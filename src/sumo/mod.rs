@@ -57,8 +57,7 @@ pub(crate) fn tool_output(out: &Output) -> String {
         String::from_utf8_lossy(&out.stderr),
         String::from_utf8_lossy(&out.stdout)
     );
-    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-    lines[lines.len().saturating_sub(8)..].join("\n")
+    crate::process::last_lines(&text, 8)
 }
 
 /// Sets the environment libsumo reads (SUMO_HOME, PROJ_LIB, PROJ_DATA) for the project's venv,

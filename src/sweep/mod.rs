@@ -157,19 +157,9 @@ impl SweepFile {
     /// Reads a sweep file; errors name the file, the key and its line.
     pub fn load(path: &Path) -> Result<SweepFile> {
         let text = crate::fsutil::read_input_text(path)?;
-        let bad = |key: &str, message: String| Error::Scenario {
-            path: path.to_path_buf(),
-            line: crate::scenario::key_line(&text, &key.split('.').collect::<Vec<_>>()),
-            message: format!("{key}: {message}"),
-        };
-        let s: SweepFile = toml::from_str(&text).map_err(|e| Error::Scenario {
-            path: path.to_path_buf(),
-            line: e
-                .span()
-                .map(|r| crate::scenario::line_of(&text, r.start))
-                .unwrap_or(0),
-            message: e.message().trim().to_string(),
-        })?;
+        let bad =
+            |key: &str, message: String| crate::scenario::key_error(&text, path, key, message);
+        let s: SweepFile = crate::scenario::parse_toml(&text, path)?;
         for (k, v) in &s.axes {
             if v.is_empty() {
                 return Err(bad(
@@ -394,14 +384,13 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
     let status = child.wait().map_err(|e| Error::io(exe, e))?;
     let _ = std::fs::remove_file(dir.join("attempt.pid"));
     if !status.success() {
-        let tail =
+        let stderr =
             std::fs::read_to_string(dir.join(format!("stderr-{attempt}.log"))).unwrap_or_default();
-        let lines: Vec<&str> = tail.lines().filter(|l| !l.trim().is_empty()).collect();
         return Err(Error::Invalid(format!(
             "cell {} attempt {attempt}: marvin {} exited with {status}: {}",
             cell.id,
             cell.kind.name(),
-            lines[lines.len().saturating_sub(3)..].join(" | ")
+            crate::process::last_lines(&stderr, 3).replace('\n', " | ")
         )));
     }
     let d = Done {
