@@ -72,7 +72,17 @@ fn quick_report_runs_every_experiment_and_resumes() {
     let first_setting = &t1["data"][0];
     let rows = first_setting["report"]["methods"].as_array().unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r["name"].as_str().unwrap()).collect();
-    assert_eq!(names, ["oracle", "random", "greedy", "replan"]);
+    assert_eq!(
+        names,
+        [
+            "oracle",
+            "random",
+            "greedy",
+            "replan",
+            "replan-expected",
+            "rollout"
+        ]
+    );
     for r in rows {
         let c = r["mean_cost_h"].as_f64().unwrap();
         assert!(c.is_finite() && c > 0.0);
@@ -95,6 +105,26 @@ fn quick_report_runs_every_experiment_and_resumes() {
     assert!(md.contains("| oracle | "));
     let html = std::fs::read_to_string(&first.html).unwrap();
     assert!(html.contains("<table>") && html.contains("data:image/png;base64,"));
+
+    // The rollout section: every effort variant paired with re-planning on the same episodes,
+    // with a time per decision.
+    let ro = read_json(&out.path().join("rollout.json"));
+    let effort = &ro["data"]["effort"]["report"];
+    let variants: Vec<&str> = effort["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert!(variants.contains(&"rollout:w=1") && variants.contains(&"rollout:it=300"));
+    assert_eq!(
+        effort["paired"].as_array().unwrap().len(),
+        variants.len() - 1
+    );
+    for r in effort["methods"].as_array().unwrap() {
+        let ms = r["ms_per_decision"].as_f64().unwrap();
+        assert!(ms.is_finite() && ms >= 0.0, "{r}");
+    }
 
     // The toy TSP: the heuristics are no better than the reference optimum.
     let tsp = read_json(&out.path().join("tsp.json"));

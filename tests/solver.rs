@@ -532,3 +532,57 @@ fn solver_agrees_with_pyvrp() {
         worst * 100.0
     );
 }
+
+/// The warm start the rollout planner closes its candidates with: from a poor valid solution
+/// (every site on the first vehicle, in the given order) `improve` returns a valid solution no
+/// worse than its start, and reaches the exact optimum on small instances; a start that breaks
+/// the balance rule or misses a site is an error, not a silent fix.
+#[test]
+fn improve_starts_from_given_routes() {
+    let city = city("bautzen.osm.pbf");
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let mut checked = 0;
+    for count in 0..40u64 {
+        let inst =
+            small_instance(&city, EXACT_MAX_SITES, &mut rng).with_objective(Objective::FleetHours);
+        if inst.sites.is_empty() {
+            continue;
+        }
+        let mut start = vec![Vec::new(); inst.starts.len()];
+        start[0] = (0..inst.sites.len()).collect();
+        let before = tour_cost(&inst, &start);
+        let opts = SolverOptions {
+            max_iterations: 300,
+            restarts: 1,
+            ..SolverOptions::for_instance(&inst).with_seed(count)
+        };
+        let t = marvin::solver::improve(&inst, &start, &opts).expect("valid start");
+        check(&inst, &t);
+        assert!(t.cost <= before + 1e-9, "improved {} from {before}", t.cost);
+        let exact = solve_exact(&inst).expect("valid").expect("small enough");
+        assert!(
+            close(t.cost, exact.cost),
+            "{count}: {} vs optimum {}",
+            t.cost,
+            exact.cost
+        );
+        checked += 1;
+    }
+    assert!(checked >= 30, "{checked} instances");
+
+    let inst = small_instance(&city, EXACT_MAX_SITES, &mut rng);
+    let mut missing = vec![Vec::new(); inst.starts.len()];
+    missing[0] = (1..inst.sites.len()).collect();
+    let e = marvin::solver::improve(&inst, &missing, &SolverOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("never visited"), "{e}");
+    let paper = loop {
+        let i = small_instance(&city, EXACT_MAX_SITES, &mut rng).with_objective(Objective::Paper);
+        if i.starts.len() >= 2 && i.sites.len() >= 4 {
+            break i;
+        }
+    };
+    let mut lopsided = vec![Vec::new(); paper.starts.len()];
+    lopsided[0] = (0..paper.sites.len()).collect();
+    let e = marvin::solver::improve(&paper, &lopsided, &SolverOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("balance rule"), "{e}");
+}

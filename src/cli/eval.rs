@@ -23,8 +23,9 @@ pub struct EvalArgs {
     /// Fleet size.
     #[arg(long, default_value_t = 2)]
     agents: usize,
-    /// Methods, comma-separated: oracle, random, greedy, replan, marvin-il, marvin-rl, gvin,
-    /// gat (weights from models/<name>.safetensors), marvin (weights from --weights).
+    /// Methods, comma-separated: oracle, random, greedy, replan, replan-expected, rollout (its
+    /// effort in the name: rollout:w=16:k=4:near=2:it=300), marvin-il, marvin-rl, gvin, gat
+    /// (weights from models/<name>.safetensors), marvin (weights from --weights).
     #[arg(
         long,
         value_delimiter = ',',

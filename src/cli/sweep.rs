@@ -158,6 +158,10 @@ fn local(
     jobs: usize,
 ) -> anyhow::Result<()> {
     let mut attempts = vec![0u32; cells.len()];
+    let mut collector = sweep::Collector::new(cells.len());
+    for i in 0..cells.len() {
+        collector.refresh(sw, cells, out, i);
+    }
     let mut todo: Vec<usize> = (0..cells.len())
         .filter(|&i| sweep::done(&cells[i].dir(out)).is_none())
         .collect();
@@ -181,7 +185,8 @@ fn local(
             };
             match why {
                 None => {
-                    let _ = sweep::collect(sw, cells, out).write(out);
+                    collector.refresh(sw, cells, out, i);
+                    let _ = collector.results(sw).write(out);
                 }
                 Some(w) if attempts[i] <= sw.resources.retries => {
                     eprintln!("cell {} failed ({w}); retrying", cells[i].id);
@@ -193,6 +198,7 @@ fn local(
                         cells[i].id, attempts[i]
                     );
                     let _ = sweep::record_failure(&cells[i], out, attempts[i], &w);
+                    collector.refresh(sw, cells, out, i);
                 }
             }
         });

@@ -10,6 +10,7 @@
 
 pub mod graph;
 pub mod passes;
+pub mod prior;
 
 use crate::dataset::apsp::{dijkstra, HeapEntry};
 use crate::error::{Error, Result};
@@ -18,6 +19,7 @@ use crate::policy::Policy;
 use crate::traffic::{Congestion, TrafficModel};
 use graph::EnvGraph;
 use passes::PassDist;
+pub use prior::Prior;
 use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BinaryHeap;
@@ -161,6 +163,7 @@ pub struct Env<'g> {
     setup: EpisodeSetup,
     factor: Vec<f64>,
     remaining: Vec<u32>,
+    made: Vec<u32>,
     mapped: Vec<bool>,
     unmapped: usize,
     observed: Vec<bool>,
@@ -175,6 +178,7 @@ pub struct Env<'g> {
     static_max: [f64; 4],
     objective: Objective,
     time_limit: Option<f64>,
+    prior: Prior,
 }
 
 impl<'g> Env<'g> {
@@ -203,6 +207,7 @@ impl<'g> Env<'g> {
             g,
             factor: setup.congestion.factors(),
             remaining: setup.passes.clone(),
+            made: vec![0; g.n],
             mapped: vec![false; g.n],
             unmapped: g.n,
             observed: vec![false; g.n],
@@ -218,6 +223,7 @@ impl<'g> Env<'g> {
             setup,
             objective: Objective::FleetHours,
             time_limit: None,
+            prior: Prior::default(),
         };
         for a in 0..agents {
             let s = env.pos[a];
@@ -241,6 +247,29 @@ impl<'g> Env<'g> {
     pub fn with_time_limit(mut self, limit_s: f64) -> Self {
         self.time_limit = Some(limit_s);
         self
+    }
+
+    /// The same episode with the distributions its hidden state was drawn from (public
+    /// knowledge: what the rollout planner and the expected-cost re-planner sample from).
+    pub fn with_prior(mut self, prior: Prior) -> Self {
+        self.prior = prior;
+        self
+    }
+
+    /// The distributions the hidden state was drawn from ([`Prior::default`] unless set).
+    pub fn prior(&self) -> Prior {
+        self.prior
+    }
+
+    /// Passes the fleet has made on `v` so far (public knowledge: every vehicle knows what it
+    /// drove, and an unmapped segment's passes all came back "not done").
+    pub fn passes_made(&self, v: usize) -> u32 {
+        self.made[v]
+    }
+
+    /// Whether any agent has driven `v` (its congestion is then known).
+    pub fn is_observed(&self, v: usize) -> bool {
+        self.observed[v]
     }
 
     /// The objective the episode is judged by (public knowledge).
@@ -325,14 +354,24 @@ impl<'g> Env<'g> {
     /// Believed shortest times from an agent's position to every segment, leaving the position
     /// at least once (so its own segment is reached by the shortest cycle). Writes into `out`.
     pub fn believed_distances(&self, agent: usize, out: &mut Vec<f64>) {
+        self.distances_by(self.pos[agent], |v| self.believed_time(v), out);
+    }
+
+    /// True shortest times from segment `from` to every segment, leaving it at least once (its
+    /// own entry is its shortest cycle). Hidden: for the oracle and for imagined worlds
+    /// ([`Env::imagine`]), whose hidden state is their own.
+    pub fn true_distances(&self, from: usize, out: &mut Vec<f64>) {
+        self.distances_by(from, |v| self.true_time(v), out);
+    }
+
+    fn distances_by(&self, from: usize, time: impl Fn(usize) -> f64 + Copy, out: &mut Vec<f64>) {
         let mut heap = BinaryHeap::new();
         out.clear();
         out.resize(self.g.n, f64::INFINITY);
-        let time = |v: usize| self.believed_time(v);
         dijkstra(
             out,
             &mut heap,
-            leaving(self.g, self.pos[agent], time),
+            leaving(self.g, from, time),
             |v| successors(self.g, v, time),
             None,
             |_, _| {},
@@ -340,6 +379,7 @@ impl<'g> Env<'g> {
     }
 
     fn pass(&mut self, agent: usize, v: usize) {
+        self.made[v] += 1;
         self.observed[v] = true;
         self.visited[agent][v] = true;
         if self.remaining[v] > 0 {
@@ -400,6 +440,47 @@ impl<'g> Env<'g> {
         }
         self.pos[agent] = target;
         self.scratch = s;
+    }
+
+    /// A world consistent with everything the fleet knows: the same public state, with the
+    /// hidden state replaced where it is still hidden. Each unmapped segment needs
+    /// `remaining[v]` (at least 1) more passes, and each segment nobody has driven gets
+    /// congestion `rho[v]`; mapped segments and observed congestion keep their values. The
+    /// rollout planner simulates candidate decisions in such worlds ([`Env::advance`]); their
+    /// hidden accessors then read the imagined values, never the real episode's.
+    pub fn imagine(&self, remaining: &[u32], rho: &[f64]) -> Env<'g> {
+        let mut w = self.clone();
+        for v in 0..self.g.n {
+            if !self.mapped[v] {
+                w.remaining[v] = remaining[v].max(1);
+                w.setup.passes[v] = self.made[v] + w.remaining[v];
+            }
+            if !self.observed[v] {
+                let r = rho[v].clamp(0.0, 1.0);
+                w.setup.congestion.rho[v] = r;
+                w.factor[v] = crate::traffic::slowdown(r);
+            }
+        }
+        w
+    }
+
+    /// Executes one decision of `agent` as [`Env::run`] would: drive to `target` by the
+    /// believed times (every entered segment a pass), or retire on `None`. For simulated
+    /// worlds ([`Env::imagine`]); policies only ever see the real episode by reference.
+    pub fn advance(&mut self, agent: usize, target: Option<usize>) {
+        match target {
+            Some(t) => self.drive(agent, t, true, false),
+            None => self.retired[agent] = true,
+        }
+        self.decisions += 1;
+    }
+
+    /// The agent that decides next in asynchronous execution: the working one with the lowest
+    /// clock (`None` when every agent is retired).
+    pub fn next_agent(&self) -> Option<usize> {
+        (0..self.agents())
+            .filter(|&a| !self.retired[a])
+            .min_by(|&a, &b| self.clock[a].total_cmp(&self.clock[b]).then(a.cmp(&b)))
     }
 
     /// Runs the episode to full coverage and the return home.

@@ -81,6 +81,127 @@ impl PassDist {
             PassDist::Exponential(_) => MAX_PASSES,
         }
     }
+    /// Probability of each pass count: `pmf()[m]` is P(M = m) for m in 0..=[`PassDist::max_value`]
+    /// (entry 0 is always 0). Exact for every distribution, so that a posterior built on it
+    /// draws what [`PassDist::sample`] draws.
+    pub fn pmf(&self) -> Vec<f64> {
+        let max = self.max_value() as usize;
+        let mut p = vec![0.0; max + 1];
+        match *self {
+            PassDist::Uniform(k) => p[1..].fill(1.0 / f64::from(k.max(1))),
+            PassDist::Only(k) => p[k.max(1) as usize] = 1.0,
+            PassDist::TwoOrFour => {
+                p[2] = 0.5;
+                p[4] = 0.5;
+            }
+            PassDist::Exponential(mean) => {
+                // ceil(X) = m for X in (m - 1, m]; the clamp puts the tail on the largest value.
+                for (m, q) in p.iter_mut().enumerate().skip(1) {
+                    let lo = (-((m - 1) as f64) / mean).exp();
+                    *q = if m == max {
+                        lo
+                    } else {
+                        lo - (-(m as f64) / mean).exp()
+                    };
+                }
+            }
+            PassDist::TruncGaussian { mean, sd, .. } => {
+                // Rejection keeps round(mean + sd·z) inside 1..=max: the normal's mass on each
+                // rounding window, renormalised.
+                for (m, q) in p.iter_mut().enumerate().skip(1) {
+                    let at = |x: f64| normal_cdf((x - mean) / sd);
+                    *q = at(m as f64 + 0.5) - at(m as f64 - 0.5);
+                }
+                let total: f64 = p.iter().sum();
+                if total > 0.0 {
+                    p.iter_mut().for_each(|q| *q /= total);
+                } else {
+                    p[mean.round().clamp(1.0, max as f64) as usize] = 1.0;
+                }
+            }
+        }
+        p
+    }
+}
+
+/// The standard normal distribution function, through erf (Abramowitz & Stegun 7.1.26,
+/// absolute error below 1.5e-7: std has no erf, and this is the only use).
+fn normal_cdf(z: f64) -> f64 {
+    let x = z.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x);
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let erf = 1.0 - poly * (-x * x).exp();
+    if z >= 0.0 {
+        0.5 * (1.0 + erf)
+    } else {
+        0.5 * (1.0 - erf)
+    }
+}
+
+/// What the fleet can infer about a segment's remaining passes: the pass distribution
+/// conditioned on the passes it has had without being mapped (M − k given M > k).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PassPosterior {
+    /// P(M = m).
+    pmf: Vec<f64>,
+    /// P(M > k) for each k.
+    tail: Vec<f64>,
+    /// E[M − k | M > k] for each k (1 where the tail is empty).
+    expected: Vec<f64>,
+}
+
+impl PassPosterior {
+    /// The posterior of a distribution.
+    pub fn new(dist: PassDist) -> Self {
+        let pmf = dist.pmf();
+        let n = pmf.len();
+        let mut tail = vec![0.0; n];
+        let mut expected = vec![1.0; n];
+        for k in 0..n {
+            let mass: f64 = pmf[k + 1..].iter().sum();
+            tail[k] = mass;
+            if mass > 1e-12 {
+                let sum: f64 = (k + 1..n).map(|m| (m - k) as f64 * pmf[m]).sum();
+                expected[k] = sum / mass;
+            }
+        }
+        PassPosterior {
+            pmf,
+            tail,
+            expected,
+        }
+    }
+
+    /// Draws the passes still needed by a segment that had `made` passes and is not mapped
+    /// (at least 1). Where the distribution says it should have been mapped by now (a scenario
+    /// whose truth is not the prior), one more pass.
+    pub fn sample_remaining(&self, made: u32, rng: &mut ChaCha8Rng) -> u32 {
+        let k = made as usize;
+        let Some(&mass) = self.tail.get(k).filter(|&&m| m > 1e-12) else {
+            return 1;
+        };
+        let mut u = rng.random::<f64>() * mass;
+        for m in k + 1..self.pmf.len() {
+            u -= self.pmf[m];
+            if u <= 0.0 {
+                return (m - k) as u32;
+            }
+        }
+        // Rounding left u a hair above zero: the largest count with mass.
+        let last = (k + 1..self.pmf.len())
+            .rev()
+            .find(|&m| self.pmf[m] > 0.0)
+            .unwrap_or(k + 1);
+        (last - k) as u32
+    }
+
+    /// The expected passes still needed by a segment that had `made` passes and is not mapped.
+    pub fn expected_remaining(&self, made: u32) -> f64 {
+        self.expected.get(made as usize).copied().unwrap_or(1.0)
+    }
 }
 
 fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
@@ -197,5 +318,54 @@ mod tests {
             Some(PassDist::Uniform(100))
         );
         assert!("poisson:2".parse::<PassDist>().is_err());
+    }
+
+    #[test]
+    fn pmf_matches_the_sampler_and_the_posterior_conditions_on_not_done() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for s in [
+            "uniform:3",
+            "tgauss",
+            "tgauss:3:2:6",
+            "2or4",
+            "only:2",
+            "exp:2",
+        ] {
+            let d: PassDist = s.parse().expect("parses");
+            let pmf = d.pmf();
+            assert!((pmf.iter().sum::<f64>() - 1.0).abs() < 1e-9, "{s}: {pmf:?}");
+            assert_eq!(pmf[0], 0.0);
+            let draws = 40_000;
+            let mut seen = vec![0usize; pmf.len()];
+            for _ in 0..draws {
+                seen[d.sample(&mut rng) as usize] += 1;
+            }
+            for (m, &p) in pmf.iter().enumerate() {
+                let f = seen[m] as f64 / draws as f64;
+                assert!(
+                    (f - p).abs() < 0.01,
+                    "{s}: P(M = {m}) is {p:.4}, sampled {f:.4}"
+                );
+            }
+        }
+        let post = PassPosterior::new(PassDist::Uniform(3));
+        assert_eq!(post.expected_remaining(0), 2.0);
+        assert_eq!(post.expected_remaining(1), 1.5);
+        assert_eq!(post.expected_remaining(2), 1.0);
+        // Mapped after 3 at the latest: a fourth pass can only be a prior that was wrong.
+        assert_eq!(post.expected_remaining(3), 1.0);
+        assert_eq!(post.sample_remaining(7, &mut rng), 1);
+        let twice: Vec<u32> = (0..2000)
+            .map(|_| post.sample_remaining(1, &mut rng))
+            .collect();
+        assert!(twice.iter().all(|&r| r == 1 || r == 2));
+        let ones = twice.iter().filter(|&&r| r == 1).count();
+        assert!(
+            (900..1100).contains(&ones),
+            "M = 2 or 3 given M > 1: {ones} of 2000 need one more"
+        );
+        let two_or_four = PassPosterior::new(PassDist::TwoOrFour);
+        assert_eq!(two_or_four.expected_remaining(2), 2.0);
+        assert_eq!(two_or_four.expected_remaining(1), 2.0);
     }
 }

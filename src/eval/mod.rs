@@ -74,6 +74,9 @@ pub struct MethodRow {
     pub gap: Option<f64>,
     /// Mean wall-clock time per episode, milliseconds.
     pub runtime_ms: f64,
+    /// Wall-clock time per decision (all episodes' time over all their decisions), ms.
+    #[serde(default)]
+    pub ms_per_decision: f64,
     /// Mean Gini coefficient of the agents' times.
     pub gini: f64,
     /// Largest Gini coefficient seen.
@@ -174,6 +177,7 @@ struct Outcome {
     fleet_hours: f64,
     makespan_h: f64,
     runtime_ms: f64,
+    decisions: usize,
     gini: f64,
     /// Some vehicle never left home.
     idle: bool,
@@ -216,6 +220,10 @@ pub fn run_with(
         factory(m, 0)?;
     }
     let traffic = setting.traffic.model()?;
+    let prior = crate::env::Prior {
+        passes,
+        traffic: setting.traffic,
+    };
     progress.set_length(episodes as u64);
     let results: Vec<Vec<Outcome>> = (0..episodes)
         .into_par_iter()
@@ -233,12 +241,14 @@ pub fn run_with(
                 let t = Instant::now();
                 let r = Env::new(&g, setup.clone())?
                     .with_objective(setting.objective)
+                    .with_prior(prior)
                     .run(policy.as_mut(), Execution::Async)?;
                 row.push(Outcome {
                     cost_h: r.objective_cost_h(),
                     fleet_hours: r.cost_h,
                     makespan_h: r.makespan_h,
                     runtime_ms: t.elapsed().as_secs_f64() * 1e3,
+                    decisions: r.decisions,
                     gini: r.gini,
                     idle: r.agent_times_s.iter().any(|&t| t <= 0.0),
                 });
@@ -298,6 +308,8 @@ pub fn run_with(
                 ci95_h: ci95(&costs),
                 gap: None,
                 runtime_ms: of(|o| o.runtime_ms),
+                ms_per_decision: of(|o| o.runtime_ms)
+                    / of(|o| o.decisions as f64).max(f64::MIN_POSITIVE),
                 gini: mean(&ginis),
                 gini_max: ginis.iter().copied().fold(0.0, f64::max),
                 episodes: costs.len(),
@@ -345,13 +357,13 @@ impl Report {
             s.seed
         );
         out.push_str(&format!(
-            "| method | cost (h, {}) | ± 95% | gap | fleet-hours | makespan (h) | runtime (ms) | Gini (mean / max) | idle | episodes |\n",
+            "| method | cost (h, {}) | ± 95% | gap | fleet-hours | makespan (h) | runtime (ms) | ms / decision | Gini (mean / max) | idle | episodes |\n",
             s.objective
         ));
-        out.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+        out.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
         for r in &self.methods {
             out.push_str(&format!(
-                "| {} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.1} | {:.3} / {:.3} | {} | {} |\n",
+                "| {} | {:.3} | {:.3} | {} | {:.3} | {:.3} | {:.1} | {:.2} | {:.3} / {:.3} | {} | {} |\n",
                 r.name,
                 r.mean_cost_h,
                 r.ci95_h,
@@ -359,6 +371,7 @@ impl Report {
                 r.mean_fleet_hours,
                 r.mean_makespan_h,
                 r.runtime_ms,
+                r.ms_per_decision,
                 r.gini,
                 r.gini_max,
                 r.idle_episodes,

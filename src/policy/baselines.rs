@@ -56,7 +56,10 @@ impl Policy for Greedy {
 }
 
 /// All-pairs times of the graph with entering v costing `time(v)`, and the shortest cycles.
-fn tour_costs(env: &Env<'_>, time: impl Fn(usize) -> f64) -> Result<(DMatrix<f64>, Vec<f64>)> {
+pub(crate) fn tour_costs(
+    env: &Env<'_>,
+    time: impl Fn(usize) -> f64,
+) -> Result<(DMatrix<f64>, Vec<f64>)> {
     let g = env.graph();
     let mut edges = Vec::with_capacity(g.edge_count());
     let mut out = vec![Vec::new(); g.n];
@@ -90,7 +93,7 @@ pub fn oracle_instance(env: &Env<'_>) -> Result<Instance> {
 
 /// The problem of the `agents` from where they are (with the time they have spent) back to their
 /// starts, under the episode's objective.
-fn fleet_instance(
+pub(crate) fn fleet_instance(
     env: &Env<'_>,
     cost: DMatrix<f64>,
     cycle: Vec<f64>,
@@ -107,7 +110,7 @@ fn fleet_instance(
 }
 
 /// Turns solved tours into one queue of target locations per vehicle.
-fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
+pub(crate) fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
     tours
         .routes
         .iter()
@@ -123,6 +126,20 @@ pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
         }
     }
     None
+}
+
+/// An agent's first target in a plan just made; an agent the plan gave nothing stops working
+/// (`active` false: the others cover what is left).
+pub(crate) fn first_of_new_plan(
+    env: &Env<'_>,
+    queue: &mut VecDeque<usize>,
+    active: &mut bool,
+) -> Option<usize> {
+    let next = next_unmapped(env, queue);
+    if next.is_none() {
+        *active = false;
+    }
+    next
 }
 
 /// Full information: every pass count and congestion. Expands each segment into as many sites
@@ -254,11 +271,10 @@ impl Policy for Replan {
             return Ok(Some(v));
         }
         self.plan(env)?;
-        let next = next_unmapped(env, &mut self.tours[agent]);
-        if next.is_none() {
-            // The new plan gave this agent nothing: the others cover what is left.
-            self.active[agent] = false;
-        }
-        Ok(next)
+        Ok(first_of_new_plan(
+            env,
+            &mut self.tours[agent],
+            &mut self.active[agent],
+        ))
     }
 }

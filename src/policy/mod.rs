@@ -6,8 +6,10 @@
 //! [`Env::hidden`].
 
 mod baselines;
+mod rollout;
 
 pub use baselines::{next_unmapped, oracle_instance, Greedy, Oracle, RandomPolicy, Replan};
+pub use rollout::{ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};
 
 use crate::env::Env;
 use crate::error::{Error, Result};
@@ -37,10 +39,23 @@ pub trait Policy {
 }
 
 /// The methods `marvin eval` knows without trained weights.
-pub const BASELINES: [&str; 4] = ["oracle", "random", "greedy", "replan"];
+pub const BASELINES: [&str; 6] = [
+    "oracle",
+    "random",
+    "greedy",
+    "replan",
+    "replan-expected",
+    "rollout",
+];
 
 /// The learned methods (weights in `models/<name>.safetensors`; `marvin` takes `--weights`).
 pub const LEARNED: [&str; 5] = ["marvin-il", "marvin-rl", "gvin", "gat", "marvin"];
+
+/// Whether `name` is a method that needs no trained weights (a baseline, or the rollout
+/// planner with its effort in the name).
+pub fn is_baseline(name: &str) -> bool {
+    BASELINES.contains(&name) || matches!(RolloutOptions::from_method(name), Ok(Some(_)))
+}
 
 /// Checks a list of method names before any work starts.
 pub fn check_methods(methods: &[String]) -> Result<()> {
@@ -48,6 +63,9 @@ pub fn check_methods(methods: &[String]) -> Result<()> {
         return Err(Error::Invalid("no methods given".into()));
     }
     for m in methods {
+        if RolloutOptions::from_method(m)?.is_some() {
+            continue;
+        }
         if !BASELINES.contains(&m.as_str()) && !LEARNED.contains(&m.as_str()) {
             return Err(Error::Invalid(format!(
                 "unknown method {m:?}; known: {}, {}",
@@ -66,11 +84,19 @@ pub fn baseline(name: &str, seed: u64) -> Result<Box<dyn Policy>> {
         "random" => Box::new(RandomPolicy::new(seed)),
         "greedy" => Box::new(Greedy::default()),
         "replan" => Box::new(Replan::new(seed)),
-        other => {
-            return Err(Error::Invalid(format!(
-                "unknown method {other:?}; known: {}",
-                BASELINES.join(", ")
-            )))
-        }
+        "replan-expected" => Box::new(ExpectedReplan::new(seed)),
+        other if other.starts_with("rollout") => match RolloutOptions::from_method(other)? {
+            Some(o) => Box::new(Rollout::new(other, o, seed)),
+            None => return Err(unknown(other)),
+        },
+        other => return Err(unknown(other)),
     })
+}
+
+fn unknown(name: &str) -> Error {
+    Error::Invalid(format!(
+        "unknown method {name:?}; known: {} (rollout:w=W:k=K:near=N:it=I sets the rollout's \
+         effort)",
+        BASELINES.join(", ")
+    ))
 }

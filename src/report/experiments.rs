@@ -27,11 +27,13 @@ pub const SETTINGS: [(&str, usize, usize); 4] = [
 ];
 
 /// Methods of Table 1, in the paper's order.
-pub const TABLE1_METHODS: [&str; 8] = [
+pub const TABLE1_METHODS: [&str; 10] = [
     "oracle",
     "random",
     "greedy",
     "replan",
+    "replan-expected",
+    "rollout",
     "gvin",
     "gat",
     "marvin-il",
@@ -98,7 +100,7 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
     let mut missing = Vec::new();
     let mut methods = Vec::new();
     for &m in spec.methods {
-        if crate::policy::BASELINES.contains(&m) || pool.nets.contains_key(m) {
+        if crate::policy::is_baseline(m) || pool.nets.contains_key(m) {
             methods.push(m.to_string());
         } else {
             let why = pool
@@ -176,6 +178,7 @@ pub fn run_one(ctx: &Ctx<'_>, id: &str, done: &[Section]) -> Result<Section> {
         "gini" => gini(ctx, done),
         "runtime" => runtime(ctx),
         "city" => super::city::section(ctx),
+        "rollout" => super::rollout::section_rollout(ctx),
         other => Err(Error::Invalid(format!("unknown experiment {other:?}"))),
     }
 }
@@ -209,6 +212,8 @@ fn to_json<T: Serialize>(v: &T) -> serde_json::Value {
 fn display_name(m: &str) -> String {
     match m {
         "replan" => "re-planning (paper: LKH3)".into(),
+        "replan-expected" => "re-planning, expected costs".into(),
+        "rollout" => "rollout on sampled worlds".into(),
         "marvin-il" => "MARVIN IL".into(),
         "marvin-rl" => "MARVIN RL".into(),
         "gvin" => "GVIN".into(),

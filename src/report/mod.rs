@@ -15,6 +15,7 @@ mod city;
 mod experiments;
 pub mod html;
 pub mod paper;
+mod rollout;
 pub mod tsp;
 mod variants;
 
@@ -140,7 +141,7 @@ impl Sizes {
 }
 
 /// The experiments, in report order: (id, title).
-pub const EXPERIMENTS: [(&str, &str); 12] = [
+pub const EXPERIMENTS: [(&str, &str); 13] = [
     (
         "table1",
         "1. Table 1: methods in the four settings (the paper's protocol)",
@@ -156,6 +157,10 @@ pub const EXPERIMENTS: [(&str, &str); 12] = [
     ("gini", "8. Load balance (Gini)"),
     ("runtime", "9. Runtime against graph size"),
     ("city", "10. A whole city under MARVIN"),
+    (
+        "rollout",
+        "11. Rollout planning: quality against effort, time per decision",
+    ),
 ];
 
 /// One finished (or deliberately skipped) experiment, as stored in `OUT/<id>.json`.

@@ -34,6 +34,7 @@ pub fn run_macro(
     };
     let env = Env::new(&g, setup)?
         .with_objective(scenario.fleet.objective)
+        .with_prior(scenario.prior(traffic)?)
         .with_time_limit(scenario.traffic.max_time_s);
     let t0 = Instant::now();
     // A policy that fails part-way still leaves a result folder with what was mapped.

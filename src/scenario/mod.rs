@@ -548,6 +548,15 @@ impl Scenario {
         self.passes.parse::<PassDist>()
     }
 
+    /// What the fleet knows of its hidden state before it looks, under `traffic`: the
+    /// scenario's pass distribution and traffic model.
+    pub fn prior(&self, traffic: crate::traffic::TrafficKind) -> Result<crate::env::Prior> {
+        Ok(crate::env::Prior {
+            passes: self.pass_dist()?,
+            traffic,
+        })
+    }
+
     /// The fleet's start segments and every segment's hidden pass count, drawn the same way for
     /// a SUMO and a macro run so that the two are comparable.
     pub fn fleet_draws(&self, region: &Region, g: &EnvGraph) -> Result<(Vec<usize>, Vec<u32>)> {

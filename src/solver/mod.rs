@@ -442,6 +442,22 @@ pub fn solve(inst: &Instance, opts: &SolverOptions) -> Result<Tours> {
     Ok(model.tours(inst, &best))
 }
 
+/// Solves an instance from a given solution (`routes`: site indices per vehicle, every site
+/// exactly once, within the balance rule under `paper`): local search, then
+/// `opts.max_iterations` annealed ruin-and-recreate steps. The rollout planner closes its
+/// candidates this way from each world's own plan, so that the candidates' estimates differ by
+/// the move and not by the noise of independent searches.
+pub fn improve(inst: &Instance, routes: &[Vec<usize>], opts: &SolverOptions) -> Result<Tours> {
+    check_routes(inst, routes)?;
+    let model = Model::new(inst)?;
+    if inst.sites.is_empty() {
+        return Ok(Tours::of(inst, vec![Vec::new(); inst.starts.len()]));
+    }
+    let deadline = Instant::now() + opts.time_limit;
+    let best = search::improve_routes(&model, routes, opts, deadline);
+    Ok(model.tours(inst, &best))
+}
+
 impl Tours {
     /// Routes with their sum and makespan.
     pub fn of(inst: &Instance, routes: Vec<Vec<usize>>) -> Self {

@@ -190,7 +190,54 @@ fn anneal(
     recreate(model, &mut cur, &order, only, &mut blink, Some(rng));
     cur.recompute(model);
     local_search::improve(model, &mut cur, ls);
+    anneal_from(ctx, cur, &mut blink, iterations, deadline, rng, ls)
+}
 
+/// Warm start: the given routes (site indices per vehicle, every site once), improved by local
+/// search and then `opts.max_iterations` annealed ruin-and-recreate steps, one restart.
+pub(crate) fn improve_routes(
+    model: &Model,
+    routes: &[Vec<usize>],
+    opts: &SolverOptions,
+    deadline: Instant,
+) -> Vec<Vec<u32>> {
+    let ctx = Context::new(model);
+    let mut ls = LsBuffers::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(restart_seed(opts.seed, 0));
+    let mut cur = Sol::empty(model);
+    for (k, r) in routes.iter().enumerate().take(model.v) {
+        let depot = model.depot(k);
+        cur.routes[k] = std::iter::once(depot)
+            .chain(r.iter().map(|&x| x as u32))
+            .chain(std::iter::once(depot))
+            .collect();
+    }
+    cur.recompute(model);
+    local_search::improve(model, &mut cur, &mut ls);
+    let mut blink = Blink::new(&mut rng);
+    anneal_from(
+        &ctx,
+        cur,
+        &mut blink,
+        opts.max_iterations,
+        deadline,
+        &mut rng,
+        &mut ls,
+    )
+    .routes
+}
+
+/// The annealed ruin-and-recreate loop from a solution already through local search.
+fn anneal_from(
+    ctx: &Context,
+    mut cur: Sol,
+    blink: &mut Blink,
+    iterations: usize,
+    deadline: Instant,
+    rng: &mut ChaCha8Rng,
+    ls: &mut LsBuffers,
+) -> Sol {
+    let model = ctx.model;
     let avg_leg = (cur.total / (model.s + 1) as f64).max(f64::MIN_POSITIVE);
     let (t0, t1) = (T_START * avg_leg, T_END * avg_leg);
     let mut best = cur.clone();
@@ -207,7 +254,7 @@ fn anneal(
         cand.clone_from(&cur);
         ruin(ctx, &mut cand, &place, &mut ruined, &mut removed, rng);
         sort_for_insertion(ctx, &mut removed, rng);
-        recreate(model, &mut cand, &removed, None, &mut blink, Some(rng));
+        recreate(model, &mut cand, &removed, None, blink, Some(rng));
         cand.recompute(model);
         // 1 - U lies in (0, 1], so the threshold is finite and never negative.
         let threshold = -temperature * (1.0 - rng.random::<f64>()).ln();

@@ -327,7 +327,9 @@ pub fn co_simulate<S: Simulation>(
         passes,
         congestion: Congestion::free_flow(g.n),
     };
-    let mut env = Env::new(&g, setup)?.with_objective(scenario.fleet.objective);
+    let mut env = Env::new(&g, setup)?
+        .with_objective(scenario.fleet.objective)
+        .with_prior(scenario.prior(crate::traffic::TrafficKind::Sumo)?);
     sim.add_type("fleet", [230, 30, 30, 255])
         .map_err(bridge_err)?;
     let mut lp = Loop {

@@ -528,30 +528,86 @@ pub struct ResultRow {
 
 /// Reads every cell's folder.
 pub fn collect(sweep: &SweepFile, cells: &[Cell], out: &Path) -> Results {
-    let mut rows = Vec::new();
-    let mut failed = Vec::new();
-    let mut pending = 0;
-    for c in cells {
-        let dir = c.dir(out);
-        if let Some(d) = done(&dir) {
-            for m in d.rows {
-                rows.push(ResultRow {
-                    cell: c.id.clone(),
-                    axes: c.axes.clone(),
-                    method: m.get("method").and_then(Value::as_str).map(str::to_string),
-                    value: m
-                        .get(&sweep.metric)
-                        .and_then(Value::as_f64)
-                        .unwrap_or(f64::NAN),
-                    metrics: m,
-                });
-            }
-        } else if let Ok(f) = read_json::<Failed>(&dir.join("failed.json")) {
-            failed.push(f);
-        } else {
-            pending += 1;
+    let mut c = Collector::new(cells.len());
+    for i in 0..cells.len() {
+        c.refresh(sweep, cells, out, i);
+    }
+    c.results(sweep)
+}
+
+/// What each cell's folder held when last read, so that an engine rewriting the results as
+/// cells finish reads only the cell that changed (reading every folder each time is
+/// quadratic in the cells).
+#[derive(Debug, Clone, Default)]
+pub struct Collector {
+    cells: Vec<CellState>,
+}
+
+#[derive(Debug, Clone, Default)]
+enum CellState {
+    #[default]
+    Pending,
+    Done(Vec<ResultRow>),
+    Failed(Failed),
+}
+
+impl Collector {
+    /// Every one of `n` cells pending until read.
+    pub fn new(n: usize) -> Self {
+        Collector {
+            cells: vec![CellState::Pending; n],
         }
     }
+
+    /// Reads cell `i`'s folder again.
+    pub fn refresh(&mut self, sweep: &SweepFile, cells: &[Cell], out: &Path, i: usize) {
+        let c = &cells[i];
+        let dir = c.dir(out);
+        self.cells[i] = if let Some(d) = done(&dir) {
+            CellState::Done(
+                d.rows
+                    .into_iter()
+                    .map(|m| ResultRow {
+                        cell: c.id.clone(),
+                        axes: c.axes.clone(),
+                        method: m.get("method").and_then(Value::as_str).map(str::to_string),
+                        value: m
+                            .get(&sweep.metric)
+                            .and_then(Value::as_f64)
+                            .unwrap_or(f64::NAN),
+                        metrics: m,
+                    })
+                    .collect(),
+            )
+        } else if let Ok(f) = read_json::<Failed>(&dir.join("failed.json")) {
+            CellState::Failed(f)
+        } else {
+            CellState::Pending
+        };
+    }
+
+    /// The results as last read.
+    pub fn results(&self, sweep: &SweepFile) -> Results {
+        let mut rows = Vec::new();
+        let mut failed = Vec::new();
+        let mut pending = 0;
+        for state in &self.cells {
+            match state {
+                CellState::Done(r) => rows.extend(r.iter().cloned()),
+                CellState::Failed(f) => failed.push(f.clone()),
+                CellState::Pending => pending += 1,
+            }
+        }
+        sorted_results(sweep, rows, failed, pending)
+    }
+}
+
+fn sorted_results(
+    sweep: &SweepFile,
+    mut rows: Vec<ResultRow>,
+    failed: Vec<Failed>,
+    pending: usize,
+) -> Results {
     let sign = if sweep.maximize { -1.0 } else { 1.0 };
     rows.sort_by(|a, b| {
         let (x, y) = (sign * a.value, sign * b.value);
