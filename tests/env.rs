@@ -295,7 +295,7 @@ fn eval_reports_every_method_on_the_same_draws() {
     let bar = indicatif::ProgressBar::hidden();
     let a = eval::run(&ds, &setting, &bar).expect("runs");
     let b = eval::run(&ds, &setting, &bar).expect("runs");
-    assert_eq!(a.methods.len(), 4);
+    assert_eq!(a.methods.len(), policy::BASELINES.len());
     for (x, y) in a.methods.iter().zip(&b.methods) {
         assert_eq!(
             x.mean_cost_h, y.mean_cost_h,
@@ -314,6 +314,7 @@ fn eval_reports_every_method_on_the_same_draws() {
         "mean_cost_h",
         "gap",
         "runtime_ms",
+        "ms_per_decision",
         "gini",
         "episodes",
     ] {
@@ -325,7 +326,7 @@ fn eval_reports_every_method_on_the_same_draws() {
         .iter()
         .find(|m| m.name == eval::PAIRED_REFERENCE)
         .expect("replan row");
-    assert_eq!(a.paired.len(), 3);
+    assert_eq!(a.paired.len(), policy::BASELINES.len() - 1);
     for p in &a.paired {
         let row = a.methods.iter().find(|m| m.name == p.name).expect("row");
         assert_eq!(p.reference, "replan");

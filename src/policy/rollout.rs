@@ -24,7 +24,15 @@
 //!
 //! The closing solve is hindsight (it knows the world's passes), so the score is optimistic
 //! for every candidate alike; what the average over worlds keeps is how much each first move
-//! is worth across the futures the fleet cannot tell apart.
+//! is worth across the futures the fleet cannot tell apart. With `warm=1` each candidate's
+//! closing solve starts from its world's own plan less what the move did
+//! ([`solver::improve`]) instead of from scratch; it measured no better, so it is off.
+//!
+//! On graphs of more than [`LOCAL_ABOVE`] segments (whole cities) all-pairs times per world
+//! and fleet-wide solves over thousands of sites no longer fit a decision: the worlds, votes
+//! and candidates stay, but each world is closed by a one-vehicle tour over the agent's `local`
+//! nearest unmapped segments, from the candidate back to where the agent decides, on times from
+//! Dijkstras in that world. The other vehicles and retiring are left out of that estimate.
 //!
 //! # `replan-expected`
 //! The re-planner with expected costs: each unmapped segment is planned with its expected
