@@ -163,7 +163,7 @@ fn local(
         collector.refresh(sw, cells, out, i);
     }
     let mut todo: Vec<usize> = (0..cells.len())
-        .filter(|&i| sweep::done(&cells[i].dir(out)).is_none())
+        .filter(|&i| !collector.is_done(i))
         .collect();
     while !todo.is_empty() {
         let commands = todo

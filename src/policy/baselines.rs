@@ -109,8 +109,28 @@ pub(crate) fn fleet_instance(
         .with_offsets(spent)
 }
 
+/// Plans the `agents`' tours over `sites` (the fleet problem of [`fleet_instance`], solved at
+/// the instance's default effort with `seed`) and gives each of them its queue of targets:
+/// one plan of the re-planners.
+pub(crate) fn plan_into(
+    env: &Env<'_>,
+    (cost, cycle): (DMatrix<f64>, Vec<f64>),
+    agents: &[usize],
+    sites: Vec<usize>,
+    seed: u64,
+    tours: &mut [VecDeque<usize>],
+) -> Result<()> {
+    let inst = fleet_instance(env, cost, cycle, agents, sites)?;
+    let opts = SolverOptions::for_instance(&inst).with_seed(seed);
+    let solved = solver::solve(&inst, &opts)?;
+    for (k, q) in queues(&inst, &solved).into_iter().enumerate() {
+        tours[agents[k]] = q;
+    }
+    Ok(())
+}
+
 /// Turns solved tours into one queue of target locations per vehicle.
-pub(crate) fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
+fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
     tours
         .routes
         .iter()
@@ -243,13 +263,8 @@ impl Replan {
         };
         let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
         let sites: Vec<usize> = env.unmapped().collect();
-        let inst = fleet_instance(env, cost, cycle, &agents, sites)?;
-        let opts =
-            SolverOptions::for_instance(&inst).with_seed(self.seed.wrapping_add(self.plans as u64));
-        let tours = solver::solve(&inst, &opts)?;
-        for (k, q) in queues(&inst, &tours).into_iter().enumerate() {
-            self.tours[agents[k]] = q;
-        }
+        let seed = self.seed.wrapping_add(self.plans as u64);
+        plan_into(env, (cost, cycle), &agents, sites, seed, &mut self.tours)?;
         self.plans += 1;
         Ok(())
     }

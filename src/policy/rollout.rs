@@ -45,7 +45,7 @@
 //! The method is the project's own combination of its environment, posterior and solver; no
 //! crate offers sampled-world rollout over a custom simulator.
 
-use super::baselines::{first_of_new_plan, fleet_instance, next_unmapped, queues, tour_costs};
+use super::baselines::{first_of_new_plan, fleet_instance, next_unmapped, plan_into, tour_costs};
 use super::Policy;
 use crate::env::passes::PassPosterior;
 use crate::env::Env;
@@ -222,17 +222,38 @@ struct Scored<'g> {
     costs: (DMatrix<f64>, Vec<f64>),
 }
 
-/// The candidate with the lowest mean cost, from costs laid out candidate by candidate, one per
-/// world. Every candidate ran in the same worlds, so totals compare as means do; candidates
-/// come in vote order, so ties go to the move more worlds chose.
-fn cheapest(costs: &[f64], worlds: usize) -> usize {
+/// The candidate with the lowest mean cost over the worlds, `cost(c, w)` being candidate c's
+/// cost in world w; every pair is scored in parallel. Every candidate runs in the same worlds,
+/// so totals compare as means do; candidates come in vote order, so ties go to the move more
+/// worlds chose.
+fn cheapest(
+    candidates: usize,
+    worlds: usize,
+    cost: impl Fn(usize, usize) -> Result<f64> + Sync,
+) -> Result<usize> {
+    let pairs: Vec<(usize, usize)> = (0..candidates)
+        .flat_map(|c| (0..worlds).map(move |w| (c, w)))
+        .collect();
+    let costs: Vec<f64> = pairs
+        .par_iter()
+        .map(|&(c, w)| cost(c, w))
+        .collect::<Result<_>>()?;
     let totals: Vec<f64> = costs
         .chunks(worlds.max(1))
         .map(|c| c.iter().sum())
         .collect();
-    (0..totals.len())
+    Ok((0..totals.len())
         .min_by(|&a, &b| totals[a].total_cmp(&totals[b]).then(a.cmp(&b)))
-        .unwrap_or(0)
+        .unwrap_or(0))
+}
+
+/// Unmapped segments by believed distance from `agent`, nearest first (ties by index).
+fn nearest_unmapped(env: &Env<'_>, agent: usize) -> Vec<usize> {
+    let mut dist = Vec::new();
+    env.believed_distances(agent, &mut dist);
+    let mut near: Vec<usize> = env.unmapped().collect();
+    near.sort_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)));
+    near
 }
 
 /// A world's remainder, closed.
@@ -379,32 +400,25 @@ impl Policy for Rollout {
             })
             .collect::<Result<_>>()?;
         let votes: Vec<Option<usize>> = roots.iter().map(|r| r.first).collect();
-        let candidates = self.candidates(env, agent, &votes);
+        let candidates = self.candidates(env, agent, &votes, &nearest_unmapped(env, agent));
         if candidates.len() == 1 {
             return Ok(candidates[0]);
         }
-
-        let pairs: Vec<(usize, usize)> = (0..candidates.len())
-            .flat_map(|c| (0..worlds.len()).map(move |w| (c, w)))
-            .collect();
-        let costs: Vec<f64> = pairs
-            .par_iter()
-            .map(|&(c, w)| {
-                let mut world = worlds[w].env.clone();
-                world.advance(agent, candidates[c]);
-                let warm = self.opts.warm.then_some(roots[w].plan.as_slice());
-                Ok(close(
-                    &world,
-                    &worlds[w].costs,
-                    agent,
-                    &self.solver_options(w),
-                    self.opts.close,
-                    warm,
-                )?
-                .cost)
-            })
-            .collect::<Result<_>>()?;
-        Ok(candidates[cheapest(&costs, worlds.len())])
+        let best = cheapest(candidates.len(), worlds.len(), |c, w| {
+            let mut world = worlds[w].env.clone();
+            world.advance(agent, candidates[c]);
+            let warm = self.opts.warm.then_some(roots[w].plan.as_slice());
+            Ok(close(
+                &world,
+                &worlds[w].costs,
+                agent,
+                &self.solver_options(w),
+                self.opts.close,
+                warm,
+            )?
+            .cost)
+        })?;
+        Ok(candidates[best])
     }
 }
 
@@ -420,10 +434,7 @@ impl Rollout {
         agent: usize,
         posterior: &PassPosterior,
     ) -> Result<Option<usize>> {
-        let mut dist = Vec::new();
-        env.believed_distances(agent, &mut dist);
-        let mut near: Vec<usize> = env.unmapped().collect();
-        near.sort_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)));
+        let mut near = nearest_unmapped(env, agent);
         near.truncate(self.opts.local.max(1));
         if near.len() <= 1 {
             return Ok(near.first().copied());
@@ -433,7 +444,7 @@ impl Rollout {
         let mut locs = vec![here];
         locs.extend(near.iter().copied().filter(|&v| v != here));
         let index = |v: usize| locs.iter().position(|&l| l == v);
-        let worlds: Vec<(Env<'_>, DMatrix<f64>, Vec<f64>)> = self
+        let worlds: Vec<Scored<'_>> = self
             .draw_worlds(env, posterior)
             .into_par_iter()
             .map(|w| {
@@ -449,13 +460,16 @@ impl Rollout {
                         }
                     }
                 }
-                (w, cost, cycle)
+                Scored {
+                    env: w,
+                    costs: (cost, cycle),
+                }
             })
             .collect();
         self.decisions += 1;
         let local_tour =
             |world: &Env<'_>, w: usize, start: usize| -> Result<(f64, Option<usize>)> {
-                let (_, cost, cycle) = &worlds[w];
+                let (cost, cycle) = &worlds[w].costs;
                 let sites: Vec<usize> = near
                     .iter()
                     .filter(|&&v| !world.is_mapped(v))
@@ -472,39 +486,35 @@ impl Rollout {
             };
         let votes: Vec<Option<usize>> = (0..worlds.len())
             .into_par_iter()
-            .map(|w| Ok(local_tour(&worlds[w].0, w, 0)?.1))
+            .map(|w| Ok(local_tour(&worlds[w].env, w, 0)?.1))
             .collect::<Result<_>>()?;
         let candidates: Vec<usize> = self
-            .candidates(env, agent, &votes)
+            .candidates(env, agent, &votes, &near)
             .into_iter()
             .flatten()
             .collect();
         if candidates.len() <= 1 {
             return Ok(candidates.first().copied().or(Some(near[0])));
         }
-        let pairs: Vec<(usize, usize)> = (0..candidates.len())
-            .flat_map(|c| (0..worlds.len()).map(move |w| (c, w)))
-            .collect();
-        let costs: Vec<f64> = pairs
-            .par_iter()
-            .map(|&(c, w)| {
-                let mut world = worlds[w].0.clone();
-                let target = candidates[c];
-                world.advance(agent, Some(target));
-                let moved = world.clock(agent) - env.clock(agent);
-                Ok(moved + local_tour(&world, w, index(target).unwrap_or(0))?.0)
-            })
-            .collect::<Result<_>>()?;
-        Ok(Some(candidates[cheapest(&costs, worlds.len())]))
+        let best = cheapest(candidates.len(), worlds.len(), |c, w| {
+            let mut world = worlds[w].env.clone();
+            let target = candidates[c];
+            world.advance(agent, Some(target));
+            let moved = world.clock(agent) - env.clock(agent);
+            Ok(moved + local_tour(&world, w, index(target).unwrap_or(0))?.0)
+        })?;
+        Ok(Some(candidates[best]))
     }
 
     /// The moves worth simulating: the worlds' votes (most voted first, retiring only where
-    /// allowed and another vehicle works), then the nearest unmapped segments.
+    /// allowed and another vehicle works), then the first `nearest` of `near` (unmapped
+    /// segments, nearest first).
     fn candidates(
         &self,
         env: &Env<'_>,
         agent: usize,
         votes: &[Option<usize>],
+        near: &[usize],
     ) -> Vec<Option<usize>> {
         // Retiring is only ever a voted move: a world's plan left the agent nothing. Under
         // `paper` that happens only when the balance rule leaves it no share of what remains,
@@ -527,23 +537,14 @@ impl Rollout {
             .take(self.opts.candidates.max(1))
             .map(|(c, _)| c)
             .collect();
-        let mut dist = Vec::new();
-        env.believed_distances(agent, &mut dist);
-        let mut near: Vec<usize> = env.unmapped().collect();
-        near.sort_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)));
-        for v in near.into_iter().take(self.opts.nearest) {
+        for &v in near.iter().take(self.opts.nearest) {
             if !out.contains(&Some(v)) {
                 out.push(Some(v));
             }
         }
         if out.is_empty() {
             // Only retiring was voted for and it is not allowed: the nearest segment.
-            if let Some(v) = env
-                .unmapped()
-                .min_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)))
-            {
-                out.push(Some(v));
-            }
+            out.extend(near.first().map(|&v| Some(v)));
         }
         out
     }
@@ -606,13 +607,8 @@ impl ExpectedReplan {
                 std::iter::repeat_n(v, r as usize)
             })
             .collect();
-        let inst = fleet_instance(env, cost, cycle, &agents, sites)?;
-        let opts =
-            SolverOptions::for_instance(&inst).with_seed(self.seed.wrapping_add(self.plans as u64));
-        let tours = solver::solve(&inst, &opts)?;
-        for (k, q) in queues(&inst, &tours).into_iter().enumerate() {
-            self.tours[agents[k]] = q;
-        }
+        let seed = self.seed.wrapping_add(self.plans as u64);
+        plan_into(env, (cost, cycle), &agents, sites, seed, &mut self.tours)?;
         self.plans += 1;
         Ok(())
     }

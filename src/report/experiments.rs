@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
 /// Size of the report's charts, pixels.
-const CHART_SIZE: (u32, u32) = (900, 520);
+pub(super) const CHART_SIZE: (u32, u32) = (900, 520);
 
 /// The four settings of Table 1: (label, size bound, agents).
 pub const SETTINGS: [(&str, usize, usize); 4] = [

@@ -2,12 +2,10 @@
 //! effort (worlds W, candidates k, solver iterations) and its time per decision against graph
 //! size.
 
-use super::experiments::{evaluate, not_run, section, EvalSpec, Evaluated};
+use super::experiments::{evaluate, not_run, section, EvalSpec, Evaluated, CHART_SIZE};
 use super::{Ctx, Section};
 use crate::error::Result;
 use crate::viz::chart::{Chart, Curve};
-
-const CHART_SIZE: (u32, u32) = (900, 520);
 
 /// Worlds of the W sweep; `rollout` alone is the default (8).
 const WORLDS: [usize; 5] = [1, 2, 4, 8, 16];

@@ -586,6 +586,11 @@ impl Collector {
         };
     }
 
+    /// Whether cell `i` was complete when last read.
+    pub fn is_done(&self, i: usize) -> bool {
+        matches!(self.cells[i], CellState::Done(_))
+    }
+
     /// The results as last read.
     pub fn results(&self, sweep: &SweepFile) -> Results {
         let mut rows = Vec::new();
