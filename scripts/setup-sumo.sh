@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Creates <repo>/.venv (or $MARVIN_VENV) with the SUMO packages pinned in bridge/requirements.txt
 # (and PyVRP, which the solver tests compare against, and Ray, the engine of `marvin sweep
-# --engine ray`).
+# --engine ray`, with Tune).
 # Idempotent: does nothing when the venv already holds exactly the pinned versions.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,12 +10,12 @@ PY="${PYTHON:-python3}"
 REQ=bridge/requirements.txt
 want=$(grep -E '^libsumo==' "$REQ" | cut -d= -f3)
 want_vrp=$(grep -E '^pyvrp==' "$REQ" | cut -d= -f3)
-want_ray=$(grep -E '^ray==' "$REQ" | cut -d= -f3)
+want_ray=$(grep -E '^ray(\[tune\])?==' "$REQ" | cut -d= -f3)
 
 check='import importlib.metadata as m, sys
 ok = all(m.version(p) == sys.argv[1] for p in ("eclipse-sumo", "libsumo"))
 ok = ok and m.version("pyvrp") == sys.argv[2] and m.version("ray") == sys.argv[3]
-import libsumo, pyvrp, ray
+import libsumo, pyvrp, ray, ray.tune
 sys.exit(0 if ok else 1)'
 if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c "$check" "$want" "$want_vrp" "$want_ray" 2>/dev/null; then
   echo "setup-sumo: $VENV already has eclipse-sumo and libsumo $want, pyvrp $want_vrp, ray $want_ray"

@@ -34,12 +34,12 @@ fn ok(o: &Output) -> String {
 fn require_ray() {
     let python = root().join(".venv/bin/python");
     let has = Command::new(&python)
-        .args(["-c", "import ray"])
+        .args(["-c", "import ray, ray.tune"])
         .status()
         .is_ok_and(|s| s.success());
     assert!(
         has,
-        "{} cannot import ray: run scripts/setup-sumo.sh (CI does)",
+        "{} cannot import ray and ray.tune: run scripts/setup-sumo.sh (CI does)",
         python.display()
     );
 }
@@ -269,6 +269,90 @@ fn zombie(pid: i32) -> bool {
         .unwrap_or(true)
 }
 
+/// A training sweep with ASHA on a real local Ray cluster (one CPU, so the trials run one after
+/// the other in the grid's order): each trial reports its validation points to Tune as the cell
+/// writes them, and the scheduler stops the second trial at its first rung. The second trial
+/// is judged by `paper` (the sum of both vehicles' hours) where the first is judged by
+/// `makespan` (the later vehicle's), so whatever either network learned, the second is behind at
+/// the rung and is stopped. The stopped cell is recorded with its best validation point so far,
+/// its command is gone, the survivor ran to its last epoch, and `--resume` reruns neither.
+#[cfg(target_os = "linux")]
+#[test]
+fn asha_stops_a_trial_behind_at_its_first_rung() {
+    require_ray();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nets = dir.path().join("nets");
+    std::fs::create_dir_all(&nets).expect("nets");
+    common::tiny_dataset(&nets, &dir.path().join("data"));
+    std::fs::write(
+        dir.path().join("train.toml"),
+        "kind = \"train\"\nmetric = \"val_cost_h\"\n[resources]\nnum_cpus = 1\nretries = 0\n\
+         [scheduler]\nkind = \"asha\"\ngrace_period = 2\nreduction_factor = 2\n\
+         [fixed]\nmode = \"il\"\ndataset = \"data\"\nepochs = 8\nbatch = 2\nval_every = 2\n\
+         val_episodes = 4\ncheckpoint_every = 2\n[axes]\nobjective = [\"makespan\", \"paper\"]\n",
+    )
+    .expect("sweep file");
+    let o = marvin(
+        &[
+            "sweep",
+            "train.toml",
+            "--engine",
+            "ray",
+            "--ray-cpus",
+            "1",
+            "--out",
+            "out",
+        ],
+        dir.path(),
+    );
+    ok(&o);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let sweep = marvin::sweep::SweepFile::load(&dir.path().join("train.toml")).expect("sweep");
+    let cells = sweep.cells(dir.path());
+    let out = dir.path().join("out");
+    let last_epoch = |c: &marvin::sweep::Cell| -> u32 {
+        let csv = std::fs::read_to_string(c.dir(&out).join("out/metrics.csv")).expect("metrics");
+        csv.lines()
+            .last()
+            .and_then(|l| l.split(',').next())
+            .and_then(|e| e.parse().ok())
+            .expect("an epoch")
+    };
+    let done = |c: &marvin::sweep::Cell| marvin::sweep::done(&c.dir(&out)).expect("done.json");
+    let (first, second) = (&cells[0], &cells[1]);
+    assert_eq!(first.options["objective"], "makespan");
+    assert!(!done(first).stopped_early, "{stdout}");
+    assert_eq!(last_epoch(first), 8);
+    let stopped = done(second);
+    assert!(stopped.stopped_early, "{stdout}");
+    assert!(
+        last_epoch(second) < 8,
+        "stopped at epoch {}",
+        last_epoch(second)
+    );
+    assert_eq!(stopped.rows[0]["stopped_early"], true);
+    assert!(stopped.rows[0]["val_cost_h"]
+        .as_f64()
+        .is_some_and(f64::is_finite));
+    assert!(
+        !second.dir(&out).join("attempt.pid").exists(),
+        "the stopped attempt's command was waited for"
+    );
+    let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
+    assert!(md.contains("Stopped early by the scheduler"), "{md}");
+    // The stopped cell counts as finished: --resume runs nothing again.
+    let before = std::fs::read(second.dir(&out).join("done.json")).expect("done");
+    ok(&marvin(
+        &["sweep", "train.toml", "--out", "out", "--resume"],
+        dir.path(),
+    ));
+    assert_eq!(
+        std::fs::read(second.dir(&out).join("done.json")).expect("done"),
+        before
+    );
+    assert!(!second.dir(&out).join("stderr-2.log").exists());
+}
+
 /// A bad sweep file is refused with its file, key and line.
 #[test]
 fn a_bad_sweep_file_names_the_key_and_line() {
@@ -290,6 +374,28 @@ fn a_bad_sweep_file_names_the_key_and_line() {
     let o = marvin(&["sweep", "bad.toml"], dir.path());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("bad.toml:1:") && e.contains("sleep"), "{e}");
+    // Early stopping needs a training sweep, ranked by a validation column.
+    std::fs::write(
+        dir.path().join("bad.toml"),
+        "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[scheduler]\nkind = \"asha\"\n\
+         grace_period = 10\n",
+    )
+    .expect("f");
+    let o = marvin(&["sweep", "bad.toml"], dir.path());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("bad.toml:3: scheduler") && e.contains("train"),
+        "{e}"
+    );
+    std::fs::write(
+        dir.path().join("bad.toml"),
+        "kind = \"train\"\nmetric = \"val_cost_h\"\n[scheduler]\nkind = \"asha\"\n\
+         grace_period = 10\n[fixed]\nmode = \"il\"\n",
+    )
+    .expect("f");
+    let o = marvin(&["sweep", "bad.toml"], dir.path());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("scheduler") && e.contains("max_t"), "{e}");
 }
 
 /// Every shipped sweep file parses and names a grid.

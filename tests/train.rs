@@ -375,3 +375,63 @@ fn a_damaged_checkpoint_is_not_resumed() {
         "{e}"
     );
 }
+
+/// A learning rate that blows the weights up stops the run with an error that names the epoch
+/// and the learning rate, instead of training on with NaN weights (which still pick moves,
+/// every logit tied, and once came out of a sweep as its best cell).
+#[test]
+fn a_diverging_run_stops_with_an_error() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        lr: 3.0,
+        clip: 0.0,
+        ..config(Mode::Il, run.path().to_path_buf(), 20)
+    };
+    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("diverges")
+        .to_string();
+    assert!(
+        e.contains("training diverged") && e.contains("--lr 3e0") && e.contains("epoch "),
+        "{e}"
+    );
+}
+
+/// Each validation point is in metrics.csv as soon as it is measured, between checkpoints too
+/// (what a sweep's early stopping reads while the run goes on): a `marvin train` that
+/// validates every epoch and checkpoints only at its end shows its points while it runs.
+#[test]
+fn validation_points_are_written_when_measured() {
+    let run = tempfile::tempdir().unwrap();
+    let out = run.path().join("run");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["train", "--mode", "il", "--dataset"])
+        .arg(dataset_dir())
+        .arg("--out")
+        .arg(&out)
+        .args(["--epochs", "100000", "--batch", "2", "--val-every", "1"])
+        .args(["--val-episodes", "2", "--checkpoint-every", "100000"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("marvin train starts");
+    let t0 = std::time::Instant::now();
+    let rows = loop {
+        let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap_or_default();
+        let validated = csv
+            .lines()
+            .skip(1)
+            .filter(|l| l.split(',').nth(6).is_some_and(|v| !v.is_empty()))
+            .count();
+        if validated >= 2 || t0.elapsed().as_secs() > 120 {
+            break validated;
+        }
+        assert!(
+            child.try_wait().expect("wait").is_none(),
+            "train ended early"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(rows >= 2, "{rows} validation points on disk after 120 s");
+}

@@ -47,14 +47,32 @@ pub struct SweepArgs {
 pub struct SweepCellArgs {
     /// The cell's folder (holding cell.json).
     dir: PathBuf,
+    /// Record a training cell the scheduler stopped (its best validation point so far) instead
+    /// of running it; the sweep's Ray driver runs this on the cell's node.
+    #[arg(long)]
+    stopped_early: bool,
+    /// With --stopped-early: how long the stopped cell ran, s.
+    #[arg(long, default_value_t = 0.0, requires = "stopped_early")]
+    wall_s: f64,
 }
 
 pub fn cell(a: SweepCellArgs) -> anyhow::Result<()> {
-    let exe = std::env::current_exe().context("finding the marvin binary")?;
-    let d = sweep::run_cell(&exe, &a.dir)?;
+    let d = if a.stopped_early {
+        sweep::finish_stopped(&a.dir, a.wall_s)?
+    } else {
+        let exe = std::env::current_exe().context("finding the marvin binary")?;
+        sweep::run_cell(&exe, &a.dir)?
+    };
     println!(
-        "{} done (attempt {}, {:.1} s)",
-        d.cell.id, d.attempt, d.wall_s
+        "{} {} (attempt {}, {:.1} s)",
+        d.cell.id,
+        if d.stopped_early {
+            "stopped early"
+        } else {
+            "done"
+        },
+        d.attempt,
+        d.wall_s
     );
     Ok(())
 }
@@ -102,6 +120,13 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
         out.display()
     );
     let exe = std::env::current_exe().context("finding the marvin binary")?;
+    if sw.scheduler.is_some() && a.engine == Engine::Local {
+        eprintln!(
+            "note: {}'s [scheduler] stops trials early only under --engine ray; the local engine \
+             runs every cell to its last epoch",
+            a.file.display()
+        );
+    }
     let t0 = std::time::Instant::now();
     match a.engine {
         Engine::Local => local(&sw, &cells, &out, &exe, a.jobs)?,
@@ -225,8 +250,21 @@ fn ray(
             python.display()
         );
     }
+    let scheduler = sw.scheduler.as_ref().map(|s| {
+        serde_json::json!({
+            "kind": s.kind,
+            "grace_period": s.grace_period,
+            "reduction_factor": s.reduction_factor,
+            "max_t": sw.max_t(),
+        })
+    });
     let plan = serde_json::json!({
         "exe": exe,
+        "out": out,
+        "kind": sw.kind,
+        "metric": sw.metric,
+        "mode": if sw.maximize { "max" } else { "min" },
+        "scheduler": scheduler,
         "num_cpus": sw.resources.num_cpus,
         "num_gpus": sw.resources.num_gpus,
         "retries": sw.resources.retries,
@@ -243,9 +281,35 @@ fn ray(
     if let Some(a) = address {
         cmd.arg("--address").arg(a);
     }
-    let status = cmd
-        .status()
+    let mut child = cmd
+        .spawn()
         .with_context(|| format!("running {}", driver.display()))?;
+    // The results are rewritten as cells finish, as under the local engine: the driver's
+    // cells write their complete markers into the shared folder, which is watched here.
+    let mut collector = sweep::Collector::new(cells.len());
+    let mut open: Vec<usize> = (0..cells.len()).collect();
+    let status = loop {
+        let exited = child
+            .try_wait()
+            .with_context(|| format!("waiting for {}", driver.display()))?;
+        let before = open.len();
+        open.retain(|&i| {
+            let dir = cells[i].dir(out);
+            if dir.join("done.json").is_file() || dir.join("failed.json").is_file() {
+                collector.refresh(sw, cells, out, i);
+                false
+            } else {
+                true
+            }
+        });
+        if open.len() < before {
+            let _ = collector.results(sw).write(out);
+        }
+        match exited {
+            Some(status) => break status,
+            None => std::thread::sleep(std::time::Duration::from_millis(500)),
+        }
+    };
     if !status.success() {
         bail!("the Ray driver {} failed ({status})", driver.display());
     }

@@ -92,6 +92,42 @@ impl Default for Resources {
     }
 }
 
+/// An early-stopping scheduler for training sweeps on the Ray engine (`[scheduler]`): Ray
+/// Tune's asynchronous successive halving (ASHA). Each training cell reports its validation
+/// points as they are written; at every rung (`grace_period` × `reduction_factor`^k epochs) a
+/// trial continues only if its metric is within the best 1 / `reduction_factor` of the trials
+/// that reached that rung, and is stopped otherwise.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scheduler {
+    /// The scheduler: only `"asha"`.
+    pub kind: SchedulerKind,
+    /// Epochs every trial runs before it may be stopped.
+    pub grace_period: u32,
+    /// The fraction of trials that go on at each rung is 1 / this.
+    #[serde(default = "three")]
+    pub reduction_factor: f64,
+    /// The last epoch a trial may reach (default: the option `epochs` of `[fixed]`).
+    #[serde(default)]
+    pub max_t: Option<u32>,
+}
+
+fn three() -> f64 {
+    3.0
+}
+
+/// The schedulers [`Scheduler`] knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SchedulerKind {
+    /// Asynchronous successive halving (Li et al., 2020), `ray.tune.schedulers.ASHAScheduler`.
+    Asha,
+}
+
+/// The validation columns of a training run's `metrics.csv`: what a training sweep's scheduler
+/// can rank trials by while they run.
+pub const VALIDATION_METRICS: [&str; 2] = ["val_cost_h", "val_gap"];
+
 /// A parsed sweep file.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -114,6 +150,9 @@ pub struct SweepFile {
     /// options that go together (`setting = [{ max_size = 25, agents = 2 }, ...]`).
     #[serde(default)]
     pub axes: BTreeMap<String, Vec<toml::Value>>,
+    /// Early stopping of training cells (Ray engine only).
+    #[serde(default)]
+    pub scheduler: Option<Scheduler>,
 }
 
 /// The stored description of one cell (`cell.json` in its folder).
@@ -198,7 +237,61 @@ impl SweepFile {
                 "num_cpus must be positive, num_gpus not negative".into(),
             ));
         }
+        if let Some(sc) = &s.scheduler {
+            if s.kind != Kind::Train {
+                return Err(bad(
+                    "scheduler",
+                    "early stopping needs validation points: only `train` sweeps take a scheduler"
+                        .into(),
+                ));
+            }
+            if !VALIDATION_METRICS.contains(&s.metric.as_str()) {
+                return Err(bad(
+                    "metric",
+                    format!(
+                        "a scheduler ranks trials while they run, by a validation column of \
+                         metrics.csv: one of {}",
+                        VALIDATION_METRICS.join(", ")
+                    ),
+                ));
+            }
+            if sc.grace_period == 0 || sc.reduction_factor.is_nan() || sc.reduction_factor <= 1.0 {
+                return Err(bad(
+                    "scheduler",
+                    "grace_period must be at least 1 and reduction_factor above 1".into(),
+                ));
+            }
+            let Some(max_t) = s.max_t() else {
+                return Err(bad(
+                    "scheduler",
+                    "needs max_t, or the option `epochs` in [fixed] or [axes]".into(),
+                ));
+            };
+            if max_t < sc.grace_period {
+                return Err(bad(
+                    "scheduler",
+                    format!(
+                        "max_t ({max_t}) is below grace_period ({})",
+                        sc.grace_period
+                    ),
+                ));
+            }
+        }
         Ok(s)
+    }
+
+    /// The scheduler's last epoch: its `max_t`, else the largest `epochs` any cell runs.
+    pub fn max_t(&self) -> Option<u32> {
+        if let Some(t) = self.scheduler.as_ref().and_then(|s| s.max_t) {
+            return Some(t);
+        }
+        self.fixed
+            .get("epochs")
+            .into_iter()
+            .chain(self.axes.get("epochs").into_iter().flatten())
+            .filter_map(toml::Value::as_integer)
+            .max()
+            .and_then(|e| u32::try_from(e).ok())
     }
 
     /// Every cell of the grid, in the order of the axes (the last varies fastest).
@@ -302,6 +395,10 @@ pub struct Done {
     pub wall_s: f64,
     /// Which attempt finished it (1 = the first).
     pub attempt: u32,
+    /// Stopped by the sweep's scheduler before its last epoch: its rows are the best validation
+    /// point it reached.
+    #[serde(default)]
+    pub stopped_early: bool,
 }
 
 /// A cell given up after its retries.
@@ -397,10 +494,81 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
         rows: metrics(&cell, &dir.join("out"))?,
         wall_s: t0.elapsed().as_secs_f64(),
         attempt,
+        stopped_early: false,
         cell,
     };
     write_json(&dir.join("done.json"), &d)?;
     Ok(d)
+}
+
+/// How long [`finish_stopped`] waits for a stopped attempt's command to end by itself.
+const STOP_GRACE: std::time::Duration = std::time::Duration::from_secs(20);
+
+/// Records a training cell that the sweep's scheduler stopped. This is the body of
+/// `marvin sweep-cell DIR --stopped-early`, which the Ray driver runs on the node where the
+/// cell ran. It waits for the stopped attempt's command to end, killing it if it outlives
+/// [`STOP_GRACE`], so that nothing writes into the folder afterwards. It then writes
+/// `done.json` with the best validation point reached, marked `stopped_early`, which makes
+/// `--resume` skip the cell like any finished one. A cell that finished is left as it is.
+pub fn finish_stopped(dir: &Path, wall_s: f64) -> Result<Done> {
+    if let Some(d) = done(dir) {
+        return Ok(d);
+    }
+    let cell: Cell = read_json(&dir.join("cell.json"))?;
+    if cell.kind != Kind::Train {
+        return Err(Error::Invalid(format!(
+            "cell {}: only a training cell can be stopped early (it is a {} cell)",
+            cell.id,
+            cell.kind.name()
+        )));
+    }
+    end_attempt(dir);
+    let mut row = best_validation(&dir.join("out/metrics.csv"))?;
+    row.insert("stopped_early".into(), Value::Bool(true));
+    let d = Done {
+        rows: vec![row],
+        wall_s,
+        attempt: next_attempt(dir).saturating_sub(1).max(1),
+        stopped_early: true,
+        cell,
+    };
+    write_json(&dir.join("done.json"), &d)?;
+    Ok(d)
+}
+
+/// Waits for the command in `attempt.pid` to end, and kills it after [`STOP_GRACE`].
+fn end_attempt(dir: &Path) {
+    let pid_file = dir.join("attempt.pid");
+    let Some(pid) = std::fs::read_to_string(&pid_file)
+        .ok()
+        .and_then(|t| t.trim().parse::<i32>().ok())
+    else {
+        return;
+    };
+    let t0 = std::time::Instant::now();
+    while running(pid) {
+        if t0.elapsed() > STOP_GRACE {
+            // SAFETY: kill(2) on the pid this cell's own attempt recorded.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let _ = std::fs::remove_file(pid_file);
+}
+
+/// Whether process `pid` still runs (a zombie has ended: it only waits to be reaped).
+fn running(pid: i32) -> bool {
+    // SAFETY: kill(2) with signal 0 only checks that the process exists.
+    if unsafe { libc::kill(pid, 0) } != 0 {
+        return false;
+    }
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // The state follows the command name, which is in parentheses.
+    let state = stat
+        .rsplit(')')
+        .next()
+        .and_then(|r| r.split_whitespace().next());
+    state != Some("Z")
 }
 
 /// Makes the cell's command die with this process: when an engine stops a cell (Ray cancels or
@@ -696,6 +864,22 @@ impl Results {
                 axes.join(" | "),
                 r.method.as_deref().unwrap_or(""),
                 r.value
+            );
+        }
+        for r in self
+            .rows
+            .iter()
+            .filter(|r| r.metrics.get("stopped_early") == Some(&Value::Bool(true)))
+        {
+            let epoch = r
+                .metrics
+                .get("epoch")
+                .and_then(Value::as_f64)
+                .unwrap_or(f64::NAN);
+            let _ = writeln!(
+                md,
+                "\nStopped early by the scheduler: `{}` (its best validation point, epoch {epoch}).",
+                r.cell
             );
         }
         for f in &self.failed {

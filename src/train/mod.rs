@@ -583,12 +583,21 @@ pub fn train_step(
     };
     let grads = loss.backward().map_err(model_err)?;
     let norm = Adam::grad_norm(&st.model, &grads)?;
+    let lr = learning_rate(cfg, st.epoch);
+    // A non-finite gradient would turn every weight into NaN, and a NaN network still picks
+    // moves (every logit ties): stop before the step, with the weights as they were.
+    if !norm.is_finite() {
+        return Err(Error::Invalid(format!(
+            "epoch {}: the gradient is {norm}: training diverged; a lower learning rate than \
+             --lr {lr:e} (or --clip) keeps it finite",
+            st.epoch + 1
+        )));
+    }
     let scale = if cfg.clip > 0.0 && norm > cfg.clip {
         cfg.clip / norm
     } else {
         1.0
     };
-    let lr = learning_rate(cfg, st.epoch);
     st.adam.step(&st.model, &grads, lr, scale)?;
     let loss_v = scalar(&loss)?;
     Ok(StepOutcome {
@@ -989,7 +998,8 @@ impl Run<'_> {
         while st.epoch < cfg.epochs {
             let (mut row, out) = self.epoch(st)?;
             let last = st.epoch == cfg.epochs;
-            if st.epoch.is_multiple_of(cfg.val_every.max(1)) || last {
+            let validates = st.epoch.is_multiple_of(cfg.val_every.max(1)) || last;
+            if validates {
                 self.validate(st, &mut row)?;
             }
             progress.set_message(format!(
@@ -1004,6 +1014,11 @@ impl Run<'_> {
             metrics.push(row);
             if st.epoch.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
                 self.save(st, &metrics)?;
+            } else if validates {
+                // Each validation point is on disk as soon as it is measured: a sweep's early
+                // stopping reads them while the run goes on. (A resumed run keeps only the rows
+                // up to its checkpoint.)
+                write_metrics(&metrics_path, &metrics)?;
             }
         }
         Ok(metrics)
