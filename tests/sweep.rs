@@ -44,6 +44,15 @@ fn require_ray() {
     );
 }
 
+/// A fresh folder holding a tiny dataset in `data/` (its extracts in `nets/`).
+fn dir_with_tiny_dataset() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nets = dir.path().join("nets");
+    std::fs::create_dir_all(&nets).expect("nets");
+    common::tiny_dataset(&nets, &dir.path().join("data"));
+    dir
+}
+
 /// Runs `file` in `dir` with both engines and returns the two results.csv.
 fn both_engines(dir: &Path, file: &str) -> (String, String) {
     let local = marvin(&["sweep", file, "--out", "local", "--jobs", "2"], dir);
@@ -76,10 +85,7 @@ fn both_engines(dir: &Path, file: &str) -> (String, String) {
 #[test]
 fn an_eval_sweep_on_ray_matches_the_local_engine() {
     require_ray();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let nets = dir.path().join("nets");
-    std::fs::create_dir_all(&nets).expect("nets");
-    common::tiny_dataset(&nets, &dir.path().join("data"));
+    let dir = dir_with_tiny_dataset();
     std::fs::write(
         dir.path().join("eval.toml"),
         "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[fixed]\ndataset = \"data\"\nepisodes = 6\n\
@@ -280,10 +286,7 @@ fn zombie(pid: i32) -> bool {
 #[test]
 fn asha_stops_a_trial_behind_at_its_first_rung() {
     require_ray();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let nets = dir.path().join("nets");
-    std::fs::create_dir_all(&nets).expect("nets");
-    common::tiny_dataset(&nets, &dir.path().join("data"));
+    let dir = dir_with_tiny_dataset();
     std::fs::write(
         dir.path().join("train.toml"),
         "kind = \"train\"\nmetric = \"val_cost_h\"\n[resources]\nnum_cpus = 1\nretries = 0\n\

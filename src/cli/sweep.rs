@@ -261,7 +261,6 @@ fn ray(
     let plan = serde_json::json!({
         "exe": exe,
         "out": out,
-        "kind": sw.kind,
         "metric": sw.metric,
         "mode": if sw.maximize { "max" } else { "min" },
         "scheduler": scheduler,

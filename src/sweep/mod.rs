@@ -107,7 +107,7 @@ pub struct Scheduler {
     /// The fraction of trials that go on at each rung is 1 / this.
     #[serde(default = "three")]
     pub reduction_factor: f64,
-    /// The last epoch a trial may reach (default: the option `epochs` of `[fixed]`).
+    /// The last epoch a trial may reach (default: the largest `epochs` of `[fixed]` or `[axes]`).
     #[serde(default)]
     pub max_t: Option<u32>,
 }

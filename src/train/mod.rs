@@ -998,10 +998,10 @@ impl Run<'_> {
         while st.epoch < cfg.epochs {
             let (mut row, out) = self.epoch(st)?;
             let last = st.epoch == cfg.epochs;
-            let validates = st.epoch.is_multiple_of(cfg.val_every.max(1)) || last;
-            if validates {
+            if st.epoch.is_multiple_of(cfg.val_every.max(1)) || last {
                 self.validate(st, &mut row)?;
             }
+            let measured = row.val_cost_h.is_some();
             progress.set_message(format!(
                 "loss {:.3} ({:.3}/decision), cost {:.3} h{}",
                 out.loss,
@@ -1014,7 +1014,7 @@ impl Run<'_> {
             metrics.push(row);
             if st.epoch.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
                 self.save(st, &metrics)?;
-            } else if validates {
+            } else if measured {
                 // Each validation point is on disk as soon as it is measured: a sweep's early
                 // stopping reads them while the run goes on. (A resumed run keeps only the rows
                 // up to its checkpoint.)
