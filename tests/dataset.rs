@@ -234,8 +234,26 @@ fn stored_matrices_follow_their_definitions() {
     for g in ds().graphs() {
         let n = g.len();
         let cells = (n * n) as f64;
-        let mean = g.dist_s.iter().sum::<f64>() / cells;
+        // D is dist_s with the shortest cycles on its diagonal (issue 15).
+        for i in 0..n {
+            assert!(
+                close(g.cycle_s[i], brute_force_cycle(g, i)),
+                "graph {} cycle {i}",
+                g.id
+            );
+            assert_eq!(g.dist_s[(i, i)], 0.0);
+        }
+        let mean = (g.dist_s.sum() + g.cycle_s.iter().sum::<f64>()) / cells;
         assert!(close(mean, g.dense_mean));
+        let std = g.dense_std;
+        for (i, j) in [(0, 0), (0, n - 1), (n - 1, n - 1)] {
+            let d = if i == j {
+                g.cycle_s[i]
+            } else {
+                g.dist_s[(i, j)]
+            };
+            assert!(close(g.dense_norm[(i, j)], (d - mean) / std));
+        }
         let a_mean = g.dense_norm.iter().sum::<f64>() / cells;
         let a_var = g.dense_norm.iter().map(|a| a * a).sum::<f64>() / cells - a_mean * a_mean;
         assert!(a_mean.abs() < 1e-9 && (a_var - 1.0).abs() < 1e-9);
@@ -609,6 +627,20 @@ fn reference_export_round_trips_its_keys() {
     }
 }
 
+/// The shortest cycle through node i by brute force: a self-loop (some segments end where they
+/// start), or out to some k and back.
+fn brute_force_cycle(g: &GraphRecord, i: usize) -> f64 {
+    let self_loop = g
+        .edges
+        .iter()
+        .find(|e| e.from as usize == i && e.to as usize == i)
+        .map_or(f64::INFINITY, |e| e.weight_s);
+    (0..g.len())
+        .filter(|&k| k != i)
+        .map(|k| g.dist_s[(i, k)] + g.dist_s[(k, i)])
+        .fold(self_loop, f64::min)
+}
+
 /// Each key of the reference export against the original's `ProcessedGraph` (see
 /// `dataset::reference`): W = the dataset's edge weights (free-flow seconds to drive the target),
 /// `adj` = W / max(W), `transition_matrix` = 0/1 adjacency i -> j, `dense` = D / max(W) with the
@@ -635,14 +667,7 @@ fn reference_export_matches_the_original_definitions() {
             // The weight of i -> j is the free-flow time of j (what the environment charges).
             assert!(close(e.weight_s, g.free_flow_s[e.to as usize]));
         }
-        // The shortest cycle through i by brute force: a self-loop (some segments end where
-        // they start), or out to some k and back.
-        let cycle = |i: usize| {
-            (0..n)
-                .filter(|&k| k != i)
-                .map(|k| g.dist_s[(i, k)] + g.dist_s[(k, i)])
-                .fold(weight(i, i).unwrap_or(f64::INFINITY), f64::min)
-        };
+        let cycle = |i: usize| brute_force_cycle(g, i);
         let max_actual = r
             .actual_distance
             .iter()

@@ -4,7 +4,9 @@
 use marvin::dataset::{self, Edge, GenerateParams, Split};
 use marvin::env::graph::EnvGraph;
 use marvin::env::passes::PassDist;
-use marvin::env::{gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, NODE_FEATURES};
+use marvin::env::{
+    gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, HOME_FEATURES, NODE_FEATURES,
+};
 use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
 use marvin::objective::Objective;
@@ -166,23 +168,53 @@ fn async_order_follows_the_clocks_and_sync_takes_turns() {
 
 #[test]
 fn observation_table_is_scaled_and_written_into_the_callers_buffer() {
-    let g = graph(&[10.0, 20.0, 30.0, 40.0], &RING);
-    let env = Env::new(&g, setup(&[0], &[2, 1, 1, 1], &[0.0; 4])).expect("valid");
-    let mut buf = vec![0.0f32; g.n * NODE_FEATURES];
-    env.observe_into(0, &mut buf);
-    assert_eq!(FEATURE_NAMES.len(), NODE_FEATURES);
-    let row = |v: usize| &buf[v * NODE_FEATURES..(v + 1) * NODE_FEATURES];
-    assert_eq!(row(0)[4], 1.0, "agent here");
-    assert_eq!(row(1)[4], 0.0);
-    assert_eq!(row(0)[5], 0.0, "start is explored");
-    assert_eq!(row(2)[5], 1.0);
-    assert_eq!(row(0)[6], 1.0, "visited, needs another pass");
-    assert_eq!(row(3)[7], 1.0, "farthest segment scaled to 1");
-    assert_eq!(row(1)[9], 1.0, "successor is adjacent");
-    assert_eq!(row(3)[9], 1.0, "predecessor is adjacent");
-    assert_eq!(row(2)[9], 0.0);
+    // Ring 0 -> 1 -> 2 -> 3 -> 0 plus 2 -> 0: from 0 the farthest segment is 3 (20 + 30 + 40 s),
+    // and the shortest cycle through 0 is 0 -> 1 -> 2 -> 0 (20 + 30 + 10 s).
+    let g = graph(
+        &[10.0, 20.0, 30.0, 40.0],
+        &[(0, 1), (1, 2), (2, 3), (3, 0), (2, 0)],
+    );
+    assert_eq!(g.cycle_s[0], 60.0);
+    let mut env = Env::new(&g, setup(&[0], &[2, 1, 2, 1], &[0.0; 4])).expect("valid");
+    let mut buf = vec![0.0f32; g.n * HOME_FEATURES];
+    env.observe_into(0, HOME_FEATURES, &mut buf);
+    assert_eq!(FEATURE_NAMES.len(), HOME_FEATURES);
+    let row = |buf: &[f32], v: usize| buf[v * HOME_FEATURES..(v + 1) * HOME_FEATURES].to_vec();
+    assert_eq!(row(&buf, 0)[4], 1.0, "agent here");
+    assert_eq!(row(&buf, 1)[4], 0.0);
+    assert_eq!(row(&buf, 0)[5], 0.0, "start is explored");
+    assert_eq!(row(&buf, 2)[5], 1.0);
+    assert_eq!(row(&buf, 0)[6], 1.0, "visited, needs another pass");
+    assert_eq!(row(&buf, 3)[7], 1.0, "farthest segment scaled to 1");
+    // Choosing the segment one is on drives its shortest cycle, not nothing.
+    assert!(
+        (row(&buf, 0)[7] - 60.0 / 90.0).abs() < 1e-6,
+        "{}",
+        row(&buf, 0)[7]
+    );
+    assert_eq!(row(&buf, 1)[9], 1.0, "successor is adjacent");
+    assert_eq!(row(&buf, 3)[9], 0.0, "a predecessor is not");
+    assert_eq!(row(&buf, 2)[9], 0.0);
+    assert_eq!(row(&buf, 0)[10], 1.0, "home");
     for v in 0..g.n {
-        assert!(row(v).iter().all(|x| (0.0..=1.0).contains(x)));
+        assert!(row(&buf, v).iter().all(|x| (0.0..=1.0).contains(x)));
+    }
+    // Away from home, the home column still marks the start; "adjacent" follows the agent.
+    env.advance(0, Some(2));
+    env.observe_into(0, HOME_FEATURES, &mut buf);
+    assert_eq!(row(&buf, 2)[4], 1.0);
+    assert_eq!(row(&buf, 0)[10], 1.0, "home stays the start");
+    assert_eq!(row(&buf, 2)[10], 0.0);
+    let adjacent: Vec<usize> = (0..4).filter(|&v| row(&buf, v)[9] == 1.0).collect();
+    assert_eq!(adjacent, [0, 3], "the successors of 2");
+    // The paper's ten columns are the first ten of the eleven.
+    let mut paper = vec![0.0f32; g.n * NODE_FEATURES];
+    env.observe_into(0, NODE_FEATURES, &mut paper);
+    for v in 0..g.n {
+        assert_eq!(
+            paper[v * NODE_FEATURES..(v + 1) * NODE_FEATURES],
+            row(&buf, v)[..NODE_FEATURES]
+        );
     }
 }
 

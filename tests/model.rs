@@ -4,10 +4,10 @@
 use candle_core::{DType, Device, Tensor, Var};
 use marvin::dataset::Edge;
 use marvin::env::graph::EnvGraph;
-use marvin::env::{Env, EpisodeSetup, Execution, NODE_FEATURES};
+use marvin::env::{Env, EpisodeSetup, Execution, HOME_FEATURES, NODE_FEATURES};
 use marvin::model::{
-    self, choice_bias, Comm, GraphInput, Marvin, MarvinPolicy, ModelConfig, PolicyOptions, Variant,
-    CHANNELS,
+    self, choice_bias, Comm, GraphInput, Inputs, Marvin, MarvinPolicy, ModelConfig, PolicyOptions,
+    Variant, CHANNELS,
 };
 use marvin::policy::Policy;
 use marvin::traffic::Congestion;
@@ -165,7 +165,7 @@ fn whole_forward_gradient_matches_finite_differences() {
     let input = GraphInput::from_env_graph(&g);
     let gb = m.batch(&[&input]).unwrap();
     let s1 = m.prepare(&gb).unwrap();
-    let x = rand_tensor(&[1, 6, NODE_FEATURES], &mut rng, &dev);
+    let x = rand_tensor(&[1, 6, HOME_FEATURES], &mut rng, &dev);
     let u = rand_tensor(&[1, 6, CHANNELS], &mut rng, &dev);
     let bias = choice_bias(
         &[true, false, true, true, true, true],
@@ -219,7 +219,7 @@ fn retire_head_gradient_matches_finite_differences() {
         GraphInput::from_env_graph(&small),
         GraphInput::from_env_graph(&big),
     );
-    let x1 = rand_tensor(&[1, 5, NODE_FEATURES], &mut rng, &dev);
+    let x1 = rand_tensor(&[1, 5, HOME_FEATURES], &mut rng, &dev);
     let u1 = rand_tensor(&[1, 5, CHANNELS], &mut rng, &dev);
     let alone = {
         let gb = m.batch(&[&a]).unwrap();
@@ -236,7 +236,7 @@ fn retire_head_gradient_matches_finite_differences() {
         let second = rand_tensor(&[1, 7, c], &mut ChaCha8Rng::seed_from_u64(10), &dev);
         Tensor::cat(&[&Tensor::cat(&[t, &junk], 1).unwrap(), &second], 0).unwrap()
     };
-    let x = pad(&x1, NODE_FEATURES);
+    let x = pad(&x1, HOME_FEATURES);
     let u = pad(&u1, CHANNELS);
     let mut flags = vec![true; 16];
     flags[5] = false; // padding of graph 0
@@ -453,8 +453,8 @@ fn padded_batch_equals_single_graphs_and_chunked_equals_prepared() {
     let gb_ = ring(8, 2);
     let ia = GraphInput::from_env_graph(&ga);
     let ib = GraphInput::from_env_graph(&gb_);
-    let xa = rand_tensor(&[1, 5, NODE_FEATURES], &mut rng, &dev);
-    let xb = rand_tensor(&[1, 8, NODE_FEATURES], &mut rng, &dev);
+    let xa = rand_tensor(&[1, 5, HOME_FEATURES], &mut rng, &dev);
+    let xb = rand_tensor(&[1, 8, HOME_FEATURES], &mut rng, &dev);
     let ua = rand_tensor(&[1, 5, CHANNELS], &mut rng, &dev);
     let ub = rand_tensor(&[1, 8, CHANNELS], &mut rng, &dev);
     let single = |i: &GraphInput, x: &Tensor, u: &Tensor, n: usize, chunked: bool| {
@@ -623,7 +623,7 @@ fn fused_f32_kernel_matches_the_f64_reference_with_gradients() {
         let ia = GraphInput::from_env_graph(&ga);
         let ib = GraphInput::from_env_graph(&gbg);
         let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let x = rand_tensor(&[2, 9, NODE_FEATURES], &mut rng, &dev);
+        let x = rand_tensor(&[2, 9, HOME_FEATURES], &mut rng, &dev);
         let u = rand_tensor(&[2, 9, CHANNELS], &mut rng, &dev);
         let mut valid = vec![true; 18];
         for v in &mut valid[5..9] {
@@ -861,4 +861,89 @@ fn absurd_iteration_and_sample_counts_are_refused() {
     let e = load(None, 100_000_000).expect_err("samples");
     assert!(e.contains("--sample"), "{e}");
     assert!(load(Some(10), 8).is_ok());
+}
+
+/// Issue 15: a `paper` network (ten columns) copied into a `home` one computes the same logits
+/// whatever the home column holds, since the home column's encoder row starts at zero; and a
+/// weights file without `inputs` in its configuration (written before the home column) reads
+/// as `paper`.
+#[test]
+fn a_paper_network_widened_to_the_home_column_keeps_its_function() {
+    let dev = Device::Cpu;
+    let paper_cfg = ModelConfig {
+        inputs: Inputs::Paper,
+        seed: 4,
+        ..ModelConfig::default()
+    };
+    let paper = Marvin::new(paper_cfg.clone(), DType::F64, &dev).unwrap();
+    let home = Marvin::new(
+        ModelConfig {
+            seed: 8,
+            ..ModelConfig::default()
+        },
+        DType::F64,
+        &dev,
+    )
+    .unwrap();
+    assert_eq!(home.config.features(), NODE_FEATURES + 1);
+    assert_eq!(
+        home.copy_shared(&paper).unwrap(),
+        paper.named_vars().len(),
+        "every parameter of the paper network is copied"
+    );
+    let g = ring(7, 2);
+    let input = GraphInput::from_env_graph(&g);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let x10 = rand_tensor(&[1, 7, NODE_FEATURES], &mut rng, &dev);
+    let homes = rand_tensor(&[1, 7, 1], &mut rng, &dev);
+    let x11 = Tensor::cat(&[&x10, &homes], 2).unwrap();
+    let u = rand_tensor(&[1, 7, CHANNELS], &mut rng, &dev);
+    let bias = choice_bias(&[true; 7], 1, 7, DType::F64, &dev).unwrap();
+    let logits = |m: &Marvin, x: &Tensor| {
+        let gb = m.batch(&[&input]).unwrap();
+        let s1 = m.prepare(&gb).unwrap();
+        let o = m.forward(&gb, s1.as_ref(), x, &u, &bias, None).unwrap();
+        o.logits.flatten_all().unwrap().to_vec1::<f64>().unwrap()
+    };
+    for (a, b) in logits(&paper, &x10).iter().zip(logits(&home, &x11)) {
+        assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+    }
+    // The configuration of a file from before the home column has no `inputs`.
+    let legacy: ModelConfig = serde_json::from_str(
+        r#"{"variant":"marvin","comm":"att","iterations":5,"hidden":16,"channels":16,"seed":0}"#,
+    )
+    .unwrap();
+    assert_eq!(legacy.inputs, Inputs::Paper);
+    assert_eq!(ModelConfig::default().inputs, Inputs::Home);
+}
+
+/// Issue 15: A has the shortest cycle through each segment on its diagonal (choosing the
+/// segment one is on drives that cycle), as the original code's dense matrix does.
+#[test]
+fn the_dense_matrix_carries_the_shortest_cycles_on_its_diagonal() {
+    let g = ring(6, 5);
+    let input = GraphInput::from_env_graph(&g);
+    let n = g.n;
+    let d = |i: usize, j: usize| {
+        if i == j {
+            g.cycle_s[i]
+        } else {
+            g.dist_s[(i, j)]
+        }
+    };
+    let cells: Vec<f64> = (0..n * n).map(|k| d(k / n, k % n)).collect();
+    let mean = cells.iter().sum::<f64>() / cells.len() as f64;
+    let std = (cells.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / cells.len() as f64).sqrt();
+    for i in 0..n {
+        // Out along an edge and back by the shortest path, by brute force.
+        let cycle = g.out_edges[i]
+            .iter()
+            .map(|&(u, w)| w + g.dist_s[(u, i)])
+            .fold(f64::INFINITY, f64::min);
+        assert!((g.cycle_s[i] - cycle).abs() < 1e-9 && cycle > 0.0);
+        for j in 0..n {
+            let want = (d(i, j) - mean) / std;
+            assert!((f64::from(input.dense[i * n + j]) - want).abs() < 1e-5);
+        }
+    }
 }

@@ -193,6 +193,57 @@ fn retire_head_fine_tunes_from_weights_without_it() {
 }
 
 #[test]
+fn paper_input_weights_fine_tune_into_a_home_network() {
+    // Issue 15: weights of the paper's ten columns (the shipped files before the home column)
+    // given to a run with the default home inputs start that run as their own function: every
+    // parameter copied, the encoder's home row zero. The reverse drops a column and is refused.
+    let dir = tempfile::tempdir().unwrap();
+    let paper = Marvin::new(
+        model::ModelConfig {
+            seed: 12,
+            inputs: model::Inputs::Paper,
+            ..model::ModelConfig::default()
+        },
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let init = dir.path().join("paper.safetensors");
+    model::save(&paper, &init, &[]).unwrap();
+    let mut cfg = config(Mode::Il, dir.path().join("home"), 1);
+    cfg.init = Some(init.clone());
+    cfg.lr = 0.0;
+    assert_eq!(cfg.model.inputs, model::Inputs::Home);
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
+    let (start, _) = model::load(&dir.path().join("home/last.safetensors")).unwrap();
+    assert_eq!(start.config.inputs, model::Inputs::Home);
+    let enc = |m: &Marvin| {
+        let w = model::weights::named(m, "enc.w").expect("encoder");
+        w.to_vec2::<f32>().unwrap()
+    };
+    let (old, new) = (enc(&paper), enc(&start));
+    let f = marvin::env::NODE_FEATURES;
+    assert_eq!(new.len(), old.len() + 1);
+    assert_eq!(new[..f], old[..f]);
+    assert!(new[f].iter().all(|&x| x == 0.0), "home row {:?}", new[f]);
+    assert_eq!(new[f + 1..], old[f..]);
+    let rest = |m: &Marvin| -> Vec<f32> {
+        m.named_vars()
+            .iter()
+            .filter(|(n, _)| n != "enc.w")
+            .flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    };
+    assert_eq!(rest(&start), rest(&paper));
+    let mut back = config(Mode::Il, dir.path().join("paper-again"), 1);
+    back.init = Some(dir.path().join("home/last.safetensors"));
+    back.model.inputs = model::Inputs::Paper;
+    let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("a home network cannot lose its column");
+    assert!(e.to_string().contains("home column"), "{e}");
+}
+
+#[test]
 fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
     // A trainee that always does what the DAgger expert says drives exactly the re-planning
     // solver's episode: the expert keeps its plan while followed (retirements included).
@@ -219,7 +270,7 @@ fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
         })
         .collect();
     let mut retired = 0;
-    let followed = rollout(&slots, true, |asks| {
+    let followed = rollout(&slots, (true, marvin::env::HOME_FEATURES), |asks| {
         Ok(asks
             .iter()
             .map(|a| {

@@ -3,7 +3,7 @@
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use marvin::eval::TrafficKind;
-use marvin::model::{Comm, ModelConfig, Variant};
+use marvin::model::{Comm, Inputs, ModelConfig, Variant};
 use marvin::train::{self, bench, Mode, TrainConfig};
 use std::path::PathBuf;
 
@@ -41,6 +41,11 @@ pub struct TrainArgs {
     /// --init from weights without one, the head is added and the rest copied.
     #[arg(long)]
     retire: bool,
+    /// Observation columns: home (the ten of SPEC §4 plus where the vehicle's home is) or
+    /// paper (the ten alone: the exact encoder of SPEC §5, which the original weights fit).
+    /// With --init from paper weights, a home network starts as their function (zero row).
+    #[arg(long, default_value = "home")]
+    inputs: Inputs,
     /// Seed of everything (weights, batches, draws, sampling).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -112,6 +117,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             iterations: a.iterations,
             seed: a.seed,
             retire: a.retire,
+            inputs: a.inputs,
             ..ModelConfig::default()
         },
         seed: a.seed,

@@ -31,7 +31,9 @@ use std::path::{Path, PathBuf};
 pub const MAGIC: &[u8; 8] = b"MARVINDS";
 
 /// Version of the binary layout and of every type stored in it.
-pub const FORMAT_VERSION: u32 = 1;
+///
+/// 2: records carry `cycle_s`, and `dense_norm` has the shortest cycles on D's diagonal.
+pub const FORMAT_VERSION: u32 = 2;
 
 /// File name of the manifest.
 pub const MANIFEST: &str = "manifest.json";
@@ -158,6 +160,7 @@ impl GraphRecord {
             ("positions", self.positions.len()),
             ("lonlat", self.lonlat.len()),
             ("features", self.features.nrows()),
+            ("cycle_s", self.cycle_s.len()),
         ];
         for (name, len) in lens {
             if len != n {

@@ -30,8 +30,9 @@
 //! Stored: city, seed segment, segment ids and keys, lengths, speeds, free-flow times, lanes,
 //! projected midpoints (metres, the city's own projection) and lon/lat midpoints, the induced
 //! edges with their weights (free-flow seconds of the target), the all-pairs shortest times `dist_s` and the
-//! `next_hop` matrix ([`apsp`]), the dense matrix `dense_norm` = (D − mean) / std over all n²
-//! entries (SPEC §5; std 0 is replaced by 1), and the static node features of SPEC §4.
+//! `next_hop` matrix ([`apsp`]), the shortest cycle through each segment `cycle_s`, the dense
+//! matrix `dense_norm` = (D − mean) / std over all n² entries of D, which is `dist_s` with
+//! `cycle_s` on its diagonal as in the original implementation (SPEC §5; std 0 is replaced by 1), and the static node features of SPEC §4.
 //!
 //! # Files ([`format`](mod@format))
 //! `DIR/train.bin`, `DIR/val.bin`, `DIR/test.bin` and `DIR/manifest.json`; see [`format`](mod@format) for
@@ -317,17 +318,21 @@ pub struct GraphRecord {
     pub lonlat: Vec<[f64; 2]>,
     /// Induced edges, sorted by (from, to).
     pub edges: Vec<Edge>,
-    /// All-pairs shortest free-flow times D, seconds.
+    /// All-pairs shortest free-flow times, seconds (0 on the diagonal: the empty path, which
+    /// the driving between segments needs).
     #[serde(with = "format::matrix")]
     pub dist_s: DMatrix<f64>,
+    /// Shortest free-flow cycle through each segment, seconds: the diagonal of D, the time that
+    /// choosing the segment one is on costs ([`crate::solver::shortest_cycles`]).
+    pub cycle_s: Vec<f64>,
     /// `next_hop[(i, j)]`: node after i on a shortest path to j (i itself when i == j).
     #[serde(with = "format::matrix")]
     pub next_hop: DMatrix<u32>,
-    /// Mean of all n² entries of D.
+    /// Mean of all n² entries of D (`dist_s` with `cycle_s` on its diagonal).
     pub dense_mean: f64,
     /// Population standard deviation of all n² entries of D (1 when it is 0).
     pub dense_std: f64,
-    /// A = (D - mean) / std.
+    /// A = (D - mean) / std, the network's dense input.
     #[serde(with = "format::matrix")]
     pub dense_norm: DMatrix<f64>,
     /// n x 4 static node features, unscaled: [`STATIC_FEATURE_NAMES`].
@@ -634,11 +639,20 @@ fn build_record(
     }
     edges.sort_by_key(|e| (e.from, e.to));
     let ap = apsp::all_pairs(n, &edges, apsp::Method::Auto);
+    let mut out = vec![Vec::new(); n];
+    for e in &edges {
+        out[e.from as usize].push((e.to as usize, e.weight_s));
+    }
+    // Accepted candidates are strongly connected, so every cycle is finite.
+    let cycle_s = crate::solver::shortest_cycles(&ap.dist, &out)
+        .expect("the adjacency lists are built for the n segments of the matrix");
+    let mut dense = ap.dist.clone();
+    dense.set_diagonal(&nalgebra::DVector::from_column_slice(&cycle_s));
     let cells = (n * n) as f64;
-    let mean = ap.dist.iter().sum::<f64>() / cells;
-    let var = ap.dist.iter().map(|d| (d - mean) * (d - mean)).sum::<f64>() / cells;
+    let mean = dense.iter().sum::<f64>() / cells;
+    let var = dense.iter().map(|d| (d - mean) * (d - mean)).sum::<f64>() / cells;
     let std = if var.sqrt() > 0.0 { var.sqrt() } else { 1.0 };
-    let dense_norm = ap.dist.map(|d| (d - mean) / std);
+    let dense_norm = dense.map(|d| (d - mean) / std);
     let mut features = DMatrix::zeros(n, STATIC_FEATURES);
     for e in &edges {
         let (a, b) = (e.from as usize, e.to as usize);
@@ -672,6 +686,7 @@ fn build_record(
             .collect(),
         edges,
         dist_s: ap.dist,
+        cycle_s,
         next_hop: ap.next_hop,
         dense_mean: mean,
         dense_std: std,

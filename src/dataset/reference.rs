@@ -279,6 +279,7 @@ mod tests {
             lonlat: vec![[0.0, 0.0]; 3],
             edges,
             dist_s: ap.dist,
+            cycle_s: vec![0.0; 3],
             next_hop: ap.next_hop,
             dense_mean: 0.0,
             dense_std: 1.0,

@@ -20,8 +20,11 @@ pub struct EnvGraph {
     pub speeds_mps: Vec<f64>,
     /// Lanes per segment (1 where unknown).
     pub lanes: Vec<u8>,
-    /// All-pairs shortest free-flow times, seconds.
+    /// All-pairs shortest free-flow times, seconds (0 on the diagonal: the empty path).
     pub dist_s: DMatrix<f64>,
+    /// Shortest free-flow cycle through each segment, seconds: leave it and enter it again,
+    /// which is what choosing the segment one is on costs (the diagonal of D the network reads).
+    pub cycle_s: Vec<f64>,
     /// Static node features of SPEC §4 (in/out weight sums, in/out degrees), unscaled, n x 4.
     pub static_features: DMatrix<f64>,
 }
@@ -40,7 +43,8 @@ impl EnvGraph {
         )
     }
 
-    /// Builds from edges and per-segment attributes; computes all-pairs times if not given.
+    /// Builds from edges and per-segment attributes; computes all-pairs times and shortest
+    /// cycles if not given.
     pub fn from_parts(
         n: usize,
         edges: &[Edge],
@@ -57,6 +61,9 @@ impl EnvGraph {
             in_edges[e.to as usize].push(e.from as usize);
         }
         let dist_s = dist_s.unwrap_or_else(|| apsp::all_pairs(n, edges, apsp::Method::Auto).dist);
+        // O(edges) from D; cheaper to recompute than to trust a stored copy.
+        let cycle_s = crate::solver::shortest_cycles(&dist_s, &out_edges)
+            .expect("the adjacency lists are built for the n segments of the matrix");
         let mut static_features = DMatrix::zeros(n, 4);
         for (v, outs) in out_edges.iter().enumerate() {
             static_features[(v, 1)] = outs.iter().map(|&(_, w)| w).sum();
@@ -77,7 +84,21 @@ impl EnvGraph {
             speeds_mps,
             lanes,
             dist_s,
+            cycle_s,
             static_features,
+        }
+    }
+
+    /// Entry (i, j) of D as the network reads it: the shortest time from i to j, and the
+    /// shortest cycle on the diagonal (0 for a segment on no cycle, which a strongly connected
+    /// graph of more than one segment does not have).
+    pub fn dense_s(&self, i: usize, j: usize) -> f64 {
+        if i == j {
+            Some(self.cycle_s[i])
+                .filter(|c| c.is_finite())
+                .unwrap_or(0.0)
+        } else {
+            self.dist_s[(i, j)]
         }
     }
 

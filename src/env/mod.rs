@@ -24,11 +24,15 @@ use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BinaryHeap;
 
-/// Number of node features per agent without the communication channels (SPEC §4).
+/// Number of node features per agent without the communication channels (SPEC §4): the
+/// columns of the `paper` inputs.
 pub const NODE_FEATURES: usize = 10;
 
-/// Names of the observation columns, in order.
-pub const FEATURE_NAMES: [&str; NODE_FEATURES] = [
+/// The `paper` columns plus "home" (the `home` inputs, the default network's).
+pub const HOME_FEATURES: usize = NODE_FEATURES + 1;
+
+/// Names of the observation columns, in order; the first [`NODE_FEATURES`] are the paper's.
+pub const FEATURE_NAMES: [&str; HOME_FEATURES] = [
     "in_weight_sum",
     "out_weight_sum",
     "in_degree",
@@ -39,6 +43,7 @@ pub const FEATURE_NAMES: [&str; NODE_FEATURES] = [
     "distance_from_agent",
     "traffic",
     "adjacent_to_agent",
+    "home",
 ];
 
 /// The hidden draws of one episode, shared by every method evaluated on it.
@@ -643,17 +648,27 @@ impl<'g> Env<'g> {
     }
 
     /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
-    /// `out` as n rows of [`NODE_FEATURES`], row-major; nothing is allocated.
-    pub fn observe_into(&self, agent: usize, out: &mut [f32]) {
+    /// `out` as n rows of `features` columns ([`NODE_FEATURES`], or [`HOME_FEATURES`] with the
+    /// home column), row-major; nothing is allocated.
+    ///
+    /// As in the original implementation, the distance to the agent's own segment is the
+    /// shortest cycle through it (what choosing it costs), and "adjacent" marks the segments
+    /// it can enter next.
+    pub fn observe_into(&self, agent: usize, features: usize, out: &mut [f32]) {
         let n = self.g.n;
+        assert!(
+            features == NODE_FEATURES || features == HOME_FEATURES,
+            "an observation has {NODE_FEATURES} or {HOME_FEATURES} columns, not {features}"
+        );
         assert_eq!(
             out.len(),
-            n * NODE_FEATURES,
+            n * features,
             "observation buffer has the wrong size"
         );
         let pos = self.pos[agent];
-        let drow = self.g.dist_s.row(pos);
-        let dmax = drow.max();
+        let home = self.setup.starts[agent];
+        let dist = |v: usize| self.g.dense_s(pos, v);
+        let dmax = (0..n).map(dist).fold(0.0f64, f64::max);
         let mut tmax = 0.0f64;
         for v in 0..n {
             if self.observed[v] {
@@ -661,22 +676,28 @@ impl<'g> Env<'g> {
             }
         }
         let scale = |x: f64, m: f64| if m > 0.0 { (x / m) as f32 } else { 0.0 };
+        let flag = |b: bool| f32::from(u8::from(b));
+        let row_of = |v: usize| v * features..(v + 1) * features;
         for v in 0..n {
-            let row = &mut out[v * NODE_FEATURES..(v + 1) * NODE_FEATURES];
+            let row = &mut out[row_of(v)];
             for (c, cell) in row.iter_mut().take(4).enumerate() {
                 *cell = scale(self.g.static_features[(v, c)], self.static_max[c]);
             }
-            row[4] = f32::from(u8::from(v == pos));
-            row[5] = f32::from(u8::from(!self.visited[agent][v]));
-            row[6] = f32::from(u8::from(self.visited[agent][v] && !self.mapped[v]));
-            row[7] = scale(drow[v], dmax);
+            row[4] = flag(v == pos);
+            row[5] = flag(!self.visited[agent][v]);
+            row[6] = flag(self.visited[agent][v] && !self.mapped[v]);
+            row[7] = scale(dist(v), dmax);
             row[8] = match self.observed_congestion(v) {
                 Some(r) => scale(r, tmax),
                 None => 0.0,
             };
-            let adjacent = self.g.out_edges[pos].iter().any(|&(u, _)| u == v)
-                || self.g.in_edges[pos].contains(&v);
-            row[9] = f32::from(u8::from(adjacent));
+            row[9] = 0.0;
+            if features == HOME_FEATURES {
+                row[10] = flag(v == home);
+            }
+        }
+        for &(u, _) in &self.g.out_edges[pos] {
+            out[row_of(u)][9] = 1.0;
         }
     }
 }

@@ -8,7 +8,6 @@
 
 use super::pairs::{self, fast_sigmoid, fast_tanh, PairParams, RowBuf};
 use super::{Comm, Marvin, Variant, CHANNELS, HIDDEN};
-use crate::env::NODE_FEATURES;
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -102,6 +101,8 @@ pub struct FastModel {
     variant: Variant,
     comm: Comm,
     iterations: usize,
+    /// Observation columns per node.
+    features: usize,
     enc: FLin,
     q: FLin,
     k: FLin,
@@ -150,6 +151,7 @@ impl FastModel {
             variant: m.config.variant,
             comm: m.config.comm,
             iterations: m.config.iterations,
+            features: m.config.features(),
             enc: mk(&m.enc)?,
             q: mk(&m.q)?,
             k: mk(&m.k)?,
@@ -287,12 +289,12 @@ impl FastModel {
     ) -> (Vec<f32>, Vec<f32>) {
         let n = g.n;
         let h_ = HIDDEN;
-        let mut inp = vec![0.0f32; n * (NODE_FEATURES + CHANNELS)];
+        let f = self.features;
+        let mut inp = vec![0.0f32; n * (f + CHANNELS)];
         for v in 0..n {
-            let row =
-                &mut inp[v * (NODE_FEATURES + CHANNELS)..(v + 1) * (NODE_FEATURES + CHANNELS)];
-            row[..NODE_FEATURES].copy_from_slice(&x[v * NODE_FEATURES..(v + 1) * NODE_FEATURES]);
-            row[NODE_FEATURES..].copy_from_slice(&u[v * CHANNELS..(v + 1) * CHANNELS]);
+            let row = &mut inp[v * (f + CHANNELS)..(v + 1) * (f + CHANNELS)];
+            row[..f].copy_from_slice(&x[v * f..(v + 1) * f]);
+            row[f..].copy_from_slice(&u[v * CHANNELS..(v + 1) * CHANNELS]);
         }
         let mut h = self.enc.rows(&inp, n);
         let mut st = [

@@ -65,7 +65,36 @@ pub enum Variant {
     Gvin,
 }
 
-crate::names::from_str_by_name!(Variant, Comm);
+/// Which observation the network reads (issue 15).
+///
+/// Both carry the corrected inputs of the original implementation: the distance to the agent's
+/// own segment and the diagonal of A are the shortest cycle through it, and "adjacent" marks
+/// the segments the agent can enter next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Inputs {
+    /// The ten columns of SPEC §4: the exact 26 → 16 encoder, so the original weights load.
+    Paper,
+    /// The ten columns plus "home" (1 on the segment the vehicle must return to): 27 → 16.
+    Home,
+}
+
+impl Inputs {
+    /// Observation columns per node, without the communication channels.
+    pub fn features(self) -> usize {
+        match self {
+            Inputs::Paper => NODE_FEATURES,
+            Inputs::Home => NODE_FEATURES + 1,
+        }
+    }
+
+    /// What weights files from before the home column read (serde's default).
+    fn legacy() -> Self {
+        Inputs::Paper
+    }
+}
+
+crate::names::from_str_by_name!(Variant, Comm, Inputs);
 
 /// How an agent aggregates the fleet's messages.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -102,6 +131,16 @@ pub struct ModelConfig {
     /// it existed.
     #[serde(default)]
     pub retire: bool,
+    /// The observation columns; `paper` in weights files from before the home column.
+    #[serde(default = "Inputs::legacy")]
+    pub inputs: Inputs,
+}
+
+impl ModelConfig {
+    /// Observation columns per node this network reads.
+    pub fn features(&self) -> usize {
+        self.inputs.features()
+    }
 }
 
 impl Default for ModelConfig {
@@ -114,6 +153,7 @@ impl Default for ModelConfig {
             channels: CHANNELS,
             seed: 0,
             retire: false,
+            inputs: Inputs::Home,
         }
     }
 }
@@ -206,7 +246,7 @@ pub struct GraphInput {
     pub n: usize,
     /// Edge weights divided by the largest one, 0 where no edge.
     pub weight: Vec<f32>,
-    /// (D − mean) / std.
+    /// (D − mean) / std, D with the shortest cycles on its diagonal ([`EnvGraph::dense_s`]).
     pub dense: Vec<f32>,
     /// 1 where an edge i → j exists or i == j.
     pub binary: Vec<f32>,
@@ -232,16 +272,12 @@ impl GraphInput {
             binary[u * n + u] = 1.0;
         }
         let count = (n * n) as f64;
-        let d = &g.dist_s;
+        // Row-major D with the shortest cycles on the diagonal, as the original code has it.
+        let d: Vec<f64> = (0..n * n).map(|k| g.dense_s(k / n, k % n)).collect();
         let mean = d.iter().sum::<f64>() / count.max(1.0);
         let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / count.max(1.0);
         let std = if var > 0.0 { var.sqrt() } else { 1.0 };
-        let mut dense = vec![0.0f32; n * n];
-        for i in 0..n {
-            for j in 0..n {
-                dense[i * n + j] = ((d[(i, j)] - mean) / std) as f32;
-            }
-        }
+        let dense = d.iter().map(|x| ((x - mean) / std) as f32).collect();
         GraphInput {
             n,
             weight,
@@ -323,7 +359,7 @@ impl Marvin {
                 .map_err(model_err)?;
             Ok(Lin { w, b })
         };
-        let enc = lin(NODE_FEATURES + CHANNELS, h)?;
+        let enc = lin(config.features() + CHANNELS, h)?;
         let q = lin(h, h)?;
         let k = lin(h, h)?;
         let v = lin(h, h)?;
@@ -429,17 +465,29 @@ impl Marvin {
 
     /// Copies every parameter of `other` whose name and shape this network shares (fine-tuning
     /// weights trained without the retire head into a network with one); returns how many.
+    ///
+    /// A `paper` encoder goes into a `home` network too: its rows are copied around the home
+    /// column, whose row is zero, so the widened network computes the same function as the
+    /// one it starts from until training moves it.
     pub fn copy_shared(&self, other: &Marvin) -> Result<usize> {
         let theirs: std::collections::HashMap<String, &Var> =
             other.named_vars().into_iter().collect();
         let mut copied = 0;
         for (name, var) in self.named_vars() {
-            if let Some(src) = theirs.get(&name) {
-                if src.dims() == var.dims() {
-                    var.set(&src.as_tensor().to_dtype(self.dtype).map_err(model_err)?)
-                        .map_err(model_err)?;
-                    copied += 1;
-                }
+            let Some(src) = theirs.get(&name) else {
+                continue;
+            };
+            let src = src.as_tensor().to_dtype(self.dtype).map_err(model_err)?;
+            if src.dims() == var.dims() {
+                var.set(&src).map_err(model_err)?;
+                copied += 1;
+            } else if name == "enc.w"
+                && other.config.inputs == Inputs::Paper
+                && self.config.inputs == Inputs::Home
+            {
+                var.set(&widen_encoder(&src).map_err(model_err)?)
+                    .map_err(model_err)?;
+                copied += 1;
             }
         }
         Ok(copied)
@@ -714,6 +762,21 @@ impl Marvin {
         let logits = (logits + choice_bias)?;
         Ok(Forward { enc: h, logits })
     }
+}
+
+/// A `paper` encoder weight (10 + C, H) as a `home` one (11 + C, H): a zero row for the home
+/// column, which comes after the ten paper columns and before the channels.
+fn widen_encoder(w: &Tensor) -> candle_core::Result<Tensor> {
+    let (_, h) = w.dims2()?;
+    let zero = Tensor::zeros((1, h), w.dtype(), w.device())?;
+    Tensor::cat(
+        &[
+            &w.narrow(0, 0, NODE_FEATURES)?,
+            &zero,
+            &w.narrow(0, NODE_FEATURES, CHANNELS)?,
+        ],
+        0,
+    )
 }
 
 /// Builds the −1e9 / 0 choice bias from a (B × width) flag list (width = n, or n + 1 with the

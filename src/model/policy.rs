@@ -2,7 +2,7 @@
 
 use super::fast::{FastGraph, FastModel};
 use super::{choice_bias, model_err, GraphBatch, GraphInput, Marvin, CHANNELS};
-use crate::env::{Env, NODE_FEATURES};
+use crate::env::Env;
 use crate::error::Result;
 use crate::policy::Policy;
 use candle_core::Tensor;
@@ -123,7 +123,7 @@ impl MarvinPolicy {
         };
         let n = ep.n;
         if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
-            env.observe_into(agent, &mut ep.obs);
+            env.observe_into(agent, m.config.features(), &mut ep.obs);
             let u = fm.receive(&ep.msgs, agent, n);
             let (logits, enc) = fm.forward(fg, &ep.obs, &u, valid, self.opts.iterations);
             return Ok((logits, fm.message(&enc, n)));
@@ -133,8 +133,9 @@ impl MarvinPolicy {
         };
         let dev = m.device().clone();
         let dt = m.dtype();
-        env.observe_into(agent, &mut ep.obs);
-        let x = Tensor::from_slice(&ep.obs, (1, n, NODE_FEATURES), &dev)
+        let f = m.config.features();
+        env.observe_into(agent, f, &mut ep.obs);
+        let x = Tensor::from_slice(&ep.obs, (1, n, f), &dev)
             .and_then(|t| t.to_dtype(dt))
             .map_err(model_err)?;
         let l = ep.msgs.len();
@@ -263,7 +264,7 @@ impl Policy for MarvinPolicy {
             fg,
             msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
             pending: None,
-            obs: vec![0.0; g.n * NODE_FEATURES],
+            obs: vec![0.0; g.n * self.model.config.features()],
         });
         Ok(())
     }

@@ -21,13 +21,13 @@ pub mod rollout;
 use crate::dataset::{self, Dataset, GraphRecord, Split};
 use crate::env::graph::EnvGraph;
 use crate::env::passes::PassDist;
-use crate::env::{EpisodeSetup, NODE_FEATURES};
+use crate::env::EpisodeSetup;
 use crate::error::{Error, Result};
 use crate::eval::{self, Setting, TrafficKind};
 use crate::fsutil::write_atomic;
 use crate::model::{
-    self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Marvin, MarvinPolicy,
-    ModelConfig, PolicyOptions, CHANNELS,
+    self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Inputs, Marvin,
+    MarvinPolicy, ModelConfig, PolicyOptions, CHANNELS,
 };
 use crate::objective::Objective;
 use crate::policy::Policy;
@@ -419,19 +419,19 @@ pub fn batch_rollout(
     let retire = model.has_retire();
     // Logit columns: the padded nodes, then the retire action (column n) if the network has one.
     let w = model.choices(n);
-    let results = rollout(slots, retire, |asks: &[Ask]| {
+    let f = model.config.features();
+    let results = rollout(slots, (retire, f), |asks: &[Ask]| {
         decisions += match mode {
             Mode::Dagger => asks.iter().filter(|a| a.target.is_some()).count(),
             Mode::Il | Mode::Rl => asks.len(),
         };
-        let mut x = vec![0.0f32; b * n * NODE_FEATURES];
+        let mut x = vec![0.0f32; b * n * f];
         let mut valid = vec![false; b * w];
         let mut hot = vec![0.0f32; b * agents];
         let mut live = vec![0.0f32; b];
         for a in asks {
             let m = inputs[a.idx].n;
-            x[a.idx * n * NODE_FEATURES..a.idx * n * NODE_FEATURES + m * NODE_FEATURES]
-                .copy_from_slice(&a.obs);
+            x[a.idx * n * f..a.idx * n * f + m * f].copy_from_slice(&a.obs);
             valid[a.idx * w..a.idx * w + m].copy_from_slice(&a.valid[..m]);
             if retire {
                 valid[a.idx * w + n] = a.valid[m];
@@ -449,7 +449,7 @@ pub fn batch_rollout(
                 .and_then(|t| t.to_dtype(dt))
                 .map_err(model_err)
         };
-        let xt = t(x, &[b, n, NODE_FEATURES])?;
+        let xt = t(x, &[b, n, f])?;
         let own = t(hot.clone(), &[b, agents])?;
         let u = model.receive(&msgs, &own).map_err(model_err)?;
         let bias = choice_bias(&valid, b, w, dt, &dev)?;
@@ -884,8 +884,9 @@ fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
     })
 }
 
-/// The `--init` weights, which must be of the requested variant and communication; given a
-/// retire head they lack, they are copied into a network that has one.
+/// The `--init` weights, which must be of the requested variant and communication. Given a
+/// retire head they lack, or `home` inputs where they have `paper` ones, they are copied into a
+/// network that has them ([`Marvin::copy_shared`]).
 fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
     let (m, _) = model::load(p)?;
     if m.config.variant != cfg.model.variant || m.config.comm != cfg.model.comm {
@@ -894,13 +895,22 @@ fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
             p.display()
         )));
     }
-    if !cfg.model.retire || m.has_retire() {
+    if m.config.inputs == Inputs::Home && cfg.model.inputs == Inputs::Paper {
+        return Err(Error::Invalid(format!(
+            "--init {}: these weights read the home column, which --inputs paper has not",
+            p.display()
+        )));
+    }
+    let add_retire = cfg.model.retire && !m.has_retire();
+    let widen = m.config.inputs != cfg.model.inputs;
+    if !add_retire && !widen {
         return Ok(m);
     }
-    // Fine-tuning weights trained without the retire head: every shared parameter is copied,
-    // the new head starts from its seeded initialisation.
+    // Every shared parameter is copied; a new retire head starts from its seeded
+    // initialisation, a new home column from zero.
     let mut c = m.config.clone();
-    c.retire = true;
+    c.retire |= cfg.model.retire;
+    c.inputs = cfg.model.inputs;
     c.seed = cfg.model.seed;
     let fresh = Marvin::new(c, DType::F32, &Device::Cpu)?;
     fresh.copy_shared(&m)?;

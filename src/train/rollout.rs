@@ -3,7 +3,7 @@
 //! batched forward pass. The environment stays the only place that knows how to drive.
 
 use crate::env::graph::EnvGraph;
-use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution, NODE_FEATURES};
+use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
 use crate::objective::Objective;
@@ -83,6 +83,8 @@ struct Remote {
     rx: Receiver<usize>,
     guide: Guide,
     retire: bool,
+    /// Observation columns the network reads.
+    features: usize,
 }
 
 impl Policy for Remote {
@@ -116,8 +118,8 @@ impl Policy for Remote {
             }
         };
         let n = env.graph().n;
-        let mut obs = vec![0.0f32; n * NODE_FEATURES];
-        env.observe_into(agent, &mut obs);
+        let mut obs = vec![0.0f32; n * self.features];
+        env.observe_into(agent, self.features, &mut obs);
         let valid = choice_flags(env, agent, self.retire);
         let gone = || Error::Model {
             message: "the trainer stopped answering".into(),
@@ -153,10 +155,10 @@ impl Policy for Remote {
 /// Runs every slot to the end (synchronous round-robin execution); `decide` gets all requests
 /// of one round, sorted by slot, and returns one target (or [`RETIRE`]) per request. `retire`:
 /// the network has a retire action (its requests carry the retire flag, and teacher retirements
-/// become decisions to learn).
+/// become decisions to learn); `features`: the observation columns the network reads.
 pub fn rollout(
     slots: &[Slot<'_>],
-    retire: bool,
+    (retire, features): (bool, usize),
     mut decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
 ) -> Result<Vec<EpisodeResult>> {
     std::thread::scope(|s| {
@@ -181,6 +183,7 @@ pub fn rollout(
                     },
                 },
                 retire,
+                features,
             };
             let g = slot.graph;
             let setup = slot.setup.clone();
