@@ -947,3 +947,38 @@ fn the_dense_matrix_carries_the_shortest_cycles_on_its_diagonal() {
         }
     }
 }
+
+/// Issue 15: every per-objective weights file (`models/<objective>/<method>.safetensors`) was
+/// trained for the objective its folder names, is the network its method names, reads the home
+/// column, and drives an episode.
+#[test]
+fn per_objective_weights_match_their_folder() {
+    use marvin::model::learned::{check_variant, trained_objective};
+    use marvin::objective::Objective;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let g = ring(20, 11);
+    let mut found = 0;
+    for objective in [Objective::Paper, Objective::FleetHours, Objective::Makespan] {
+        for name in ["marvin-il", "marvin-rl", "gvin", "gat"] {
+            let p = dir
+                .join(objective.name())
+                .join(format!("{name}.safetensors"));
+            if !p.exists() {
+                continue;
+            }
+            found += 1;
+            let (m, meta) = model::load(&p).expect("weights load");
+            assert_eq!(trained_objective(&meta), objective, "{}", p.display());
+            check_variant(name, &m, &p).expect("the method's variant");
+            assert_eq!(m.config.inputs, Inputs::Home, "{}", p.display());
+            let mut pol = MarvinPolicy::new(m, PolicyOptions::default());
+            let r = Env::new(&g, setup(&g, 2, 1))
+                .unwrap()
+                .with_objective(objective)
+                .run(&mut pol, Execution::Async)
+                .expect("runs");
+            assert!(r.cost_h.is_finite() && r.cost_h > 0.0);
+        }
+    }
+    assert!(found >= 3, "only {found} per-objective weights files");
+}
