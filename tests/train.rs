@@ -270,7 +270,7 @@ fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
         })
         .collect();
     let mut retired = 0;
-    let followed = rollout(&slots, (true, marvin::env::HOME_FEATURES), |asks| {
+    let followed = rollout(&slots, true, marvin::env::HOME_FEATURES, |asks| {
         Ok(asks
             .iter()
             .map(|a| {

@@ -30,7 +30,7 @@ pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
 pub use weights::{load, load_bytes, save, save_bytes, to_bytes};
 
 use crate::env::graph::EnvGraph;
-use crate::env::NODE_FEATURES;
+use crate::env::{HOME_FEATURES, NODE_FEATURES};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
 use rand::{Rng, SeedableRng};
@@ -84,7 +84,7 @@ impl Inputs {
     pub fn features(self) -> usize {
         match self {
             Inputs::Paper => NODE_FEATURES,
-            Inputs::Home => NODE_FEATURES + 1,
+            Inputs::Home => HOME_FEATURES,
         }
     }
 

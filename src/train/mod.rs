@@ -420,7 +420,7 @@ pub fn batch_rollout(
     // Logit columns: the padded nodes, then the retire action (column n) if the network has one.
     let w = model.choices(n);
     let f = model.config.features();
-    let results = rollout(slots, (retire, f), |asks: &[Ask]| {
+    let results = rollout(slots, retire, f, |asks: &[Ask]| {
         decisions += match mode {
             Mode::Dagger => asks.iter().filter(|a| a.target.is_some()).count(),
             Mode::Il | Mode::Rl => asks.len(),

@@ -158,7 +158,8 @@ impl Policy for Remote {
 /// become decisions to learn); `features`: the observation columns the network reads.
 pub fn rollout(
     slots: &[Slot<'_>],
-    (retire, features): (bool, usize),
+    retire: bool,
+    features: usize,
     mut decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
 ) -> Result<Vec<EpisodeResult>> {
     std::thread::scope(|s| {
