@@ -536,18 +536,21 @@ fn shipped_weights_load_and_run() {
 
 #[test]
 fn fast_path_matches_candle() {
-    for (variant, comm, retire) in [
-        (Variant::Marvin, Comm::Att, false),
-        (Variant::Marvin, Comm::Att, true),
-        (Variant::Gat, Comm::Mean, false),
-        (Variant::Gvin, Comm::Max, true),
-        (Variant::Nolstm, Comm::None, false),
+    for (variant, comm, retire, hidden) in [
+        (Variant::Marvin, Comm::Att, false, 16),
+        (Variant::Marvin, Comm::Att, true, 16),
+        (Variant::Gat, Comm::Mean, false, 16),
+        (Variant::Gvin, Comm::Max, true, 16),
+        (Variant::Nolstm, Comm::None, false, 16),
+        (Variant::Marvin, Comm::Att, true, 32),
+        (Variant::Gat, Comm::Att, false, 64),
     ] {
         let cfg = ModelConfig {
             variant,
             comm,
             seed: 21,
             retire,
+            hidden,
             ..ModelConfig::default()
         };
         let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
@@ -915,6 +918,76 @@ fn a_paper_network_widened_to_the_home_column_keeps_its_function() {
     .unwrap();
     assert_eq!(legacy.inputs, Inputs::Paper);
     assert_eq!(ModelConfig::default().inputs, Inputs::Home);
+}
+
+/// Issue 15, wider channels: a network widened from 16 to 32 or 64 computes the same logits and
+/// messages as the one it came from, and the new units are not stuck at their start: the loss
+/// has a gradient on Q's new columns and on the rows from the new units into the decoder.
+#[test]
+fn a_widened_network_keeps_its_function_and_can_learn_with_its_new_units() {
+    let dev = Device::Cpu;
+    for (variant, hidden) in [(Variant::Marvin, 32), (Variant::Gat, 64)] {
+        let narrow = Marvin::new(
+            ModelConfig {
+                variant,
+                retire: true,
+                seed: 6,
+                ..ModelConfig::default()
+            },
+            DType::F64,
+            &dev,
+        )
+        .unwrap();
+        let wide = narrow.widened(hidden, 9).unwrap();
+        assert_eq!(wide.config.hidden, hidden);
+        assert!(wide.parameter_count() > narrow.parameter_count());
+        let g = ring(9, 4);
+        let input = GraphInput::from_env_graph(&g);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x = rand_tensor(&[1, 9, HOME_FEATURES], &mut rng, &dev);
+        let u = rand_tensor(&[1, 9, CHANNELS], &mut rng, &dev);
+        let bias = choice_bias(&[true; 10], 1, 10, DType::F64, &dev).unwrap();
+        let run = |m: &Marvin| {
+            let gb = m.batch(&[&input]).unwrap();
+            let s1 = m.prepare(&gb).unwrap();
+            m.forward(&gb, s1.as_ref(), &x, &u, &bias, None).unwrap()
+        };
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let (a, b) = (run(&narrow), run(&wide));
+        let msgs = |m: &Marvin, o: &marvin::model::Forward| flat(&m.message(&o.enc).unwrap());
+        for (x, y) in flat(&a.logits)
+            .iter()
+            .zip(flat(&b.logits))
+            .chain(msgs(&narrow, &a).iter().zip(msgs(&wide, &b)))
+        {
+            assert!((x - y).abs() < 1e-9, "{variant:?} {hidden}: {x} vs {y}");
+        }
+        // A loss that every logit enters, so that every path has a gradient.
+        let lp = marvin::model::log_softmax_last(&b.logits).unwrap();
+        let loss = (lp.narrow(1, 2, 1).unwrap().sum_all().unwrap() * -1.0).unwrap();
+        let grads = loss.backward().unwrap();
+        let vars: std::collections::HashMap<String, &Var> = wide.named_vars().into_iter().collect();
+        let grad = |name: &str| {
+            let gr = grads.get(vars[name].as_tensor()).expect(name);
+            gr.to_vec2::<f64>().unwrap()
+        };
+        let q_new: f64 = grad("q.w")
+            .iter()
+            .flat_map(|r| r[16..].iter())
+            .map(|v| v.abs())
+            .sum();
+        let dec_new: f64 = grad("dec.w")[16..].iter().map(|r| r[0].abs()).sum();
+        assert!(q_new > 0.0, "{variant:?}: Q's new columns get no gradient");
+        assert!(
+            dec_new > 0.0,
+            "{variant:?}: the decoder's new rows get no gradient"
+        );
+    }
+    let narrow = Marvin::new(ModelConfig::default(), DType::F32, &dev).unwrap();
+    let e = narrow.widened(8, 0).expect_err("narrower").to_string();
+    assert!(e.contains("narrowed"), "{e}");
+    let e = narrow.widened(48, 0).expect_err("no kernel").to_string();
+    assert!(e.contains("hidden must be one of"), "{e}");
 }
 
 /// Issue 15: A has the shortest cycle through each segment on its diagonal (choosing the

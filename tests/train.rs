@@ -486,3 +486,109 @@ fn validation_points_are_written_when_measured() {
     let _ = child.wait();
     assert!(rows >= 2, "{rows} validation points on disk after 120 s");
 }
+
+/// Issue 15, wider channels: `--hidden 32` with `--init` from 16-wide weights starts the run
+/// as their function (the widening of `Marvin::widened`); a narrower width is refused.
+#[test]
+fn a_narrow_network_fine_tunes_into_a_wider_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let narrow = Marvin::new(
+        model::ModelConfig {
+            seed: 5,
+            ..model::ModelConfig::default()
+        },
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let init = dir.path().join("narrow.safetensors");
+    model::save(&narrow, &init, &[]).unwrap();
+    let mut cfg = config(Mode::Il, dir.path().join("wide"), 1);
+    cfg.init = Some(init.clone());
+    cfg.lr = 0.0;
+    cfg.model.hidden = 32;
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
+    let (wide, _) = model::load(&dir.path().join("wide/last.safetensors")).unwrap();
+    assert_eq!(wide.config.hidden, 32);
+    // Same decisions as the narrow network on an episode of the dataset.
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let g = marvin::env::graph::EnvGraph::from_record(&ds.split(marvin::dataset::Split::Val)[0]);
+    let setup = marvin::env::EpisodeSetup::draw(
+        &g,
+        2,
+        marvin::env::passes::PassDist::Uniform(3),
+        &marvin::traffic::MacroModel::default(),
+        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4),
+    )
+    .unwrap();
+    let drive = |m: &Marvin| {
+        let mut p = model::MarvinPolicy::new(m.clone(), model::PolicyOptions::default());
+        let env = marvin::env::Env::new(&g, setup.clone()).unwrap();
+        env.run(&mut p, marvin::env::Execution::Sync)
+            .unwrap()
+            .routes
+    };
+    assert_eq!(drive(&narrow), drive(&wide));
+    let mut back = config(Mode::Il, dir.path().join("narrow-again"), 1);
+    back.init = Some(dir.path().join("wide/last.safetensors"));
+    let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("a wide network cannot be narrowed");
+    assert!(e.to_string().contains("wider than --hidden"), "{e}");
+}
+
+/// Issue 15, entropy regularisation: with a dominant entropy weight, RL flattens the policy
+/// (the spread of its logits over the open segments shrinks), and without it, it does not.
+#[test]
+fn the_entropy_bonus_flattens_the_policy() {
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let g = marvin::env::graph::EnvGraph::from_record(&ds.split(marvin::dataset::Split::Val)[0]);
+    let setup = marvin::env::EpisodeSetup::draw(
+        &g,
+        2,
+        marvin::env::passes::PassDist::Uniform(3),
+        &marvin::traffic::MacroModel::default(),
+        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(9),
+    )
+    .unwrap();
+    // Standard deviation of the first decision's logits over the segments it may choose.
+    let spread = |m: &Marvin| -> f64 {
+        let mut p = model::MarvinPolicy::new(m.clone(), model::PolicyOptions::default());
+        let env = marvin::env::Env::new(&g, setup.clone()).unwrap();
+        marvin::policy::Policy::reset(&mut p, &env).unwrap();
+        let (logits, _) = p.scores(&env, 0).unwrap();
+        let open: Vec<f64> = logits
+            .iter()
+            .filter(|&&l| l > -1e8)
+            .map(|&l| f64::from(l))
+            .collect();
+        let mean = open.iter().sum::<f64>() / open.len() as f64;
+        (open.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / open.len() as f64).sqrt()
+    };
+    let trained = |entropy: f64, name: &str| {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = TrainConfig {
+            entropy,
+            ..config(Mode::Rl, dir.path().join(name), 8)
+        };
+        train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+        model::load(&dir.path().join(name).join("last.safetensors"))
+            .unwrap()
+            .0
+    };
+    let start = Marvin::new(
+        TrainConfig::default().model,
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let (s0, plain, flat) = (
+        spread(&start),
+        spread(&trained(0.0, "plain")),
+        spread(&trained(100.0, "flat")),
+    );
+    assert!(flat < 0.5 * s0, "spread {s0} -> {flat} with the bonus");
+    assert!(
+        flat < 0.5 * plain,
+        "spread {plain} without the bonus, {flat} with it"
+    );
+}

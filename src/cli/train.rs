@@ -46,6 +46,10 @@ pub struct TrainArgs {
     /// With --init from paper weights, a home network starts as their function (zero row).
     #[arg(long, default_value = "home")]
     inputs: Inputs,
+    /// Node width h: 16 (the paper), 32 or 64. With --init from a narrower network, the wider
+    /// one starts as its function (new units that nothing old reads yet).
+    #[arg(long, default_value_t = marvin::model::HIDDEN)]
+    hidden: usize,
     /// Seed of everything (weights, batches, draws, sampling).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -73,6 +77,9 @@ pub struct TrainArgs {
     /// rollouts of the same instance (`samples`: 5 rollouts per instance in each batch).
     #[arg(long, default_value = "batch")]
     baseline: marvin::train::Baseline,
+    /// RL: weight of the policy's entropy in the loss (an exploration bonus; 0 = none).
+    #[arg(long, default_value_t = 0.0)]
+    entropy: f64,
     /// Epochs between validations.
     #[arg(long, default_value_t = 100)]
     val_every: usize,
@@ -102,6 +109,11 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.entropy.is_finite() && a.entropy >= 0.0,
+        "--entropy {}: must be a finite number of at least 0",
+        a.entropy
+    );
     let cfg = TrainConfig {
         dataset_id: None,
         objective: a.objective,
@@ -118,6 +130,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             seed: a.seed,
             retire: a.retire,
             inputs: a.inputs,
+            hidden: a.hidden,
             ..ModelConfig::default()
         },
         seed: a.seed,
@@ -133,6 +146,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         traffic: a.traffic,
         init: a.init,
         baseline: a.baseline,
+        entropy: a.entropy,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
     let bar = ProgressBar::new(cfg.epochs as u64).with_style(
@@ -168,6 +182,9 @@ pub struct BenchModelArgs {
     /// Weights to time (default: a fresh network; the speed does not depend on the values).
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Node width of the fresh network timed without --weights: 16, 32 or 64.
+    #[arg(long, default_value_t = marvin::model::HIDDEN, conflicts_with = "weights")]
+    hidden: usize,
     /// Decisions timed per size (at least).
     #[arg(long, default_value_t = 20)]
     decisions: usize,
@@ -189,7 +206,10 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
     let model = match &a.weights {
         Some(p) => marvin::model::load(p)?.0,
         None => marvin::model::Marvin::new(
-            ModelConfig::default(),
+            ModelConfig {
+                hidden: a.hidden,
+                ..ModelConfig::default()
+            },
             candle_core::DType::F32,
             &candle_core::Device::Cpu,
         )?,

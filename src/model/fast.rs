@@ -3,11 +3,13 @@
 //! candle spends a few microseconds per operation whatever its size, and one decision is about
 //! 150 operations: at n = 25 that overhead alone is several times the whole arithmetic. Here
 //! the pairwise step runs row by row (g evaluated on the fly from W, A and Q·K, so memory stays
-//! O(n·16) beyond the n × n inputs), rows in parallel with rayon. The math is the same as
+//! O(n·h) beyond the n × n inputs), rows in parallel with rayon. The math is the same as
 //! [`Marvin::forward`]; a test holds the two to 1e-4.
+//! Each node width of [`super::WIDTHS`] has its own monomorphised body (`forward_body`), so the
+//! LSTM gates and accumulators are fixed-size arrays.
 
 use super::pairs::{self, fast_sigmoid, fast_tanh, PairParams, RowBuf};
-use super::{Comm, Marvin, Variant, CHANNELS, HIDDEN};
+use super::{Comm, Marvin, Variant, CHANNELS};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -68,6 +70,8 @@ impl FLin {
     fn row(&self, x: &[f32], y: &mut [f32]) {
         match self.o {
             16 => self.row_fixed::<16>(x, y),
+            32 => self.row_fixed::<32>(x, y),
+            64 => self.row_fixed::<64>(x, y),
             1 => self.row_fixed::<1>(x, y),
             _ => {
                 y.copy_from_slice(&self.b);
@@ -103,6 +107,8 @@ pub struct FastModel {
     iterations: usize,
     /// Observation columns per node.
     features: usize,
+    /// Node width h.
+    hidden: usize,
     enc: FLin,
     q: FLin,
     k: FLin,
@@ -152,6 +158,7 @@ impl FastModel {
             comm: m.config.comm,
             iterations: m.config.iterations,
             features: m.config.features(),
+            hidden: m.config.hidden,
             enc: mk(&m.enc)?,
             q: mk(&m.q)?,
             k: mk(&m.k)?,
@@ -278,6 +285,8 @@ impl FastModel {
         self.forward_impl(g, x, u, valid, iterations)
     }
 
+    /// [`Self::forward_body`] for this network's node width (one of [`super::WIDTHS`]): the LSTM
+    /// gates and the pooled mean are fixed-size arrays, so that they stay in registers.
     #[inline(always)]
     fn forward_impl(
         &self,
@@ -287,8 +296,26 @@ impl FastModel {
         valid: &[bool],
         iterations: Option<usize>,
     ) -> (Vec<f32>, Vec<f32>) {
+        match self.hidden {
+            16 => self.forward_body::<16, 64>(g, x, u, valid, iterations),
+            32 => self.forward_body::<32, 128>(g, x, u, valid, iterations),
+            64 => self.forward_body::<64, 256>(g, x, u, valid, iterations),
+            h => unreachable!("node width {h} is refused when the network is built"),
+        }
+    }
+
+    /// One decision with node width `H` and LSTM gate width `G` = 4 `H`.
+    #[inline(always)]
+    fn forward_body<const H: usize, const G: usize>(
+        &self,
+        g: &FastGraph,
+        x: &[f32],
+        u: &[f32],
+        valid: &[bool],
+        iterations: Option<usize>,
+    ) -> (Vec<f32>, Vec<f32>) {
         let n = g.n;
-        let h_ = HIDDEN;
+        let h_ = H;
         let f = self.features;
         let mut inp = vec![0.0f32; n * (f + CHANNELS)];
         for v in 0..n {
@@ -347,17 +374,17 @@ impl FastModel {
                 for (layer, (hs, cs)) in self.lstm.iter().zip(st.iter_mut()) {
                     for node in 0..n {
                         // Gates = b + x W_ih + h W_hh in one register-resident accumulator.
-                        let mut z = [0.0f32; 4 * HIDDEN];
+                        let mut z = [0.0f32; G];
                         z.copy_from_slice(&layer.0.b);
                         layer.0.row_acc(&inp[node * h_..(node + 1) * h_], &mut z);
                         layer.1.row_acc(&hs[node * h_..(node + 1) * h_], &mut z);
                         let cs = &mut cs[node * h_..(node + 1) * h_];
                         let hs = &mut hs[node * h_..(node + 1) * h_];
-                        for c in 0..HIDDEN {
+                        for c in 0..H {
                             let ig = fast_sigmoid(z[c]);
-                            let fg = fast_sigmoid(z[HIDDEN + c]);
-                            let gg = fast_tanh(z[2 * HIDDEN + c]);
-                            let og = fast_sigmoid(z[3 * HIDDEN + c]);
+                            let fg = fast_sigmoid(z[H + c]);
+                            let gg = fast_tanh(z[2 * H + c]);
+                            let og = fast_sigmoid(z[3 * H + c]);
                             let cc = fg * cs[c] + ig * gg;
                             cs[c] = cc;
                             hs[c] = og * fast_tanh(cc);
@@ -376,7 +403,7 @@ impl FastModel {
         }
         let mut logits = self.dec.rows(&h, n);
         if let Some(ret) = &self.ret {
-            let mut mean = [0.0f32; HIDDEN];
+            let mut mean = [0.0f32; H];
             for row in h.chunks_exact(h_) {
                 for (m, &x) in mean.iter_mut().zip(row) {
                     *m += x;

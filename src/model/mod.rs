@@ -9,8 +9,8 @@
 //! Choices the paper leaves open, fixed here:
 //! - W (edge weights) is divided by the graph's largest edge weight, so it lies in [0, 1] like
 //!   the other inputs of g; A is `(D − mean) / std` over all n² entries (population std, 0 → 1).
-//! - Q Kᵀ and the message attention are scaled by 1/√16 (transformer convention): at
-//!   initialisation the logits stay O(1).
+//! - Q Kᵀ is scaled by 1/√h (h the node width, 16 in the paper) and the message attention by
+//!   1/√16 (transformer convention): at initialisation the logits stay O(1).
 //! - The LSTM state starts at zero for every decision and carries across the K iterations.
 //! - The message is computed from X^(K) of the decision the agent just took.
 //! - `Gat`: attention with the binary adjacency (self-loops added) as g's third input and the
@@ -37,8 +37,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-/// Width of the node encodings.
+/// Width of the node encodings in the paper (and the default).
 pub const HIDDEN: usize = 16;
+/// The node widths a network may have (`marvin train --hidden`): the paper's 16 and the wider
+/// variants of issue 15. The hand-written inference path has a fixed-size kernel for each.
+pub const WIDTHS: [usize; 3] = [16, 32, 64];
 /// Most value iterations K a network may run (weights metadata and `--iterations`); the paper
 /// sweeps 1–10.
 pub const MAX_ITERATIONS: usize = 100;
@@ -119,7 +122,7 @@ pub struct ModelConfig {
     pub comm: Comm,
     /// Value iterations K used in training (evaluation may run more).
     pub iterations: usize,
-    /// Node encoding width (16).
+    /// Node encoding width h: 16 in the paper, one of [`WIDTHS`].
     pub hidden: usize,
     /// Message channels (16).
     pub channels: usize,
@@ -201,7 +204,7 @@ pub struct Marvin {
     pub(crate) cq: Lin,
     pub(crate) ck: Lin,
     pub(crate) cv: Lin,
-    /// The retire head (16 -> 1) when `config.retire`.
+    /// The retire head (h -> 1) when `config.retire`.
     pub(crate) ret: Option<Lin>,
     dtype: DType,
     device: Device,
@@ -290,7 +293,7 @@ impl GraphInput {
 /// What one forward pass returns.
 #[derive(Debug, Clone)]
 pub struct Forward {
-    /// Final encodings X^(K), (B, n, 16).
+    /// Final encodings X^(K), (B, n, h).
     pub enc: Tensor,
     /// Masked values (logits), (B, n) or (B, n + 1) with the retire action last: −1e9 where the
     /// choice is not allowed.
@@ -327,10 +330,10 @@ fn sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
 impl Marvin {
     /// A freshly initialised network (uniform ±1/√fan_in, seeded by `config.seed`).
     pub fn new(config: ModelConfig, dtype: DType, device: &Device) -> Result<Self> {
-        if config.hidden != HIDDEN || config.channels != CHANNELS {
+        if !WIDTHS.contains(&config.hidden) || config.channels != CHANNELS {
             return Err(Error::Model {
                 message: format!(
-                    "only hidden = {HIDDEN} and channels = {CHANNELS} are supported, not {} and {}",
+                    "hidden must be one of {WIDTHS:?} and channels {CHANNELS}, not {} and {}",
                     config.hidden, config.channels
                 ),
             });
@@ -351,7 +354,7 @@ impl Marvin {
                 .map_err(model_err)?;
             Var::from_tensor(&t).map_err(model_err)
         };
-        let h = HIDDEN;
+        let h = config.hidden;
         let mut lin = |i: usize, o: usize| -> Result<Lin> {
             let w = mk(i, o, i)?;
             let b = mk(1, o, i)?;
@@ -498,6 +501,82 @@ impl Marvin {
         self.ret.is_some()
     }
 
+    /// The same function in a network of node width `hidden` (Net2Net-style widening, Chen et
+    /// al. 2016): every old parameter keeps its place, the new units get fresh weights seeded by
+    /// `seed`, and every weight from a new unit into an old one is zero, so nothing old reads
+    /// the new units until training moves those weights. Q's new columns are zero too (K's are
+    /// not, so their gradient is not), and Q's old block is scaled by √(hidden / h) because the
+    /// attention divides by √width. The gates of the LSTM keep their order i, f, g, o.
+    pub fn widened(&self, hidden: usize, seed: u64) -> Result<Marvin> {
+        let h = self.config.hidden;
+        if hidden < h {
+            return Err(Error::Model {
+                message: format!("a network of width {h} cannot be narrowed to {hidden}"),
+            });
+        }
+        let mut config = self.config.clone();
+        config.hidden = hidden;
+        config.seed = seed;
+        let wide = Marvin::new(config, self.dtype, &self.device)?;
+        let old: std::collections::HashMap<String, &Var> = self.named_vars().into_iter().collect();
+        let q_scale = (hidden as f64 / h as f64).sqrt();
+        for (name, var) in wide.named_vars() {
+            let src = old.get(&name).ok_or_else(|| Error::Model {
+                message: format!("widening: the narrow network has no parameter {name}"),
+            })?;
+            let (ins, outs) = widen_axes(&name);
+            let is_q = name.starts_with("q.");
+            let values = |t: &Tensor| -> Result<Vec<f64>> {
+                t.to_dtype(DType::F64)
+                    .and_then(|t| t.flatten_all())
+                    .and_then(|t| t.to_vec1::<f64>())
+                    .map_err(model_err)
+            };
+            let mut data = values(var.as_tensor())?;
+            let before = values(src.as_tensor())?;
+            let dims = var.dims().to_vec();
+            let (rows, cols, old_rows, old_cols) = match (dims.as_slice(), src.dims()) {
+                ([r, c], [or, oc]) => (*r, *c, *or, *oc),
+                ([c], [oc]) => (1, *c, 1, *oc),
+                _ => {
+                    return Err(Error::Model {
+                        message: format!("widening: unexpected shape of {name}"),
+                    })
+                }
+            };
+            let map_out: Vec<Option<usize>> = (0..cols).map(|o| outs.old(o, h, hidden)).collect();
+            for r in 0..rows {
+                // Biases are one row of inputs that always exist.
+                let old_r = if dims.len() == 1 {
+                    Some(0)
+                } else {
+                    ins.old(r, h, hidden)
+                };
+                for (c, old_c) in map_out.iter().enumerate() {
+                    let at = r * cols + c;
+                    data[at] = match (old_r, old_c) {
+                        (Some(or), Some(oc)) if or < old_rows && *oc < old_cols => {
+                            let v = before[or * old_cols + oc];
+                            if is_q {
+                                v * q_scale
+                            } else {
+                                v
+                            }
+                        }
+                        (_, Some(_)) => 0.0,
+                        (_, None) if is_q => 0.0,
+                        (_, None) => data[at],
+                    };
+                }
+            }
+            let t = Tensor::from_vec(data, dims, &self.device)
+                .and_then(|t| t.to_dtype(self.dtype))
+                .map_err(model_err)?;
+            var.set(&t).map_err(model_err)?;
+        }
+        Ok(wide)
+    }
+
     /// Width of the logits a forward pass returns for a padded node count `n`.
     pub fn choices(&self, n: usize) -> usize {
         n + usize::from(self.has_retire())
@@ -620,7 +699,7 @@ impl Marvin {
         v: &Tensor,
         packed: Option<&Tensor>,
     ) -> candle_core::Result<Tensor> {
-        let scale = 1.0 / (HIDDEN as f64).sqrt();
+        let scale = 1.0 / (self.config.hidden as f64).sqrt();
         let att_rows = |r0: usize, len: usize| -> candle_core::Result<Tensor> {
             match (q, k) {
                 (Some(q), Some(k)) => {
@@ -710,12 +789,12 @@ impl Marvin {
         choice_bias: &Tensor,
         iterations: Option<usize>,
     ) -> candle_core::Result<Forward> {
-        let (b, n) = (gb.b, gb.n);
+        let (b, n, hw) = (gb.b, gb.n, self.config.hidden);
         let mut h = self.enc.fwd(&Tensor::cat(&[x, u], D::Minus1)?)?;
         let k_iter = iterations.unwrap_or(self.config.iterations).max(1);
         let use_lstm = self.config.variant == Variant::Marvin;
         let attention = self.config.variant != Variant::Gvin;
-        let zeros = Tensor::zeros((b * n, HIDDEN), self.dtype, &self.device)?;
+        let zeros = Tensor::zeros((b * n, hw), self.dtype, &self.device)?;
         let mut state = [
             (zeros.clone(), zeros.clone()),
             (zeros.clone(), zeros.clone()),
@@ -733,22 +812,22 @@ impl Marvin {
             };
             let agg = self.aggregate(gb, s1, q.as_ref(), k.as_ref(), &v, packed.as_ref())?;
             let delta = if use_lstm {
-                let mut inp = agg.reshape((b * n, HIDDEN))?;
+                let mut inp = agg.reshape((b * n, hw))?;
                 for (layer, st) in self.lstm.iter().zip(state.iter_mut()) {
                     let gates = inp
                         .matmul(layer.wih.as_tensor())?
                         .add(&st.0.matmul(layer.whh.as_tensor())?)?
                         .broadcast_add(layer.b.as_tensor())?;
-                    let i = sigmoid(&gates.narrow(1, 0, HIDDEN)?)?;
-                    let f = sigmoid(&gates.narrow(1, HIDDEN, HIDDEN)?)?;
-                    let g = gates.narrow(1, 2 * HIDDEN, HIDDEN)?.tanh()?;
-                    let o = sigmoid(&gates.narrow(1, 3 * HIDDEN, HIDDEN)?)?;
+                    let i = sigmoid(&gates.narrow(1, 0, hw)?)?;
+                    let f = sigmoid(&gates.narrow(1, hw, hw)?)?;
+                    let g = gates.narrow(1, 2 * hw, hw)?.tanh()?;
+                    let o = sigmoid(&gates.narrow(1, 3 * hw, hw)?)?;
                     let c = ((f * &st.1)? + (i * g)?)?;
                     let hh = (o * c.tanh()?)?;
                     *st = (hh.clone(), c);
                     inp = hh;
                 }
-                inp.reshape((b, n, HIDDEN))?
+                inp.reshape((b, n, hw))?
             } else {
                 agg
             };
@@ -756,11 +835,45 @@ impl Marvin {
         }
         let mut logits = self.dec.fwd(&h)?.squeeze(D::Minus1)?;
         if let Some(ret) = &self.ret {
-            let pooled = h.broadcast_mul(&gb.node_mean)?.sum(1)?; // (B, 16)
+            let pooled = h.broadcast_mul(&gb.node_mean)?.sum(1)?; // (B, h)
             logits = Tensor::cat(&[&logits, &ret.fwd(&pooled)?], 1)?;
         }
         let logits = (logits + choice_bias)?;
         Ok(Forward { enc: h, logits })
+    }
+}
+
+/// How one axis of a parameter grows when the node width does ([`Marvin::widened`]).
+#[derive(Debug, Clone, Copy)]
+enum Axis {
+    /// Not a node-width axis (observation columns, channels, g's units, one output).
+    Fixed,
+    /// The node width: index i stays i.
+    Node,
+    /// Four gate blocks of the node width: b·h + c becomes b·hidden + c.
+    Gates,
+}
+
+impl Axis {
+    /// The old index of new index `i`, or `None` for a new unit.
+    fn old(self, i: usize, h: usize, hidden: usize) -> Option<usize> {
+        match self {
+            Axis::Fixed => Some(i),
+            Axis::Node => (i < h).then_some(i),
+            Axis::Gates => (i % hidden < h).then_some(i / hidden * h + i % hidden),
+        }
+    }
+}
+
+/// The (input, output) axes of a parameter, by its safetensors name; a bias has the output's.
+fn widen_axes(name: &str) -> (Axis, Axis) {
+    let layer = name.split('.').next().unwrap_or(name);
+    match layer {
+        "enc" => (Axis::Fixed, Axis::Node),
+        "q" | "k" | "v" => (Axis::Node, Axis::Node),
+        "lstm0" | "lstm1" => (Axis::Node, Axis::Gates),
+        "dec" | "msg" | "ret" => (Axis::Node, Axis::Fixed),
+        _ => (Axis::Fixed, Axis::Fixed),
     }
 }
 

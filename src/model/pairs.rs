@@ -626,11 +626,11 @@ pub(crate) struct RowBuf {
 
 /// The inputs of one row i of the inference pairwise step.
 pub(crate) struct Row<'a> {
-    /// Q of node i (16).
+    /// Q of node i (the node width h).
     pub q: &'a [f32],
-    /// Kᵀ (16 × n), or `None` without attention (GVIN).
+    /// Kᵀ (h × n), or `None` without attention (GVIN).
     pub kt: Option<&'a [f32]>,
-    /// V (n × 16).
+    /// V (n × h).
     pub v: &'a [f32],
     /// Row i of W (n).
     pub w: &'a [f32],
@@ -638,12 +638,12 @@ pub(crate) struct Row<'a> {
     pub a: &'a [f32],
     /// The columns i attends to, or `None` for all of them.
     pub cols: Option<&'a [u32]>,
-    /// 1/√16.
+    /// 1/√h.
     pub scale: f32,
 }
 
 #[inline(always)]
-fn attend_row_impl<const FMA: bool>(
+fn attend_row_impl<const FMA: bool, const VW: usize>(
     p: &PairParams,
     r: &Row<'_>,
     buf: &mut RowBuf,
@@ -709,31 +709,49 @@ fn attend_row_impl<const FMA: bool>(
     }
     let tot: f32 = sums.iter().sum();
     let inv = 1.0 / tot;
-    let mut acc = [0.0f32; H];
+    let mut acc = [0.0f32; VW];
     for (t, &e) in buf.e.iter().enumerate() {
         let j = r.cols.map_or(t, |c| c[t] as usize);
         let pj = e * inv;
-        for (o, &vv) in acc.iter_mut().zip(&r.v[j * H..(j + 1) * H]) {
+        for (o, &vv) in acc.iter_mut().zip(&r.v[j * VW..(j + 1) * VW]) {
             *o = madd::<FMA>(pj, vv, *o);
         }
     }
-    out[..H].copy_from_slice(&acc);
+    out[..VW].copy_from_slice(&acc);
+}
+
+/// [`attend_row_impl`] for the node width `out.len()` (one of [`super::WIDTHS`]), so that the
+/// accumulator of the V sum has a size known at compile time.
+#[inline(always)]
+fn attend_row_width<const FMA: bool>(
+    p: &PairParams,
+    r: &Row<'_>,
+    buf: &mut RowBuf,
+    out: &mut [f32],
+) {
+    match out.len() {
+        16 => attend_row_impl::<FMA, 16>(p, r, buf, out),
+        32 => attend_row_impl::<FMA, 32>(p, r, buf, out),
+        64 => attend_row_impl::<FMA, 64>(p, r, buf, out),
+        w => unreachable!("node width {w} is refused when the network is built"),
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn attend_row_fma(p: &PairParams, r: &Row<'_>, buf: &mut RowBuf, out: &mut [f32]) {
-    attend_row_impl::<true>(p, r, buf, out)
+    attend_row_width::<true>(p, r, buf, out)
 }
 
-/// One row of the inference pairwise step: softmax_j(g(q·k_j, W_ij, A_ij)) · V into `out` (16).
+/// One row of the inference pairwise step: softmax_j(g(q·k_j, W_ij, A_ij)) · V into `out`
+/// (the node width).
 pub(crate) fn attend_row(p: &PairParams, r: &Row<'_>, buf: &mut RowBuf, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if has_fma() {
         // SAFETY: the CPU was just checked to support AVX2 and FMA.
         return unsafe { attend_row_fma(p, r, buf, out) };
     }
-    attend_row_impl::<false>(p, r, buf, out)
+    attend_row_width::<false>(p, r, buf, out)
 }
 
 /// Rows handed to one rayon task: enough work to amortise the task, enough tasks to balance.

@@ -129,6 +129,11 @@ pub struct TrainConfig {
     /// judged by it (runs made before objectives existed were `fleet-hours`).
     #[serde(default = "legacy_objective")]
     pub objective: Objective,
+    /// RL: weight β of the policy's entropy in the loss (loss − β · mean entropy per
+    /// episode, in nats summed over its decisions), which keeps the sampled rollouts exploring;
+    /// 0 (runs made before it existed) leaves REINFORCE as it was.
+    #[serde(default)]
+    pub entropy: f64,
     /// Identity of the dataset the run trains on ([`dataset::identity`]); set by [`train`],
     /// `None` in runs made before datasets had one.
     #[serde(default)]
@@ -185,6 +190,7 @@ impl Default for TrainConfig {
             passes: "uniform:3".into(),
             traffic: TrafficKind::Macro,
             init: None,
+            entropy: 0.0,
             baseline: Baseline::default(),
             objective: Objective::default(),
             dataset_id: None,
@@ -406,6 +412,30 @@ pub fn batch_rollout(
     rng: &mut ChaCha8Rng,
     mode: Mode,
 ) -> Result<(Tensor, Vec<crate::env::EpisodeResult>, usize)> {
+    let out = batch_rollout_with_entropy(model, slots, inputs, rng, mode, false)?;
+    Ok((out.acc, out.results, out.decisions))
+}
+
+/// What [`batch_rollout_with_entropy`] returns.
+struct BatchOut {
+    /// As [`batch_rollout`]'s tensor.
+    acc: Tensor,
+    /// The policy's entropy summed over each slot's decisions (B,), when asked for.
+    entropy: Option<Tensor>,
+    results: Vec<crate::env::EpisodeResult>,
+    decisions: usize,
+}
+
+/// [`batch_rollout`], also summing the entropy of the policy over every decision of each slot
+/// when `entropy` is set (RL's entropy bonus).
+fn batch_rollout_with_entropy(
+    model: &Marvin,
+    slots: &[Slot<'_>],
+    inputs: &[&GraphInput],
+    rng: &mut ChaCha8Rng,
+    mode: Mode,
+    entropy: bool,
+) -> Result<BatchOut> {
     let sample_actions = mode == Mode::Rl;
     let dev = model.device().clone();
     let dt = model.dtype();
@@ -415,6 +445,10 @@ pub fn batch_rollout(
     let agents = slots.first().map_or(1, |s| s.setup.starts.len());
     let mut msgs = Tensor::zeros((b, agents, n, CHANNELS), dt, &dev).map_err(model_err)?;
     let mut acc = Tensor::zeros(b, dt, &dev).map_err(model_err)?;
+    let mut ent = entropy
+        .then(|| Tensor::zeros(b, dt, &dev))
+        .transpose()
+        .map_err(model_err)?;
     let mut decisions = 0usize;
     let retire = model.has_retire();
     // Logit columns: the padded nodes, then the retire action (column n) if the network has one.
@@ -514,6 +548,24 @@ pub fn batch_rollout(
             .and_then(|p| p.squeeze(1))
             .map_err(model_err)?;
         let livet = t(live, &[b])?;
+        if let Some(e) = ent.as_mut() {
+            // −Σ p log p over each row; forbidden choices have p = 0 exactly and a finite
+            // log p, so they add nothing. Slots without a decision this round have rows of
+            // padding, which `asked` leaves out.
+            let asked = {
+                let mut m = vec![0.0f32; b];
+                for a in asks {
+                    m[a.idx] = 1.0;
+                }
+                t(m, &[b])?
+            };
+            let h = (|| -> candle_core::Result<Tensor> {
+                let p = logp.exp()?;
+                (p * &logp)?.sum(1)?.neg()?.mul(&asked)
+            })()
+            .map_err(model_err)?;
+            *e = (&*e + h).map_err(model_err)?;
+        }
         let term = (picked * &livet).map_err(model_err)?;
         acc = if sample_actions {
             (&acc + term).map_err(model_err)?
@@ -531,7 +583,12 @@ pub fn batch_rollout(
         .map_err(model_err)?;
         Ok(actions)
     })?;
-    Ok((acc, results, decisions))
+    Ok(BatchOut {
+        acc,
+        entropy: ent,
+        results,
+        decisions,
+    })
 }
 
 /// One optimisation step on one batch.
@@ -543,7 +600,13 @@ pub fn train_step(
     rng: &mut ChaCha8Rng,
 ) -> Result<StepOutcome> {
     let b = slots.len() as f64;
-    let (acc, results, decisions) = batch_rollout(&st.model, slots, inputs, rng, cfg.mode)?;
+    let bonus = cfg.mode == Mode::Rl && cfg.entropy > 0.0;
+    let BatchOut {
+        acc,
+        entropy,
+        results,
+        decisions,
+    } = batch_rollout_with_entropy(&st.model, slots, inputs, rng, cfg.mode, bonus)?;
     // The reward is minus the episode's cost under the objective.
     let costs: Vec<f64> = results.iter().map(|r| r.objective_cost_h()).collect();
     let cost_h = costs.iter().sum::<f64>() / b;
@@ -572,11 +635,15 @@ pub fn train_step(
             let advt = Tensor::from_vec(adv, slots.len(), st.model.device())
                 .and_then(|t| t.to_dtype(st.model.dtype()))
                 .map_err(model_err)?;
-            let loss = ((acc.clone() * advt)
+            let mut loss = ((acc.clone() * advt)
                 .and_then(|t| t.sum_all())
                 .map_err(model_err)?
                 / (-b))
                 .map_err(model_err)?;
+            if let Some(h) = &entropy {
+                let mean_h = (h.sum_all().map_err(model_err)? / b).map_err(model_err)?;
+                loss = (loss - (mean_h * cfg.entropy).map_err(model_err)?).map_err(model_err)?;
+            }
             let lp = scalar(&acc.sum_all().map_err(model_err)?)?;
             (loss, lp)
         }
@@ -886,7 +953,8 @@ fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
 
 /// The `--init` weights, which must be of the requested variant and communication. Given a
 /// retire head they lack, or `home` inputs where they have `paper` ones, they are copied into a
-/// network that has them ([`Marvin::copy_shared`]).
+/// network that has them ([`Marvin::copy_shared`]); given a wider node width, they are widened
+/// into the same function ([`Marvin::widened`]).
 fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
     let (m, _) = model::load(p)?;
     if m.config.variant != cfg.model.variant || m.config.comm != cfg.model.comm {
@@ -901,20 +969,33 @@ fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
             p.display()
         )));
     }
+    if m.config.hidden > cfg.model.hidden {
+        return Err(Error::Invalid(format!(
+            "--init {}: these weights are {} wide, wider than --hidden {}",
+            p.display(),
+            m.config.hidden,
+            cfg.model.hidden
+        )));
+    }
     let add_retire = cfg.model.retire && !m.has_retire();
     let widen = m.config.inputs != cfg.model.inputs;
-    if !add_retire && !widen {
-        return Ok(m);
+    let m = if add_retire || widen {
+        // Every shared parameter is copied; a new retire head starts from its seeded
+        // initialisation, a new home column from zero.
+        let mut c = m.config.clone();
+        c.retire |= cfg.model.retire;
+        c.inputs = cfg.model.inputs;
+        c.seed = cfg.model.seed;
+        let fresh = Marvin::new(c, DType::F32, &Device::Cpu)?;
+        fresh.copy_shared(&m)?;
+        fresh
+    } else {
+        m
+    };
+    if m.config.hidden < cfg.model.hidden {
+        return m.widened(cfg.model.hidden, cfg.model.seed);
     }
-    // Every shared parameter is copied; a new retire head starts from its seeded
-    // initialisation, a new home column from zero.
-    let mut c = m.config.clone();
-    c.retire |= cfg.model.retire;
-    c.inputs = cfg.model.inputs;
-    c.seed = cfg.model.seed;
-    let fresh = Marvin::new(c, DType::F32, &Device::Cpu)?;
-    fresh.copy_shared(&m)?;
-    Ok(fresh)
+    Ok(m)
 }
 
 /// Writes `train.json`, the run's configuration, into the (created) run folder.
