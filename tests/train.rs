@@ -37,6 +37,29 @@ fn config(mode: Mode, out: PathBuf, epochs: usize) -> TrainConfig {
     }
 }
 
+/// A fresh network of `config`, saved as `dir/name.safetensors` (an `--init` file).
+fn saved_net(dir: &Path, name: &str, config: model::ModelConfig) -> (Marvin, PathBuf) {
+    let m = Marvin::new(config, candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
+    let path = dir.join(format!("{name}.safetensors"));
+    model::save(&m, &path, &[]).unwrap();
+    (m, path)
+}
+
+/// The first validation graph of the tiny dataset with a drawn episode (2 vehicles).
+fn val_episode(seed: u64) -> (marvin::env::graph::EnvGraph, marvin::env::EpisodeSetup) {
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let g = marvin::env::graph::EnvGraph::from_record(&ds.split(marvin::dataset::Split::Val)[0]);
+    let setup = marvin::env::EpisodeSetup::draw(
+        &g,
+        2,
+        marvin::env::passes::PassDist::Uniform(3),
+        &marvin::traffic::MacroModel::default(),
+        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed),
+    )
+    .unwrap();
+    (g, setup)
+}
+
 fn params(m: &Marvin) -> Vec<f32> {
     m.named_vars()
         .iter()
@@ -140,17 +163,14 @@ fn retire_head_fine_tunes_from_weights_without_it() {
     // parameter is the init's, the head is new, and IL (teacher retirements are decisions) and
     // RL (sampled retirements) both move it.
     let dir = tempfile::tempdir().unwrap();
-    let plain = Marvin::new(
+    let (plain, init) = saved_net(
+        dir.path(),
+        "plain",
         model::ModelConfig {
             seed: 11,
             ..model::ModelConfig::default()
         },
-        candle_core::DType::F32,
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
-    let init = dir.path().join("plain.safetensors");
-    model::save(&plain, &init, &[]).unwrap();
+    );
     let head = |m: &Marvin| {
         let w = model::weights::named(m, "ret.w").expect("a retire head");
         w.flatten_all().unwrap().to_vec1::<f32>().unwrap()
@@ -198,18 +218,15 @@ fn paper_input_weights_fine_tune_into_a_home_network() {
     // given to a run with the default home inputs start that run as their own function: every
     // parameter copied, the encoder's home row zero. The reverse drops a column and is refused.
     let dir = tempfile::tempdir().unwrap();
-    let paper = Marvin::new(
+    let (paper, init) = saved_net(
+        dir.path(),
+        "paper",
         model::ModelConfig {
             seed: 12,
             inputs: model::Inputs::Paper,
             ..model::ModelConfig::default()
         },
-        candle_core::DType::F32,
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
-    let init = dir.path().join("paper.safetensors");
-    model::save(&paper, &init, &[]).unwrap();
+    );
     let mut cfg = config(Mode::Il, dir.path().join("home"), 1);
     cfg.init = Some(init.clone());
     cfg.lr = 0.0;
@@ -492,17 +509,14 @@ fn validation_points_are_written_when_measured() {
 #[test]
 fn a_narrow_network_fine_tunes_into_a_wider_one() {
     let dir = tempfile::tempdir().unwrap();
-    let narrow = Marvin::new(
+    let (narrow, init) = saved_net(
+        dir.path(),
+        "narrow",
         model::ModelConfig {
             seed: 5,
             ..model::ModelConfig::default()
         },
-        candle_core::DType::F32,
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
-    let init = dir.path().join("narrow.safetensors");
-    model::save(&narrow, &init, &[]).unwrap();
+    );
     let mut cfg = config(Mode::Il, dir.path().join("wide"), 1);
     cfg.init = Some(init.clone());
     cfg.lr = 0.0;
@@ -511,16 +525,7 @@ fn a_narrow_network_fine_tunes_into_a_wider_one() {
     let (wide, _) = model::load(&dir.path().join("wide/last.safetensors")).unwrap();
     assert_eq!(wide.config.hidden, 32);
     // Same decisions as the narrow network on an episode of the dataset.
-    let ds = marvin::dataset::read(dataset_dir()).unwrap();
-    let g = marvin::env::graph::EnvGraph::from_record(&ds.split(marvin::dataset::Split::Val)[0]);
-    let setup = marvin::env::EpisodeSetup::draw(
-        &g,
-        2,
-        marvin::env::passes::PassDist::Uniform(3),
-        &marvin::traffic::MacroModel::default(),
-        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(4),
-    )
-    .unwrap();
+    let (g, setup) = val_episode(4);
     let drive = |m: &Marvin| {
         let mut p = model::MarvinPolicy::new(m.clone(), model::PolicyOptions::default());
         let env = marvin::env::Env::new(&g, setup.clone()).unwrap();
@@ -540,16 +545,7 @@ fn a_narrow_network_fine_tunes_into_a_wider_one() {
 /// (the spread of its logits over the open segments shrinks), and without it, it does not.
 #[test]
 fn the_entropy_bonus_flattens_the_policy() {
-    let ds = marvin::dataset::read(dataset_dir()).unwrap();
-    let g = marvin::env::graph::EnvGraph::from_record(&ds.split(marvin::dataset::Split::Val)[0]);
-    let setup = marvin::env::EpisodeSetup::draw(
-        &g,
-        2,
-        marvin::env::passes::PassDist::Uniform(3),
-        &marvin::traffic::MacroModel::default(),
-        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(9),
-    )
-    .unwrap();
+    let (g, setup) = val_episode(9);
     // Standard deviation of the first decision's logits over the segments it may choose.
     let spread = |m: &Marvin| -> f64 {
         let mut p = model::MarvinPolicy::new(m.clone(), model::PolicyOptions::default());
