@@ -401,34 +401,24 @@ pub struct StepOutcome {
     pub grad_norm: f64,
 }
 
-/// Runs one batch of episodes through the network. IL: teacher-forced, returns the summed
-/// cross-entropy per slot; RL: sampled, returns the summed log-probability per slot; DAgger:
-/// greedy, returns the summed cross-entropy of the expert's labels per slot. All as a (B,)
-/// tensor, with the episodes' results and the number of decisions that count.
-pub fn batch_rollout(
-    model: &Marvin,
-    slots: &[Slot<'_>],
-    inputs: &[&GraphInput],
-    rng: &mut ChaCha8Rng,
-    mode: Mode,
-) -> Result<(Tensor, Vec<crate::env::EpisodeResult>, usize)> {
-    let out = batch_rollout_with_entropy(model, slots, inputs, rng, mode, false)?;
-    Ok((out.acc, out.results, out.decisions))
-}
-
-/// What [`batch_rollout_with_entropy`] returns.
-struct BatchOut {
-    /// As [`batch_rollout`]'s tensor.
-    acc: Tensor,
+/// What [`batch_rollout`] returns.
+pub struct BatchOut {
+    /// IL and DAgger: the summed cross-entropy per slot; RL: the summed log-probability per
+    /// slot, (B,).
+    pub acc: Tensor,
     /// The policy's entropy summed over each slot's decisions (B,), when asked for.
-    entropy: Option<Tensor>,
-    results: Vec<crate::env::EpisodeResult>,
-    decisions: usize,
+    pub entropy: Option<Tensor>,
+    /// The episodes' results.
+    pub results: Vec<crate::env::EpisodeResult>,
+    /// The decisions that count (DAgger: the labelled ones).
+    pub decisions: usize,
 }
 
-/// [`batch_rollout`], also summing the entropy of the policy over every decision of each slot
-/// when `entropy` is set (RL's entropy bonus).
-fn batch_rollout_with_entropy(
+/// Runs one batch of episodes through the network. IL: teacher-forced, sums the cross-entropy
+/// per slot; RL: sampled, sums the log-probability per slot; DAgger: greedy, sums the
+/// cross-entropy of the expert's labels per slot. With `entropy` it also sums the policy's
+/// entropy over every decision of each slot (RL's entropy bonus).
+pub fn batch_rollout(
     model: &Marvin,
     slots: &[Slot<'_>],
     inputs: &[&GraphInput],
@@ -551,17 +541,10 @@ fn batch_rollout_with_entropy(
         if let Some(e) = ent.as_mut() {
             // −Σ p log p over each row; forbidden choices have p = 0 exactly and a finite
             // log p, so they add nothing. Slots without a decision this round have rows of
-            // padding, which `asked` leaves out.
-            let asked = {
-                let mut m = vec![0.0f32; b];
-                for a in asks {
-                    m[a.idx] = 1.0;
-                }
-                t(m, &[b])?
-            };
+            // padding, which `livet` leaves out.
             let h = (|| -> candle_core::Result<Tensor> {
                 let p = logp.exp()?;
-                (p * &logp)?.sum(1)?.neg()?.mul(&asked)
+                (p * &logp)?.sum(1)?.neg()?.mul(&livet)
             })()
             .map_err(model_err)?;
             *e = (&*e + h).map_err(model_err)?;
@@ -606,7 +589,7 @@ pub fn train_step(
         entropy,
         results,
         decisions,
-    } = batch_rollout_with_entropy(&st.model, slots, inputs, rng, cfg.mode, bonus)?;
+    } = batch_rollout(&st.model, slots, inputs, rng, cfg.mode, bonus)?;
     // The reward is minus the episode's cost under the objective.
     let costs: Vec<f64> = results.iter().map(|r| r.objective_cost_h()).collect();
     let cost_h = costs.iter().sum::<f64>() / b;
