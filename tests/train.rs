@@ -588,3 +588,66 @@ fn the_entropy_bonus_flattens_the_policy() {
         "spread {plain} without the bonus, {flat} with it"
     );
 }
+
+#[test]
+fn a_fleet_mix_trains_other_fleet_sizes_and_is_refused_where_it_cannot_apply() {
+    let plain_dir = tempfile::tempdir().unwrap();
+    let mixed_dir = tempfile::tempdir().unwrap();
+    let plain = config(Mode::Rl, plain_dir.path().to_path_buf(), 3);
+    let mixed = TrainConfig {
+        fleet_mix: vec![1, 3],
+        ..config(Mode::Rl, mixed_dir.path().to_path_buf(), 3)
+    };
+    for cfg in [&plain, &mixed] {
+        train::train(cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    }
+    let weights = |d: &Path| params(&model::load(&d.join("last.safetensors")).unwrap().0);
+    // The same seed and graphs, other fleets: other episodes, so other gradients.
+    assert_ne!(weights(plain_dir.path()), weights(mixed_dir.path()));
+
+    let il = TrainConfig {
+        fleet_mix: vec![1, 2],
+        ..config(Mode::Il, tempfile::tempdir().unwrap().path().join("il"), 1)
+    };
+    let e = train::train(&il, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    assert!(e.to_string().contains("--fleet-mix"), "{e}");
+    let huge = TrainConfig {
+        fleet_mix: vec![2, 1000],
+        ..config(Mode::Rl, tempfile::tempdir().unwrap().path().join("rl"), 1)
+    };
+    let e = train::train(&huge, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    assert!(e.to_string().contains("1000 agents cannot start"), "{e}");
+}
+
+#[test]
+fn kept_validation_networks_are_the_ones_validated() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        val_every: 2,
+        keep_validated: true,
+        ..config(Mode::Il, run.path().to_path_buf(), 4)
+    };
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let kept = run.path().join(train::VALIDATED_DIR);
+    let mut names: Vec<String> = std::fs::read_dir(&kept)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["epoch-00002.safetensors", "epoch-00004.safetensors"]
+    );
+    // The last one is the network the run ended with, and it records its validation cost.
+    let (last, _) = model::load(&run.path().join("last.safetensors")).unwrap();
+    let (kept4, meta) = model::load(&kept.join("epoch-00004.safetensors")).unwrap();
+    assert_eq!(params(&last), params(&kept4));
+    assert!(meta.contains_key("val_cost_h"), "{meta:?}");
+    // Starting over deletes them with the rest of the run.
+    let again = TrainConfig {
+        keep_validated: false,
+        ..cfg
+    };
+    train::train(&again, train::Launch::Overwrite, &ProgressBar::hidden()).expect("trains");
+    assert!(!kept.exists());
+}

@@ -28,6 +28,10 @@ pub struct TrainArgs {
     /// Fleet size in training.
     #[arg(long, default_value_t = 2)]
     agents: usize,
+    /// RL and DAgger: train on these fleet sizes (e.g. 1,2,5), one drawn per batch;
+    /// validation stays at --agents.
+    #[arg(long, value_delimiter = ',')]
+    fleet_mix: Vec<usize>,
     /// Network variant: marvin, nolstm, gat or gvin.
     #[arg(long, default_value = "marvin")]
     variant: Variant,
@@ -86,6 +90,10 @@ pub struct TrainArgs {
     /// Validation episodes (0 = no validation).
     #[arg(long, default_value_t = 50)]
     val_episodes: usize,
+    /// Keep the weights of every validation point as OUT/validated/epoch-N.safetensors (to
+    /// rank them afterwards with `marvin eval --weights` on the whole validation split).
+    #[arg(long)]
+    keep_validated: bool,
     /// Epochs between checkpoints.
     #[arg(long, default_value_t = 50)]
     checkpoint_every: usize,
@@ -123,6 +131,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         epochs: a.epochs,
         batch: a.batch,
         agents: a.agents,
+        fleet_mix: a.fleet_mix,
         model: ModelConfig {
             variant: a.variant,
             comm: a.comm,
@@ -147,6 +156,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         init: a.init,
         baseline: a.baseline,
         entropy: a.entropy,
+        keep_validated: a.keep_validated,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
     let bar = ProgressBar::new(cfg.epochs as u64).with_style(

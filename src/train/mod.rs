@@ -94,8 +94,14 @@ pub struct TrainConfig {
     pub epochs: usize,
     /// Graphs per batch.
     pub batch: usize,
-    /// Fleet size.
+    /// Fleet size (of validation, and of training unless `fleet_mix` is set).
     pub agents: usize,
+    /// RL and DAgger: fleet sizes to train on, one drawn uniformly for each epoch's batch (the
+    /// policy then learns the communication of fleets other than `agents`'); empty (runs made
+    /// before it existed) trains on `agents` alone. Validation stays at `agents`, so the
+    /// checkpoint choice is comparable with runs that have no mix.
+    #[serde(default)]
+    pub fleet_mix: Vec<usize>,
     /// The network.
     pub model: ModelConfig,
     /// Master seed (weights, batches, draws, sampling).
@@ -134,6 +140,11 @@ pub struct TrainConfig {
     /// 0 (runs made before it existed) leaves REINFORCE as it was.
     #[serde(default)]
     pub entropy: f64,
+    /// Keep the weights of every validation point as `VALIDATED_DIR/epoch-N.safetensors`, so the
+    /// run's networks can be ranked afterwards on more episodes than training validates on
+    /// (`best.safetensors` is chosen on `val_episodes` alone).
+    #[serde(default)]
+    pub keep_validated: bool,
     /// Identity of the dataset the run trains on ([`dataset::identity`]); set by [`train`],
     /// `None` in runs made before datasets had one.
     #[serde(default)]
@@ -157,6 +168,9 @@ pub enum Launch {
     ResumeOrStart,
 }
 
+/// Folder of a run's validated networks ([`TrainConfig::keep_validated`]).
+pub const VALIDATED_DIR: &str = "validated";
+
 /// Files a run writes into its folder.
 pub const RUN_FILES: [&str; 7] = [
     "checkpoint.safetensors",
@@ -177,6 +191,7 @@ impl Default for TrainConfig {
             epochs: 5000,
             batch: 50,
             agents: 2,
+            fleet_mix: Vec::new(),
             model: ModelConfig::default(),
             seed: 0,
             lr: 1e-3,
@@ -191,6 +206,7 @@ impl Default for TrainConfig {
             traffic: TrafficKind::Macro,
             init: None,
             entropy: 0.0,
+            keep_validated: false,
             baseline: Baseline::default(),
             objective: Objective::default(),
             dataset_id: None,
@@ -720,6 +736,7 @@ fn epoch_slots<'p>(
         .flat_map(|i| std::iter::repeat_n(i, group))
         .collect();
     let traffic = cfg.traffic.model()?;
+    let agents = epoch_fleet(cfg, epoch);
     let mut slots = Vec::with_capacity(picks.len());
     for (slot, &i) in picks.iter().enumerate() {
         let k = slot / group;
@@ -735,7 +752,7 @@ fn epoch_slots<'p>(
                 let mut r = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 100 + k as u64));
                 Slot {
                     graph: g,
-                    setup: EpisodeSetup::draw(g, cfg.agents, passes, traffic.as_ref(), &mut r)?,
+                    setup: EpisodeSetup::draw(g, agents, passes, traffic.as_ref(), &mut r)?,
                     teacher: match cfg.mode {
                         Mode::Dagger => Teacher::Replan {
                             seed: mix(cfg.seed, epoch as u64, 200 + k as u64),
@@ -749,6 +766,17 @@ fn epoch_slots<'p>(
         slots.push(slot);
     }
     Ok((slots, picks))
+}
+
+/// The fleet size of epoch `epoch`'s batch: `agents`, or one of `fleet_mix` drawn from its own
+/// stream (so a run without a mix draws exactly what it drew before the mix existed). One size
+/// per batch, since a batch's messages are one (graphs × agents) tensor.
+fn epoch_fleet(cfg: &TrainConfig, epoch: usize) -> usize {
+    if cfg.fleet_mix.is_empty() {
+        return cfg.agents;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 3));
+    cfg.fleet_mix[rng.random_range(0..cfg.fleet_mix.len())]
 }
 
 /// Validation setting: greedy decoding, asynchronous, on the validation split.
@@ -864,6 +892,10 @@ fn prepare_run_folder(cfg: &TrainConfig, launch: Launch) -> Result<bool> {
                     std::fs::remove_file(&p).map_err(|e| Error::io(&p, e))?;
                 }
             }
+            let kept = cfg.out.join(VALIDATED_DIR);
+            if kept.exists() {
+                std::fs::remove_dir_all(&kept).map_err(|e| Error::io(&kept, e))?;
+            }
             Ok(false)
         }
     }
@@ -872,9 +904,16 @@ fn prepare_run_folder(cfg: &TrainConfig, launch: Launch) -> Result<bool> {
 /// Trains as configured; see [`Launch`] for how an existing run folder is treated.
 pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Result<Summary> {
     let start = Instant::now();
-    if cfg.batch == 0 || cfg.epochs == 0 || cfg.agents == 0 {
+    if cfg.batch == 0 || cfg.epochs == 0 || cfg.agents == 0 || cfg.fleet_mix.contains(&0) {
         return Err(Error::Invalid(
-            "--batch, --epochs and --agents must be at least 1".into(),
+            "--batch, --epochs, --agents and every --fleet-mix size must be at least 1".into(),
+        ));
+    }
+    if cfg.mode == Mode::Il && !cfg.fleet_mix.is_empty() {
+        return Err(Error::Invalid(
+            "--fleet-mix is for --mode rl and dagger: IL imitates oracle tours solved for \
+             --agents vehicles"
+                .into(),
         ));
     }
     let passes: PassDist = cfg.passes.parse()?;
@@ -1019,8 +1058,9 @@ fn prepare(cfg: &TrainConfig, ds: &Dataset, progress: &ProgressBar) -> Result<Pr
     } else {
         Vec::new()
     };
+    let largest = cfg.fleet_mix.iter().copied().fold(cfg.agents, usize::max);
     for g in train {
-        crate::env::check_agents(g.len(), cfg.agents)?;
+        crate::env::check_agents(g.len(), largest)?;
     }
     let graphs: Vec<EnvGraph> = train.iter().map(EnvGraph::from_record).collect();
     let inputs: Vec<GraphInput> = graphs.iter().map(GraphInput::from_env_graph).collect();
@@ -1133,6 +1173,15 @@ impl Run<'_> {
         let v = validate(self.cfg, self.ds, &st.model)?;
         row.val_cost_h = Some(v);
         row.val_gap = Some(v / oracle_val - 1.0);
+        if self.cfg.keep_validated {
+            let dir = self.cfg.out.join(VALIDATED_DIR);
+            std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+            model::save(
+                &st.model,
+                &dir.join(format!("epoch-{:05}.safetensors", st.epoch)),
+                &provenance(self.cfg, st.epoch, Some(v), oracle_val),
+            )?;
+        }
         if st.best_val.is_none_or(|b| v < b) {
             st.best_val = Some(v);
             model::save(
@@ -1186,7 +1235,27 @@ fn provenance(
 
 #[cfg(test)]
 mod tests {
-    use super::leave_one_out;
+    use super::{epoch_fleet, leave_one_out, TrainConfig};
+
+    #[test]
+    fn a_fleet_mix_draws_each_size_and_no_mix_keeps_agents() {
+        let plain = TrainConfig {
+            agents: 3,
+            ..TrainConfig::default()
+        };
+        assert!((0..50).all(|e| epoch_fleet(&plain, e) == 3));
+        let mixed = TrainConfig {
+            fleet_mix: vec![1, 2, 5],
+            ..plain
+        };
+        let drawn: Vec<usize> = (0..300).map(|e| epoch_fleet(&mixed, e)).collect();
+        for size in [1, 2, 5] {
+            let share = drawn.iter().filter(|&&d| d == size).count() as f64 / 300.0;
+            assert!((0.2..0.47).contains(&share), "size {size}: share {share}");
+        }
+        // The draw is a function of (seed, epoch), so a resumed run draws the same fleets.
+        assert_eq!(drawn[17], epoch_fleet(&mixed, 17));
+    }
 
     #[test]
     fn leave_one_out_baselines_are_the_other_samples_mean() {
