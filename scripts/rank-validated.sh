@@ -4,7 +4,9 @@
 # models/README.md asks for, on more episodes than training validates on.
 #
 # usage: scripts/rank-validated.sh RUN_DIR OBJECTIVE [extra `marvin eval` arguments]
-# writes RUN_DIR/validated/ranking.md (one line per network: MARVIN minus re-planning).
+# writes RUN_DIR/validated/ranking.md (one line per network: MARVIN minus re-planning). Each
+# network's table is kept beside it (epoch-N.eval.md) and reused when the script runs again (a
+# run that is still going gets its new networks ranked); delete those to evaluate anew.
 set -euo pipefail
 run=${1:?usage: rank-validated.sh RUN_DIR OBJECTIVE [eval args]}
 objective=${2:?usage: rank-validated.sh RUN_DIR OBJECTIVE [eval args]}
