@@ -605,15 +605,17 @@ fn a_fleet_mix_trains_other_fleet_sizes_and_is_refused_where_it_cannot_apply() {
     // The same seed and graphs, other fleets: other episodes, so other gradients.
     assert_ne!(weights(plain_dir.path()), weights(mixed_dir.path()));
 
+    // A folder that lives to the end of the test: the refused RL run has written train.json.
+    let refused = tempfile::tempdir().unwrap();
     let il = TrainConfig {
         fleet_mix: vec![1, 2],
-        ..config(Mode::Il, tempfile::tempdir().unwrap().path().join("il"), 1)
+        ..config(Mode::Il, refused.path().join("il"), 1)
     };
     let e = train::train(&il, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
     assert!(e.to_string().contains("--fleet-mix"), "{e}");
     let huge = TrainConfig {
         fleet_mix: vec![2, 1000],
-        ..config(Mode::Rl, tempfile::tempdir().unwrap().path().join("rl"), 1)
+        ..config(Mode::Rl, refused.path().join("rl"), 1)
     };
     let e = train::train(&huge, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
     assert!(e.to_string().contains("1000 agents cannot start"), "{e}");
