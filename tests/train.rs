@@ -653,3 +653,68 @@ fn kept_validation_networks_are_the_ones_validated() {
     train::train(&again, train::Launch::Overwrite, &ProgressBar::hidden()).expect("trains");
     assert!(!kept.exists());
 }
+
+#[test]
+fn micro_batches_add_up_to_the_batchs_step() {
+    let whole_dir = tempfile::tempdir().unwrap();
+    let micro_dir = tempfile::tempdir().unwrap();
+    let whole = config(Mode::Il, whole_dir.path().to_path_buf(), 2);
+    let micro = TrainConfig {
+        micro_batch: Some(2),
+        ..config(Mode::Il, micro_dir.path().to_path_buf(), 2)
+    };
+    let a = train::train(&whole, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let b = train::train(&micro, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    // Imitation is teacher-forced, so three micro-batches of 2 see what one batch of 6 sees:
+    // the same loss and the same gradient (its norm is logged before clipping, so a share
+    // divided by the wrong batch size shows here even though Adam's step would hide it).
+    for (x, y) in a.metrics.iter().zip(&b.metrics) {
+        assert!(
+            (x.loss - y.loss).abs() <= 1e-5 * x.loss.abs(),
+            "{x:?} / {y:?}"
+        );
+        assert!(
+            (x.grad_norm - y.grad_norm).abs() <= 1e-4 * x.grad_norm,
+            "{x:?} / {y:?}"
+        );
+    }
+    let weights = |d: &Path| params(&model::load(&d.join("last.safetensors")).unwrap().0);
+    let (wa, wb) = (weights(whole_dir.path()), weights(micro_dir.path()));
+    // Summation order differs, and Adam's first steps are nearly signs, so a gradient within
+    // rounding of zero may step the other way; every other parameter lands in the same place.
+    let same = wa
+        .iter()
+        .zip(&wb)
+        .filter(|(x, y)| (*x - *y).abs() < 1e-5)
+        .count();
+    assert!(same * 1000 >= wa.len() * 999, "{same} of {}", wa.len());
+    // A run may resume with another micro-batch (the machine it resumes on may have less
+    // memory) and start keeping its validated networks.
+    let resumed = TrainConfig {
+        epochs: 3,
+        micro_batch: Some(3),
+        keep_validated: true,
+        ..whole.clone()
+    };
+    let s = train::train(&resumed, train::Launch::Resume, &ProgressBar::hidden()).expect("resumes");
+    assert_eq!(s.epochs, 3);
+
+    // RL with sampled baselines: an instance's five rollouts share a micro-batch.
+    let rl_dir = tempfile::tempdir().unwrap();
+    let rl = TrainConfig {
+        baseline: train::Baseline::Samples,
+        micro_batch: Some(5),
+        ..config(Mode::Rl, rl_dir.path().to_path_buf(), 2)
+    };
+    let s = train::train(&rl, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    assert!(s
+        .metrics
+        .iter()
+        .all(|m| m.grad_norm.is_finite() && m.grad_norm > 0.0));
+    let split = TrainConfig {
+        micro_batch: Some(3),
+        ..rl.clone()
+    };
+    let e = train::train(&split, train::Launch::Overwrite, &ProgressBar::hidden()).unwrap_err();
+    assert!(e.to_string().contains("multiple of 5"), "{e}");
+}

@@ -94,6 +94,11 @@ pub struct TrainArgs {
     /// rank them afterwards with `marvin eval --weights` on the whole validation split).
     #[arg(long)]
     keep_validated: bool,
+    /// Roll out and back-propagate this many episodes of a batch at a time, summing their
+    /// gradients into one step: memory grows with it instead of --batch (RL advantages are
+    /// normalised within each; with --baseline samples a multiple of 5).
+    #[arg(long)]
+    micro_batch: Option<usize>,
     /// Epochs between checkpoints.
     #[arg(long, default_value_t = 50)]
     checkpoint_every: usize,
@@ -157,6 +162,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         baseline: a.baseline,
         entropy: a.entropy,
         keep_validated: a.keep_validated,
+        micro_batch: a.micro_batch,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
     let bar = ProgressBar::new(cfg.epochs as u64).with_style(
@@ -207,6 +213,10 @@ pub struct BenchModelArgs {
     /// Segments per training graph.
     #[arg(long, default_value_t = 20)]
     train_size: usize,
+    /// Time training with this many episodes rolled out and back-propagated at a time (as
+    /// `marvin train --micro-batch`; default: the whole batch).
+    #[arg(long)]
+    micro_batch: Option<usize>,
     /// Also time the candle path (slow at large n).
     #[arg(long)]
     candle: bool,
@@ -236,6 +246,7 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
         train_batches: a.train_batches,
         batch: a.batch,
         train_size: a.train_size,
+        micro_batch: a.micro_batch,
     };
     let bar = ProgressBar::new_spinner();
     let r = bench::bench(&model, &opts, &bar)?;
@@ -253,11 +264,13 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
     }
     for t in &r.training {
         println!(
-            "training ({:?}): {:.1} graphs/s ({} batches of {} graphs, n = {}, 2 agents, {:.2} s per batch)",
+            "training ({:?}): {:.1} graphs/s ({} batches of {} graphs{}, n = {}, 2 agents, {:.2} s per batch)",
             t.mode,
             t.graphs_per_s(),
             t.batches,
             t.batch,
+            opts.micro_batch
+                .map_or(String::new(), |m| format!(" in micro-batches of {m}")),
             t.n,
             t.seconds_per_batch()
         );

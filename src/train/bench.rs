@@ -31,6 +31,8 @@ pub struct BenchOptions {
     pub batch: usize,
     /// Segments per training graph.
     pub train_size: usize,
+    /// Episodes rolled out and back-propagated at a time ([`TrainConfig::micro_batch`]).
+    pub micro_batch: Option<usize>,
 }
 
 /// Inference on one graph size with one path.
@@ -182,6 +184,7 @@ fn time_training(model: &Marvin, opts: &BenchOptions) -> Result<Vec<TrainingTimi
     for mode in [Mode::Il, Mode::Rl] {
         let cfg = TrainConfig {
             mode,
+            micro_batch: opts.micro_batch,
             ..TrainConfig::default()
         };
         let copy = Marvin::new(model.config.clone(), model.dtype(), model.device())?;
@@ -274,6 +277,7 @@ mod tests {
             train_batches: 1,
             batch: 2,
             train_size: 8,
+            micro_batch: Some(1),
         };
         let r = bench(&model, &opts, &ProgressBar::hidden()).unwrap();
         assert_eq!(r.parameters, model.parameter_count());

@@ -32,6 +32,7 @@ use crate::model::{
 use crate::objective::Objective;
 use crate::policy::Policy;
 use adam::Adam;
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use indicatif::ProgressBar;
 use rand::seq::index::sample;
@@ -145,6 +146,13 @@ pub struct TrainConfig {
     /// (`best.safetensors` is chosen on `val_episodes` alone).
     #[serde(default)]
     pub keep_validated: bool,
+    /// Episodes rolled out and back-propagated at a time within a batch; their gradients are
+    /// summed into the batch's one optimiser step, so that memory holds one micro-batch's
+    /// graph instead of the whole batch's (RL on 100-segment graphs with 5 vehicles needs
+    /// about 0.6 GB per episode). RL's advantages are normalised within each micro-batch.
+    /// `None` (runs made before it existed) rolls the whole batch out at once.
+    #[serde(default)]
+    pub micro_batch: Option<usize>,
     /// Identity of the dataset the run trains on ([`dataset::identity`]); set by [`train`],
     /// `None` in runs made before datasets had one.
     #[serde(default)]
@@ -207,6 +215,7 @@ impl Default for TrainConfig {
             init: None,
             entropy: 0.0,
             keep_validated: false,
+            micro_batch: None,
             baseline: Baseline::default(),
             objective: Objective::default(),
             dataset_id: None,
@@ -590,7 +599,9 @@ pub fn batch_rollout(
     })
 }
 
-/// One optimisation step on one batch.
+/// One optimisation step on one batch: its micro-batches ([`TrainConfig::micro_batch`]) are
+/// rolled out and back-propagated one after the other, and their gradients summed, so that
+/// memory holds one micro-batch's graph at a time; then one Adam step.
 pub fn train_step(
     cfg: &TrainConfig,
     st: &mut State,
@@ -598,56 +609,29 @@ pub fn train_step(
     inputs: &[&GraphInput],
     rng: &mut ChaCha8Rng,
 ) -> Result<StepOutcome> {
-    let b = slots.len() as f64;
-    let bonus = cfg.mode == Mode::Rl && cfg.entropy > 0.0;
-    let BatchOut {
-        acc,
-        entropy,
-        results,
-        decisions,
-    } = batch_rollout(&st.model, slots, inputs, rng, cfg.mode, bonus)?;
-    // The reward is minus the episode's cost under the objective.
-    let costs: Vec<f64> = results.iter().map(|r| r.objective_cost_h()).collect();
-    let cost_h = costs.iter().sum::<f64>() / b;
-    let (loss, report) = match cfg.mode {
-        Mode::Il | Mode::Dagger => {
-            let loss = (acc.sum_all().map_err(model_err)? / b).map_err(model_err)?;
-            let v = scalar(&loss)?;
-            (loss, v)
-        }
-        Mode::Rl => {
-            // Reward −cost; advantage = (baseline − cost), normalised by its spread over the
-            // batch.
-            let base: Vec<f64> = match cfg.baseline {
-                Baseline::Batch => vec![cost_h; costs.len()],
-                Baseline::Greedy => greedy_costs(&st.model, slots)?,
-                Baseline::Samples => leave_one_out(&costs, SAMPLE_GROUP),
-            };
-            let diff: Vec<f64> = base.iter().zip(&costs).map(|(b, c)| b - c).collect();
-            let mean = match cfg.baseline {
-                Baseline::Batch | Baseline::Samples => 0.0,
-                Baseline::Greedy => diff.iter().sum::<f64>() / b,
-            };
-            let var = diff.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / b;
-            let sd = var.sqrt().max(1e-9);
-            let adv: Vec<f32> = diff.iter().map(|d| (d / sd) as f32).collect();
-            let advt = Tensor::from_vec(adv, slots.len(), st.model.device())
-                .and_then(|t| t.to_dtype(st.model.dtype()))
-                .map_err(model_err)?;
-            let mut loss = ((acc.clone() * advt)
-                .and_then(|t| t.sum_all())
-                .map_err(model_err)?
-                / (-b))
-                .map_err(model_err)?;
-            if let Some(h) = &entropy {
-                let mean_h = (h.sum_all().map_err(model_err)? / b).map_err(model_err)?;
-                loss = (loss - (mean_h * cfg.entropy).map_err(model_err)?).map_err(model_err)?;
+    let b = slots.len();
+    let micro = cfg.micro_batch.map_or(b, |m| m.clamp(1, b.max(1)));
+    let mut grads = GradStore::default();
+    let (mut loss_v, mut report, mut cost_sum, mut decisions) = (0.0, 0.0, 0.0, 0usize);
+    for (part, ins) in slots.chunks(micro).zip(inputs.chunks(micro)) {
+        let m = micro_loss(cfg, &st.model, part, ins, rng, b as f64)?;
+        let g = m.loss.backward().map_err(model_err)?;
+        // Only the parameters' gradients are kept: the store also holds one for every
+        // intermediate tensor of the rollout, which is the memory a micro-batch frees.
+        for (_, var) in st.model.named_vars() {
+            if let Some(t) = g.get(var.as_tensor()) {
+                let sum = match grads.get(var.as_tensor()) {
+                    Some(acc) => (acc + t.detach()).map_err(model_err)?,
+                    None => t.detach(),
+                };
+                grads.insert(var.as_tensor(), sum);
             }
-            let lp = scalar(&acc.sum_all().map_err(model_err)?)?;
-            (loss, lp)
         }
-    };
-    let grads = loss.backward().map_err(model_err)?;
+        loss_v += scalar(&m.loss)?;
+        report += m.report;
+        cost_sum += m.cost_sum_h;
+        decisions += m.decisions;
+    }
     let norm = Adam::grad_norm(&st.model, &grads)?;
     let lr = learning_rate(cfg, st.epoch);
     // A non-finite gradient would turn every weight into NaN, and a NaN network still picks
@@ -665,15 +649,88 @@ pub fn train_step(
         1.0
     };
     st.adam.step(&st.model, &grads, lr, scale)?;
-    let loss_v = scalar(&loss)?;
     Ok(StepOutcome {
         loss: loss_v,
-        per_decision: match cfg.mode {
-            Mode::Il | Mode::Dagger => report * b / decisions.max(1) as f64,
-            Mode::Rl => report / decisions.max(1) as f64,
-        },
-        cost_h,
+        per_decision: report / decisions.max(1) as f64,
+        cost_h: cost_sum / b.max(1) as f64,
         grad_norm: norm,
+    })
+}
+
+/// One micro-batch's share of a batch's loss (divided by the whole batch's size `b`, so that
+/// the micro-batches' gradients add up to the batch's).
+struct MicroLoss {
+    loss: Tensor,
+    /// Summed over the micro-batch's decisions: the teacher's log-likelihood loss (IL, DAgger)
+    /// or the sampled actions' log-probability (RL).
+    report: f64,
+    cost_sum_h: f64,
+    decisions: usize,
+}
+
+/// Rolls `slots` out and builds their loss. RL's advantages are baselined and normalised
+/// within these slots: with `samples` every group of [`SAMPLE_GROUP`] lies in one micro-batch,
+/// so only the spread is per micro-batch.
+fn micro_loss(
+    cfg: &TrainConfig,
+    model: &Marvin,
+    slots: &[Slot<'_>],
+    inputs: &[&GraphInput],
+    rng: &mut ChaCha8Rng,
+    b: f64,
+) -> Result<MicroLoss> {
+    let bonus = cfg.mode == Mode::Rl && cfg.entropy > 0.0;
+    let BatchOut {
+        acc,
+        entropy,
+        results,
+        decisions,
+    } = batch_rollout(model, slots, inputs, rng, cfg.mode, bonus)?;
+    // The reward is minus the episode's cost under the objective.
+    let costs: Vec<f64> = results.iter().map(|r| r.objective_cost_h()).collect();
+    let cost_sum_h = costs.iter().sum::<f64>();
+    let (loss, report) = match cfg.mode {
+        Mode::Il | Mode::Dagger => {
+            let sum = acc.sum_all().map_err(model_err)?;
+            let report = scalar(&sum)?;
+            ((sum / b).map_err(model_err)?, report)
+        }
+        Mode::Rl => {
+            // Reward −cost; advantage = (baseline − cost), normalised by its spread.
+            let k = costs.len() as f64;
+            let base: Vec<f64> = match cfg.baseline {
+                Baseline::Batch => vec![cost_sum_h / k; costs.len()],
+                Baseline::Greedy => greedy_costs(model, slots)?,
+                Baseline::Samples => leave_one_out(&costs, SAMPLE_GROUP),
+            };
+            let diff: Vec<f64> = base.iter().zip(&costs).map(|(b, c)| b - c).collect();
+            let mean = match cfg.baseline {
+                Baseline::Batch | Baseline::Samples => 0.0,
+                Baseline::Greedy => diff.iter().sum::<f64>() / k,
+            };
+            let var = diff.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / k;
+            let sd = var.sqrt().max(1e-9);
+            let adv: Vec<f32> = diff.iter().map(|d| (d / sd) as f32).collect();
+            let advt = Tensor::from_vec(adv, slots.len(), model.device())
+                .and_then(|t| t.to_dtype(model.dtype()))
+                .map_err(model_err)?;
+            let mut loss = ((acc.clone() * advt)
+                .and_then(|t| t.sum_all())
+                .map_err(model_err)?
+                / (-b))
+                .map_err(model_err)?;
+            if let Some(h) = &entropy {
+                let mean_h = (h.sum_all().map_err(model_err)? / b).map_err(model_err)?;
+                loss = (loss - (mean_h * cfg.entropy).map_err(model_err)?).map_err(model_err)?;
+            }
+            (loss, scalar(&acc.sum_all().map_err(model_err)?)?)
+        }
+    };
+    Ok(MicroLoss {
+        loss,
+        report,
+        cost_sum_h,
+        decisions,
     })
 }
 
@@ -835,7 +892,8 @@ fn write_metrics(path: &Path, rows: &[Metrics]) -> Result<()> {
     write_atomic(path, s.as_bytes())
 }
 
-/// Checks that a resumed run matches the stored one in everything but its length.
+/// Checks that a resumed run matches the stored one in everything but its length, what it keeps
+/// on disk and its micro-batch.
 fn check_resume(stored: &TrainConfig, cfg: &TrainConfig) -> Result<()> {
     let mut a = stored.clone();
     let mut b = cfg.clone();
@@ -845,6 +903,11 @@ fn check_resume(stored: &TrainConfig, cfg: &TrainConfig) -> Result<()> {
         c.dataset = PathBuf::new();
         c.init = None;
         c.dataset_id = None;
+        // What a run keeps on disk, and how much of a batch it holds in memory at once (the
+        // machine it resumes on may have less), may change; IL's steps stay the same up to
+        // rounding, RL's advantages are then normalised over the new micro-batches.
+        c.keep_validated = false;
+        c.micro_batch = None;
     }
     if let (Some(was), Some(now)) = (&stored.dataset_id, &cfg.dataset_id) {
         if was != now {
@@ -908,6 +971,23 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
         return Err(Error::Invalid(
             "--batch, --epochs, --agents and every --fleet-mix size must be at least 1".into(),
         ));
+    }
+    if let Some(m) = cfg.micro_batch {
+        let samples = cfg.mode == Mode::Rl && cfg.baseline == Baseline::Samples;
+        if m == 0 || (samples && m % SAMPLE_GROUP != 0) {
+            return Err(Error::Invalid(format!(
+                "--micro-batch {m}: it must be at least 1{}",
+                if samples {
+                    format!(
+                        ", and with --baseline samples a multiple of {SAMPLE_GROUP} (an \
+                         instance's rollouts are each other's baseline, so they share a \
+                         micro-batch)"
+                    )
+                } else {
+                    String::new()
+                }
+            )));
+        }
     }
     if cfg.mode == Mode::Il && !cfg.fleet_mix.is_empty() {
         return Err(Error::Invalid(
