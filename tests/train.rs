@@ -622,6 +622,36 @@ fn a_fleet_mix_trains_other_fleet_sizes_and_is_refused_where_it_cannot_apply() {
 }
 
 #[test]
+fn each_fleet_of_a_mix_trains_on_its_own_dataset() {
+    let nets = tempfile::tempdir().unwrap();
+    let other = tempfile::tempdir().unwrap();
+    common::tiny_dataset_seeded(nets.path(), other.path(), 11);
+    let runs = tempfile::tempdir().unwrap();
+    let mixed = |name: &str, sets: Vec<PathBuf>| TrainConfig {
+        fleet_mix: vec![1, 3],
+        mix_datasets: sets,
+        ..config(Mode::Rl, runs.path().join(name), 3)
+    };
+    let plain = mixed("plain", Vec::new());
+    // Naming the run's own dataset for every size is the plain mix, step for step.
+    let same = mixed("same", vec![dataset_dir().into(), dataset_dir().into()]);
+    // Three vehicles on the other graphs: other episodes, other gradients.
+    let split = mixed("split", vec![dataset_dir().into(), other.path().into()]);
+    for cfg in [&plain, &same, &split] {
+        train::train(cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    }
+    let weights =
+        |c: &TrainConfig| params(&model::load(&c.out.join("last.safetensors")).unwrap().0);
+    assert_eq!(weights(&plain), weights(&same));
+    assert_ne!(weights(&plain), weights(&split));
+    assert!(runs.path().join("split/train.json").exists());
+
+    let short = mixed("short", vec![other.path().into()]);
+    let e = train::train(&short, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    assert!(e.to_string().contains("one per size"), "{e}");
+}
+
+#[test]
 fn kept_validation_networks_are_the_ones_validated() {
     let run = tempfile::tempdir().unwrap();
     let cfg = TrainConfig {

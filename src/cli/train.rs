@@ -32,6 +32,11 @@ pub struct TrainArgs {
     /// validation stays at --agents.
     #[arg(long, value_delimiter = ',')]
     fleet_mix: Vec<usize>,
+    /// RL and DAgger: the dataset of each --fleet-mix size, in the same order (e.g. small
+    /// graphs for 1 and 2 vehicles, large ones for 5); default: --dataset for every size.
+    /// Validation stays on --dataset.
+    #[arg(long, value_delimiter = ',', requires = "fleet_mix")]
+    mix_datasets: Vec<PathBuf>,
     /// Network variant: marvin, nolstm, gat or gvin.
     #[arg(long, default_value = "marvin")]
     variant: Variant,
@@ -137,6 +142,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         batch: a.batch,
         agents: a.agents,
         fleet_mix: a.fleet_mix,
+        mix_datasets: a.mix_datasets,
         model: ModelConfig {
             variant: a.variant,
             comm: a.comm,

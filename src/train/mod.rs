@@ -103,6 +103,11 @@ pub struct TrainConfig {
     /// checkpoint choice is comparable with runs that have no mix.
     #[serde(default)]
     pub fleet_mix: Vec<usize>,
+    /// The dataset of each `fleet_mix` size, in the same order (so that, say, 5 vehicles train
+    /// on large graphs while 1 and 2 train on small ones); empty: every size trains on
+    /// `dataset`. Validation stays on `dataset`.
+    #[serde(default)]
+    pub mix_datasets: Vec<PathBuf>,
     /// The network.
     pub model: ModelConfig,
     /// Master seed (weights, batches, draws, sampling).
@@ -200,6 +205,7 @@ impl Default for TrainConfig {
             batch: 50,
             agents: 2,
             fleet_mix: Vec::new(),
+            mix_datasets: Vec::new(),
             model: ModelConfig::default(),
             seed: 0,
             lr: 1e-3,
@@ -829,11 +835,17 @@ fn epoch_slots<'p>(
 /// stream (so a run without a mix draws exactly what it drew before the mix existed). One size
 /// per batch, since a batch's messages are one (graphs × agents) tensor.
 fn epoch_fleet(cfg: &TrainConfig, epoch: usize) -> usize {
+    epoch_part(cfg, epoch).map_or(cfg.agents, |i| cfg.fleet_mix[i])
+}
+
+/// Which entry of `fleet_mix` (and of `mix_datasets`) epoch `epoch` trains on; `None` without
+/// a mix.
+fn epoch_part(cfg: &TrainConfig, epoch: usize) -> Option<usize> {
     if cfg.fleet_mix.is_empty() {
-        return cfg.agents;
+        return None;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, epoch as u64, 3));
-    cfg.fleet_mix[rng.random_range(0..cfg.fleet_mix.len())]
+    Some(rng.random_range(0..cfg.fleet_mix.len()))
 }
 
 /// Validation setting: greedy decoding, asynchronous, on the validation split.
@@ -989,6 +1001,13 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
             )));
         }
     }
+    if !cfg.mix_datasets.is_empty() && cfg.mix_datasets.len() != cfg.fleet_mix.len() {
+        return Err(Error::Invalid(format!(
+            "--mix-datasets names {} datasets for {} --fleet-mix sizes: give one per size",
+            cfg.mix_datasets.len(),
+            cfg.fleet_mix.len()
+        )));
+    }
     if cfg.mode == Mode::Il && !cfg.fleet_mix.is_empty() {
         return Err(Error::Invalid(
             "--fleet-mix is for --mode rl and dagger: IL imitates oracle tours solved for \
@@ -1005,11 +1024,11 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
     let mut st = initial_state(cfg, resume)?;
     write_train_json(cfg)?;
     let ds = dataset::read(&cfg.dataset)?;
-    let prep = prepare(cfg, &ds, progress)?;
+    let preps = prepare_all(cfg, &ds, progress)?;
     let run = Run {
         cfg,
         ds: &ds,
-        prep: &prep,
+        preps: &preps,
         passes,
         validation: oracle_validation(cfg, &ds)?,
     };
@@ -1113,7 +1132,12 @@ fn write_train_json(cfg: &TrainConfig) -> Result<()> {
 /// The training graphs (the first `--train-graphs`) as the network and the environment read
 /// them, checked against the fleet size; for IL also their oracle solutions, from the
 /// dataset's cache or solved now.
-fn prepare(cfg: &TrainConfig, ds: &Dataset, progress: &ProgressBar) -> Result<Prepared> {
+fn prepare(
+    cfg: &TrainConfig,
+    ds: &Dataset,
+    largest_fleet: usize,
+    progress: &ProgressBar,
+) -> Result<Prepared> {
     let all_train = ds.split(Split::Train);
     let count = cfg
         .train_graphs
@@ -1138,9 +1162,8 @@ fn prepare(cfg: &TrainConfig, ds: &Dataset, progress: &ProgressBar) -> Result<Pr
     } else {
         Vec::new()
     };
-    let largest = cfg.fleet_mix.iter().copied().fold(cfg.agents, usize::max);
     for g in train {
-        crate::env::check_agents(g.len(), largest)?;
+        crate::env::check_agents(g.len(), largest_fleet)?;
     }
     let graphs: Vec<EnvGraph> = train.iter().map(EnvGraph::from_record).collect();
     let inputs: Vec<GraphInput> = graphs.iter().map(GraphInput::from_env_graph).collect();
@@ -1149,6 +1172,53 @@ fn prepare(cfg: &TrainConfig, ds: &Dataset, progress: &ProgressBar) -> Result<Pr
         inputs,
         solved,
     })
+}
+
+/// A run's training data: one [`Prepared`] per distinct dataset, and which one each
+/// `fleet_mix` entry trains on.
+struct Preps {
+    /// `dataset`'s first.
+    sets: Vec<Prepared>,
+    /// Index into `sets` of each `fleet_mix` entry (empty without `mix_datasets`).
+    of_part: Vec<usize>,
+}
+
+impl Preps {
+    /// The data of epoch `epoch`'s batch.
+    fn of(&self, cfg: &TrainConfig, epoch: usize) -> &Prepared {
+        let set = epoch_part(cfg, epoch)
+            .and_then(|i| self.of_part.get(i).copied())
+            .unwrap_or(0);
+        &self.sets[set]
+    }
+}
+
+/// Prepares `dataset` (already read as `ds`) and every other dataset of `mix_datasets`, each
+/// once, checked against the largest fleet that trains on it.
+fn prepare_all(cfg: &TrainConfig, ds: &Dataset, progress: &ProgressBar) -> Result<Preps> {
+    let mut paths = vec![cfg.dataset.clone()];
+    let mut of_part = Vec::with_capacity(cfg.mix_datasets.len());
+    for p in &cfg.mix_datasets {
+        let at = paths.iter().position(|q| q == p).unwrap_or_else(|| {
+            paths.push(p.clone());
+            paths.len() - 1
+        });
+        of_part.push(at);
+    }
+    let largest = |set: usize| {
+        cfg.fleet_mix
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| of_part.get(i).copied().unwrap_or(0) == set)
+            .map(|(_, &l)| l)
+            .fold(if set == 0 { cfg.agents } else { 1 }, usize::max)
+    };
+    let mut sets = vec![prepare(cfg, ds, largest(0), progress)?];
+    for (set, p) in paths.iter().enumerate().skip(1) {
+        let other = dataset::read(p)?;
+        sets.push(prepare(cfg, &other, largest(set), progress)?);
+    }
+    Ok(Preps { sets, of_part })
 }
 
 /// The oracle's mean validation cost, hours, which validation gaps are measured against;
@@ -1168,7 +1238,8 @@ fn oracle_validation(cfg: &TrainConfig, ds: &Dataset) -> Result<Option<f64>> {
 struct Run<'a> {
     cfg: &'a TrainConfig,
     ds: &'a Dataset,
-    prep: &'a Prepared,
+    /// The training data: `dataset`'s first, then each other dataset of `mix_datasets`.
+    preps: &'a Preps,
     passes: PassDist,
     /// The oracle's validation cost, hours, if the run validates.
     validation: Option<f64>,
@@ -1223,8 +1294,9 @@ impl Run<'_> {
     fn epoch(&self, st: &mut State) -> Result<(Metrics, StepOutcome)> {
         let cfg = self.cfg;
         let t0 = Instant::now();
-        let (slots, picks) = epoch_slots(cfg, self.prep, st.epoch, self.passes)?;
-        let ins: Vec<&GraphInput> = picks.iter().map(|&i| &self.prep.inputs[i]).collect();
+        let prep = self.preps.of(cfg, st.epoch);
+        let (slots, picks) = epoch_slots(cfg, prep, st.epoch, self.passes)?;
+        let ins: Vec<&GraphInput> = picks.iter().map(|&i| &prep.inputs[i]).collect();
         let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, st.epoch as u64, 2));
         let out = train_step(cfg, st, &slots, &ins, &mut rng)?;
         let lr = learning_rate(cfg, st.epoch);
