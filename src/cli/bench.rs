@@ -275,9 +275,9 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
         todo.len(),
         a.jobs
     );
-    let bar = ProgressBar::new(todo.len() as u64).with_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} cells {elapsed} (eta {eta}) {msg}")
-            .context("progress style")?,
+    let bar = super::progress::bar(
+        todo.len() as u64,
+        "{bar:40} {pos}/{len} cells {elapsed} (eta {eta}) {msg}",
     );
     let commands = todo
         .iter()

@@ -2,7 +2,6 @@
 
 use anyhow::Context;
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use marvin::dataset::{self, Split};
 use marvin::env::passes::PassDist;
 use marvin::eval::{self, Setting, TrafficKind};
@@ -111,10 +110,7 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
         seed: a.seed,
         objective: a.objective,
     };
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar = super::progress::bar(0, "{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})");
     let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
         Some(p) => Ok(p),
         None => marvin::policy::baseline(name, seed),

@@ -4,6 +4,7 @@ mod bench;
 mod dataset;
 mod eval;
 mod graph;
+mod progress;
 mod report;
 mod run;
 mod sumo;

@@ -1,7 +1,6 @@
 //! `marvin report`: every experiment of the paper on the test city, in one command.
 
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use marvin::report::{self, ReportConfig};
 use std::path::PathBuf;
 
@@ -72,10 +71,7 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
         only: a.only,
         objective: a.objective,
     };
-    let bar = ProgressBar::new(0).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} experiments: {msg} ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar = super::progress::bar(0, "{bar:30} {pos}/{len} experiments: {msg} ({elapsed})");
     let out = report::run(&cfg, &bar)?;
     println!(
         "report written to {} and {} in {:.0} s (ran: {}; resumed: {})",

@@ -1,7 +1,7 @@
 //! `marvin train`: imitation or reinforcement training of the MARVIN network (SPEC §6).
 
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use marvin::eval::TrafficKind;
 use marvin::model::{Comm, Inputs, ModelConfig, Variant};
 use marvin::train::{self, bench, Mode, TrainConfig};
@@ -171,9 +171,9 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         micro_batch: a.micro_batch,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
-    let bar = ProgressBar::new(cfg.epochs as u64).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} epochs {elapsed} (eta {eta}) {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = super::progress::bar(
+        cfg.epochs as u64,
+        "{bar:30} {pos}/{len} epochs {elapsed} (eta {eta}) {msg}",
     );
     let launch = match (a.resume, a.overwrite) {
         (true, _) => train::Launch::Resume,
