@@ -8,10 +8,10 @@
 use std::io::IsTerminal;
 use std::time::Duration;
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{FormattedDuration, ProgressBar, ProgressStyle};
 
 /// How often a bar that nobody sees writes its line.
-pub(crate) const LOG_EVERY: Duration = Duration::from_secs(60);
+const LOG_EVERY: Duration = Duration::from_secs(60);
 
 /// A bar of `len` steps drawn with `template` (indicatif's syntax), logged to stderr every
 /// [`LOG_EVERY`] where stderr is not a terminal.
@@ -20,17 +20,17 @@ pub(crate) fn bar(len: u64, template: &str) -> ProgressBar {
         ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar());
     let bar = ProgressBar::new(len).with_style(style);
     if !std::io::stderr().is_terminal() {
-        log_lines(&bar, LOG_EVERY);
+        log_lines(&bar);
     }
     bar
 }
 
-/// Writes `bar`'s state to stderr every `every` from a thread that holds only a weak reference,
-/// so the thread ends once the bar is finished or dropped.
-fn log_lines(bar: &ProgressBar, every: Duration) {
+/// Writes `bar`'s state to stderr every [`LOG_EVERY`] from a thread that holds only a weak
+/// reference, so the thread ends once the bar is finished or dropped.
+fn log_lines(bar: &ProgressBar) {
     let weak = bar.downgrade();
     std::thread::spawn(move || loop {
-        std::thread::sleep(every);
+        std::thread::sleep(LOG_EVERY);
         let Some(bar) = weak.upgrade() else { return };
         if bar.is_finished() {
             return;
@@ -42,13 +42,8 @@ fn log_lines(bar: &ProgressBar, every: Duration) {
 /// One log line: `412/1000 (41%), 00:12:31 elapsed: <message>`.
 fn line(bar: &ProgressBar) -> String {
     let pos = bar.position();
-    let elapsed = bar.elapsed().as_secs();
-    let clock = format!(
-        "{:02}:{:02}:{:02}",
-        elapsed / 3600,
-        elapsed / 60 % 60,
-        elapsed % 60
-    );
+    // The same clock as the bar's `{elapsed}`.
+    let clock = FormattedDuration(bar.elapsed());
     let share = match bar.length() {
         Some(len) if len > 0 => format!("{pos}/{len} ({:.0}%)", 100.0 * pos as f64 / len as f64),
         _ => pos.to_string(),
