@@ -18,6 +18,7 @@ pub mod objective;
 pub mod osm;
 pub mod policy;
 pub mod process;
+pub mod progress;
 pub mod report;
 pub mod scenario;
 pub mod seed;

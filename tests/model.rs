@@ -1055,3 +1055,72 @@ fn per_objective_weights_match_their_folder() {
     }
     assert!(found >= 3, "only {found} per-objective weights files");
 }
+
+/// `marvin weights average`: each parameter of the result is the mean of the sources', the
+/// result records where it came from, and a network of another shape is refused by name.
+#[test]
+fn averaged_weights_are_the_mean_of_their_sources() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nets: Vec<Marvin> = [1, 2, 3]
+        .into_iter()
+        .map(|seed| {
+            let config = ModelConfig {
+                seed,
+                retire: true,
+                ..ModelConfig::default()
+            };
+            Marvin::new(config, DType::F32, &Device::Cpu).expect("network")
+        })
+        .collect();
+    let paths: Vec<std::path::PathBuf> = nets
+        .iter()
+        .enumerate()
+        .map(|(i, net)| {
+            let p = dir.path().join(format!("epoch-{i}.safetensors"));
+            model::save(net, &p, &[("epoch", i.to_string()), ("mode", "rl".into())]).expect("save");
+            p
+        })
+        .collect();
+    let (avg, meta) = model::average(&paths).expect("average");
+    assert_eq!(avg.config, nets[0].config);
+    let values = |m: &Marvin| -> Vec<Vec<f32>> {
+        m.named_vars()
+            .iter()
+            .map(|(_, v)| v.flatten_all().unwrap().to_vec1().unwrap())
+            .collect()
+    };
+    let sources: Vec<Vec<Vec<f32>>> = nets.iter().map(values).collect();
+    let mut differ = 0;
+    for (p, got) in values(&avg).iter().enumerate() {
+        for (i, x) in got.iter().enumerate() {
+            let want = sources.iter().map(|s| s[p][i]).sum::<f32>() / 3.0;
+            assert!(
+                (x - want).abs() < 1e-6,
+                "parameter {p}[{i}]: {x} against {want}"
+            );
+            differ += usize::from(sources[0][p][i] != sources[1][p][i]);
+        }
+    }
+    assert!(differ > 100, "the sources hardly differ ({differ} values)");
+    let from = meta
+        .iter()
+        .find(|(k, _)| *k == "averaged_from")
+        .map(|(_, v)| v.as_str());
+    assert_eq!(
+        from,
+        Some("epoch-0.safetensors@0,epoch-1.safetensors@1,epoch-2.safetensors@2")
+    );
+    assert!(meta.iter().any(|(k, v)| *k == "mode" && v == "rl"));
+
+    // The shipped 64-wide paper network is another shape.
+    let wide = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/marvin-rl.safetensors");
+    let mixed = vec![paths[0].clone(), wide];
+    let e = model::average(&mixed)
+        .expect_err("shapes differ")
+        .to_string();
+    assert!(
+        e.contains("marvin-rl.safetensors") && e.contains("one network shape"),
+        "{e}"
+    );
+    assert!(model::average(&[]).is_err());
+}

@@ -2,7 +2,6 @@
 
 use anyhow::{bail, Context};
 use clap::Subcommand;
-use indicatif::{ProgressBar, ProgressStyle};
 use marvin::graph::{self, road::RoadOptions};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -116,10 +115,8 @@ pub fn run(cmd: BenchCmd) -> anyhow::Result<()> {
             if files.is_empty() {
                 bail!("{}: no .osm.pbf, .osm or .osm.gz files", networks.display());
             }
-            let bar = ProgressBar::new((files.len() * repeat) as u64).with_style(
-                ProgressStyle::with_template("{bar:40} {pos}/{len} {msg}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
-            );
+            let bar =
+                marvin::progress::bar((files.len() * repeat) as u64, "{bar:40} {pos}/{len} {msg}");
             let mut rows = Vec::new();
             for f in &files {
                 bar.set_message(f.display().to_string());
@@ -180,10 +177,7 @@ fn bench_solver(opts: marvin::solver::QualityOptions, json: bool) -> anyhow::Res
         eprintln!("warning: this is a debug build; run `cargo run --release -- bench ...` for real numbers");
     }
     let cells = opts.sizes.len() * opts.fleets.len() * opts.instances;
-    let bar = ProgressBar::new(cells as u64).with_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} instances")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
+    let bar = marvin::progress::bar(cells as u64, "{bar:40} {pos}/{len} instances");
     let report = marvin::solver::quality_report(&opts, Some(&bar))?;
     bar.finish_and_clear();
     if json {
@@ -275,7 +269,7 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
         todo.len(),
         a.jobs
     );
-    let bar = super::progress::bar(
+    let bar = marvin::progress::bar(
         todo.len() as u64,
         "{bar:40} {pos}/{len} cells {elapsed} (eta {eta}) {msg}",
     );

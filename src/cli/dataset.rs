@@ -2,7 +2,6 @@
 
 use anyhow::{bail, Context};
 use clap::{Subcommand, ValueEnum};
-use indicatif::{ProgressBar, ProgressStyle};
 use marvin::dataset::{self, show, stats, GenerateParams, Split};
 use marvin::viz::{map, ExportFormat};
 use std::path::PathBuf;
@@ -127,13 +126,9 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
                 seed,
             };
             let t = Instant::now();
-            let bar = ProgressBar::new(0);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{msg:>16} [{bar:40}] {pos}/{len} graphs ({elapsed}, eta {eta})",
-                )
-                .context("progress bar template")?
-                .progress_chars("=> "),
+            let bar = marvin::progress::bar(
+                0,
+                "{msg:>16} [{bar:40}] {pos}/{len} graphs ({elapsed}, eta {eta})",
             );
             let ds = dataset::generate(&params, &bar)?;
             bar.finish_and_clear();

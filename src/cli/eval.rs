@@ -110,7 +110,7 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
         seed: a.seed,
         objective: a.objective,
     };
-    let bar = super::progress::bar(0, "{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})");
+    let bar = marvin::progress::bar(0, "{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})");
     let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
         Some(p) => Ok(p),
         None => marvin::policy::baseline(name, seed),

@@ -4,12 +4,12 @@ mod bench;
 mod dataset;
 mod eval;
 mod graph;
-mod progress;
 mod report;
 mod run;
 mod sumo;
 mod sweep;
 pub(crate) mod train;
+mod weights;
 
 use clap::{Parser, Subcommand};
 
@@ -47,6 +47,9 @@ enum Command {
     Report(report::ReportArgs),
     /// A sweep file's grid of eval, run or train cells, on this machine or a Ray cluster.
     Sweep(sweep::SweepArgs),
+    /// Operations on weights files: average several into one.
+    #[command(subcommand)]
+    Weights(weights::WeightsCmd),
     /// One attempt of one sweep cell (what `marvin sweep` runs in each cell's folder).
     #[command(hide = true)]
     SweepCell(sweep::SweepCellArgs),
@@ -65,6 +68,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report(a) => report::run(a),
         Command::Compare(a) => run::compare(a),
         Command::Sweep(a) => sweep::run(a),
+        Command::Weights(c) => weights::run(c),
         Command::SweepCell(a) => sweep::cell(a),
     }
 }

@@ -71,7 +71,7 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
         only: a.only,
         objective: a.objective,
     };
-    let bar = super::progress::bar(0, "{bar:30} {pos}/{len} experiments: {msg} ({elapsed})");
+    let bar = marvin::progress::bar(0, "{bar:30} {pos}/{len} experiments: {msg} ({elapsed})");
     let out = report::run(&cfg, &bar)?;
     println!(
         "report written to {} and {} in {:.0} s (ran: {}; resumed: {})",

@@ -171,7 +171,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         micro_batch: a.micro_batch,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
-    let bar = super::progress::bar(
+    let bar = marvin::progress::bar(
         cfg.epochs as u64,
         "{bar:30} {pos}/{len} epochs {elapsed} (eta {eta}) {msg}",
     );

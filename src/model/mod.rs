@@ -27,7 +27,7 @@ pub use fast::{FastGraph, FastModel};
 pub use learned::Learned;
 pub(crate) use policy::argmax_valid;
 pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
-pub use weights::{load, load_bytes, save, save_bytes, to_bytes};
+pub use weights::{average, load, load_bytes, save, save_bytes, to_bytes};
 
 use crate::env::graph::EnvGraph;
 use crate::env::{HOME_FEATURES, NODE_FEATURES};

@@ -263,3 +263,76 @@ pub fn named(model: &Marvin, name: &str) -> Option<candle_core::Var> {
         .find(|(n, _)| n == name)
         .map(|(_, v)| v.clone())
 }
+
+/// Metadata key listing the files an averaged network was made from.
+pub const AVERAGED_FROM_KEY: &str = "averaged_from";
+
+/// The element-wise mean of the parameters of several weights files of one network shape
+/// (e.g. the networks a run kept at its last validations): a flatter point than any one of
+/// them, as in stochastic weight averaging. Every file must have the first one's
+/// configuration (the seed of the initial weights aside). The result carries the first file's
+/// provenance (mode, objective, agents, batch), no validation cost (nothing validated it), and
+/// under [`AVERAGED_FROM_KEY`] each source's file name and epoch.
+pub fn average(paths: &[std::path::PathBuf]) -> Result<(Marvin, Vec<(&'static str, String)>)> {
+    let (first, rest) = paths.split_first().ok_or_else(|| Error::Model {
+        message: "nothing to average: name at least one weights file".into(),
+    })?;
+    let (model, meta) = load(first)?;
+    let mut sums: Vec<Tensor> = model
+        .named_vars()
+        .iter()
+        .map(|(_, v)| v.as_detached_tensor())
+        .collect();
+    let mut sources = vec![source_label(first, &meta)];
+    for path in rest {
+        let (other, other_meta) = load(path)?;
+        let same_shape = ModelConfig {
+            seed: model.config.seed,
+            ..other.config.clone()
+        } == model.config;
+        if !same_shape {
+            return Err(Error::Dataset {
+                path: path.clone(),
+                message: format!(
+                    "its network ({}) is not the one of {} ({}): only one network shape can be \
+                     averaged",
+                    config_text(&other.config),
+                    first.display(),
+                    config_text(&model.config)
+                ),
+            });
+        }
+        for (sum, (_, v)) in sums.iter_mut().zip(other.named_vars()) {
+            *sum = (&*sum + v.as_detached_tensor()).map_err(model_err)?;
+        }
+        sources.push(source_label(path, &other_meta));
+    }
+    let scale = 1.0 / paths.len() as f64;
+    for (sum, (_, var)) in sums.iter().zip(model.named_vars()) {
+        var.set(&(sum * scale).map_err(model_err)?)
+            .map_err(model_err)?;
+    }
+    let mut extra: Vec<(&'static str, String)> = ["mode", "objective", "agents", "batch"]
+        .into_iter()
+        .filter_map(|k| meta.get(k).map(|v| (k, v.clone())))
+        .collect();
+    extra.push((AVERAGED_FROM_KEY, sources.join(",")));
+    Ok((model, extra))
+}
+
+/// `name@epoch` of a weights file, for [`AVERAGED_FROM_KEY`].
+fn source_label(path: &Path, meta: &HashMap<String, String>) -> String {
+    let name = path.file_name().map_or_else(
+        || path.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    match meta.get("epoch") {
+        Some(e) => format!("{name}@{e}"),
+        None => name,
+    }
+}
+
+/// A configuration as the JSON it is stored as.
+fn config_text(config: &ModelConfig) -> String {
+    serde_json::to_string(config).unwrap_or_else(|_| format!("{config:?}"))
+}

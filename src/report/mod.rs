@@ -25,7 +25,7 @@ use crate::fsutil::write_atomic;
 use crate::model::{self, Marvin, MarvinPolicy, PolicyOptions};
 use crate::objective::Objective;
 use crate::policy::{self, Policy};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -313,10 +313,7 @@ impl Ctx<'_> {
 
     /// A progress bar for one experiment.
     pub fn bar(&self, what: &str) -> ProgressBar {
-        let bar = ProgressBar::new(0).with_style(
-            ProgressStyle::with_template("{prefix:>12} {bar:30} {pos}/{len} {msg} ({elapsed})")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
+        let bar = crate::progress::bar(0, "{prefix:>12} {bar:30} {pos}/{len} {msg} ({elapsed})");
         bar.set_prefix(what.to_string());
         bar
     }

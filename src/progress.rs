@@ -15,7 +15,7 @@ const LOG_EVERY: Duration = Duration::from_secs(60);
 
 /// A bar of `len` steps drawn with `template` (indicatif's syntax), logged to stderr every
 /// [`LOG_EVERY`] where stderr is not a terminal.
-pub(crate) fn bar(len: u64, template: &str) -> ProgressBar {
+pub fn bar(len: u64, template: &str) -> ProgressBar {
     let style =
         ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar());
     let bar = ProgressBar::new(len).with_style(style);
