@@ -11,6 +11,15 @@ pub fn parse<T: DeserializeOwned>(s: &str) -> Result<T> {
     T::deserialize(StrDeserializer::<ValueError>::new(s)).map_err(|e| Error::Invalid(e.to_string()))
 }
 
+/// The serde name of `v` (what [`parse`] reads back), or its JSON where it is not a plain name.
+pub fn name<T: serde::Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        Ok(other) => other.to_string(),
+        Err(e) => format!("<{e}>"),
+    }
+}
+
 /// `FromStr` by the serde name for each listed type.
 macro_rules! from_str_by_name {
     ($($t:ty),* $(,)?) => {
@@ -35,6 +44,7 @@ mod tests {
     fn names_parse_and_unknown_ones_list_the_known() {
         assert_eq!("val".parse::<Split>().ok(), Some(Split::Val));
         assert_eq!("gvin".parse::<Variant>().ok(), Some(Variant::Gvin));
+        assert_eq!(super::name(&Variant::Nolstm), "nolstm");
         let e = "lstm".parse::<Variant>().expect_err("unknown").to_string();
         assert!(
             e.contains("`lstm`") && e.contains("`nolstm`") && e.contains("`gat`"),

@@ -1124,3 +1124,46 @@ fn averaged_weights_are_the_mean_of_their_sources() {
     );
     assert!(model::average(&[]).is_err());
 }
+
+/// `marvin weights average` and `marvin weights info` on shipped files: the average records
+/// its sources, an existing output is never overwritten, and a file that is not weights is
+/// refused by name.
+#[test]
+fn weights_average_and_info_through_the_cli() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("avg.safetensors");
+    let marvin = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_marvin"))
+            .args(args)
+            .output()
+            .expect("marvin runs")
+    };
+    let shipped = root.join("models/paper/marvin-rl.safetensors");
+    let earlier = root.join("models/checkpoints/paper-rl-h64-ent/best.safetensors");
+    let average = [
+        "weights".as_ref(),
+        "average".as_ref(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        shipped.as_os_str(),
+        earlier.as_os_str(),
+    ];
+    let o = marvin(&average);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = marvin(&["weights".as_ref(), "info".as_ref(), out.as_os_str(), "--json".as_ref()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert_eq!(doc["config"]["hidden"], 64);
+    let from = doc["metadata"]["averaged_from"].as_str().expect("sources");
+    assert!(from.starts_with("marvin-rl.safetensors@600,best.safetensors@"), "{from}");
+    assert!(doc["metadata"].get("val_cost_h").is_none(), "nothing validated it");
+
+    let again = marvin(&average);
+    let e = String::from_utf8_lossy(&again.stderr);
+    assert!(!again.status.success() && e.contains("never overwritten"), "{e}");
+    let readme = root.join("README.md");
+    let o = marvin(&["weights".as_ref(), "info".as_ref(), readme.as_os_str()]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("README.md") && !e.contains("panicked"), "{e}");
+}

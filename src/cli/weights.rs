@@ -1,7 +1,8 @@
-//! `marvin weights`: operations on weights files.
+//! `marvin weights`: what a weights file holds, and averaging several.
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
+use marvin::names::name;
 use std::path::PathBuf;
 
 #[derive(Debug, Subcommand)]
@@ -10,6 +11,19 @@ pub enum WeightsCmd {
     /// networks, OUT/validated/epoch-*.safetensors) into one file; evaluate it like any other
     /// with `marvin eval --weights`.
     Average(AverageArgs),
+    /// What a weights file holds: its network (variant, width, value iterations, inputs,
+    /// retire head, parameter count) and its provenance (mode, objective, epoch, validation
+    /// cost, sources of an average). Reading it checks its checksum.
+    Info(InfoArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// The weights file.
+    file: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -25,7 +39,51 @@ pub struct AverageArgs {
 pub fn run(c: WeightsCmd) -> anyhow::Result<()> {
     match c {
         WeightsCmd::Average(a) => average(a),
+        WeightsCmd::Info(a) => info(a),
     }
+}
+
+fn info(a: InfoArgs) -> anyhow::Result<()> {
+    let (model, meta) = marvin::model::load(&a.file)?;
+    let c = &model.config;
+    // The configuration is shown parsed; the raw JSON and the checksum add nothing here.
+    let mut provenance: Vec<(&String, &String)> = meta
+        .iter()
+        .filter(|(k, _)| {
+            ![
+                marvin::model::weights::CONFIG_KEY,
+                marvin::model::weights::CHECKSUM_KEY,
+            ]
+            .contains(&k.as_str())
+        })
+        .collect();
+    provenance.sort();
+    if a.json {
+        let doc = serde_json::json!({
+            "file": a.file.display().to_string(),
+            "config": c,
+            "parameters": model.parameter_count(),
+            "metadata": provenance.into_iter().collect::<std::collections::BTreeMap<_, _>>(),
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(());
+    }
+    println!("{}", a.file.display());
+    println!(
+        "  network: {}, communication {}, width {}, {} channels, K = {}, inputs {}{}; {} parameters",
+        name(&c.variant),
+        name(&c.comm),
+        c.hidden,
+        c.channels,
+        c.iterations,
+        name(&c.inputs),
+        if c.retire { ", retire head" } else { "" },
+        model.parameter_count()
+    );
+    for (k, v) in provenance {
+        println!("  {k}: {v}");
+    }
+    Ok(())
 }
 
 fn average(a: AverageArgs) -> anyhow::Result<()> {
