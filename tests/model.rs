@@ -1151,19 +1151,36 @@ fn weights_average_and_info_through_the_cli() {
     ];
     let o = marvin(&average);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = marvin(&["weights".as_ref(), "info".as_ref(), out.as_os_str(), "--json".as_ref()]);
+    let o = marvin(&[
+        "weights".as_ref(),
+        "info".as_ref(),
+        out.as_os_str(),
+        "--json".as_ref(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let doc: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
     assert_eq!(doc["config"]["hidden"], 64);
     let from = doc["metadata"]["averaged_from"].as_str().expect("sources");
-    assert!(from.starts_with("marvin-rl.safetensors@600,best.safetensors@"), "{from}");
-    assert!(doc["metadata"].get("val_cost_h").is_none(), "nothing validated it");
+    assert!(
+        from.starts_with("marvin-rl.safetensors@600,best.safetensors@"),
+        "{from}"
+    );
+    assert!(
+        doc["metadata"].get("val_cost_h").is_none(),
+        "nothing validated it"
+    );
 
     let again = marvin(&average);
     let e = String::from_utf8_lossy(&again.stderr);
-    assert!(!again.status.success() && e.contains("never overwritten"), "{e}");
+    assert!(
+        !again.status.success() && e.contains("never overwritten"),
+        "{e}"
+    );
     let readme = root.join("README.md");
     let o = marvin(&["weights".as_ref(), "info".as_ref(), readme.as_os_str()]);
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("README.md") && !e.contains("panicked"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("README.md") && !e.contains("panicked"),
+        "{e}"
+    );
 }
