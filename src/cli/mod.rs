@@ -47,7 +47,7 @@ enum Command {
     Report(report::ReportArgs),
     /// A sweep file's grid of eval, run or train cells, on this machine or a Ray cluster.
     Sweep(sweep::SweepArgs),
-    /// Operations on weights files: average several into one.
+    /// Weights files: what one holds (network, provenance), and averaging several.
     #[command(subcommand)]
     Weights(weights::WeightsCmd),
     /// One attempt of one sweep cell (what `marvin sweep` runs in each cell's folder).

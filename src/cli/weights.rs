@@ -93,7 +93,6 @@ fn average(a: AverageArgs) -> anyhow::Result<()> {
         a.out.display()
     );
     let (model, extra) = marvin::model::average(&a.files)?;
-    let extra: Vec<(&str, String)> = extra.iter().map(|(k, v)| (*k, v.clone())).collect();
     marvin::model::save(&model, &a.out, &extra)
         .with_context(|| format!("writing {}", a.out.display()))?;
     println!(

@@ -268,8 +268,9 @@ pub fn named(model: &Marvin, name: &str) -> Option<candle_core::Var> {
 pub const AVERAGED_FROM_KEY: &str = "averaged_from";
 
 /// The element-wise mean of the parameters of several weights files of one network shape
-/// (e.g. the networks a run kept at its last validations): a flatter point than any one of
-/// them, as in stochastic weight averaging. Every file must have the first one's
+/// (e.g. the networks a run kept at its last validations), as in stochastic weight averaging
+/// (for MARVIN it measured no better than the best single network: models/README.md, sessions
+/// 4 and 15). Every file must have the first one's
 /// configuration (the seed of the initial weights aside). The result carries the first file's
 /// provenance (mode, objective, agents, batch), no validation cost (nothing validated it), and
 /// under [`AVERAGED_FROM_KEY`] each source's file name and epoch.
