@@ -3,6 +3,7 @@
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use marvin::names::name;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 #[derive(Debug, Subcommand)]
@@ -47,7 +48,7 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
     let (model, meta) = marvin::model::load(&a.file)?;
     let c = &model.config;
     // The configuration is shown parsed; the raw JSON and the checksum add nothing here.
-    let mut provenance: Vec<(&String, &String)> = meta
+    let provenance: BTreeMap<&String, &String> = meta
         .iter()
         .filter(|(k, _)| {
             ![
@@ -57,13 +58,12 @@ fn info(a: InfoArgs) -> anyhow::Result<()> {
             .contains(&k.as_str())
         })
         .collect();
-    provenance.sort();
     if a.json {
         let doc = serde_json::json!({
             "file": a.file.display().to_string(),
             "config": c,
             "parameters": model.parameter_count(),
-            "metadata": provenance.into_iter().collect::<std::collections::BTreeMap<_, _>>(),
+            "metadata": provenance,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
