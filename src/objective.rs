@@ -61,9 +61,9 @@ impl Objective {
         }
     }
 
-    /// Whether a policy may retire a vehicle (send it home for good) while work remains. Under
-    /// `paper` it may not; the balanced oracle and re-planner only send a vehicle home when
-    /// the balance rule leaves it no share of what remains.
+    /// Whether a policy may retire a vehicle (send it home for good) whenever work remains.
+    /// Under `paper` it may not: a vehicle goes home only where the balance rule leaves it no
+    /// share of what remains (the balanced solvers' plans, and `model::may_retire`).
     pub fn allows_retire(self) -> bool {
         !matches!(self, Objective::Paper)
     }

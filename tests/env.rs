@@ -504,8 +504,9 @@ fn every_objective_is_won_by_its_oracle() {
     }
 }
 
-/// Retiring is part of the objective: never under `paper`, allowed under the other two (while
-/// another agent works).
+/// Retiring is part of the objective: allowed under fleet-hours and makespan (while another
+/// agent works); under `paper` only where the balance rule leaves a working vehicle no share
+/// (fewer unmapped segments than working vehicles), as for the balanced solvers.
 #[test]
 fn retiring_follows_the_objective() {
     let g = graph(&[10.0, 10.0, 10.0], &[(0, 1), (1, 2), (2, 0)]);
@@ -514,7 +515,14 @@ fn retiring_follows_the_objective() {
             .expect("valid")
             .with_objective(o)
     };
-    assert!(!marvin::model::may_retire(&env(Objective::Paper), 0));
+    // Starting on a segment maps it: one segment is left for two vehicles, so one of them has
+    // no share. On the four-segment ring two are left, one for each.
+    assert!(marvin::model::may_retire(&env(Objective::Paper), 0));
+    let ring = graph(&[10.0; 4], &RING);
+    let shared = Env::new(&ring, setup(&[0, 1], &[1; 4], &[0.0; 4]))
+        .expect("valid")
+        .with_objective(Objective::Paper);
+    assert!(!marvin::model::may_retire(&shared, 0));
     assert!(marvin::model::may_retire(&env(Objective::FleetHours), 0));
     assert!(marvin::model::may_retire(&env(Objective::Makespan), 0));
     let r = env(Objective::Makespan)

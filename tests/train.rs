@@ -192,21 +192,27 @@ fn retire_head_fine_tunes_from_weights_without_it() {
     };
     assert_eq!(shared(&start), params(&plain));
     for mode in [Mode::Il, Mode::Rl] {
-        // Retiring is part of the fleet-hours objective; under the paper's protocol it is
-        // never open, so the head gets no gradient and must not move.
-        for objective in [Objective::FleetHours, Objective::Paper] {
-            let mut cfg = config(mode, dir.path().join(format!("{mode:?}-{objective}")), 4);
+        // Retiring is part of the fleet-hours objective. Under the paper's protocol it is open
+        // only where fewer segments are unmapped than vehicles work, so with one vehicle never:
+        // the head gets no gradient and must not move. With two, IL's teacher retires a vehicle
+        // in those end states on these graphs.
+        let cases = [(Objective::FleetHours, 2, true), (Objective::Paper, 1, false)];
+        let il_only = [(Objective::Paper, 2, true)];
+        let extra: &[_] = if mode == Mode::Il { &il_only } else { &[] };
+        for &(objective, agents, moves) in cases.iter().chain(extra) {
+            let name = format!("{mode:?}-{objective}-{agents}");
+            let mut cfg = config(mode, dir.path().join(name), 4);
             cfg.init = Some(init.clone());
             cfg.model.retire = true;
             cfg.objective = objective;
+            cfg.agents = agents;
             train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
             let (after, _) = model::load(&cfg.out.join("last.safetensors")).unwrap();
             let (a, b) = (head(&start), head(&after));
             let moved = a.iter().zip(&b).any(|(x, y)| x != y);
             assert_eq!(
-                moved,
-                objective == Objective::FleetHours,
-                "{mode:?}, {objective}: did the retire head move?"
+                moved, moves,
+                "{mode:?}, {objective}, {agents} vehicles: did the retire head move?"
             );
         }
     }
@@ -306,6 +312,81 @@ fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
             .unwrap();
         assert_eq!(r.cost_h, own.cost_h, "graph {i}");
     }
+}
+
+#[test]
+fn dagger_rollout_expert_followed_drives_the_rollout_planners_episode() {
+    // The rollout expert plans every decision afresh from the public state: a trainee that
+    // always does what it says drives exactly the rollout planner's own episode. Under
+    // fleet-hours, where the network may retire whenever the planner may, so that every
+    // decision has a label (under `paper` the planner's balanced retirements have none).
+    use marvin::env::{graph::EnvGraph, passes::PassDist, EpisodeSetup, Execution};
+    use marvin::policy::{Rollout, RolloutOptions};
+    use marvin::train::rollout::{rollout, Slot, Teacher};
+    use rand::SeedableRng;
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let traffic = marvin::traffic::MacroModel::default();
+    let graphs: Vec<EnvGraph> = ds.train.iter().take(3).map(EnvGraph::from_record).collect();
+    let opts = RolloutOptions::from_method("rollout:w=2:it=10")
+        .unwrap()
+        .unwrap();
+    let slots: Vec<Slot<'_>> = graphs
+        .iter()
+        .enumerate()
+        .map(|(i, g)| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
+            Slot {
+                graph: g,
+                setup: EpisodeSetup::draw(g, 2, PassDist::Uniform(3), &traffic, &mut rng).unwrap(),
+                teacher: Teacher::Rollout {
+                    opts: opts.clone(),
+                    seed: 60 + i as u64,
+                },
+                objective: marvin::objective::Objective::FleetHours,
+            }
+        })
+        .collect();
+    let mut labels = 0;
+    let followed = rollout(&slots, true, marvin::env::HOME_FEATURES, |asks| {
+        Ok(asks
+            .iter()
+            .map(|a| {
+                labels += 1;
+                a.target.expect("the expert labels every decision")
+            })
+            .collect())
+    })
+    .unwrap();
+    assert!(labels > 10, "{labels} decisions");
+    for (i, (slot, r)) in slots.iter().zip(&followed).enumerate() {
+        let env = marvin::env::Env::new(slot.graph, slot.setup.clone())
+            .unwrap()
+            .with_objective(marvin::objective::Objective::FleetHours);
+        let mut own = Rollout::new("rollout", opts.clone(), 60 + i as u64);
+        let own = env.run(&mut own, Execution::Sync).unwrap();
+        assert_eq!(r.cost_h, own.cost_h, "graph {i}");
+    }
+}
+
+#[test]
+fn an_expert_is_named_only_for_dagger_and_must_be_one() {
+    let run = tempfile::tempdir().unwrap();
+    let mut cfg = config(Mode::Dagger, run.path().join("a"), 1);
+    cfg.expert = "oracle".into();
+    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("the oracle knows the hidden state")
+        .to_string();
+    assert!(
+        e.contains("--expert oracle") && e.contains("rollout"),
+        "{e}"
+    );
+    let mut rl = config(Mode::Rl, run.path().join("b"), 1);
+    rl.expert = "rollout".into();
+    let e = train::train(&rl, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("RL has no expert")
+        .to_string();
+    assert!(e.contains("only --mode dagger"), "{e}");
+    assert!(!run.path().join("a").exists() && !run.path().join("b").exists());
 }
 
 #[test]

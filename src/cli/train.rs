@@ -9,10 +9,14 @@ use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// il: imitate the oracle; rl: REINFORCE; dagger: imitate the re-planning solver on the
-    /// network's own states.
+    /// il: imitate the oracle; rl: REINFORCE; dagger: imitate --expert on the network's own
+    /// states.
     #[arg(long)]
     mode: Mode,
+    /// DAgger's expert: replan (the re-planning solver) or the rollout planner with its
+    /// effort (rollout, rollout:w=4:k=3:near=1:it=50; see `marvin eval --methods`).
+    #[arg(long, default_value = "replan")]
+    expert: String,
     /// Dataset folder (from `marvin dataset generate`); the IL cache is written there.
     #[arg(long)]
     dataset: PathBuf,
@@ -169,6 +173,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         entropy: a.entropy,
         keep_validated: a.keep_validated,
         micro_batch: a.micro_batch,
+        expert: a.expert,
     };
     cfg.passes.parse::<marvin::env::passes::PassDist>()?;
     let bar = marvin::progress::bar(

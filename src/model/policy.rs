@@ -167,11 +167,20 @@ impl MarvinPolicy {
     }
 }
 
-/// Whether `agent` may retire: only where the episode's objective allows it (not under
-/// `paper`) and only while another agent is still working, so that the fleet never stops with
-/// segments unmapped.
+/// Whether `agent` may retire: only while another agent is still working, so that the fleet
+/// never stops with segments unmapped, and only where the episode's objective allows it. Under
+/// `paper` that is where the balance rule leaves some working vehicle no share of what remains
+/// (fewer unmapped segments than working vehicles), the one case in which the balanced oracle,
+/// the re-planner and the rollout planner send a vehicle home too.
 pub fn may_retire(env: &Env<'_>, agent: usize) -> bool {
-    env.objective().allows_retire() && (0..env.agents()).any(|a| a != agent && !env.is_retired(a))
+    let working = (0..env.agents()).filter(|&a| !env.is_retired(a)).count();
+    let others = (0..env.agents()).any(|a| a != agent && !env.is_retired(a));
+    let allowed = env.objective().allows_retire()
+        || env
+            .objective()
+            .balance(env.unmapped().count(), working)
+            .is_some_and(|b| b.lo == 0);
+    others && allowed
 }
 
 /// Which choices are open to `agent`: the segments not yet mapped, then (with a retire head)

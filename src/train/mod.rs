@@ -30,7 +30,7 @@ use crate::model::{
     MarvinPolicy, ModelConfig, PolicyOptions, CHANNELS,
 };
 use crate::objective::Objective;
-use crate::policy::Policy;
+use crate::policy::{Policy, RolloutOptions};
 use adam::Adam;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
@@ -51,11 +51,13 @@ pub enum Mode {
     Il,
     /// REINFORCE.
     Rl,
-    /// Imitation of the re-planning solver on the network's own states (DAgger, Ross et al.
-    /// 2011): the network drives greedily, and at every decision the solver, which knows only
-    /// what the fleet knows, says what it would do (it keeps its plan while the network follows
-    /// it and plans afresh from wherever the network went otherwise). Unlike the oracle's next
-    /// target, that label does not depend on the hidden pass counts.
+    /// Imitation of an expert on the network's own states (DAgger, Ross et al. 2011): the
+    /// network drives greedily, and at every decision the expert ([`TrainConfig::expert`]),
+    /// which knows only what the fleet knows, says what it would do. The re-planning solver
+    /// keeps its plan while the network follows it and plans afresh from wherever the network
+    /// went otherwise; the rollout planner scores its candidate moves afresh at every
+    /// decision. Unlike the oracle's next target, that label does not depend on the hidden
+    /// pass counts.
     Dagger,
 }
 
@@ -162,6 +164,28 @@ pub struct TrainConfig {
     /// `None` in runs made before datasets had one.
     #[serde(default)]
     pub dataset_id: Option<String>,
+    /// DAgger: who labels the network's states, as a method name: `replan` (runs made before
+    /// it existed) or the rollout planner with its effort (`rollout`, `rollout:w=4:it=50`).
+    #[serde(default = "default_expert")]
+    pub expert: String,
+}
+
+fn default_expert() -> String {
+    "replan".into()
+}
+
+/// The DAgger expert of one episode, from [`TrainConfig::expert`].
+fn expert_teacher(expert: &str, seed: u64) -> Result<Teacher> {
+    if expert == "replan" {
+        return Ok(Teacher::Replan { seed });
+    }
+    match RolloutOptions::from_method(expert)? {
+        Some(opts) => Ok(Teacher::Rollout { opts, seed }),
+        None => Err(Error::Invalid(format!(
+            "--expert {expert}: DAgger's expert is replan or a rollout planner (rollout, \
+             rollout:w=4:k=3:near=1:it=50)"
+        ))),
+    }
 }
 
 fn legacy_objective() -> Objective {
@@ -225,6 +249,7 @@ impl Default for TrainConfig {
             baseline: Baseline::default(),
             objective: Objective::default(),
             dataset_id: None,
+            expert: default_expert(),
         }
     }
 }
@@ -817,9 +842,10 @@ fn epoch_slots<'p>(
                     graph: g,
                     setup: EpisodeSetup::draw(g, agents, passes, traffic.as_ref(), &mut r)?,
                     teacher: match cfg.mode {
-                        Mode::Dagger => Teacher::Replan {
-                            seed: mix(cfg.seed, epoch as u64, 200 + k as u64),
-                        },
+                        Mode::Dagger => expert_teacher(
+                            &cfg.expert,
+                            mix(cfg.seed, epoch as u64, 200 + k as u64),
+                        )?,
                         _ => Teacher::None,
                     },
                     objective: cfg.objective,
@@ -1014,6 +1040,14 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
              --agents vehicles"
                 .into(),
         ));
+    }
+    if cfg.mode == Mode::Dagger {
+        expert_teacher(&cfg.expert, 0)?;
+    } else if cfg.expert != default_expert() {
+        return Err(Error::Invalid(format!(
+            "--expert {}: only --mode dagger has an expert",
+            cfg.expert
+        )));
     }
     let passes: PassDist = cfg.passes.parse()?;
     let cfg = &TrainConfig {

@@ -7,7 +7,7 @@ use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
 use crate::objective::Objective;
-use crate::policy::{next_unmapped, Policy, Replan};
+use crate::policy::{next_unmapped, Policy, Replan, Rollout, RolloutOptions};
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
 
@@ -38,6 +38,17 @@ pub enum Teacher {
     /// the next, and followed step by step they zigzag.)
     Replan {
         /// Seed of this episode's solver runs.
+        seed: u64,
+    },
+    /// The rollout planner run beside the network (DAgger with `--expert rollout…`): it
+    /// labels, the network drives. It plans every decision afresh from the fleet's public
+    /// state, so it needs no notion of the network leaving its plan; scoring each first move
+    /// over sampled futures is what keeps its choices from flipping between near-equal tours
+    /// the way a re-solved re-planner's do.
+    Rollout {
+        /// Its effort.
+        opts: RolloutOptions,
+        /// Seed of this episode's worlds and solver runs.
         seed: u64,
     },
 }
@@ -75,6 +86,7 @@ enum Guide {
         /// The network left the plan; plan afresh at the next decision.
         stale: bool,
     },
+    Rollout(Box<Rollout>),
 }
 
 struct Remote {
@@ -116,6 +128,11 @@ impl Policy for Remote {
                     None => None,
                 }
             }
+            Guide::Rollout(expert) => match expert.act(env, agent)? {
+                Some(v) => Some(v),
+                None if retire_label => Some(RETIRE),
+                None => None,
+            },
         };
         let n = env.graph().n;
         let mut obs = vec![0.0f32; n * self.features];
@@ -147,6 +164,7 @@ impl Policy for Remote {
                 *stale = false;
                 expert.reset(env)
             }
+            Guide::Rollout(expert) => expert.reset(env),
             Guide::None | Guide::Tours(_) => Ok(()),
         }
     }
@@ -182,6 +200,9 @@ pub fn rollout(
                         expert: Replan::new(seed),
                         stale: false,
                     },
+                    Teacher::Rollout { opts, seed } => {
+                        Guide::Rollout(Box::new(Rollout::new("expert", opts.clone(), *seed)))
+                    }
                 },
                 retire,
                 features,
