@@ -196,7 +196,10 @@ fn retire_head_fine_tunes_from_weights_without_it() {
         // only where fewer segments are unmapped than vehicles work, so with one vehicle never:
         // the head gets no gradient and must not move. With two, IL's teacher retires a vehicle
         // in those end states on these graphs.
-        let cases = [(Objective::FleetHours, 2, true), (Objective::Paper, 1, false)];
+        let cases = [
+            (Objective::FleetHours, 2, true),
+            (Objective::Paper, 1, false),
+        ];
         let il_only = [(Objective::Paper, 2, true)];
         let extra: &[_] = if mode == Mode::Il { &il_only } else { &[] };
         for &(objective, agents, moves) in cases.iter().chain(extra) {
@@ -266,51 +269,90 @@ fn paper_input_weights_fine_tune_into_a_home_network() {
     assert!(e.to_string().contains("home column"), "{e}");
 }
 
-#[test]
-fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
-    // A trainee that always does what the DAgger expert says drives exactly the re-planning
-    // solver's episode: the expert keeps its plan while followed (retirements included).
-    use marvin::env::{graph::EnvGraph, passes::PassDist, EpisodeSetup, Execution};
-    use marvin::policy::Replan;
-    use marvin::train::rollout::{rollout, Slot, Teacher, RETIRE};
+/// Fleet-hours episodes with 2 vehicles on `graphs` (episode i drawn with seed i), episode i
+/// labelled by `teacher(i)`.
+fn expert_slots(
+    graphs: &[marvin::env::graph::EnvGraph],
+    teacher: impl Fn(usize) -> marvin::train::rollout::Teacher,
+) -> Vec<marvin::train::rollout::Slot<'_>> {
     use rand::SeedableRng;
-    let ds = marvin::dataset::read(dataset_dir()).unwrap();
     let traffic = marvin::traffic::MacroModel::default();
-    let graphs: Vec<EnvGraph> = ds.train.iter().map(EnvGraph::from_record).collect();
-    let slots: Vec<Slot<'_>> = graphs
+    graphs
         .iter()
         .enumerate()
         .map(|(i, g)| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
-            Slot {
+            marvin::train::rollout::Slot {
                 graph: g,
-                setup: EpisodeSetup::draw(g, 2, PassDist::Uniform(3), &traffic, &mut rng).unwrap(),
-                teacher: Teacher::Replan {
-                    seed: 40 + i as u64,
-                },
+                setup: marvin::env::EpisodeSetup::draw(
+                    g,
+                    2,
+                    marvin::env::passes::PassDist::Uniform(3),
+                    &traffic,
+                    &mut rng,
+                )
+                .unwrap(),
+                teacher: teacher(i),
                 objective: marvin::objective::Objective::FleetHours,
             }
         })
-        .collect();
-    let mut retired = 0;
-    let followed = rollout(&slots, true, marvin::env::HOME_FEATURES, |asks| {
+        .collect()
+}
+
+/// Rolls `slots` out as a trainee that always does what its expert says (every decision must
+/// have a label): each episode's cost, the decisions and how many of them were retirements.
+fn follow_experts(slots: &[marvin::train::rollout::Slot<'_>]) -> (Vec<f64>, usize, usize) {
+    use marvin::train::rollout::{rollout, RETIRE};
+    let (mut decisions, mut retired) = (0, 0);
+    let results = rollout(slots, true, marvin::env::HOME_FEATURES, |asks| {
         Ok(asks
             .iter()
             .map(|a| {
                 let t = a.target.expect("the expert labels every decision");
+                decisions += 1;
                 retired += usize::from(t == RETIRE);
                 t
             })
             .collect())
     })
     .unwrap();
+    (
+        results.iter().map(|r| r.cost_h).collect(),
+        decisions,
+        retired,
+    )
+}
+
+/// Cost of `policy`'s own episode on `slot`.
+fn own_episode(
+    slot: &marvin::train::rollout::Slot<'_>,
+    policy: &mut dyn marvin::policy::Policy,
+) -> f64 {
+    marvin::env::Env::new(slot.graph, slot.setup.clone())
+        .unwrap()
+        .with_objective(slot.objective)
+        .run(policy, marvin::env::Execution::Sync)
+        .unwrap()
+        .cost_h
+}
+
+#[test]
+fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
+    // A trainee that always does what the DAgger expert says drives exactly the re-planning
+    // solver's episode: the expert keeps its plan while followed (retirements included).
+    use marvin::env::graph::EnvGraph;
+    use marvin::policy::Replan;
+    use marvin::train::rollout::Teacher;
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let graphs: Vec<EnvGraph> = ds.train.iter().map(EnvGraph::from_record).collect();
+    let slots = expert_slots(&graphs, |i| Teacher::Replan {
+        seed: 40 + i as u64,
+    });
+    let (costs, _, retired) = follow_experts(&slots);
     assert!(retired > 0, "no retirement was exercised");
-    for (i, (slot, r)) in slots.iter().zip(&followed).enumerate() {
-        let env = marvin::env::Env::new(slot.graph, slot.setup.clone()).unwrap();
-        let own = env
-            .run(&mut Replan::new(40 + i as u64), Execution::Sync)
-            .unwrap();
-        assert_eq!(r.cost_h, own.cost_h, "graph {i}");
+    for (i, (slot, cost)) in slots.iter().zip(costs).enumerate() {
+        let own = own_episode(slot, &mut Replan::new(40 + i as u64));
+        assert_eq!(cost, own, "graph {i}");
     }
 }
 
@@ -318,53 +360,28 @@ fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
 fn dagger_rollout_expert_followed_drives_the_rollout_planners_episode() {
     // The rollout expert plans every decision afresh from the public state: a trainee that
     // always does what it says drives exactly the rollout planner's own episode. Under
-    // fleet-hours, where the network may retire whenever the planner may, so that every
-    // decision has a label (under `paper` the planner's balanced retirements have none).
-    use marvin::env::{graph::EnvGraph, passes::PassDist, EpisodeSetup, Execution};
+    // fleet-hours, where the network may retire wherever the planner may, so that every
+    // decision has a label.
+    use marvin::env::graph::EnvGraph;
     use marvin::policy::{Rollout, RolloutOptions};
-    use marvin::train::rollout::{rollout, Slot, Teacher};
-    use rand::SeedableRng;
+    use marvin::train::rollout::Teacher;
     let ds = marvin::dataset::read(dataset_dir()).unwrap();
-    let traffic = marvin::traffic::MacroModel::default();
     let graphs: Vec<EnvGraph> = ds.train.iter().take(3).map(EnvGraph::from_record).collect();
     let opts = RolloutOptions::from_method("rollout:w=2:it=10")
         .unwrap()
         .unwrap();
-    let slots: Vec<Slot<'_>> = graphs
-        .iter()
-        .enumerate()
-        .map(|(i, g)| {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(i as u64);
-            Slot {
-                graph: g,
-                setup: EpisodeSetup::draw(g, 2, PassDist::Uniform(3), &traffic, &mut rng).unwrap(),
-                teacher: Teacher::Rollout {
-                    opts: opts.clone(),
-                    seed: 60 + i as u64,
-                },
-                objective: marvin::objective::Objective::FleetHours,
-            }
-        })
-        .collect();
-    let mut labels = 0;
-    let followed = rollout(&slots, true, marvin::env::HOME_FEATURES, |asks| {
-        Ok(asks
-            .iter()
-            .map(|a| {
-                labels += 1;
-                a.target.expect("the expert labels every decision")
-            })
-            .collect())
-    })
-    .unwrap();
-    assert!(labels > 10, "{labels} decisions");
-    for (i, (slot, r)) in slots.iter().zip(&followed).enumerate() {
-        let env = marvin::env::Env::new(slot.graph, slot.setup.clone())
-            .unwrap()
-            .with_objective(marvin::objective::Objective::FleetHours);
-        let mut own = Rollout::new("rollout", opts.clone(), 60 + i as u64);
-        let own = env.run(&mut own, Execution::Sync).unwrap();
-        assert_eq!(r.cost_h, own.cost_h, "graph {i}");
+    let slots = expert_slots(&graphs, |i| Teacher::Rollout {
+        opts: opts.clone(),
+        seed: 60 + i as u64,
+    });
+    let (costs, decisions, _) = follow_experts(&slots);
+    assert!(decisions > 10, "{decisions} decisions");
+    for (i, (slot, cost)) in slots.iter().zip(costs).enumerate() {
+        let own = own_episode(
+            slot,
+            &mut Rollout::new("rollout", opts.clone(), 60 + i as u64),
+        );
+        assert_eq!(cost, own, "graph {i}");
     }
 }
 
