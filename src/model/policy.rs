@@ -178,7 +178,7 @@ pub fn may_retire(env: &Env<'_>, agent: usize) -> bool {
     let allowed = env.objective().allows_retire()
         || env
             .objective()
-            .balance(env.unmapped().count(), working)
+            .balance(env.unmapped_count(), working)
             .is_some_and(|b| b.lo == 0);
     others && allowed
 }

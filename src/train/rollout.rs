@@ -41,10 +41,9 @@ pub enum Teacher {
         seed: u64,
     },
     /// The rollout planner run beside the network (DAgger with `--expert rollout…`): it
-    /// labels, the network drives. It plans every decision afresh from the fleet's public
-    /// state, so it needs no notion of the network leaving its plan; scoring each first move
-    /// over sampled futures is what keeps its choices from flipping between near-equal tours
-    /// the way a re-solved re-planner's do.
+    /// labels, the network drives. It scores its candidate moves afresh at every decision
+    /// from the fleet's public state, so, unlike [`Teacher::Replan`], it has no plan for the
+    /// network to leave.
     Rollout {
         /// Its effort.
         opts: RolloutOptions,
