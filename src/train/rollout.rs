@@ -120,18 +120,9 @@ impl Policy for Remote {
                     expert.forget(env);
                     *stale = false;
                 }
-                match expert.act(env, agent)? {
-                    Some(v) => Some(v),
-                    None if retire_label => Some(RETIRE),
-                    // Without a retire head the agent has to go on: no label for this one.
-                    None => None,
-                }
+                expert_label(expert.act(env, agent)?, retire_label)
             }
-            Guide::Rollout(expert) => match expert.act(env, agent)? {
-                Some(v) => Some(v),
-                None if retire_label => Some(RETIRE),
-                None => None,
-            },
+            Guide::Rollout(expert) => expert_label(expert.act(env, agent)?, retire_label),
         };
         let n = env.graph().n;
         let mut obs = vec![0.0f32; n * self.features];
@@ -167,6 +158,12 @@ impl Policy for Remote {
             Guide::None | Guide::Tours(_) => Ok(()),
         }
     }
+}
+
+/// The label of an expert's move: its target, or [`RETIRE`] where it retires the agent and the
+/// network may too. Where the network may not retire, the agent has to go on: no label.
+fn expert_label(choice: Option<usize>, retire_label: bool) -> Option<usize> {
+    choice.or(retire_label.then_some(RETIRE))
 }
 
 /// Runs every slot to the end (synchronous round-robin execution); `decide` gets all requests
