@@ -5,7 +5,7 @@ use marvin::dataset::{self, Edge, GenerateParams, Split};
 use marvin::env::graph::EnvGraph;
 use marvin::env::passes::PassDist;
 use marvin::env::{
-    gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, HOME_FEATURES, NODE_FEATURES,
+    gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES,
 };
 use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
@@ -178,7 +178,7 @@ fn observation_table_is_scaled_and_written_into_the_callers_buffer() {
     let mut env = Env::new(&g, setup(&[0], &[2, 1, 2, 1], &[0.0; 4])).expect("valid");
     let mut buf = vec![0.0f32; g.n * HOME_FEATURES];
     env.observe_into(0, HOME_FEATURES, &mut buf);
-    assert_eq!(FEATURE_NAMES.len(), HOME_FEATURES);
+    assert_eq!(FEATURE_NAMES[HOME_FEATURES - 1], "home");
     let row = |buf: &[f32], v: usize| buf[v * HOME_FEATURES..(v + 1) * HOME_FEATURES].to_vec();
     assert_eq!(row(&buf, 0)[4], 1.0, "agent here");
     assert_eq!(row(&buf, 1)[4], 0.0);
@@ -214,6 +214,50 @@ fn observation_table_is_scaled_and_written_into_the_callers_buffer() {
         assert_eq!(
             paper[v * NODE_FEATURES..(v + 1) * NODE_FEATURES],
             row(&buf, v)[..NODE_FEATURES]
+        );
+    }
+}
+
+/// Issue 15, the `fleet` inputs: "mapped" is what the whole fleet has mapped, which the paper's
+/// per-agent columns cannot tell from unexplored, and "nearer_other" marks the segments another
+/// working vehicle is strictly nearer to; the first eleven columns are the `home` observation.
+#[test]
+fn fleet_columns_show_what_the_fleet_mapped_and_who_is_nearer() {
+    // Ring 0 -> 1 -> ... -> 5 -> 0, 10 s each: from segment p, segment v is 10·((v − p) mod 6)
+    // away, and a vehicle's own segment a full lap (60 s).
+    let ring: Vec<(u32, u32)> = (0..6).map(|v| (v, (v + 1) % 6)).collect();
+    let g = graph(&[10.0; 6], &ring);
+    let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
+    let f = FLEET_FEATURES;
+    assert_eq!(FEATURE_NAMES.len(), f);
+    assert_eq!(FEATURE_NAMES[11..], ["mapped", "nearer_other"]);
+    let mut buf = vec![0.0f32; g.n * f];
+    let column = |env: &Env, agent: usize, c: usize, buf: &mut Vec<f32>| -> Vec<f32> {
+        env.observe_into(agent, f, buf);
+        (0..6).map(|v| buf[v * f + c]).collect()
+    };
+    // Vehicle 1's start is mapped (one pass): unexplored for vehicle 0, but mapped.
+    assert_eq!(column(&env, 0, 5, &mut buf), [0., 1., 1., 1., 1., 1.]);
+    assert_eq!(column(&env, 0, 11, &mut buf), [1., 0., 0., 1., 0., 0.]);
+    // Vehicle 1 (on 3) is nearer to 4, 5 and 0 (10, 20, 30 s against 40, 50, 60); vehicle 0
+    // is nearer to 1, 2 and to 3, which vehicle 1 would reach only by a lap.
+    assert_eq!(column(&env, 0, 12, &mut buf), [1., 0., 0., 0., 1., 1.]);
+    assert_eq!(column(&env, 1, 12, &mut buf), [0., 1., 1., 1., 0., 0.]);
+    // Vehicle 0 maps 1 and 2; vehicle 1 sees them mapped though it never drove there.
+    env.advance(0, Some(2));
+    assert_eq!(column(&env, 1, 5, &mut buf), [1., 1., 1., 0., 1., 1.]);
+    assert_eq!(column(&env, 1, 11, &mut buf), [1., 1., 1., 1., 0., 0.]);
+    // A retired vehicle is nobody's competitor.
+    env.advance(1, None);
+    assert_eq!(column(&env, 0, 12, &mut buf), [0.; 6]);
+    // The first eleven columns are the home observation.
+    env.observe_into(0, f, &mut buf);
+    let mut home = vec![0.0f32; g.n * HOME_FEATURES];
+    env.observe_into(0, HOME_FEATURES, &mut home);
+    for v in 0..g.n {
+        assert_eq!(
+            buf[v * f..v * f + HOME_FEATURES],
+            home[v * HOME_FEATURES..(v + 1) * HOME_FEATURES]
         );
     }
 }

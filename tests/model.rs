@@ -4,7 +4,7 @@
 use candle_core::{DType, Device, Tensor, Var};
 use marvin::dataset::Edge;
 use marvin::env::graph::EnvGraph;
-use marvin::env::{Env, EpisodeSetup, Execution, HOME_FEATURES, NODE_FEATURES};
+use marvin::env::{Env, EpisodeSetup, Execution, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES};
 use marvin::model::{
     self, choice_bias, Comm, GraphInput, Inputs, Marvin, MarvinPolicy, ModelConfig, PolicyOptions,
     Variant, CHANNELS,
@@ -866,33 +866,36 @@ fn absurd_iteration_and_sample_counts_are_refused() {
     assert!(load(Some(10), 8).is_ok());
 }
 
-/// Issue 15: a `paper` network (ten columns) copied into a `home` one computes the same logits
-/// whatever the home column holds, since the home column's encoder row starts at zero; and a
-/// weights file without `inputs` in its configuration (written before the home column) reads
-/// as `paper`.
+/// Issue 15: a network copied into one that reads more columns (`paper` → `home` → `fleet`, and
+/// `paper` → `fleet` at once) computes the same logits whatever the new columns hold, since
+/// their encoder rows start at zero; and a weights file without `inputs` in its configuration
+/// (written before the home column) reads as `paper`.
 #[test]
-fn a_paper_network_widened_to_the_home_column_keeps_its_function() {
+fn a_network_widened_to_more_columns_keeps_its_function() {
     let dev = Device::Cpu;
-    let paper_cfg = ModelConfig {
-        inputs: Inputs::Paper,
-        seed: 4,
-        ..ModelConfig::default()
-    };
-    let paper = Marvin::new(paper_cfg.clone(), DType::F64, &dev).unwrap();
-    let home = Marvin::new(
-        ModelConfig {
-            seed: 8,
+    let net = |inputs: Inputs, seed: u64| {
+        let cfg = ModelConfig {
+            inputs,
+            seed,
             ..ModelConfig::default()
-        },
-        DType::F64,
-        &dev,
-    )
-    .unwrap();
+        };
+        Marvin::new(cfg, DType::F64, &dev).unwrap()
+    };
+    let paper = net(Inputs::Paper, 4);
+    let (home, fleet, fleet_from_paper) = (
+        net(Inputs::Home, 8),
+        net(Inputs::Fleet, 9),
+        net(Inputs::Fleet, 10),
+    );
     assert_eq!(home.config.features(), NODE_FEATURES + 1);
+    assert_eq!(fleet.config.features(), FLEET_FEATURES);
+    let every = paper.named_vars().len();
+    assert_eq!(home.copy_shared(&paper).unwrap(), every, "paper → home");
+    assert_eq!(fleet.copy_shared(&home).unwrap(), every, "home → fleet");
     assert_eq!(
-        home.copy_shared(&paper).unwrap(),
-        paper.named_vars().len(),
-        "every parameter of the paper network is copied"
+        fleet_from_paper.copy_shared(&paper).unwrap(),
+        every,
+        "paper → fleet"
     );
     let g = ring(7, 2);
     let input = GraphInput::from_env_graph(&g);
@@ -900,6 +903,8 @@ fn a_paper_network_widened_to_the_home_column_keeps_its_function() {
     let x10 = rand_tensor(&[1, 7, NODE_FEATURES], &mut rng, &dev);
     let homes = rand_tensor(&[1, 7, 1], &mut rng, &dev);
     let x11 = Tensor::cat(&[&x10, &homes], 2).unwrap();
+    let fleet_columns = rand_tensor(&[1, 7, FLEET_FEATURES - HOME_FEATURES], &mut rng, &dev);
+    let x13 = Tensor::cat(&[&x11, &fleet_columns], 2).unwrap();
     let u = rand_tensor(&[1, 7, CHANNELS], &mut rng, &dev);
     let bias = choice_bias(&[true; 7], 1, 7, DType::F64, &dev).unwrap();
     let logits = |m: &Marvin, x: &Tensor| {
@@ -908,8 +913,15 @@ fn a_paper_network_widened_to_the_home_column_keeps_its_function() {
         let o = m.forward(&gb, s1.as_ref(), x, &u, &bias, None).unwrap();
         o.logits.flatten_all().unwrap().to_vec1::<f64>().unwrap()
     };
-    for (a, b) in logits(&paper, &x10).iter().zip(logits(&home, &x11)) {
-        assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+    let want = logits(&paper, &x10);
+    for (m, x, what) in [
+        (&home, &x11, "home"),
+        (&fleet, &x13, "fleet"),
+        (&fleet_from_paper, &x13, "fleet from paper"),
+    ] {
+        for (a, b) in want.iter().zip(logits(m, x)) {
+            assert!((a - b).abs() < 1e-12, "{what}: {a} vs {b}");
+        }
     }
     // The configuration of a file from before the home column has no `inputs`.
     let legacy: ModelConfig = serde_json::from_str(

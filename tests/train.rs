@@ -266,7 +266,10 @@ fn paper_input_weights_fine_tune_into_a_home_network() {
     back.model.inputs = model::Inputs::Paper;
     let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
         .expect_err("a home network cannot lose its column");
-    assert!(e.to_string().contains("home column"), "{e}");
+    assert!(
+        e.to_string().contains("the home inputs (11 columns)"),
+        "{e}"
+    );
 }
 
 /// Fleet-hours episodes with 2 vehicles on `graphs` (episode i drawn with seed i), episode i

@@ -54,9 +54,10 @@ pub struct TrainArgs {
     /// --init from weights without one, the head is added and the rest copied.
     #[arg(long)]
     retire: bool,
-    /// Observation columns: home (the ten of SPEC §4 plus where the vehicle's home is) or
-    /// paper (the ten alone: the exact encoder of SPEC §5, which the original weights fit).
-    /// With --init from paper weights, a home network starts as their function (zero row).
+    /// Observation columns: home (the ten of SPEC §4 plus where the vehicle's home is), paper
+    /// (the ten alone: the exact encoder of SPEC §5, which the original weights fit) or fleet
+    /// (home plus what the fleet has mapped and where another vehicle is nearer). With --init
+    /// from weights that read fewer columns, the network starts as their function (zero rows).
     #[arg(long, default_value = "home")]
     inputs: Inputs,
     /// Node width h: 16 (the paper), 32 or 64. With --init from a narrower network, the wider

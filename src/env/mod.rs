@@ -31,8 +31,13 @@ pub const NODE_FEATURES: usize = 10;
 /// The `paper` columns plus "home" (the `home` inputs, the default network's).
 pub const HOME_FEATURES: usize = NODE_FEATURES + 1;
 
-/// Names of the observation columns, in order; the first [`NODE_FEATURES`] are the paper's.
-pub const FEATURE_NAMES: [&str; HOME_FEATURES] = [
+/// The `home` columns plus what the fleet knows and where it is: "mapped" and
+/// "nearer_other" (the `fleet` inputs).
+pub const FLEET_FEATURES: usize = HOME_FEATURES + 2;
+
+/// Names of the observation columns, in order; the first [`NODE_FEATURES`] are the paper's, the
+/// first [`HOME_FEATURES`] the `home` inputs'.
+pub const FEATURE_NAMES: [&str; FLEET_FEATURES] = [
     "in_weight_sum",
     "out_weight_sum",
     "in_degree",
@@ -44,6 +49,8 @@ pub const FEATURE_NAMES: [&str; HOME_FEATURES] = [
     "traffic",
     "adjacent_to_agent",
     "home",
+    "mapped",
+    "nearer_other",
 ];
 
 /// The hidden draws of one episode, shared by every method evaluated on it.
@@ -300,6 +307,14 @@ impl<'g> Env<'g> {
     /// Segments not yet fully mapped.
     pub fn unmapped_count(&self) -> usize {
         self.unmapped
+    }
+
+    /// Whether another vehicle that has not retired is strictly nearer to `v` than `agent`, by
+    /// free-flow time from the segments they are on (the observation's "nearer_other").
+    pub fn other_is_nearer(&self, agent: usize, v: usize) -> bool {
+        let mine = self.g.dense_s(self.pos[agent], v);
+        (0..self.agents())
+            .any(|a| a != agent && !self.retired[a] && self.g.dense_s(self.pos[a], v) < mine)
     }
 
     /// Iterator over the segments not yet fully mapped.
@@ -648,17 +663,27 @@ impl<'g> Env<'g> {
     }
 
     /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
-    /// `out` as n rows of `features` columns ([`NODE_FEATURES`], or [`HOME_FEATURES`] with the
-    /// home column), row-major; nothing is allocated.
+    /// `out` as n rows of `features` columns ([`NODE_FEATURES`]; [`HOME_FEATURES`] with the
+    /// home column; [`FLEET_FEATURES`] with the fleet's columns too), row-major; nothing is
+    /// allocated.
     ///
     /// As in the original implementation, the distance to the agent's own segment is the
     /// shortest cycle through it (what choosing it costs), and "adjacent" marks the segments
     /// it can enter next.
+    ///
+    /// The paper's columns are the agent's own view: a segment another vehicle mapped still
+    /// reads "unexplored by agent", and only the decoder's mask keeps it from being chosen, so
+    /// the value iterations propagate reward from work already done. The fleet columns give
+    /// them what the re-planner knows: "mapped" (the fleet's shared knowledge) and
+    /// "nearer_other" (another working vehicle is strictly nearer to the segment, by free-flow
+    /// time from where it is headed, than this one): the territory a balanced plan would give
+    /// someone else.
     pub fn observe_into(&self, agent: usize, features: usize, out: &mut [f32]) {
         let n = self.g.n;
         assert!(
-            features == NODE_FEATURES || features == HOME_FEATURES,
-            "an observation has {NODE_FEATURES} or {HOME_FEATURES} columns, not {features}"
+            [NODE_FEATURES, HOME_FEATURES, FLEET_FEATURES].contains(&features),
+            "an observation has {NODE_FEATURES}, {HOME_FEATURES} or {FLEET_FEATURES} columns, \
+             not {features}"
         );
         assert_eq!(
             out.len(),
@@ -692,8 +717,12 @@ impl<'g> Env<'g> {
                 None => 0.0,
             };
             row[9] = 0.0;
-            if features == HOME_FEATURES {
+            if features >= HOME_FEATURES {
                 row[10] = flag(v == home);
+            }
+            if features == FLEET_FEATURES {
+                row[11] = flag(self.mapped[v]);
+                row[12] = flag(self.other_is_nearer(agent, v));
             }
         }
         for &(u, _) in &self.g.out_edges[pos] {

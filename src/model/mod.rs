@@ -30,7 +30,7 @@ pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
 pub use weights::{average, load, load_bytes, save, save_bytes, to_bytes};
 
 use crate::env::graph::EnvGraph;
-use crate::env::{HOME_FEATURES, NODE_FEATURES};
+use crate::env::{FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
 use rand::{Rng, SeedableRng};
@@ -80,6 +80,10 @@ pub enum Inputs {
     Paper,
     /// The ten columns plus "home" (1 on the segment the vehicle must return to): 27 → 16.
     Home,
+    /// The home columns plus the fleet's: "mapped" (what the whole fleet has mapped, which the
+    /// paper's per-agent columns cannot tell from unexplored) and "nearer_other" (another
+    /// working vehicle is nearer to the segment): 29 → 16.
+    Fleet,
 }
 
 impl Inputs {
@@ -88,6 +92,7 @@ impl Inputs {
         match self {
             Inputs::Paper => NODE_FEATURES,
             Inputs::Home => HOME_FEATURES,
+            Inputs::Fleet => FLEET_FEATURES,
         }
     }
 
@@ -469,9 +474,10 @@ impl Marvin {
     /// Copies every parameter of `other` whose name and shape this network shares (fine-tuning
     /// weights trained without the retire head into a network with one); returns how many.
     ///
-    /// A `paper` encoder goes into a `home` network too: its rows are copied around the home
-    /// column, whose row is zero, so the widened network computes the same function as the
-    /// one it starts from until training moves it.
+    /// An encoder that reads fewer columns goes into one that reads more too (`paper` into
+    /// `home` or `fleet`, `home` into `fleet`: each is the one before plus columns): its rows
+    /// are copied around the new columns, whose rows are zero, so the widened network computes
+    /// the same function as the one it starts from until training moves it.
     pub fn copy_shared(&self, other: &Marvin) -> Result<usize> {
         let theirs: std::collections::HashMap<String, &Var> =
             other.named_vars().into_iter().collect();
@@ -484,12 +490,9 @@ impl Marvin {
             if src.dims() == var.dims() {
                 var.set(&src).map_err(model_err)?;
                 copied += 1;
-            } else if name == "enc.w"
-                && other.config.inputs == Inputs::Paper
-                && self.config.inputs == Inputs::Home
-            {
-                var.set(&widen_encoder(&src).map_err(model_err)?)
-                    .map_err(model_err)?;
+            } else if name == "enc.w" && other.config.features() < self.config.features() {
+                let wide = widen_encoder(&src, other.config.features(), self.config.features());
+                var.set(&wide.map_err(model_err)?).map_err(model_err)?;
                 copied += 1;
             }
         }
@@ -877,17 +880,13 @@ fn widen_axes(name: &str) -> (Axis, Axis) {
     }
 }
 
-/// A `paper` encoder weight (10 + C, H) as a `home` one (11 + C, H): a zero row for the home
-/// column, which comes after the ten paper columns and before the channels.
-fn widen_encoder(w: &Tensor) -> candle_core::Result<Tensor> {
+/// An encoder weight that reads `from` columns (from + C, H) as one that reads `to` (to + C,
+/// H): zero rows for the new columns, which come after the old ones and before the channels.
+fn widen_encoder(w: &Tensor, from: usize, to: usize) -> candle_core::Result<Tensor> {
     let (_, h) = w.dims2()?;
-    let zero = Tensor::zeros((1, h), w.dtype(), w.device())?;
+    let zero = Tensor::zeros((to - from, h), w.dtype(), w.device())?;
     Tensor::cat(
-        &[
-            &w.narrow(0, 0, NODE_FEATURES)?,
-            &zero,
-            &w.narrow(0, NODE_FEATURES, CHANNELS)?,
-        ],
+        &[&w.narrow(0, 0, from)?, &zero, &w.narrow(0, from, CHANNELS)?],
         0,
     )
 }

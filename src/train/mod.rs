@@ -26,8 +26,8 @@ use crate::error::{Error, Result};
 use crate::eval::{self, Setting, TrafficKind};
 use crate::fsutil::write_atomic;
 use crate::model::{
-    self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Inputs, Marvin,
-    MarvinPolicy, ModelConfig, PolicyOptions, CHANNELS,
+    self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Marvin, MarvinPolicy,
+    ModelConfig, PolicyOptions, CHANNELS,
 };
 use crate::objective::Objective;
 use crate::policy::{Policy, RolloutOptions};
@@ -1107,7 +1107,7 @@ fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
 }
 
 /// The `--init` weights, which must be of the requested variant and communication. Given a
-/// retire head they lack, or `home` inputs where they have `paper` ones, they are copied into a
+/// retire head they lack, or inputs with columns theirs lack, they are copied into a
 /// network that has them ([`Marvin::copy_shared`]); given a wider node width, they are widened
 /// into the same function ([`Marvin::widened`]).
 fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
@@ -1118,10 +1118,13 @@ fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
             p.display()
         )));
     }
-    if m.config.inputs == Inputs::Home && cfg.model.inputs == Inputs::Paper {
+    if m.config.features() > cfg.model.features() {
         return Err(Error::Invalid(format!(
-            "--init {}: these weights read the home column, which --inputs paper has not",
-            p.display()
+            "--init {}: these weights read the {} inputs ({} columns), more than --inputs {} has",
+            p.display(),
+            crate::names::name(&m.config.inputs),
+            m.config.features(),
+            crate::names::name(&cfg.model.inputs),
         )));
     }
     if m.config.hidden > cfg.model.hidden {
@@ -1136,7 +1139,7 @@ fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
     let widen = m.config.inputs != cfg.model.inputs;
     let m = if add_retire || widen {
         // Every shared parameter is copied; a new retire head starts from its seeded
-        // initialisation, a new home column from zero.
+        // initialisation, new columns from zero.
         let mut c = m.config.clone();
         c.retire |= cfg.model.retire;
         c.inputs = cfg.model.inputs;
