@@ -1035,7 +1035,7 @@ fn the_dense_matrix_carries_the_shortest_cycles_on_its_diagonal() {
 
 /// Issue 15: every per-objective weights file (`models/<objective>/<method>.safetensors`) was
 /// trained for the objective its folder names, is the network its method names, reads the home
-/// column, and drives an episode.
+/// column (`home` or `fleet` inputs), and drives an episode.
 #[test]
 fn per_objective_weights_match_their_folder() {
     use marvin::model::learned::{check_variant, trained_objective};
@@ -1055,7 +1055,11 @@ fn per_objective_weights_match_their_folder() {
             let (m, meta) = model::load(&p).expect("weights load");
             assert_eq!(trained_objective(&meta), objective, "{}", p.display());
             check_variant(name, &m, &p).expect("the method's variant");
-            assert_eq!(m.config.inputs, Inputs::Home, "{}", p.display());
+            assert!(
+                matches!(m.config.inputs, Inputs::Home | Inputs::Fleet),
+                "{}",
+                p.display()
+            );
             let mut pol = MarvinPolicy::new(m, PolicyOptions::default());
             let r = Env::new(&g, setup(&g, 2, 1))
                 .unwrap()
@@ -1124,22 +1128,23 @@ fn averaged_weights_are_the_mean_of_their_sources() {
     );
     assert!(meta.iter().any(|(k, v)| *k == "mode" && v == "rl"));
 
-    // The shipped 64-wide paper network is another shape.
-    let wide = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/marvin-rl.safetensors");
+    // A 64-wide paper network (shipped until session 17) is another shape.
+    let wide = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models/checkpoints/paper-rl-h64-mix125/epoch-00600.safetensors");
     let mixed = vec![paths[0].clone(), wide];
     let e = model::average(&mixed)
         .expect_err("shapes differ")
         .to_string();
     assert!(
-        e.contains("marvin-rl.safetensors") && e.contains("one network shape"),
+        e.contains("epoch-00600.safetensors") && e.contains("one network shape"),
         "{e}"
     );
     assert!(model::average(&[]).is_err());
 }
 
-/// `marvin weights average` and `marvin weights info` on shipped files: the average records
-/// its sources, an existing output is never overwritten, and a file that is not weights is
-/// refused by name.
+/// `marvin weights average` and `marvin weights info` on committed files (two 64-wide `home`
+/// networks of the paper objective): the average records its sources, an existing output is
+/// never overwritten, and a file that is not weights is refused by name.
 #[test]
 fn weights_average_and_info_through_the_cli() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -1151,7 +1156,7 @@ fn weights_average_and_info_through_the_cli() {
             .output()
             .expect("marvin runs")
     };
-    let shipped = root.join("models/paper/marvin-rl.safetensors");
+    let shipped = root.join("models/checkpoints/paper-rl-h64-mix125/epoch-00600.safetensors");
     let earlier = root.join("models/checkpoints/paper-rl-h64-ent/best.safetensors");
     let average = [
         "weights".as_ref(),
@@ -1174,7 +1179,7 @@ fn weights_average_and_info_through_the_cli() {
     assert_eq!(doc["config"]["hidden"], 64);
     let from = doc["metadata"]["averaged_from"].as_str().expect("sources");
     assert!(
-        from.starts_with("marvin-rl.safetensors@600,best.safetensors@"),
+        from.starts_with("epoch-00600.safetensors@600,best.safetensors@"),
         "{from}"
     );
     assert!(
