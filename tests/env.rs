@@ -5,7 +5,8 @@ use marvin::dataset::{self, Edge, GenerateParams, Split};
 use marvin::env::graph::EnvGraph;
 use marvin::env::passes::PassDist;
 use marvin::env::{
-    gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES,
+    gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, FLEET_FEATURES, HOME_FEATURES,
+    NODE_FEATURES, ROUTE_FEATURES,
 };
 use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
@@ -229,8 +230,7 @@ fn fleet_columns_show_what_the_fleet_mapped_and_who_is_nearer() {
     let g = graph(&[10.0; 6], &ring);
     let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
     let f = FLEET_FEATURES;
-    assert_eq!(FEATURE_NAMES.len(), f);
-    assert_eq!(FEATURE_NAMES[11..], ["mapped", "nearer_other"]);
+    assert_eq!(FEATURE_NAMES[11..f], ["mapped", "nearer_other"]);
     let mut buf = vec![0.0f32; g.n * f];
     let column = |env: &Env, agent: usize, c: usize, buf: &mut Vec<f32>| -> Vec<f32> {
         env.observe_into(agent, f, buf);
@@ -258,6 +258,48 @@ fn fleet_columns_show_what_the_fleet_mapped_and_who_is_nearer() {
         assert_eq!(
             buf[v * f..v * f + HOME_FEATURES],
             home[v * HOME_FEATURES..(v + 1) * HOME_FEATURES]
+        );
+    }
+}
+
+#[test]
+fn route_columns_show_the_way_home_and_the_stragglers() {
+    // The ring of the fleet test: from p, segment v is 10·((v − p) mod 6) s away.
+    let ring: Vec<(u32, u32)> = (0..6).map(|v| (v, (v + 1) % 6)).collect();
+    let g = graph(&[10.0; 6], &ring);
+    let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
+    let f = ROUTE_FEATURES;
+    assert_eq!(FEATURE_NAMES.len(), f);
+    assert_eq!(FEATURE_NAMES[13..], ["home_distance", "next_unmapped"]);
+    let mut buf = vec![0.0f32; g.n * f];
+    let column = |env: &Env, agent: usize, c: usize, buf: &mut Vec<f32>| -> Vec<f32> {
+        env.observe_into(agent, f, buf);
+        (0..6).map(|v| buf[v * f + c]).collect()
+    };
+    let close = |got: Vec<f32>, want: [f32; 6]| {
+        assert!(
+            got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-6),
+            "{got:?} against {want:?}"
+        );
+    };
+    // Back home from v: 0 on home itself, else the way round, scaled by the longest (50 s).
+    close(column(&env, 0, 13, &mut buf), [0., 1., 0.8, 0.6, 0.4, 0.2]);
+    close(column(&env, 1, 13, &mut buf), [0.6, 0.4, 0.2, 0., 1., 0.8]);
+    // The starts 0 and 3 are mapped; unmapped 1, 2, 4, 5. From 2 the next unmapped is 4 and
+    // from 5 it is 1 (20 s, the longest); from every other segment 10 s.
+    close(column(&env, 0, 14, &mut buf), [0.5, 0.5, 1., 0.5, 0.5, 1.]);
+    assert_eq!(env.next_unmapped_s(2), 20.0);
+    // Vehicle 0 maps 1 and 2: 4 and 5 are left, and from 5 the other is nearly a lap away.
+    env.advance(0, Some(2));
+    close(column(&env, 1, 14, &mut buf), [0.8, 0.6, 0.4, 0.2, 0.2, 1.]);
+    // The first thirteen columns are the fleet observation.
+    env.observe_into(0, f, &mut buf);
+    let mut fleet = vec![0.0f32; g.n * FLEET_FEATURES];
+    env.observe_into(0, FLEET_FEATURES, &mut fleet);
+    for v in 0..g.n {
+        assert_eq!(
+            buf[v * f..v * f + FLEET_FEATURES],
+            fleet[v * FLEET_FEATURES..(v + 1) * FLEET_FEATURES]
         );
     }
 }

@@ -4,7 +4,9 @@
 use candle_core::{DType, Device, Tensor, Var};
 use marvin::dataset::Edge;
 use marvin::env::graph::EnvGraph;
-use marvin::env::{Env, EpisodeSetup, Execution, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES};
+use marvin::env::{
+    Env, EpisodeSetup, Execution, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES, ROUTE_FEATURES,
+};
 use marvin::model::{
     self, choice_bias, Comm, GraphInput, Inputs, Marvin, MarvinPolicy, ModelConfig, PolicyOptions,
     Variant, CHANNELS,
@@ -866,8 +868,8 @@ fn absurd_iteration_and_sample_counts_are_refused() {
     assert!(load(Some(10), 8).is_ok());
 }
 
-/// Issue 15: a network copied into one that reads more columns (`paper` → `home` → `fleet`, and
-/// `paper` → `fleet` at once) computes the same logits whatever the new columns hold, since
+/// Issue 15: a network copied into one that reads more columns (`paper` → `home` → `fleet` →
+/// `route`, and `paper` → `fleet` at once) computes the same logits whatever the new columns hold, since
 /// their encoder rows start at zero; and a weights file without `inputs` in its configuration
 /// (written before the home column) reads as `paper`.
 #[test]
@@ -882,13 +884,15 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
         Marvin::new(cfg, DType::F64, &dev).unwrap()
     };
     let paper = net(Inputs::Paper, 4);
-    let (home, fleet, fleet_from_paper) = (
+    let (home, fleet, fleet_from_paper, route) = (
         net(Inputs::Home, 8),
         net(Inputs::Fleet, 9),
         net(Inputs::Fleet, 10),
+        net(Inputs::Route, 11),
     );
     assert_eq!(home.config.features(), NODE_FEATURES + 1);
     assert_eq!(fleet.config.features(), FLEET_FEATURES);
+    assert_eq!(route.config.features(), ROUTE_FEATURES);
     let every = paper.named_vars().len();
     assert_eq!(home.copy_shared(&paper).unwrap(), every, "paper → home");
     assert_eq!(fleet.copy_shared(&home).unwrap(), every, "home → fleet");
@@ -897,6 +901,7 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
         every,
         "paper → fleet"
     );
+    assert_eq!(route.copy_shared(&fleet).unwrap(), every, "fleet → route");
     let g = ring(7, 2);
     let input = GraphInput::from_env_graph(&g);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -905,6 +910,8 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
     let x11 = Tensor::cat(&[&x10, &homes], 2).unwrap();
     let fleet_columns = rand_tensor(&[1, 7, FLEET_FEATURES - HOME_FEATURES], &mut rng, &dev);
     let x13 = Tensor::cat(&[&x11, &fleet_columns], 2).unwrap();
+    let route_columns = rand_tensor(&[1, 7, ROUTE_FEATURES - FLEET_FEATURES], &mut rng, &dev);
+    let x15 = Tensor::cat(&[&x13, &route_columns], 2).unwrap();
     let u = rand_tensor(&[1, 7, CHANNELS], &mut rng, &dev);
     let bias = choice_bias(&[true; 7], 1, 7, DType::F64, &dev).unwrap();
     let logits = |m: &Marvin, x: &Tensor| {
@@ -918,6 +925,7 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
         (&home, &x11, "home"),
         (&fleet, &x13, "fleet"),
         (&fleet_from_paper, &x13, "fleet from paper"),
+        (&route, &x15, "route from fleet"),
     ] {
         for (a, b) in want.iter().zip(logits(m, x)) {
             assert!((a - b).abs() < 1e-12, "{what}: {a} vs {b}");
@@ -1056,7 +1064,10 @@ fn per_objective_weights_match_their_folder() {
             assert_eq!(trained_objective(&meta), objective, "{}", p.display());
             check_variant(name, &m, &p).expect("the method's variant");
             assert!(
-                matches!(m.config.inputs, Inputs::Home | Inputs::Fleet),
+                matches!(
+                    m.config.inputs,
+                    Inputs::Home | Inputs::Fleet | Inputs::Route
+                ),
                 "{}",
                 p.display()
             );

@@ -56,7 +56,8 @@ pub struct TrainArgs {
     retire: bool,
     /// Observation columns: home (the ten of SPEC §4 plus where the vehicle's home is), paper
     /// (the ten alone: the exact encoder of SPEC §5, which the original weights fit) or fleet
-    /// (home plus what the fleet has mapped and where another vehicle is nearer). With --init
+    /// (home plus what the fleet has mapped and where another vehicle is nearer) or route (fleet
+    /// plus the time from each segment back home and to the nearest other unmapped one). With --init
     /// from weights that read fewer columns, the network starts as their function (zero rows).
     #[arg(long, default_value = "home")]
     inputs: Inputs,

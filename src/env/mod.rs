@@ -35,9 +35,13 @@ pub const HOME_FEATURES: usize = NODE_FEATURES + 1;
 /// "nearer_other" (the `fleet` inputs).
 pub const FLEET_FEATURES: usize = HOME_FEATURES + 2;
 
+/// The `fleet` columns plus two of route structure: "home_distance" and "next_unmapped" (the
+/// `route` inputs).
+pub const ROUTE_FEATURES: usize = FLEET_FEATURES + 2;
+
 /// Names of the observation columns, in order; the first [`NODE_FEATURES`] are the paper's, the
-/// first [`HOME_FEATURES`] the `home` inputs'.
-pub const FEATURE_NAMES: [&str; FLEET_FEATURES] = [
+/// first [`HOME_FEATURES`] the `home` inputs', the first [`FLEET_FEATURES`] the `fleet` inputs'.
+pub const FEATURE_NAMES: [&str; ROUTE_FEATURES] = [
     "in_weight_sum",
     "out_weight_sum",
     "in_degree",
@@ -51,6 +55,8 @@ pub const FEATURE_NAMES: [&str; FLEET_FEATURES] = [
     "home",
     "mapped",
     "nearer_other",
+    "home_distance",
+    "next_unmapped",
 ];
 
 /// The hidden draws of one episode, shared by every method evaluated on it.
@@ -315,6 +321,21 @@ impl<'g> Env<'g> {
         let mine = self.g.dense_s(self.pos[agent], v);
         (0..self.agents())
             .any(|a| a != agent && !self.retired[a] && self.g.dense_s(self.pos[a], v) < mine)
+    }
+
+    /// Free-flow time from `v` to the nearest other segment not yet fully mapped (the
+    /// observation's "next_unmapped"), 0 when none is left: what comes after `v` on a route.
+    pub fn next_unmapped_s(&self, v: usize) -> f64 {
+        let nearest = self
+            .unmapped()
+            .filter(|&u| u != v)
+            .map(|u| self.g.dense_s(v, u))
+            .fold(f64::INFINITY, f64::min);
+        if nearest.is_finite() {
+            nearest
+        } else {
+            0.0
+        }
     }
 
     /// Iterator over the segments not yet fully mapped.
@@ -664,8 +685,8 @@ impl<'g> Env<'g> {
 
     /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
     /// `out` as n rows of `features` columns ([`NODE_FEATURES`]; [`HOME_FEATURES`] with the
-    /// home column; [`FLEET_FEATURES`] with the fleet's columns too), row-major; nothing is
-    /// allocated.
+    /// home column; [`FLEET_FEATURES`] with the fleet's columns too; [`ROUTE_FEATURES`] with the
+    /// route columns too), row-major; nothing is allocated.
     ///
     /// As in the original implementation, the distance to the agent's own segment is the
     /// shortest cycle through it (what choosing it costs), and "adjacent" marks the segments
@@ -678,12 +699,18 @@ impl<'g> Env<'g> {
     /// "nearer_other" (another working vehicle is strictly nearer to the segment, by free-flow
     /// time from where it is headed, than this one): the territory a balanced plan would give
     /// someone else.
+    ///
+    /// The route columns give it two quantities a tour planner uses and a one-step choice
+    /// cannot see: "home_distance" (free-flow time from the segment back to the agent's home,
+    /// 0 on home itself: what ending there costs) and "next_unmapped" (free-flow time from the
+    /// segment to the nearest other unmapped segment: a straggler that will cost a long detour
+    /// later reads high), each scaled by its maximum.
     pub fn observe_into(&self, agent: usize, features: usize, out: &mut [f32]) {
         let n = self.g.n;
         assert!(
-            [NODE_FEATURES, HOME_FEATURES, FLEET_FEATURES].contains(&features),
-            "an observation has {NODE_FEATURES}, {HOME_FEATURES} or {FLEET_FEATURES} columns, \
-             not {features}"
+            [NODE_FEATURES, HOME_FEATURES, FLEET_FEATURES, ROUTE_FEATURES].contains(&features),
+            "an observation has {NODE_FEATURES}, {HOME_FEATURES}, {FLEET_FEATURES} or \
+             {ROUTE_FEATURES} columns, not {features}"
         );
         assert_eq!(
             out.len(),
@@ -702,6 +729,14 @@ impl<'g> Env<'g> {
         }
         let scale = |x: f64, m: f64| if m > 0.0 { (x / m) as f32 } else { 0.0 };
         let flag = |b: bool| f32::from(u8::from(b));
+        let home_s = |v: usize| {
+            if v == home {
+                0.0
+            } else {
+                self.g.dense_s(v, home)
+            }
+        };
+        let home_max = (0..n).map(home_s).fold(0.0f64, f64::max);
         let row_of = |v: usize| v * features..(v + 1) * features;
         for v in 0..n {
             let row = &mut out[row_of(v)];
@@ -720,9 +755,25 @@ impl<'g> Env<'g> {
             if features >= HOME_FEATURES {
                 row[10] = flag(v == home);
             }
-            if features == FLEET_FEATURES {
+            if features >= FLEET_FEATURES {
                 row[11] = flag(self.mapped[v]);
                 row[12] = flag(self.other_is_nearer(agent, v));
+            }
+            if features == ROUTE_FEATURES {
+                row[13] = scale(home_s(v), home_max);
+                // Raw seconds for now, scaled below: the maximum needs every row (O(n²)).
+                row[14] = self.next_unmapped_s(v) as f32;
+            }
+        }
+        if features == ROUTE_FEATURES {
+            let next_max = (0..n).map(|v| out[row_of(v)][14]).fold(0.0f32, f32::max);
+            for v in 0..n {
+                let cell = &mut out[row_of(v)][14];
+                *cell = if next_max > 0.0 {
+                    *cell / next_max
+                } else {
+                    0.0
+                };
             }
         }
         for &(u, _) in &self.g.out_edges[pos] {

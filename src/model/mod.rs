@@ -30,7 +30,7 @@ pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
 pub use weights::{average, load, load_bytes, save, save_bytes, to_bytes};
 
 use crate::env::graph::EnvGraph;
-use crate::env::{FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES};
+use crate::env::{FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES, ROUTE_FEATURES};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
 use rand::{Rng, SeedableRng};
@@ -84,6 +84,9 @@ pub enum Inputs {
     /// paper's per-agent columns cannot tell from unexplored) and "nearer_other" (another
     /// working vehicle is nearer to the segment): 29 → 16.
     Fleet,
+    /// The fleet columns plus route structure: "home_distance" (time from the segment back
+    /// home) and "next_unmapped" (time from it to the nearest other unmapped segment): 31 → 16.
+    Route,
 }
 
 impl Inputs {
@@ -93,6 +96,7 @@ impl Inputs {
             Inputs::Paper => NODE_FEATURES,
             Inputs::Home => HOME_FEATURES,
             Inputs::Fleet => FLEET_FEATURES,
+            Inputs::Route => ROUTE_FEATURES,
         }
     }
 
@@ -475,7 +479,7 @@ impl Marvin {
     /// weights trained without the retire head into a network with one); returns how many.
     ///
     /// An encoder that reads fewer columns goes into one that reads more too (`paper` into
-    /// `home` or `fleet`, `home` into `fleet`: each is the one before plus columns): its rows
+    /// any later one of `home`, `fleet`, `route`: each is the one before plus columns): its rows
     /// are copied around the new columns, whose rows are zero, so the widened network computes
     /// the same function as the one it starts from until training moves it.
     pub fn copy_shared(&self, other: &Marvin) -> Result<usize> {
