@@ -219,63 +219,74 @@ fn observation_table_is_scaled_and_written_into_the_callers_buffer() {
     }
 }
 
+/// Ring 0 -> 1 -> ... -> 5 -> 0, 10 s each: from segment p, segment v is 10·((v − p) mod 6)
+/// away, and a vehicle's own segment a full lap (60 s).
+fn ring6() -> EnvGraph {
+    let ring: Vec<(u32, u32)> = (0..6).map(|v| (v, (v + 1) % 6)).collect();
+    graph(&[10.0; 6], &ring)
+}
+
+/// Column `c` of `agent`'s observation with as many columns as `buf` holds per segment.
+fn observed(env: &Env, agent: usize, c: usize, buf: &mut [f32]) -> Vec<f32> {
+    let n = env.graph().n;
+    let f = buf.len() / n;
+    env.observe_into(agent, f, buf);
+    (0..n).map(|v| buf[v * f + c]).collect()
+}
+
+/// The first `fewer` of `wide` observation columns are the observation with `fewer` columns, for
+/// every agent and segment.
+fn assert_prefix(env: &Env, wide: usize, fewer: usize) {
+    let n = env.graph().n;
+    let (mut a, mut b) = (vec![0.0f32; n * wide], vec![0.0f32; n * fewer]);
+    for agent in 0..env.agents() {
+        env.observe_into(agent, wide, &mut a);
+        env.observe_into(agent, fewer, &mut b);
+        for v in 0..n {
+            assert_eq!(a[v * wide..v * wide + fewer], b[v * fewer..(v + 1) * fewer]);
+        }
+    }
+}
+
 /// Issue 15, the `fleet` inputs: "mapped" is what the whole fleet has mapped, which the paper's
 /// per-agent columns cannot tell from unexplored, and "nearer_other" marks the segments another
 /// working vehicle is strictly nearer to; the first eleven columns are the `home` observation.
 #[test]
 fn fleet_columns_show_what_the_fleet_mapped_and_who_is_nearer() {
-    // Ring 0 -> 1 -> ... -> 5 -> 0, 10 s each: from segment p, segment v is 10·((v − p) mod 6)
-    // away, and a vehicle's own segment a full lap (60 s).
-    let ring: Vec<(u32, u32)> = (0..6).map(|v| (v, (v + 1) % 6)).collect();
-    let g = graph(&[10.0; 6], &ring);
+    let g = ring6();
     let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
     let f = FLEET_FEATURES;
     assert_eq!(FEATURE_NAMES[11..f], ["mapped", "nearer_other"]);
     let mut buf = vec![0.0f32; g.n * f];
-    let column = |env: &Env, agent: usize, c: usize, buf: &mut Vec<f32>| -> Vec<f32> {
-        env.observe_into(agent, f, buf);
-        (0..6).map(|v| buf[v * f + c]).collect()
-    };
     // Vehicle 1's start is mapped (one pass): unexplored for vehicle 0, but mapped.
-    assert_eq!(column(&env, 0, 5, &mut buf), [0., 1., 1., 1., 1., 1.]);
-    assert_eq!(column(&env, 0, 11, &mut buf), [1., 0., 0., 1., 0., 0.]);
+    assert_eq!(observed(&env, 0, 5, &mut buf), [0., 1., 1., 1., 1., 1.]);
+    assert_eq!(observed(&env, 0, 11, &mut buf), [1., 0., 0., 1., 0., 0.]);
     // Vehicle 1 (on 3) is nearer to 4, 5 and 0 (10, 20, 30 s against 40, 50, 60); vehicle 0
     // is nearer to 1, 2 and to 3, which vehicle 1 would reach only by a lap.
-    assert_eq!(column(&env, 0, 12, &mut buf), [1., 0., 0., 0., 1., 1.]);
-    assert_eq!(column(&env, 1, 12, &mut buf), [0., 1., 1., 1., 0., 0.]);
+    assert_eq!(observed(&env, 0, 12, &mut buf), [1., 0., 0., 0., 1., 1.]);
+    assert_eq!(observed(&env, 1, 12, &mut buf), [0., 1., 1., 1., 0., 0.]);
     // Vehicle 0 maps 1 and 2; vehicle 1 sees them mapped though it never drove there.
     env.advance(0, Some(2));
-    assert_eq!(column(&env, 1, 5, &mut buf), [1., 1., 1., 0., 1., 1.]);
-    assert_eq!(column(&env, 1, 11, &mut buf), [1., 1., 1., 1., 0., 0.]);
+    assert_eq!(observed(&env, 1, 5, &mut buf), [1., 1., 1., 0., 1., 1.]);
+    assert_eq!(observed(&env, 1, 11, &mut buf), [1., 1., 1., 1., 0., 0.]);
     // A retired vehicle is nobody's competitor.
     env.advance(1, None);
-    assert_eq!(column(&env, 0, 12, &mut buf), [0.; 6]);
+    assert_eq!(observed(&env, 0, 12, &mut buf), [0.; 6]);
     // The first eleven columns are the home observation.
-    env.observe_into(0, f, &mut buf);
-    let mut home = vec![0.0f32; g.n * HOME_FEATURES];
-    env.observe_into(0, HOME_FEATURES, &mut home);
-    for v in 0..g.n {
-        assert_eq!(
-            buf[v * f..v * f + HOME_FEATURES],
-            home[v * HOME_FEATURES..(v + 1) * HOME_FEATURES]
-        );
-    }
+    assert_prefix(&env, f, HOME_FEATURES);
 }
 
+/// Issue 15, the `route` inputs: "home_distance" is the time from each segment back to the
+/// agent's home (0 on home), "next_unmapped" the time from it to the nearest other unmapped
+/// segment, each scaled by its maximum; the first thirteen columns are the `fleet` observation.
 #[test]
 fn route_columns_show_the_way_home_and_the_stragglers() {
-    // The ring of the fleet test: from p, segment v is 10·((v − p) mod 6) s away.
-    let ring: Vec<(u32, u32)> = (0..6).map(|v| (v, (v + 1) % 6)).collect();
-    let g = graph(&[10.0; 6], &ring);
+    let g = ring6();
     let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
     let f = ROUTE_FEATURES;
     assert_eq!(FEATURE_NAMES.len(), f);
     assert_eq!(FEATURE_NAMES[13..], ["home_distance", "next_unmapped"]);
     let mut buf = vec![0.0f32; g.n * f];
-    let column = |env: &Env, agent: usize, c: usize, buf: &mut Vec<f32>| -> Vec<f32> {
-        env.observe_into(agent, f, buf);
-        (0..6).map(|v| buf[v * f + c]).collect()
-    };
     let close = |got: Vec<f32>, want: [f32; 6]| {
         assert!(
             got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-6),
@@ -283,25 +294,29 @@ fn route_columns_show_the_way_home_and_the_stragglers() {
         );
     };
     // Back home from v: 0 on home itself, else the way round, scaled by the longest (50 s).
-    close(column(&env, 0, 13, &mut buf), [0., 1., 0.8, 0.6, 0.4, 0.2]);
-    close(column(&env, 1, 13, &mut buf), [0.6, 0.4, 0.2, 0., 1., 0.8]);
+    close(
+        observed(&env, 0, 13, &mut buf),
+        [0., 1., 0.8, 0.6, 0.4, 0.2],
+    );
+    close(
+        observed(&env, 1, 13, &mut buf),
+        [0.6, 0.4, 0.2, 0., 1., 0.8],
+    );
     // The starts 0 and 3 are mapped; unmapped 1, 2, 4, 5. From 2 the next unmapped is 4 and
     // from 5 it is 1 (20 s, the longest); from every other segment 10 s.
-    close(column(&env, 0, 14, &mut buf), [0.5, 0.5, 1., 0.5, 0.5, 1.]);
+    close(
+        observed(&env, 0, 14, &mut buf),
+        [0.5, 0.5, 1., 0.5, 0.5, 1.],
+    );
     assert_eq!(env.next_unmapped_s(2), 20.0);
     // Vehicle 0 maps 1 and 2: 4 and 5 are left, and from 5 the other is nearly a lap away.
     env.advance(0, Some(2));
-    close(column(&env, 1, 14, &mut buf), [0.8, 0.6, 0.4, 0.2, 0.2, 1.]);
+    close(
+        observed(&env, 1, 14, &mut buf),
+        [0.8, 0.6, 0.4, 0.2, 0.2, 1.],
+    );
     // The first thirteen columns are the fleet observation.
-    env.observe_into(0, f, &mut buf);
-    let mut fleet = vec![0.0f32; g.n * FLEET_FEATURES];
-    env.observe_into(0, FLEET_FEATURES, &mut fleet);
-    for v in 0..g.n {
-        assert_eq!(
-            buf[v * f..v * f + FLEET_FEATURES],
-            fleet[v * FLEET_FEATURES..(v + 1) * FLEET_FEATURES]
-        );
-    }
+    assert_prefix(&env, f, FLEET_FEATURES);
 }
 
 #[test]
