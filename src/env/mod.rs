@@ -338,6 +338,33 @@ impl<'g> Env<'g> {
         }
     }
 
+    /// Writes "next_unmapped" scaled by its maximum into `cells[v * stride]` for every segment
+    /// v (each cell holding +inf on entry): [`Self::next_unmapped_s`] for all segments at once.
+    /// The loop runs over the target u outside and the segment v inside because D is stored
+    /// column-major, so the inner loop reads D contiguously: at n = 1000 a row-wise loop made
+    /// the observation cost a fifth of the network's forward pass.
+    fn next_unmapped_into(&self, cells: &mut [f32], stride: usize) {
+        let n = self.g.n;
+        for u in self.unmapped() {
+            for v in (0..n).filter(|&v| v != u) {
+                let cell = &mut cells[v * stride];
+                *cell = cell.min(self.g.dense_s(v, u) as f32);
+            }
+        }
+        let mut max = 0.0f32;
+        for v in 0..n {
+            let cell = &mut cells[v * stride];
+            if cell.is_infinite() {
+                *cell = 0.0;
+            }
+            max = max.max(*cell);
+        }
+        for v in 0..n {
+            let cell = &mut cells[v * stride];
+            *cell = if max > 0.0 { *cell / max } else { 0.0 };
+        }
+    }
+
     /// Iterator over the segments not yet fully mapped.
     pub fn unmapped(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.g.n).filter(|&v| !self.mapped[v])
@@ -761,20 +788,11 @@ impl<'g> Env<'g> {
             }
             if features == ROUTE_FEATURES {
                 row[13] = scale(home_s(v), home_max);
-                // Raw seconds for now, scaled below: the maximum needs every row (O(n²)).
-                row[14] = self.next_unmapped_s(v) as f32;
+                row[14] = f32::INFINITY;
             }
         }
         if features == ROUTE_FEATURES {
-            let next_max = (0..n).map(|v| out[row_of(v)][14]).fold(0.0f32, f32::max);
-            for v in 0..n {
-                let cell = &mut out[row_of(v)][14];
-                *cell = if next_max > 0.0 {
-                    *cell / next_max
-                } else {
-                    0.0
-                };
-            }
+            self.next_unmapped_into(&mut out[14..], features);
         }
         for &(u, _) in &self.g.out_edges[pos] {
             out[row_of(u)][9] = 1.0;
