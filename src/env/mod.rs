@@ -341,15 +341,18 @@ impl<'g> Env<'g> {
     /// Writes "next_unmapped" scaled by its maximum into `cells[v * stride]` for every segment
     /// v (each cell holding +inf on entry): [`Self::next_unmapped_s`] for all segments at once.
     /// The loop runs over the target u outside and the segment v inside because D is stored
-    /// column-major, so the inner loop reads D contiguously: at n = 1000 a row-wise loop made
-    /// the observation cost a fifth of the network's forward pass.
+    /// column-major, so the inner loop reads one column of D contiguously and has no branch
+    /// (u's own cell is put back afterwards instead of skipped): at n = 1000 a row-wise loop
+    /// made the observation cost a fifth of the network's forward pass.
     fn next_unmapped_into(&self, cells: &mut [f32], stride: usize) {
         let n = self.g.n;
         for u in self.unmapped() {
-            for v in (0..n).filter(|&v| v != u) {
-                let cell = &mut cells[v * stride];
-                *cell = cell.min(self.g.dense_s(v, u) as f32);
+            let own = cells[u * stride];
+            let to_u = self.g.dist_s.column(u);
+            for (cell, &d) in cells.iter_mut().step_by(stride).zip(to_u.iter()) {
+                *cell = cell.min(d as f32);
             }
+            cells[u * stride] = own;
         }
         let mut max = 0.0f32;
         for v in 0..n {
