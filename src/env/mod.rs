@@ -342,8 +342,8 @@ impl<'g> Env<'g> {
     /// v (each cell holding +inf on entry): [`Self::next_unmapped_s`] for all segments at once.
     /// The loop runs over the target u outside and the segment v inside because D is stored
     /// column-major, so the inner loop reads one column of D contiguously and has no branch
-    /// (u's own cell is put back afterwards instead of skipped): at n = 1000 a row-wise loop
-    /// made the observation cost a fifth of the network's forward pass.
+    /// (u's own cell is put back afterwards instead of skipped). A row-wise loop, measured once
+    /// at n = 1000, added about a fifth to the time of a decision.
     fn next_unmapped_into(&self, cells: &mut [f32], stride: usize) {
         let n = self.g.n;
         for u in self.unmapped() {
@@ -766,7 +766,11 @@ impl<'g> Env<'g> {
                 self.g.dense_s(v, home)
             }
         };
-        let home_max = (0..n).map(home_s).fold(0.0f64, f64::max);
+        let home_max = if features == ROUTE_FEATURES {
+            (0..n).map(home_s).fold(0.0f64, f64::max)
+        } else {
+            0.0
+        };
         let row_of = |v: usize| v * features..(v + 1) * features;
         for v in 0..n {
             let row = &mut out[row_of(v)];
