@@ -759,13 +759,8 @@ impl<'g> Env<'g> {
         }
         let scale = |x: f64, m: f64| if m > 0.0 { (x / m) as f32 } else { 0.0 };
         let flag = |b: bool| f32::from(u8::from(b));
-        let home_s = |v: usize| {
-            if v == home {
-                0.0
-            } else {
-                self.g.dense_s(v, home)
-            }
-        };
+        // D itself, not the network's `dense_s`: 0 on home, not the cycle through it.
+        let home_s = |v: usize| self.g.dist_s[(v, home)];
         let home_max = if features == ROUTE_FEATURES {
             (0..n).map(home_s).fold(0.0f64, f64::max)
         } else {
