@@ -339,13 +339,16 @@ impl<'g> Env<'g> {
     }
 
     /// Writes "next_unmapped" scaled by its maximum into `cells[v * stride]` for every segment
-    /// v (each cell holding +inf on entry): [`Self::next_unmapped_s`] for all segments at once.
+    /// v: [`Self::next_unmapped_s`] for all segments at once.
     /// The loop runs over the target u outside and the segment v inside because D is stored
     /// column-major, so the inner loop reads one column of D contiguously and has no branch
     /// (u's own cell is put back afterwards instead of skipped). A row-wise loop, measured once
     /// at n = 1000, added about a fifth to the time of a decision.
     fn next_unmapped_into(&self, cells: &mut [f32], stride: usize) {
         let n = self.g.n;
+        for cell in cells.iter_mut().step_by(stride) {
+            *cell = f32::INFINITY;
+        }
         for u in self.unmapped() {
             let own = cells[u * stride];
             let to_u = self.g.dist_s.column(u);
@@ -790,7 +793,6 @@ impl<'g> Env<'g> {
             }
             if features == ROUTE_FEATURES {
                 row[13] = scale(home_s(v), home_max);
-                row[14] = f32::INFINITY;
             }
         }
         if features == ROUTE_FEATURES {
