@@ -6,12 +6,12 @@ use marvin::env::graph::EnvGraph;
 use marvin::env::passes::PassDist;
 use marvin::env::{
     gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, FLEET_FEATURES, HOME_FEATURES,
-    NODE_FEATURES, ROUTE_FEATURES,
+    NODE_FEATURES, PLAN_FEATURES, ROUTE_FEATURES,
 };
 use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
 use marvin::objective::Objective;
-use marvin::policy::{self, Greedy, Policy};
+use marvin::policy::{self, Greedy, PlanHint, Policy, Replan};
 use marvin::traffic::{slowdown, Congestion, MacroModel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -284,8 +284,7 @@ fn route_columns_show_the_way_home_and_the_stragglers() {
     let g = ring6();
     let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
     let f = ROUTE_FEATURES;
-    assert_eq!(FEATURE_NAMES.len(), f);
-    assert_eq!(FEATURE_NAMES[13..], ["home_distance", "next_unmapped"]);
+    assert_eq!(FEATURE_NAMES[13..f], ["home_distance", "next_unmapped"]);
     let mut buf = vec![0.0f32; g.n * f];
     let close = |got: Vec<f32>, want: [f32; 6]| {
         assert!(
@@ -317,6 +316,97 @@ fn route_columns_show_the_way_home_and_the_stragglers() {
     );
     // The first thirteen columns are the fleet observation.
     assert_prefix(&env, f, FLEET_FEATURES);
+}
+
+/// Issue 15, the `plan` inputs: "plan_next" marks the re-planner's next target for the agent
+/// and "plan_order" its plan from 1 down to 1/m; the environment leaves both zero and the first
+/// fifteen columns are the `route` observation.
+#[test]
+fn plan_columns_show_the_replanners_tour() {
+    let g = ring6();
+    let env = Env::new(&g, setup(&[0], &[1; 6], &[0.0; 6])).expect("valid");
+    let f = PLAN_FEATURES;
+    assert_eq!(FEATURE_NAMES.len(), f);
+    assert_eq!(FEATURE_NAMES[15..], ["plan_next", "plan_order"]);
+    let mut buf = vec![0.0f32; g.n * f];
+    assert_eq!(observed(&env, 0, 15, &mut buf), [0.0; 6]);
+    assert_prefix(&env, f, ROUTE_FEATURES);
+    let mut hint = PlanHint::new(1);
+    hint.reset(&env).expect("plans");
+    env.observe_into(0, f, &mut buf);
+    // From segment 0 the only tour is once round the ring: 1, 2, 3, 4, 5.
+    assert_eq!(hint.write(&env, 0, &mut buf).expect("plans"), Some(1));
+    let column = |c: usize| -> Vec<f32> { (0..g.n).map(|v| buf[v * f + c]).collect() };
+    assert_eq!(column(15), [0., 1., 0., 0., 0., 0.]);
+    let order = column(16);
+    let want = [0., 1., 0.8, 0.6, 0.4, 0.2];
+    assert!(
+        order.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-6),
+        "{order:?}"
+    );
+}
+
+/// The re-planner driven through its hint: every agent takes "plan_next", or retires where the
+/// plan has nothing for it.
+struct FollowPlan {
+    hint: PlanHint,
+    obs: Vec<f32>,
+}
+
+impl Policy for FollowPlan {
+    fn name(&self) -> &str {
+        "follow-plan"
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        self.obs = vec![0.0; env.graph().n * PLAN_FEATURES];
+        self.hint.reset(env)
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        env.observe_into(agent, PLAN_FEATURES, &mut self.obs);
+        let planned = self.hint.write(env, agent, &mut self.obs)?;
+        let pick = self
+            .obs
+            .chunks_exact(PLAN_FEATURES)
+            .position(|row| row[ROUTE_FEATURES] == 1.0);
+        assert_eq!(pick, planned, "plan_next marks the planned target");
+        self.hint.chose(agent, pick);
+        Ok(pick)
+    }
+}
+
+/// A network that follows "plan_next" is the re-planner, decision for decision, under every
+/// objective and fleet size (real test graphs, traffic on): so what a `plan` network learns is
+/// only where to leave the plan.
+#[test]
+fn following_the_plan_columns_is_replanning() {
+    let ds = small_dataset();
+    let graphs = eval::select_graphs(&ds, Split::Test, 25).expect("bucket 25");
+    let model = MacroModel::default();
+    for (e, record) in graphs.iter().enumerate() {
+        let g = EnvGraph::from_record(record);
+        for (objective, agents) in Objective::ALL.into_iter().zip([1, 2, 3]) {
+            let mut rng = ChaCha8Rng::seed_from_u64(e as u64);
+            let s = EpisodeSetup::draw(&g, agents, PassDist::Uniform(3), &model, &mut rng)
+                .expect("draw");
+            let run = |p: &mut dyn Policy| {
+                Env::new(&g, s.clone())
+                    .expect("valid")
+                    .with_objective(objective)
+                    .run(p, Execution::Async)
+                    .expect("runs")
+            };
+            let replan = run(&mut Replan::new(9 + e as u64));
+            let follow = run(&mut FollowPlan {
+                hint: PlanHint::new(9 + e as u64),
+                obs: Vec::new(),
+            });
+            assert_eq!(
+                follow.routes, replan.routes,
+                "{objective}, {agents} vehicles"
+            );
+            assert_eq!(follow.cost_h, replan.cost_h);
+        }
+    }
 }
 
 #[test]

@@ -5,13 +5,15 @@ use candle_core::{DType, Device, Tensor, Var};
 use marvin::dataset::Edge;
 use marvin::env::graph::EnvGraph;
 use marvin::env::{
-    Env, EpisodeSetup, Execution, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES, ROUTE_FEATURES,
+    Env, EpisodeSetup, Execution, FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES, PLAN_FEATURES,
+    ROUTE_FEATURES,
 };
 use marvin::model::{
     self, choice_bias, Comm, GraphInput, Inputs, Marvin, MarvinPolicy, ModelConfig, PolicyOptions,
     Variant, CHANNELS,
 };
-use marvin::policy::Policy;
+use marvin::objective::Objective;
+use marvin::policy::{Policy, Replan};
 use marvin::traffic::Congestion;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -538,14 +540,15 @@ fn shipped_weights_load_and_run() {
 
 #[test]
 fn fast_path_matches_candle() {
-    for (variant, comm, retire, hidden) in [
-        (Variant::Marvin, Comm::Att, false, 16),
-        (Variant::Marvin, Comm::Att, true, 16),
-        (Variant::Gat, Comm::Mean, false, 16),
-        (Variant::Gvin, Comm::Max, true, 16),
-        (Variant::Nolstm, Comm::None, false, 16),
-        (Variant::Marvin, Comm::Att, true, 32),
-        (Variant::Gat, Comm::Att, false, 64),
+    for (variant, comm, retire, hidden, inputs) in [
+        (Variant::Marvin, Comm::Att, false, 16, Inputs::Home),
+        (Variant::Marvin, Comm::Att, true, 16, Inputs::Home),
+        (Variant::Gat, Comm::Mean, false, 16, Inputs::Home),
+        (Variant::Gvin, Comm::Max, true, 16, Inputs::Home),
+        (Variant::Nolstm, Comm::None, false, 16, Inputs::Home),
+        (Variant::Marvin, Comm::Att, true, 32, Inputs::Home),
+        (Variant::Gat, Comm::Att, false, 64, Inputs::Home),
+        (Variant::Marvin, Comm::Att, true, 64, Inputs::Plan),
     ] {
         let cfg = ModelConfig {
             variant,
@@ -553,9 +556,13 @@ fn fast_path_matches_candle() {
             seed: 21,
             retire,
             hidden,
+            inputs,
             ..ModelConfig::default()
         };
         let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
+        if inputs == Inputs::Plan {
+            set_hint(&m, [0.7, 0.3]);
+        }
         let g = ring(30, 8);
         let mk = |fast| {
             MarvinPolicy::new(
@@ -592,6 +599,70 @@ fn fast_path_matches_candle() {
             "{variant:?}/{comm:?}: different decisions"
         );
     }
+}
+
+/// Sets the weights of a `plan` network's two plan columns on its logits.
+fn set_hint(m: &Marvin, w: [f32; 2]) {
+    let vars = m.named_vars();
+    let (_, var) = vars
+        .iter()
+        .find(|(n, _)| n == "hint.w")
+        .expect("a plan network");
+    var.set(
+        &Tensor::new(&w, &Device::Cpu)
+            .unwrap()
+            .to_dtype(var.dtype())
+            .unwrap(),
+    )
+    .unwrap();
+}
+
+/// Issue 15, the `plan` inputs: a network whose "plan_next" weight outweighs the rest of its
+/// logits is the re-planner (same seed), under every objective, retirements included; with
+/// the weight at zero it is not.
+#[test]
+fn a_plan_network_that_trusts_its_hint_is_the_replanner() {
+    let cfg = ModelConfig {
+        retire: true,
+        hidden: 64,
+        inputs: Inputs::Plan,
+        seed: 3,
+        ..ModelConfig::default()
+    };
+    let m = Marvin::new(cfg, DType::F32, &Device::Cpu).unwrap();
+    assert_eq!(m.config.features(), PLAN_FEATURES);
+    let g = ring(24, 5);
+    let run = |p: &mut dyn Policy, objective: Objective, agents: usize| {
+        Env::new(&g, setup(&g, agents, 7))
+            .unwrap()
+            .with_objective(objective)
+            .run(p, Execution::Async)
+            .unwrap()
+    };
+    let policy = |m: &Marvin| {
+        MarvinPolicy::new(
+            m.clone(),
+            PolicyOptions {
+                seed: 11,
+                ..PolicyOptions::default()
+            },
+        )
+    };
+    let mut differs = 0;
+    for objective in Objective::ALL {
+        for agents in [1, 3] {
+            let replan = run(&mut Replan::new(11), objective, agents);
+            differs += usize::from(run(&mut policy(&m), objective, agents).routes != replan.routes);
+            set_hint(&m, [1e4, 0.0]);
+            let trusting = run(&mut policy(&m), objective, agents);
+            set_hint(&m, [0.0, 0.0]);
+            assert_eq!(
+                trusting.routes, replan.routes,
+                "{objective}, {agents} vehicles"
+            );
+        }
+    }
+    assert!(differs > 0, "the untrained network is not the re-planner");
 }
 
 /// |a − b| and |a| of two gradient vectors (Euclidean).
@@ -816,6 +887,13 @@ fn damaged_or_mismatched_weights_are_refused() {
     assert!(e.contains("Gvin") && e.contains("marvin-rl"), "{e}");
     marvin::model::learned::check_variant("gvin", &g, &gvin).expect("its own method");
     marvin::model::learned::check_variant("marvin", &g, &gvin).expect("any file");
+    // A MARVIN network without the plan inputs given to the method marvin-plan.
+    let rl = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/marvin-rl.safetensors");
+    let (m, _) = marvin::model::load(&rl).expect("shipped paper/marvin-rl");
+    let e = marvin::model::learned::check_variant("marvin-plan", &m, &rl)
+        .expect_err("no plan inputs")
+        .to_string();
+    assert!(e.contains("plan inputs") && e.contains("route"), "{e}");
 }
 
 /// Every shipped weights file carries its checksum (so a damaged copy is noticed).
@@ -884,11 +962,12 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
         Marvin::new(cfg, DType::F64, &dev).unwrap()
     };
     let paper = net(Inputs::Paper, 4);
-    let (home, fleet, fleet_from_paper, route) = (
+    let (home, fleet, fleet_from_paper, route, plan) = (
         net(Inputs::Home, 8),
         net(Inputs::Fleet, 9),
         net(Inputs::Fleet, 10),
         net(Inputs::Route, 11),
+        net(Inputs::Plan, 12),
     );
     assert_eq!(home.config.features(), NODE_FEATURES + 1);
     assert_eq!(fleet.config.features(), FLEET_FEATURES);
@@ -902,6 +981,9 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
         "paper → fleet"
     );
     assert_eq!(route.copy_shared(&fleet).unwrap(), every, "fleet → route");
+    // The plan network's `hint.w` has no source: it stays zero.
+    assert_eq!(plan.copy_shared(&route).unwrap(), every, "route → plan");
+    assert_eq!(plan.named_vars().len(), every + 1);
     let g = ring(7, 2);
     let input = GraphInput::from_env_graph(&g);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -912,6 +994,8 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
     let x13 = Tensor::cat(&[&x11, &fleet_columns], 2).unwrap();
     let route_columns = rand_tensor(&[1, 7, ROUTE_FEATURES - FLEET_FEATURES], &mut rng, &dev);
     let x15 = Tensor::cat(&[&x13, &route_columns], 2).unwrap();
+    let plan_columns = rand_tensor(&[1, 7, PLAN_FEATURES - ROUTE_FEATURES], &mut rng, &dev);
+    let x17 = Tensor::cat(&[&x15, &plan_columns], 2).unwrap();
     let u = rand_tensor(&[1, 7, CHANNELS], &mut rng, &dev);
     let bias = choice_bias(&[true; 7], 1, 7, DType::F64, &dev).unwrap();
     let logits = |m: &Marvin, x: &Tensor| {
@@ -926,6 +1010,7 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
         (&fleet, &x13, "fleet"),
         (&fleet_from_paper, &x13, "fleet from paper"),
         (&route, &x15, "route from fleet"),
+        (&plan, &x17, "plan from route"),
     ] {
         for (a, b) in want.iter().zip(logits(m, x)) {
             assert!((a - b).abs() < 1e-12, "{what}: {a} vs {b}");
@@ -1052,7 +1137,7 @@ fn per_objective_weights_match_their_folder() {
     let g = ring(20, 11);
     let mut found = 0;
     for objective in [Objective::Paper, Objective::FleetHours, Objective::Makespan] {
-        for name in ["marvin-il", "marvin-rl", "gvin", "gat"] {
+        for name in ["marvin-il", "marvin-rl", "marvin-plan", "gvin", "gat"] {
             let p = dir
                 .join(objective.name())
                 .join(format!("{name}.safetensors"));
@@ -1066,7 +1151,7 @@ fn per_objective_weights_match_their_folder() {
             assert!(
                 matches!(
                     m.config.inputs,
-                    Inputs::Home | Inputs::Fleet | Inputs::Route
+                    Inputs::Home | Inputs::Fleet | Inputs::Route | Inputs::Plan
                 ),
                 "{}",
                 p.display()
@@ -1081,6 +1166,26 @@ fn per_objective_weights_match_their_folder() {
         }
     }
     assert!(found >= 3, "only {found} per-objective weights files");
+}
+
+/// A learned method with no file for the objective (and none in the folder itself) is refused
+/// with both places named, not with the fallback's bare "No such file".
+#[test]
+fn a_method_without_weights_names_where_it_looked() {
+    use marvin::model::learned::Learned;
+    use marvin::objective::Objective;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let methods = ["marvin-plan".to_string()];
+    let Err(e) = Learned::load(&methods, None, (dir.path(), Objective::Paper), None, 1) else {
+        panic!("loaded weights from an empty folder");
+    };
+    let e = e.to_string();
+    assert!(
+        e.contains("marvin-plan has no weights for objective paper"),
+        "{e}"
+    );
+    assert!(e.contains("paper/marvin-plan.safetensors"), "{e}");
+    assert!(e.contains("--weights FILE"), "{e}");
 }
 
 /// `marvin weights average`: each parameter of the result is the mean of the sources', the

@@ -23,8 +23,10 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 2)]
     agents: usize,
     /// Methods, comma-separated: oracle, random, greedy, replan, replan-expected, rollout (its
-    /// effort in the name: rollout:w=16:k=4:near=2:it=300), marvin-il, marvin-rl, gvin, gat
-    /// (weights from models/<name>.safetensors), marvin (weights from --weights).
+    /// effort in the name: rollout:w=16:k=4:near=2:it=300), marvin-il, marvin-rl, marvin-plan
+    /// (MARVIN reading the re-planner's plan), gvin, gat (weights from
+    /// models/<objective>/<name>.safetensors, else models/<name>.safetensors), marvin (weights
+    /// from --weights).
     #[arg(
         long,
         value_delimiter = ',',

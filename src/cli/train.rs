@@ -57,8 +57,10 @@ pub struct TrainArgs {
     /// Observation columns: home (the ten of SPEC §4 plus where the vehicle's home is), paper
     /// (the ten alone: the exact encoder of SPEC §5, which the original weights fit) or fleet
     /// (home plus what the fleet has mapped and where another vehicle is nearer) or route (fleet
-    /// plus the time from each segment back home and to the nearest other unmapped one). With --init
-    /// from weights that read fewer columns, the network starts as their function (zero rows).
+    /// plus the time from each segment back home and to the nearest other unmapped one) or plan
+    /// (route plus the re-planning solver's plan for the vehicle, kept beside the network: its
+    /// next target and its order). With --init from weights that read fewer columns, the network
+    /// starts as their function (zero rows).
     #[arg(long, default_value = "home")]
     inputs: Inputs,
     /// Node width h: 16 (the paper), 32 or 64. With --init from a narrower network, the wider

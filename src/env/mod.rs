@@ -39,9 +39,18 @@ pub const FLEET_FEATURES: usize = HOME_FEATURES + 2;
 /// `route` inputs).
 pub const ROUTE_FEATURES: usize = FLEET_FEATURES + 2;
 
+/// The `route` columns plus two of the re-planner's plan: "plan_next" and "plan_order" (the
+/// `plan` inputs). [`Env::observe_into`] leaves them zero; [`crate::policy::PlanHint`] fills
+/// them, since the plan is the policy's state, not the environment's.
+pub const PLAN_FEATURES: usize = ROUTE_FEATURES + 2;
+
+/// Column of "plan_next" in a [`PLAN_FEATURES`]-wide row; "plan_order" is the next one.
+pub const PLAN_NEXT: usize = ROUTE_FEATURES;
+
 /// Names of the observation columns, in order; the first [`NODE_FEATURES`] are the paper's, the
-/// first [`HOME_FEATURES`] the `home` inputs', the first [`FLEET_FEATURES`] the `fleet` inputs'.
-pub const FEATURE_NAMES: [&str; ROUTE_FEATURES] = [
+/// first [`HOME_FEATURES`] the `home` inputs', the first [`FLEET_FEATURES`] the `fleet` inputs',
+/// the first [`ROUTE_FEATURES`] the `route` inputs'.
+pub const FEATURE_NAMES: [&str; PLAN_FEATURES] = [
     "in_weight_sum",
     "out_weight_sum",
     "in_degree",
@@ -57,6 +66,8 @@ pub const FEATURE_NAMES: [&str; ROUTE_FEATURES] = [
     "nearer_other",
     "home_distance",
     "next_unmapped",
+    "plan_next",
+    "plan_order",
 ];
 
 /// The hidden draws of one episode, shared by every method evaluated on it.
@@ -719,7 +730,8 @@ impl<'g> Env<'g> {
     /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
     /// `out` as n rows of `features` columns ([`NODE_FEATURES`]; [`HOME_FEATURES`] with the
     /// home column; [`FLEET_FEATURES`] with the fleet's columns too; [`ROUTE_FEATURES`] with the
-    /// route columns too), row-major; nothing is allocated.
+    /// route columns too; [`PLAN_FEATURES`] with two more, left zero for the plan's columns),
+    /// row-major; nothing is allocated.
     ///
     /// As in the original implementation, the distance to the agent's own segment is the
     /// shortest cycle through it (what choosing it costs), and "adjacent" marks the segments
@@ -741,9 +753,16 @@ impl<'g> Env<'g> {
     pub fn observe_into(&self, agent: usize, features: usize, out: &mut [f32]) {
         let n = self.g.n;
         assert!(
-            [NODE_FEATURES, HOME_FEATURES, FLEET_FEATURES, ROUTE_FEATURES].contains(&features),
-            "an observation has {NODE_FEATURES}, {HOME_FEATURES}, {FLEET_FEATURES} or \
-             {ROUTE_FEATURES} columns, not {features}"
+            [
+                NODE_FEATURES,
+                HOME_FEATURES,
+                FLEET_FEATURES,
+                ROUTE_FEATURES,
+                PLAN_FEATURES
+            ]
+            .contains(&features),
+            "an observation has {NODE_FEATURES}, {HOME_FEATURES}, {FLEET_FEATURES}, \
+             {ROUTE_FEATURES} or {PLAN_FEATURES} columns, not {features}"
         );
         assert_eq!(
             out.len(),
@@ -764,7 +783,7 @@ impl<'g> Env<'g> {
         let flag = |b: bool| f32::from(u8::from(b));
         // D itself, not the network's `dense_s`: 0 on home, not the cycle through it.
         let home_s = |v: usize| self.g.dist_s[(v, home)];
-        let home_max = if features == ROUTE_FEATURES {
+        let home_max = if features >= ROUTE_FEATURES {
             (0..n).map(home_s).fold(0.0f64, f64::max)
         } else {
             0.0
@@ -791,11 +810,15 @@ impl<'g> Env<'g> {
                 row[11] = flag(self.mapped[v]);
                 row[12] = flag(self.other_is_nearer(agent, v));
             }
-            if features == ROUTE_FEATURES {
+            if features >= ROUTE_FEATURES {
                 row[13] = scale(home_s(v), home_max);
             }
+            if features == PLAN_FEATURES {
+                row[15] = 0.0;
+                row[16] = 0.0;
+            }
         }
-        if features == ROUTE_FEATURES {
+        if features >= ROUTE_FEATURES {
             self.next_unmapped_into(&mut out[14..], features);
         }
         for &(u, _) in &self.g.out_edges[pos] {

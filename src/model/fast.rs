@@ -10,6 +10,7 @@
 
 use super::pairs::{self, fast_sigmoid, fast_tanh, PairParams, RowBuf};
 use super::{Comm, Marvin, Variant, CHANNELS};
+use crate::env::PLAN_NEXT;
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -121,6 +122,8 @@ pub struct FastModel {
     ck: FLin,
     cv: FLin,
     ret: Option<FLin>,
+    /// Weights of the two `plan` columns on the logits (`Marvin::hint`).
+    hint: Option<[f32; 2]>,
 }
 
 /// Static per-graph inputs: W / max W, A (or binary adjacency), and which pairs attend.
@@ -171,6 +174,19 @@ impl FastModel {
             ck: mk(&m.ck)?,
             cv: mk(&m.cv)?,
             ret: m.ret.as_ref().map(mk).transpose()?,
+            hint: m
+                .hint
+                .as_ref()
+                .map(|w| -> Result<[f32; 2]> {
+                    let v = w
+                        .as_tensor()
+                        .to_dtype(candle_core::DType::F32)
+                        .and_then(|t| t.to_vec1::<f32>())
+                        .map_err(super::model_err)?;
+                    let scale = super::HINT_SCALE as f32;
+                    Ok([v[0] * scale, v[1] * scale])
+                })
+                .transpose()?,
         })
     }
 
@@ -402,6 +418,11 @@ impl FastModel {
             }
         }
         let mut logits = self.dec.rows(&h, n);
+        if let Some(w) = self.hint {
+            for (l, row) in logits.iter_mut().zip(x.chunks_exact(f)) {
+                *l += w[0] * row[PLAN_NEXT] + w[1] * row[PLAN_NEXT + 1];
+            }
+        }
         if let Some(ret) = &self.ret {
             let mut mean = [0.0f32; H];
             for row in h.chunks_exact(h_) {
@@ -412,6 +433,10 @@ impl FastModel {
             mean.iter_mut().for_each(|m| *m /= n.max(1) as f32);
             let mut r = [0.0f32];
             ret.row(&mean, &mut r);
+            if let Some(w) = self.hint {
+                let planned: f32 = x.chunks_exact(f).map(|row| row[PLAN_NEXT]).sum();
+                r[0] += w[0] * (1.0 - planned);
+            }
             logits.push(r[0]);
         }
         for (l, &ok) in logits.iter_mut().zip(valid) {

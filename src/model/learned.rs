@@ -35,15 +35,24 @@ pub fn weights_for(models_dir: &Path, name: &str, objective: Objective) -> PathB
 }
 
 /// Checks that a learned method's weights are the network its name promises (`gvin` and `gat`
-/// their variants, `marvin-il`/`marvin-rl` MARVIN); `marvin` takes any file.
+/// their variants, `marvin-il`/`marvin-rl` MARVIN, `marvin-plan` MARVIN reading the `plan`
+/// inputs); `marvin` takes any file.
 pub fn check_variant(name: &str, model: &super::Marvin, path: &Path) -> Result<()> {
     use super::Variant;
     let want = match name {
         "gvin" => Variant::Gvin,
         "gat" => Variant::Gat,
-        "marvin-il" | "marvin-rl" => Variant::Marvin,
+        "marvin-il" | "marvin-rl" | "marvin-plan" => Variant::Marvin,
         _ => return Ok(()),
     };
+    if name == "marvin-plan" && model.config.inputs != super::Inputs::Plan {
+        return Err(Error::Invalid(format!(
+            "{}: method marvin-plan needs a network that reads the plan inputs, but this one \
+             reads the {} inputs; use `marvin` with --weights for it",
+            path.display(),
+            crate::names::name(&model.config.inputs)
+        )));
+    }
     if model.config.variant == want {
         Ok(())
     } else {
@@ -100,7 +109,24 @@ impl Learned {
                 ("marvin", None) => {
                     return Err(Error::Invalid("method marvin needs --weights FILE".into()))
                 }
-                (name, _) => weights_for(models_dir, name, objective),
+                (name, _) => {
+                    let path = weights_for(models_dir, name, objective);
+                    if !path.is_file() {
+                        // Say where both places are: the file was not missing from one.
+                        return Err(Error::Invalid(format!(
+                            "method {name} has no weights for objective {}: neither {} nor {} \
+                             exists; evaluate a file of your own with --methods marvin \
+                             --weights FILE",
+                            objective.name(),
+                            models_dir
+                                .join(objective.name())
+                                .join(format!("{name}.safetensors"))
+                                .display(),
+                            path.display()
+                        )));
+                    }
+                    path
+                }
             };
             let (model, meta) = super::load(&path)?;
             check_variant(m, &model, &path)?;

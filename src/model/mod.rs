@@ -30,7 +30,9 @@ pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
 pub use weights::{average, load, load_bytes, save, save_bytes, to_bytes};
 
 use crate::env::graph::EnvGraph;
-use crate::env::{FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES, ROUTE_FEATURES};
+use crate::env::{
+    FLEET_FEATURES, HOME_FEATURES, NODE_FEATURES, PLAN_FEATURES, PLAN_NEXT, ROUTE_FEATURES,
+};
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor, Var, D};
 use rand::{Rng, SeedableRng};
@@ -68,9 +70,14 @@ pub enum Variant {
     Gvin,
 }
 
+/// What a `plan` network's `hint.w` is multiplied by on the logits. Adam moves a parameter by
+/// about the learning rate per step whatever its gradient; at RL's 5e-5 an unscaled weight
+/// would need 10⁵ steps to reach the few units of logit that following a plan takes.
+pub const HINT_SCALE: f64 = 300.0;
+
 /// Which observation the network reads (issue 15).
 ///
-/// Both carry the corrected inputs of the original implementation: the distance to the agent's
+/// All carry the corrected inputs of the original implementation: the distance to the agent's
 /// own segment and the diagonal of A are the shortest cycle through it, and "adjacent" marks
 /// the segments the agent can enter next.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -87,6 +94,13 @@ pub enum Inputs {
     /// The fleet columns plus route structure: "home_distance" (time from the segment back
     /// home) and "next_unmapped" (time from it to the nearest other unmapped segment): 31 → 16.
     Route,
+    /// The route columns plus the re-planning solver's plan for this vehicle, kept beside the
+    /// network ([`crate::policy::PlanHint`]): "plan_next" (1 on the plan's next target) and
+    /// "plan_order" (falling from 1 on that target to 1/m on the plan's last of m): 33 → 16,
+    /// and both added to the logits with two learned weights (`hint.w`).
+    /// A network that follows "plan_next" is the re-planner; what it learns is where to leave
+    /// the plan. Each decision costs the network plus the re-planner's share.
+    Plan,
 }
 
 impl Inputs {
@@ -97,6 +111,7 @@ impl Inputs {
             Inputs::Home => HOME_FEATURES,
             Inputs::Fleet => FLEET_FEATURES,
             Inputs::Route => ROUTE_FEATURES,
+            Inputs::Plan => PLAN_FEATURES,
         }
     }
 
@@ -215,6 +230,13 @@ pub struct Marvin {
     pub(crate) cv: Lin,
     /// The retire head (h -> 1) when `config.retire`.
     pub(crate) ret: Option<Lin>,
+    /// With the `plan` inputs, the weights of "plan_next" and "plan_order" (`hint.w`, times
+    /// [`HINT_SCALE`]), added
+    /// straight to each segment's logit (and "plan_next"'s to the retire logit where the plan
+    /// marks no segment: it sends the agent home): a shortcut around the value iterations, so
+    /// that following the plan is one weight away and the rest of the network learns where to
+    /// leave it.
+    pub(crate) hint: Option<Var>,
     dtype: DType,
     device: Device,
     /// Whether f32 batches use the fused kernel for g (off only to test it against candle).
@@ -399,6 +421,14 @@ impl Marvin {
         } else {
             None
         };
+        // Zero, not drawn: a network starts as the function of the `route` network it is
+        // widened from, and the other parameters are the same with or without it.
+        let hint = if config.inputs == Inputs::Plan {
+            let zero = Tensor::zeros(2, dtype, device).map_err(model_err)?;
+            Some(Var::from_tensor(&zero).map_err(model_err)?)
+        } else {
+            None
+        };
         let l1 = layers.pop();
         let l0 = layers.pop();
         let (Some(l0), Some(l1)) = (l0, l1) else {
@@ -420,6 +450,7 @@ impl Marvin {
             ck,
             cv,
             ret,
+            hint,
             dtype,
             device: device.clone(),
             fused: true,
@@ -471,6 +502,9 @@ impl Marvin {
         if let Some(l) = &self.ret {
             out.push(("ret.w".into(), &l.w));
             out.push(("ret.b".into(), &l.b));
+        }
+        if let Some(w) = &self.hint {
+            out.push(("hint.w".into(), w));
         }
         out
     }
@@ -841,9 +875,25 @@ impl Marvin {
             h = (h + delta)?;
         }
         let mut logits = self.dec.fwd(&h)?.squeeze(D::Minus1)?;
+        if let Some(w) = &self.hint {
+            let plan = x.narrow(2, PLAN_NEXT, 2)?;
+            let shortcut = (plan
+                .broadcast_mul(&w.as_tensor().reshape((1, 1, 2))?)?
+                .sum(D::Minus1)?
+                * HINT_SCALE)?;
+            logits = (logits + shortcut)?;
+        }
         if let Some(ret) = &self.ret {
             let pooled = h.broadcast_mul(&gb.node_mean)?.sum(1)?; // (B, h)
-            logits = Tensor::cat(&[&logits, &ret.fwd(&pooled)?], 1)?;
+            let mut retire = ret.fwd(&pooled)?; // (B, 1)
+            if let Some(w) = &self.hint {
+                // A plan that has no target for the agent sends it home: "plan_next" weighs
+                // on the retire logit then.
+                let none = (x.narrow(2, PLAN_NEXT, 1)?.sum(1)?.neg()? + 1.0)?; // (B, 1)
+                let w0 = (w.as_tensor().narrow(0, 0, 1)? * HINT_SCALE)?;
+                retire = (retire + none.broadcast_mul(&w0)?)?;
+            }
+            logits = Tensor::cat(&[&logits, &retire], 1)?;
         }
         let logits = (logits + choice_bias)?;
         Ok(Forward { enc: h, logits })

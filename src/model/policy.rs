@@ -1,10 +1,10 @@
 //! [`MarvinPolicy`]: the network as a fleet [`Policy`], greedy (argmax) or sampling.
 
 use super::fast::{FastGraph, FastModel};
-use super::{choice_bias, model_err, GraphBatch, GraphInput, Marvin, CHANNELS};
+use super::{choice_bias, model_err, GraphBatch, GraphInput, Inputs, Marvin, CHANNELS};
 use crate::env::Env;
 use crate::error::Result;
-use crate::policy::Policy;
+use crate::policy::{PlanHint, Policy};
 use candle_core::Tensor;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -64,6 +64,8 @@ pub struct MarvinPolicy {
     opts: PolicyOptions,
     rng: ChaCha8Rng,
     ep: Option<Episode>,
+    /// The re-planner's plan, for a network that reads the `plan` inputs.
+    hint: Option<PlanHint>,
 }
 
 impl MarvinPolicy {
@@ -76,12 +78,14 @@ impl MarvinPolicy {
         } else {
             None
         };
+        let hint = (model.config.inputs == Inputs::Plan).then(|| PlanHint::new(opts.seed));
         MarvinPolicy {
             model,
             fast,
             opts,
             rng,
             ep: None,
+            hint,
         }
     }
 
@@ -122,8 +126,11 @@ impl MarvinPolicy {
             unreachable!("reset creates the episode")
         };
         let n = ep.n;
+        env.observe_into(agent, m.config.features(), &mut ep.obs);
+        if let Some(hint) = self.hint.as_mut() {
+            hint.write(env, agent, &mut ep.obs)?;
+        }
         if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
-            env.observe_into(agent, m.config.features(), &mut ep.obs);
             let u = fm.receive(&ep.msgs, agent, n);
             let (logits, enc) = fm.forward(fg, &ep.obs, &u, valid, self.opts.iterations);
             return Ok((logits, fm.message(&enc, n)));
@@ -134,7 +141,6 @@ impl MarvinPolicy {
         let dev = m.device().clone();
         let dt = m.dtype();
         let f = m.config.features();
-        env.observe_into(agent, f, &mut ep.obs);
         let x = Tensor::from_slice(&ep.obs, (1, n, f), &dev)
             .and_then(|t| t.to_dtype(dt))
             .map_err(model_err)?;
@@ -275,6 +281,9 @@ impl Policy for MarvinPolicy {
             pending: None,
             obs: vec![0.0; g.n * self.model.config.features()],
         });
+        if let Some(hint) = self.hint.as_mut() {
+            hint.reset(env)?;
+        }
         Ok(())
     }
 
@@ -288,6 +297,9 @@ impl Policy for MarvinPolicy {
         };
         let n = env.graph().n;
         let pick = pick.filter(|&v| v < n);
+        if let Some(hint) = self.hint.as_mut() {
+            hint.chose(agent, pick);
+        }
         if let Some(ep) = self.ep.as_mut() {
             if pick.is_none() {
                 // A retiring agent makes no pass, so observe() is not called for it; it

@@ -148,6 +148,17 @@ pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
     None
 }
 
+/// Drops the mapped targets at the front of a queue and gives the next one, left in place.
+fn front_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
+    while let Some(&v) = q.front() {
+        if !env.is_mapped(v) {
+            return Some(v);
+        }
+        q.pop_front();
+    }
+    None
+}
+
 /// An agent's first target in a plan just made; an agent the plan gave nothing stops working
 /// (`active` false: the others cover what is left).
 pub(crate) fn first_of_new_plan(
@@ -246,6 +257,35 @@ impl Replan {
             q.clear();
         }
         self.active = (0..env.agents()).map(|a| !env.is_retired(a)).collect();
+    }
+
+    /// The target [`Policy::act`] would give `agent` now, left in its queue (a plan is made
+    /// first where the agent has nothing left, as `act` does): what [`super::PlanHint`] shows a
+    /// network. Asking twice without a move between gives the same answer.
+    pub(crate) fn peek(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        if !self.active[agent] {
+            return Ok(None);
+        }
+        if let Some(v) = front_unmapped(env, &mut self.tours[agent]) {
+            return Ok(Some(v));
+        }
+        self.plan(env)?;
+        let next = front_unmapped(env, &mut self.tours[agent]);
+        if next.is_none() {
+            self.active[agent] = false;
+        }
+        Ok(next)
+    }
+
+    /// The agent's remaining plan, next target first (after [`Self::peek`]; it may still hold
+    /// segments others mapped since).
+    pub(crate) fn queue(&self, agent: usize) -> &VecDeque<usize> {
+        &self.tours[agent]
+    }
+
+    /// The agent took its planned target (the one [`Self::peek`] gave): the plan goes on.
+    pub(crate) fn take(&mut self, agent: usize) {
+        self.tours[agent].pop_front();
     }
 
     fn plan(&mut self, env: &Env<'_>) -> Result<()> {

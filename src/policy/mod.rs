@@ -6,9 +6,11 @@
 //! [`Env::hidden`].
 
 mod baselines;
+mod hint;
 mod rollout;
 
 pub use baselines::{next_unmapped, oracle_instance, Greedy, Oracle, RandomPolicy, Replan};
+pub use hint::PlanHint;
 pub use rollout::{ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};
 
 use crate::env::Env;
@@ -49,7 +51,15 @@ pub const BASELINES: [&str; 6] = [
 ];
 
 /// The learned methods (weights in `models/<name>.safetensors`; `marvin` takes `--weights`).
-pub const LEARNED: [&str; 5] = ["marvin-il", "marvin-rl", "gvin", "gat", "marvin"];
+/// `marvin-plan` is MARVIN reading the re-planner's plan (the `plan` inputs).
+pub const LEARNED: [&str; 6] = [
+    "marvin-il",
+    "marvin-rl",
+    "marvin-plan",
+    "gvin",
+    "gat",
+    "marvin",
+];
 
 /// Whether `name` is a method that needs no trained weights (a baseline, or the rollout
 /// planner with its effort in the name).

@@ -3,11 +3,12 @@
 //! batched forward pass. The environment stays the only place that knows how to drive.
 
 use crate::env::graph::EnvGraph;
+use crate::env::PLAN_FEATURES;
 use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
 use crate::objective::Objective;
-use crate::policy::{next_unmapped, Policy, Replan, Rollout, RolloutOptions};
+use crate::policy::{next_unmapped, PlanHint, Policy, Replan, Rollout, RolloutOptions};
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
 
@@ -96,6 +97,8 @@ struct Remote {
     retire: bool,
     /// Observation columns the network reads.
     features: usize,
+    /// The re-planner's plan, where the network reads the `plan` inputs.
+    hint: Option<PlanHint>,
 }
 
 impl Policy for Remote {
@@ -127,6 +130,9 @@ impl Policy for Remote {
         let n = env.graph().n;
         let mut obs = vec![0.0f32; n * self.features];
         env.observe_into(agent, self.features, &mut obs);
+        if let Some(hint) = self.hint.as_mut() {
+            hint.write(env, agent, &mut obs)?;
+        }
         let valid = choice_flags(env, agent, self.retire);
         let gone = || Error::Model {
             message: "the trainer stopped answering".into(),
@@ -146,9 +152,16 @@ impl Policy for Remote {
             // retire head): either way the plan no longer fits the fleet.
             *stale |= target != Some(a);
         }
-        Ok((a != RETIRE).then_some(a))
+        let choice = (a != RETIRE).then_some(a);
+        if let Some(hint) = self.hint.as_mut() {
+            hint.chose(agent, choice);
+        }
+        Ok(choice)
     }
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        if let Some(hint) = self.hint.as_mut() {
+            hint.reset(env)?;
+        }
         match &mut self.guide {
             Guide::Replan { expert, stale } => {
                 *stale = false;
@@ -202,6 +215,14 @@ pub fn rollout(
                 },
                 retire,
                 features,
+                // Seeded as the teacher's solver where there is one (DAgger's expert then
+                // labels what the hint shows while the network follows it).
+                hint: (features == PLAN_FEATURES).then(|| {
+                    PlanHint::new(match &slot.teacher {
+                        Teacher::Replan { seed } | Teacher::Rollout { seed, .. } => *seed,
+                        Teacher::None | Teacher::Tours(_) => idx as u64,
+                    })
+                }),
             };
             let g = slot.graph;
             let setup = slot.setup.clone();
