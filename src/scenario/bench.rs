@@ -334,7 +334,9 @@ impl Table {
                     best_baseline: best.policy.clone(),
                     difference_h: d,
                     relative: d.mean / best.cost_h.mean,
-                    wins: g.complete == g.seeds && d.mean <= 0.0,
+                    // A tie is not a win: a learned policy that only equals the baseline
+                    // (as `marvin-plan` can) is no reason to choose it.
+                    wins: g.complete == g.seeds && d.mean < 0.0,
                 });
             }
         }
@@ -564,6 +566,61 @@ pub struct Verdict {
     pub difference_h: Stat,
     /// The mean difference over the baseline's mean cost.
     pub relative: f64,
-    /// Every seed of the learned policy completed and the mean difference is not positive.
+    /// Every seed of the learned policy completed and the mean difference is negative.
     pub wins: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A group of three seeds of the krems scenario under SUMO, all complete, with these costs
+    /// (fleet-hours: the numbers of `marvin bench scenarios --scenarios scenarios/krems.toml
+    /// --policies replan,marvin-plan --traffic sumo --seeds 1,2,3`, session 21).
+    fn krems(policy: &str, costs: [f64; 3], complete: usize) -> Group {
+        let zero = Stat::default();
+        Group {
+            scenario: "krems".into(),
+            objective: Objective::FleetHours,
+            segments: 403,
+            policy: policy.into(),
+            traffic: TrafficKind::Sumo,
+            seeds: 3,
+            finished: 3,
+            complete,
+            coverage: zero,
+            fleet_h: Stat::of(&costs),
+            makespan_h: zero,
+            cost_h: Stat::of(&costs),
+            teleports: zero,
+            observed_over_free_flow: zero,
+            real_time_factor: zero,
+            wall_s: zero,
+            policy_s: zero,
+            per_seed_cost_h: costs.to_vec(),
+        }
+    }
+
+    fn wins(learned: Group) -> bool {
+        let replan = krems("replan", [4.602, 4.416, 5.792], 3);
+        let table = Table {
+            cells: Vec::new(),
+            failed: Vec::new(),
+            groups: vec![replan, learned],
+        };
+        let v = table.verdicts();
+        assert_eq!(v.len(), 1);
+        assert_eq!(v[0].best_baseline, "replan");
+        v[0].wins
+    }
+
+    /// `marvin-plan` drove exactly the re-planner's routes on all three seeds: a tie, not a
+    /// win. Cheaper on average wins; cheaper but cut off on one seed does not.
+    #[test]
+    fn a_tie_with_the_best_baseline_is_not_a_win() {
+        assert!(!wins(krems("marvin-plan", [4.602, 4.416, 5.792], 3)));
+        assert!(wins(krems("marvin-plan", [4.5, 4.416, 5.792], 3)));
+        assert!(!wins(krems("marvin-plan", [4.5, 4.416, 5.792], 2)));
+        assert!(!wins(krems("marvin-plan", [4.7, 4.416, 5.792], 3)));
+    }
 }
