@@ -140,12 +140,11 @@ fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
 
 /// Pops the next target of a queue that is not yet mapped.
 pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
-    while let Some(v) = q.pop_front() {
-        if !env.is_mapped(v) {
-            return Some(v);
-        }
+    let next = front_unmapped(env, q);
+    if next.is_some() {
+        q.pop_front();
     }
-    None
+    next
 }
 
 /// Drops the mapped targets at the front of a queue and gives the next one, left in place.

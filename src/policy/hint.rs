@@ -42,35 +42,31 @@ impl PlanHint {
     }
 
     /// Writes `agent`'s plan into the two plan columns of `obs` (n rows of [`PLAN_FEATURES`],
-    /// as [`Env::observe_into`] filled them): "plan_next" 1 on the next planned target, and
-    /// "plan_order" from 1 on it down to 1/m on the last of the m unmapped targets the agent's
-    /// plan still has. Both are zero everywhere where the plan sends the agent home. Returns
-    /// the planned target.
+    /// as [`Env::observe_into`] filled them, which leaves both zero): "plan_next" 1 on the next
+    /// planned target, and "plan_order" from 1 on it down to 1/m on the last of the m unmapped
+    /// targets the agent's plan still has. Both stay zero where the plan sends the agent home.
+    /// Returns the planned target.
     pub fn write(&mut self, env: &Env<'_>, agent: usize, obs: &mut [f32]) -> Result<Option<usize>> {
         if self.stale {
             self.planner.forget(env);
             self.stale = false;
         }
         let next = self.planner.peek(env, agent)?;
-        for row in obs.chunks_exact_mut(PLAN_FEATURES) {
-            row[PLAN_NEXT] = 0.0;
-            row[PLAN_NEXT + 1] = 0.0;
-        }
+        self.shown = Some((agent, next));
         if let Some(first) = next {
-            let planned: Vec<usize> = self
-                .planner
-                .queue(agent)
-                .iter()
-                .copied()
-                .filter(|&v| !env.is_mapped(v))
-                .collect();
-            let m = planned.len() as f32;
-            for (i, &v) in planned.iter().enumerate() {
+            let planned = || {
+                self.planner
+                    .queue(agent)
+                    .iter()
+                    .copied()
+                    .filter(|&v| !env.is_mapped(v))
+            };
+            let m = planned().count() as f32;
+            for (i, v) in planned().enumerate() {
                 obs[v * PLAN_FEATURES + PLAN_NEXT + 1] = 1.0 - i as f32 / m;
             }
             obs[first * PLAN_FEATURES + PLAN_NEXT] = 1.0;
         }
-        self.shown = Some((agent, next));
         Ok(next)
     }
 
