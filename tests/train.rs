@@ -642,6 +642,68 @@ fn a_narrow_network_fine_tunes_into_a_wider_one() {
     assert!(e.to_string().contains("wider than --hidden"), "{e}");
 }
 
+/// A training checkpoint reads as the network it holds (what `marvin eval --weights` and
+/// `--init` do with one), its Adam moments skipped: the same parameters as the run's last
+/// network at that epoch.
+#[test]
+fn a_checkpoint_reads_as_its_network() {
+    let run = tempfile::tempdir().unwrap();
+    train::train(
+        &config(Mode::Rl, run.path().to_path_buf(), 2),
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    let (last, _) = model::load(&run.path().join("last.safetensors")).unwrap();
+    let (ckpt, meta) = model::load(&run.path().join("checkpoint.safetensors")).unwrap();
+    assert_eq!(meta.get("epoch").map(String::as_str), Some("2"));
+    assert_eq!(params(&last), params(&ckpt));
+}
+
+/// Issue 15, training at another K: `--iterations` with `--init` from weights trained at K = 5
+/// trains and saves a network that runs the requested K (the file's parameters unchanged at
+/// learning rate 0), and a K out of range is refused with the bound.
+#[test]
+fn an_init_file_trains_at_the_requested_iterations() {
+    let dir = tempfile::tempdir().unwrap();
+    let (five, init) = saved_net(
+        dir.path(),
+        "k5",
+        model::ModelConfig {
+            seed: 6,
+            ..model::ModelConfig::default()
+        },
+    );
+    assert_eq!(five.config.iterations, 5);
+    let mut cfg = config(Mode::Il, dir.path().join("k10"), 1);
+    cfg.init = Some(init.clone());
+    cfg.lr = 0.0;
+    cfg.model.iterations = 10;
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
+    let (ten, _) = model::load(&dir.path().join("k10/last.safetensors")).unwrap();
+    assert_eq!(ten.config.iterations, 10);
+    // The same function as the file run at K = 10: same decisions on an episode.
+    let (g, setup) = val_episode(4);
+    let drive = |m: &Marvin, k: Option<usize>| {
+        let opts = model::PolicyOptions {
+            iterations: k,
+            ..model::PolicyOptions::default()
+        };
+        let mut p = model::MarvinPolicy::new(m.clone(), opts);
+        let env = marvin::env::Env::new(&g, setup.clone()).unwrap();
+        env.run(&mut p, marvin::env::Execution::Sync)
+            .unwrap()
+            .routes
+    };
+    assert_eq!(drive(&five, Some(10)), drive(&ten, None));
+    let mut huge = config(Mode::Il, dir.path().join("huge"), 1);
+    huge.init = Some(init);
+    huge.model.iterations = 1_000_000;
+    let e = train::train(&huge, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("a K beyond the bound is refused");
+    assert!(e.to_string().contains("from 1 to 100"), "{e}");
+}
+
 /// Issue 15, entropy regularisation: with a dominant entropy weight, RL flattens the policy
 /// (the spread of its logits over the open segments shrinks), and without it, it does not.
 #[test]

@@ -51,7 +51,8 @@ pub struct EvalArgs {
     /// Also write the table as Markdown.
     #[arg(long)]
     markdown: Option<PathBuf>,
-    /// Weights file for the method `marvin` (added to the methods if absent).
+    /// Weights file for the method `marvin` (added to the methods if absent); a training
+    /// checkpoint (a run's checkpoint.safetensors) evaluates as the network it holds.
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Value iterations K of the learned methods (default: as trained).

@@ -47,7 +47,8 @@ pub struct TrainArgs {
     /// Communication module: att, mean, max or none.
     #[arg(long, default_value = "att")]
     comm: Comm,
-    /// Value iterations K.
+    /// Value iterations K (1 to 100); with --init, the network runs this K whatever K the file
+    /// was trained at (the iterations share their weights).
     #[arg(long, default_value_t = 5)]
     iterations: usize,
     /// Give the network a retire action (stay home while the rest of the fleet works); with

@@ -47,6 +47,17 @@ pub const WIDTHS: [usize; 3] = [16, 32, 64];
 /// Most value iterations K a network may run (weights metadata and `--iterations`); the paper
 /// sweeps 1–10.
 pub const MAX_ITERATIONS: usize = 100;
+/// Refuses a K outside 1..=[`MAX_ITERATIONS`]: zero iterations leave the values unset, and a
+/// huge K never finishes a decision.
+pub fn check_iterations(k: usize) -> Result<()> {
+    if (1..=MAX_ITERATIONS).contains(&k) {
+        Ok(())
+    } else {
+        Err(Error::Model {
+            message: format!("iterations must be from 1 to {MAX_ITERATIONS}, not {k}"),
+        })
+    }
+}
 /// Communication channels per node.
 pub const CHANNELS: usize = 16;
 /// Hidden width of the pairwise MLP g.
@@ -369,11 +380,7 @@ impl Marvin {
                 ),
             });
         }
-        if config.iterations == 0 {
-            return Err(Error::Model {
-                message: "iterations must be at least 1".into(),
-            });
-        }
+        check_iterations(config.iterations)?;
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
         let mut mk = |rows: usize, cols: usize, fan_in: usize| -> Result<Var> {
             let bound = 1.0 / (fan_in as f64).sqrt();

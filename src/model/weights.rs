@@ -230,10 +230,18 @@ pub fn load_bytes(
     let (tensors, meta) = from_bytes(path, bytes, dtype, device)?;
     let config = config_from_meta(path, &meta)?;
     let model = Marvin::new(config, dtype, device)?;
-    assign(path, &model, &tensors, "")?;
+    // A training checkpoint holds the network under "param." beside the Adam moments: it
+    // evaluates like the weights file of its epoch.
+    let checkpoint = meta.get("kind").map(String::as_str) == Some(CHECKPOINT_KIND);
+    let prefix = if checkpoint { CHECKPOINT_PARAM } else { "" };
+    assign(path, &model, &tensors, prefix)?;
     let names: std::collections::HashSet<String> =
         model.named_vars().into_iter().map(|(n, _)| n).collect();
-    let mut extra: Vec<&String> = tensors.keys().filter(|k| !names.contains(*k)).collect();
+    let expected = |k: &str| match k.strip_prefix(prefix) {
+        Some(name) if names.contains(name) => true,
+        _ => checkpoint && k.starts_with(CHECKPOINT_ADAM),
+    };
+    let mut extra: Vec<&String> = tensors.keys().filter(|k| !expected(k)).collect();
     extra.sort();
     if let Some(first) = extra.first() {
         return Err(Error::Dataset {
@@ -249,7 +257,15 @@ pub fn load_bytes(
     Ok((model, meta))
 }
 
-/// Reads a weights file (f32, CPU).
+/// The `kind` metadata of a training checkpoint (`train::save_checkpoint`), which holds the
+/// network's tensors under [`CHECKPOINT_PARAM`] and Adam's under [`CHECKPOINT_ADAM`].
+pub const CHECKPOINT_KIND: &str = "marvin-checkpoint-v1";
+/// Prefix of a checkpoint's network tensors.
+pub const CHECKPOINT_PARAM: &str = "param.";
+/// Prefix of a checkpoint's Adam moments (`adam.m.<name>`, `adam.v.<name>`).
+pub const CHECKPOINT_ADAM: &str = "adam.";
+
+/// Reads a weights file, or the network of a training checkpoint (f32, CPU).
 pub fn load(path: &Path) -> Result<(Marvin, HashMap<String, String>)> {
     let bytes = crate::fsutil::read_input(path)?;
     load_bytes(path, &bytes, DType::F32, &Device::Cpu)

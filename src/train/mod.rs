@@ -25,6 +25,7 @@ use crate::env::EpisodeSetup;
 use crate::error::{Error, Result};
 use crate::eval::{self, Setting, TrafficKind};
 use crate::fsutil::write_atomic;
+use crate::model::weights::{CHECKPOINT_ADAM, CHECKPOINT_KIND, CHECKPOINT_PARAM};
 use crate::model::{
     self, choice_bias, log_softmax_last, model_err, softmax_last, GraphInput, Marvin, MarvinPolicy,
     ModelConfig, PolicyOptions, CHANNELS,
@@ -349,9 +350,6 @@ pub fn learning_rate(c: &TrainConfig, epoch: usize) -> f64 {
     c.lr * c.lr_decay.powi(k as i32)
 }
 
-/// Checkpoint metadata keys.
-const CKPT_FORMAT: &str = "marvin-checkpoint-v1";
-
 /// The training state a checkpoint holds.
 #[derive(Debug, Clone)]
 pub struct State {
@@ -367,10 +365,10 @@ pub struct State {
 
 /// Writes a checkpoint atomically.
 pub fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<()> {
-    let mut tensors = model::weights::model_tensors(&st.model, "param.");
+    let mut tensors = model::weights::model_tensors(&st.model, CHECKPOINT_PARAM);
     for (i, (name, _)) in st.model.named_vars().iter().enumerate() {
-        tensors.push((format!("adam.m.{name}"), st.adam.m[i].clone()));
-        tensors.push((format!("adam.v.{name}"), st.adam.v[i].clone()));
+        tensors.push((format!("{CHECKPOINT_ADAM}m.{name}"), st.adam.m[i].clone()));
+        tensors.push((format!("{CHECKPOINT_ADAM}v.{name}"), st.adam.v[i].clone()));
     }
     let cfg_json = serde_json::to_string(cfg).map_err(|e| Error::Model {
         message: e.to_string(),
@@ -378,7 +376,7 @@ pub fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<()>
     let meta = model::weights::base_meta(
         &st.model,
         &[
-            ("kind", CKPT_FORMAT.to_string()),
+            ("kind", CHECKPOINT_KIND.to_string()),
             ("train_config", cfg_json),
             ("epoch", st.epoch.to_string()),
             ("adam_step", st.adam.step.to_string()),
@@ -399,7 +397,7 @@ pub fn load_checkpoint(path: &Path) -> Result<(TrainConfig, State)> {
         path: path.to_path_buf(),
         message: m,
     };
-    if meta.get("kind").map(String::as_str) != Some(CKPT_FORMAT) {
+    if meta.get("kind").map(String::as_str) != Some(CHECKPOINT_KIND) {
         return Err(bad("not a marvin training checkpoint".into()));
     }
     let cfg: TrainConfig = meta
@@ -408,14 +406,14 @@ pub fn load_checkpoint(path: &Path) -> Result<(TrainConfig, State)> {
         .ok_or_else(|| bad("bad train_config".into()))?;
     let config = model::weights::config_from_meta(path, &meta)?;
     let model = Marvin::new(config, DType::F32, &Device::Cpu)?;
-    model::weights::assign(path, &model, &tensors, "param.")?;
+    model::weights::assign(path, &model, &tensors, CHECKPOINT_PARAM)?;
     let mut adam = Adam::new(&model)?;
     for (i, (name, _)) in model.named_vars().iter().enumerate() {
-        for (prefix, slot) in [("adam.m.", &mut adam.m[i]), ("adam.v.", &mut adam.v[i])] {
+        for (moment, slot) in [("m.", &mut adam.m[i]), ("v.", &mut adam.v[i])] {
             *slot = tensors
-                .get(&format!("{prefix}{name}"))
+                .get(&format!("{CHECKPOINT_ADAM}{moment}{name}"))
                 .cloned()
-                .ok_or_else(|| bad(format!("missing {prefix}{name}")))?;
+                .ok_or_else(|| bad(format!("missing {CHECKPOINT_ADAM}{moment}{name}")))?;
         }
     }
     let num = |k: &str| -> Result<u64> {
@@ -1109,7 +1107,7 @@ fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
 /// The `--init` weights, which must be of the requested variant and communication. Given a
 /// retire head they lack, or inputs with columns theirs lack, they are copied into a
 /// network that has them ([`Marvin::copy_shared`]); given a wider node width, they are widened
-/// into the same function ([`Marvin::widened`]).
+/// into the same function ([`Marvin::widened`]). The network runs the requested K.
 fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
     let (m, _) = model::load(p)?;
     if m.config.variant != cfg.model.variant || m.config.comm != cfg.model.comm {
@@ -1150,9 +1148,15 @@ fn init_model(cfg: &TrainConfig, p: &Path) -> Result<Marvin> {
     } else {
         m
     };
-    if m.config.hidden < cfg.model.hidden {
-        return m.widened(cfg.model.hidden, cfg.model.seed);
-    }
+    let mut m = if m.config.hidden < cfg.model.hidden {
+        m.widened(cfg.model.hidden, cfg.model.seed)?
+    } else {
+        m
+    };
+    // K is not a shape (every iteration shares the same weights), so the run trains at
+    // `--iterations` whatever K the file was trained at.
+    model::check_iterations(cfg.model.iterations)?;
+    m.config.iterations = cfg.model.iterations;
     Ok(m)
 }
 
