@@ -45,6 +45,21 @@ fn saved_net(dir: &Path, name: &str, config: model::ModelConfig) -> (Marvin, Pat
     (m, path)
 }
 
+/// The routes `m` drives greedily (at `iterations`, default its own K) on the episode
+/// `val_episode(seed)`.
+fn greedy_routes(m: &Marvin, iterations: Option<usize>, seed: u64) -> Vec<Vec<usize>> {
+    let (g, setup) = val_episode(seed);
+    let opts = model::PolicyOptions {
+        iterations,
+        ..model::PolicyOptions::default()
+    };
+    let mut p = model::MarvinPolicy::new(m.clone(), opts);
+    let env = marvin::env::Env::new(&g, setup).unwrap();
+    env.run(&mut p, marvin::env::Execution::Sync)
+        .unwrap()
+        .routes
+}
+
 /// The first validation graph of the tiny dataset with a drawn episode (2 vehicles).
 fn val_episode(seed: u64) -> (marvin::env::graph::EnvGraph, marvin::env::EpisodeSetup) {
     let ds = marvin::dataset::read(dataset_dir()).unwrap();
@@ -626,14 +641,7 @@ fn a_narrow_network_fine_tunes_into_a_wider_one() {
     let (wide, _) = model::load(&dir.path().join("wide/last.safetensors")).unwrap();
     assert_eq!(wide.config.hidden, 32);
     // Same decisions as the narrow network on an episode of the dataset.
-    let (g, setup) = val_episode(4);
-    let drive = |m: &Marvin| {
-        let mut p = model::MarvinPolicy::new(m.clone(), model::PolicyOptions::default());
-        let env = marvin::env::Env::new(&g, setup.clone()).unwrap();
-        env.run(&mut p, marvin::env::Execution::Sync)
-            .unwrap()
-            .routes
-    };
+    let drive = |m: &Marvin| greedy_routes(m, None, 4);
     assert_eq!(drive(&narrow), drive(&wide));
     let mut back = config(Mode::Il, dir.path().join("narrow-again"), 1);
     back.init = Some(dir.path().join("wide/last.safetensors"));
@@ -683,19 +691,10 @@ fn an_init_file_trains_at_the_requested_iterations() {
     let (ten, _) = model::load(&dir.path().join("k10/last.safetensors")).unwrap();
     assert_eq!(ten.config.iterations, 10);
     // The same function as the file run at K = 10: same decisions on an episode.
-    let (g, setup) = val_episode(4);
-    let drive = |m: &Marvin, k: Option<usize>| {
-        let opts = model::PolicyOptions {
-            iterations: k,
-            ..model::PolicyOptions::default()
-        };
-        let mut p = model::MarvinPolicy::new(m.clone(), opts);
-        let env = marvin::env::Env::new(&g, setup.clone()).unwrap();
-        env.run(&mut p, marvin::env::Execution::Sync)
-            .unwrap()
-            .routes
-    };
-    assert_eq!(drive(&five, Some(10)), drive(&ten, None));
+    assert_eq!(
+        greedy_routes(&five, Some(10), 4),
+        greedy_routes(&ten, None, 4)
+    );
     let mut huge = config(Mode::Il, dir.path().join("huge"), 1);
     huge.init = Some(init);
     huge.model.iterations = 1_000_000;

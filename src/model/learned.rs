@@ -21,12 +21,17 @@ pub fn default_weights(models_dir: &Path, name: &str) -> PathBuf {
     models_dir.join(format!("{name}.safetensors"))
 }
 
-/// The weights file of a learned method for an objective: `models/<objective>/<name>.safetensors`
-/// where that file exists, else [`default_weights`].
-pub fn weights_for(models_dir: &Path, name: &str, objective: Objective) -> PathBuf {
-    let own = models_dir
+/// Where a learned method's weights for one objective go: `models/<objective>/<name>.safetensors`.
+fn objective_weights(models_dir: &Path, name: &str, objective: Objective) -> PathBuf {
+    models_dir
         .join(objective.name())
-        .join(format!("{name}.safetensors"));
+        .join(format!("{name}.safetensors"))
+}
+
+/// The weights file of a learned method for an objective: [`objective_weights`] where that file
+/// exists, else [`default_weights`].
+pub fn weights_for(models_dir: &Path, name: &str, objective: Objective) -> PathBuf {
+    let own = objective_weights(models_dir, name, objective);
     if own.is_file() {
         own
     } else {
@@ -118,10 +123,7 @@ impl Learned {
                              exists; evaluate a file of your own with --methods marvin \
                              --weights FILE",
                             objective.name(),
-                            models_dir
-                                .join(objective.name())
-                                .join(format!("{name}.safetensors"))
-                                .display(),
+                            objective_weights(models_dir, name, objective).display(),
                             path.display()
                         )));
                     }
