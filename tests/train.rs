@@ -317,15 +317,21 @@ fn expert_slots(
         .collect()
 }
 
-/// Rolls `slots` out as a trainee that always does what its expert says (every decision must
-/// have a label): each episode's cost, the decisions and how many of them were retirements.
-fn follow_experts(slots: &[marvin::train::rollout::Slot<'_>]) -> (Vec<f64>, usize, usize) {
+/// Rolls `slots` out as a trainee reading `features` columns that always does what its expert
+/// says (every decision must have a label; `check` sees each request first): each episode's
+/// cost, the decisions and how many of them were retirements.
+fn follow_experts(
+    slots: &[marvin::train::rollout::Slot<'_>],
+    features: usize,
+    check: impl Fn(&marvin::train::rollout::Ask),
+) -> (Vec<f64>, usize, usize) {
     use marvin::train::rollout::{rollout, RETIRE};
     let (mut decisions, mut retired) = (0, 0);
-    let results = rollout(slots, true, marvin::env::HOME_FEATURES, |asks| {
+    let results = rollout(slots, true, features, |asks| {
         Ok(asks
             .iter()
             .map(|a| {
+                check(a);
                 let t = a.target.expect("the expert labels every decision");
                 decisions += 1;
                 retired += usize::from(t == RETIRE);
@@ -354,24 +360,61 @@ fn own_episode(
         .cost_h
 }
 
+/// Each of `costs` is the cost of the re-planning solver's own episode on its slot (episode i
+/// solved with seed 40 + i, as [`replan_slots`] labels it).
+fn same_as_replanning(slots: &[marvin::train::rollout::Slot<'_>], costs: &[f64]) {
+    for (i, (slot, &cost)) in slots.iter().zip(costs).enumerate() {
+        let own = own_episode(slot, &mut marvin::policy::Replan::new(40 + i as u64));
+        assert_eq!(cost, own, "graph {i}");
+    }
+}
+
+/// Fleet-hours episodes on every training graph, labelled by the re-planning solver (episode i
+/// with seed 40 + i).
+fn replan_slots(graphs: &[marvin::env::graph::EnvGraph]) -> Vec<marvin::train::rollout::Slot<'_>> {
+    expert_slots(graphs, |i| marvin::train::rollout::Teacher::Replan {
+        seed: 40 + i as u64,
+    })
+}
+
 #[test]
 fn dagger_expert_followed_drives_the_replanning_solvers_episode() {
     // A trainee that always does what the DAgger expert says drives exactly the re-planning
     // solver's episode: the expert keeps its plan while followed (retirements included).
     use marvin::env::graph::EnvGraph;
-    use marvin::policy::Replan;
-    use marvin::train::rollout::Teacher;
     let ds = marvin::dataset::read(dataset_dir()).unwrap();
     let graphs: Vec<EnvGraph> = ds.train.iter().map(EnvGraph::from_record).collect();
-    let slots = expert_slots(&graphs, |i| Teacher::Replan {
-        seed: 40 + i as u64,
-    });
-    let (costs, _, retired) = follow_experts(&slots);
+    let slots = replan_slots(&graphs);
+    let (costs, _, retired) = follow_experts(&slots, marvin::env::HOME_FEATURES, |_| {});
     assert!(retired > 0, "no retirement was exercised");
-    for (i, (slot, cost)) in slots.iter().zip(costs).enumerate() {
-        let own = own_episode(slot, &mut Replan::new(40 + i as u64));
-        assert_eq!(cost, own, "graph {i}");
-    }
+    same_as_replanning(&slots, &costs);
+}
+
+#[test]
+fn dagger_with_plan_inputs_labels_the_plan_the_network_is_shown() {
+    // With the `plan` inputs the re-planner's labels come from the plan the network reads (one
+    // solver, not two): every label is the segment "plan_next" marks, a retirement where it
+    // marks none, and a trainee that follows them drives the re-planning solver's episode.
+    use marvin::env::graph::EnvGraph;
+    use marvin::env::{PLAN_FEATURES, PLAN_NEXT};
+    use marvin::train::rollout::RETIRE;
+    let ds = marvin::dataset::read(dataset_dir()).unwrap();
+    let graphs: Vec<EnvGraph> = ds.train.iter().map(EnvGraph::from_record).collect();
+    let slots = replan_slots(&graphs);
+    let (costs, decisions, retired) = follow_experts(&slots, PLAN_FEATURES, |a| {
+        let marked: Vec<usize> = (0..a.obs.len() / PLAN_FEATURES)
+            .filter(|&v| a.obs[v * PLAN_FEATURES + PLAN_NEXT] == 1.0)
+            .collect();
+        match a.target {
+            Some(RETIRE) => assert!(marked.is_empty(), "retired past the plan {marked:?}"),
+            t => assert_eq!(t.into_iter().collect::<Vec<_>>(), marked),
+        }
+    });
+    assert!(
+        retired > 0 && decisions > retired,
+        "{decisions} decisions, {retired} retired"
+    );
+    same_as_replanning(&slots, &costs);
 }
 
 #[test]
@@ -392,7 +435,7 @@ fn dagger_rollout_expert_followed_drives_the_rollout_planners_episode() {
         opts: opts.clone(),
         seed: 60 + i as u64,
     });
-    let (costs, decisions, _) = follow_experts(&slots);
+    let (costs, decisions, _) = follow_experts(&slots, marvin::env::HOME_FEATURES, |_| {});
     assert!(decisions > 10, "{decisions} decisions");
     for (i, (slot, cost)) in slots.iter().zip(costs).enumerate() {
         let own = own_episode(

@@ -60,7 +60,7 @@ pub struct Ask {
     pub idx: usize,
     /// Deciding agent.
     pub agent: usize,
-    /// Its observation, n × 10.
+    /// Its observation, n rows of the columns the network reads.
     pub obs: Vec<f32>,
     /// Selectable segments (not yet mapped), then, when the network has a retire head, whether
     /// this agent may retire.
@@ -87,6 +87,10 @@ enum Guide {
         stale: bool,
     },
     Rollout(Box<Rollout>),
+    /// The re-planner's expert where the network reads the `plan` inputs: the plan it is shown
+    /// is the one [`Guide::Replan`] would keep (same seed, same stale rule), so its label is
+    /// that plan's next target, and no second solver runs beside the hint's.
+    Hint,
 }
 
 struct Remote {
@@ -107,6 +111,13 @@ impl Policy for Remote {
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         let retire_label = self.retire && may_retire(env, agent);
+        let n = env.graph().n;
+        let mut obs = vec![0.0f32; n * self.features];
+        env.observe_into(agent, self.features, &mut obs);
+        let shown = match self.hint.as_mut() {
+            Some(hint) => hint.write(env, agent, &mut obs)?,
+            None => None,
+        };
         let target = match &mut self.guide {
             Guide::None => None,
             Guide::Tours(t) => {
@@ -126,13 +137,8 @@ impl Policy for Remote {
                 expert_label(expert.act(env, agent)?, retire_label)
             }
             Guide::Rollout(expert) => expert_label(expert.act(env, agent)?, retire_label),
+            Guide::Hint => expert_label(shown, retire_label),
         };
-        let n = env.graph().n;
-        let mut obs = vec![0.0f32; n * self.features];
-        env.observe_into(agent, self.features, &mut obs);
-        if let Some(hint) = self.hint.as_mut() {
-            hint.write(env, agent, &mut obs)?;
-        }
         let valid = choice_flags(env, agent, self.retire);
         let gone = || Error::Model {
             message: "the trainer stopped answering".into(),
@@ -168,7 +174,7 @@ impl Policy for Remote {
                 expert.reset(env)
             }
             Guide::Rollout(expert) => expert.reset(env),
-            Guide::None | Guide::Tours(_) => Ok(()),
+            Guide::None | Guide::Tours(_) | Guide::Hint => Ok(()),
         }
     }
 }
@@ -205,6 +211,7 @@ pub fn rollout(
                     Teacher::Tours(t) => {
                         Guide::Tours(t.iter().map(|q| q.iter().copied().collect()).collect())
                     }
+                    Teacher::Replan { .. } if features == PLAN_FEATURES => Guide::Hint,
                     &Teacher::Replan { seed } => Guide::Replan {
                         expert: Replan::new(seed),
                         stale: false,
@@ -215,8 +222,9 @@ pub fn rollout(
                 },
                 retire,
                 features,
-                // Seeded as the teacher's solver where there is one (DAgger's expert then
-                // labels what the hint shows while the network follows it).
+                // Seeded as the teacher's solver where there is one: under the re-planner the
+                // hint is the expert ([`Guide::Hint`]), and its plan is the one the re-planning
+                // solver with that seed keeps.
                 hint: (features == PLAN_FEATURES).then(|| {
                     PlanHint::new(match &slot.teacher {
                         Teacher::Replan { seed } | Teacher::Rollout { seed, .. } => *seed,
