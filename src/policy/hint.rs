@@ -5,8 +5,10 @@
 //! would take the rest, and decides itself. While it follows the plan, the plan goes on exactly
 //! as [`Replan`] drives it, so a network that always follows "plan_next" is the re-planner,
 //! decision for decision. Where it goes elsewhere, the plan no longer fits the fleet and is
-//! made afresh from the fleet's state at the next decision (as the DAgger teacher does in
-//! training): re-solving at every decision instead would flip between near-equal tours.
+//! made afresh from the fleet's state at the next decision: re-solving at every decision
+//! instead would flip between near-equal tours. The same plan is DAgger's re-planner expert
+//! (`train::rollout`) for every network: its label is [`PlanHint::next`], and only a `plan`
+//! network is shown it.
 
 use super::baselines::Replan;
 use super::Policy;
@@ -19,7 +21,7 @@ pub struct PlanHint {
     planner: Replan,
     /// The fleet left the plan; plan afresh at the next decision.
     stale: bool,
-    /// The target the last [`PlanHint::write`] showed, and to whom.
+    /// The target the last [`PlanHint::next`] planned, and for whom.
     shown: Option<(usize, Option<usize>)>,
 }
 
@@ -45,14 +47,9 @@ impl PlanHint {
     /// as [`Env::observe_into`] filled them, which leaves both zero): "plan_next" 1 on the next
     /// planned target, and "plan_order" from 1 on it down to 1/m on the last of the m unmapped
     /// targets the agent's plan still has. Both stay zero where the plan sends the agent home.
-    /// Returns the planned target.
+    /// Returns the planned target ([`Self::next`]).
     pub fn write(&mut self, env: &Env<'_>, agent: usize, obs: &mut [f32]) -> Result<Option<usize>> {
-        if self.stale {
-            self.planner.forget(env);
-            self.stale = false;
-        }
-        let next = self.planner.peek(env, agent)?;
-        self.shown = Some((agent, next));
+        let next = self.next(env, agent)?;
         if let Some(first) = next {
             let planned = || {
                 self.planner
@@ -70,7 +67,20 @@ impl PlanHint {
         Ok(next)
     }
 
-    /// What `agent` was sent to after the last [`PlanHint::write`] for it (`None`: it
+    /// The target the plan has for `agent` now (made afresh first where the fleet left the
+    /// last one; `None`: the plan sends it home), as [`Replan`] would send it; [`Self::chose`]
+    /// then says what the agent did.
+    pub fn next(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        if self.stale {
+            self.planner.forget(env);
+            self.stale = false;
+        }
+        let next = self.planner.peek(env, agent)?;
+        self.shown = Some((agent, next));
+        Ok(next)
+    }
+
+    /// What `agent` was sent to after the last [`PlanHint::next`] for it (`None`: it
     /// retired): the plan goes on where that is its planned target, and is made afresh at the
     /// next decision otherwise.
     pub fn chose(&mut self, agent: usize, choice: Option<usize>) {

@@ -8,7 +8,7 @@ use crate::env::{Env, EpisodeResult, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
 use crate::model::{choice_flags, may_retire};
 use crate::objective::Objective;
-use crate::policy::{next_unmapped, PlanHint, Policy, Replan, Rollout, RolloutOptions};
+use crate::policy::{next_unmapped, PlanHint, Policy, Rollout, RolloutOptions};
 use std::collections::VecDeque;
 use std::sync::mpsc::{channel, Receiver, Sender};
 
@@ -33,8 +33,9 @@ pub enum Teacher {
     /// Each agent's oracle tour as target segments; the agents drive them (IL, teacher forcing).
     Tours(Vec<Vec<usize>>),
     /// The re-planning solver run beside the network (DAgger): it labels, the network drives.
-    /// While the network follows it, it keeps its plan, as [`Replan`] does; when the network
-    /// goes elsewhere it plans afresh from there at the next decision. (Re-solving at every
+    /// While the network follows it, it keeps its plan, as [`crate::policy::Replan`] does; when
+    /// the network goes elsewhere it plans afresh from there at the next decision ([`PlanHint`],
+    /// whose plan a `plan` network is also shown). (Re-solving at every
     /// decision instead makes a much worse expert: near-equal tours flip from one decision to
     /// the next, and followed step by step they zigzag.)
     Replan {
@@ -81,16 +82,10 @@ enum Event {
 enum Guide {
     None,
     Tours(Vec<VecDeque<usize>>),
-    Replan {
-        expert: Replan,
-        /// The network left the plan; plan afresh at the next decision.
-        stale: bool,
-    },
+    /// The re-planner: its label is the next target of [`Remote::plan`], which keeps the plan
+    /// while the network follows it (and, for a `plan` network, is what it is shown).
+    Replan,
     Rollout(Box<Rollout>),
-    /// The re-planner's expert where the network reads the `plan` inputs: the plan it is shown
-    /// is the one [`Guide::Replan`] would keep (same seed, same stale rule), so its label is
-    /// that plan's next target, and no second solver runs beside the hint's.
-    Hint,
 }
 
 struct Remote {
@@ -101,8 +96,9 @@ struct Remote {
     retire: bool,
     /// Observation columns the network reads.
     features: usize,
-    /// The re-planner's plan, where the network reads the `plan` inputs.
-    hint: Option<PlanHint>,
+    /// The re-planner's plan, where the teacher is the re-planner or the network reads the
+    /// `plan` inputs (one plan serves both).
+    plan: Option<PlanHint>,
 }
 
 impl Policy for Remote {
@@ -111,33 +107,31 @@ impl Policy for Remote {
     }
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         let retire_label = self.retire && may_retire(env, agent);
+        // Where the teacher's tour is done and the agent has no retire head, it goes home
+        // before anything is observed or planned.
+        let tour = match &mut self.guide {
+            Guide::Tours(t) => match next_unmapped(env, &mut t[agent]) {
+                Some(v) => Some(v),
+                // The teacher retires this agent (its tour is done); a network with a retire
+                // head is taught to do the same.
+                None if retire_label => Some(RETIRE),
+                None => return Ok(None),
+            },
+            Guide::None | Guide::Replan | Guide::Rollout(_) => None,
+        };
         let n = env.graph().n;
         let mut obs = vec![0.0f32; n * self.features];
         env.observe_into(agent, self.features, &mut obs);
-        let shown = match self.hint.as_mut() {
-            Some(hint) => hint.write(env, agent, &mut obs)?,
+        let planned = match self.plan.as_mut() {
+            Some(plan) if self.features == PLAN_FEATURES => plan.write(env, agent, &mut obs)?,
+            Some(plan) => plan.next(env, agent)?,
             None => None,
         };
         let target = match &mut self.guide {
             Guide::None => None,
-            Guide::Tours(t) => {
-                match next_unmapped(env, &mut t[agent]) {
-                    Some(v) => Some(v),
-                    // The teacher retires this agent (its tour is done); a network with a
-                    // retire head is taught to do the same.
-                    None if retire_label => Some(RETIRE),
-                    None => return Ok(None),
-                }
-            }
-            Guide::Replan { expert, stale } => {
-                if *stale {
-                    expert.forget(env);
-                    *stale = false;
-                }
-                expert_label(expert.act(env, agent)?, retire_label)
-            }
+            Guide::Tours(_) => tour,
+            Guide::Replan => expert_label(planned, retire_label),
             Guide::Rollout(expert) => expert_label(expert.act(env, agent)?, retire_label),
-            Guide::Hint => expert_label(shown, retire_label),
         };
         let valid = choice_flags(env, agent, self.retire);
         let gone = || Error::Model {
@@ -153,28 +147,21 @@ impl Policy for Remote {
             }))
             .map_err(|_| gone())?;
         let a = self.rx.recv().map_err(|_| gone())?;
-        if let Guide::Replan { stale, .. } = &mut self.guide {
-            // The network went elsewhere, or drove on where the expert had nothing for it (no
-            // retire head): either way the plan no longer fits the fleet.
-            *stale |= target != Some(a);
-        }
         let choice = (a != RETIRE).then_some(a);
-        if let Some(hint) = self.hint.as_mut() {
-            hint.chose(agent, choice);
+        if let Some(plan) = self.plan.as_mut() {
+            // Where the network went elsewhere, or drove on where the plan had nothing for it
+            // (no retire head), the plan no longer fits the fleet and is made afresh.
+            plan.chose(agent, choice);
         }
         Ok(choice)
     }
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
-        if let Some(hint) = self.hint.as_mut() {
-            hint.reset(env)?;
+        if let Some(plan) = self.plan.as_mut() {
+            plan.reset(env)?;
         }
         match &mut self.guide {
-            Guide::Replan { expert, stale } => {
-                *stale = false;
-                expert.reset(env)
-            }
             Guide::Rollout(expert) => expert.reset(env),
-            Guide::None | Guide::Tours(_) | Guide::Hint => Ok(()),
+            Guide::None | Guide::Tours(_) | Guide::Replan => Ok(()),
         }
     }
 }
@@ -211,11 +198,7 @@ pub fn rollout(
                     Teacher::Tours(t) => {
                         Guide::Tours(t.iter().map(|q| q.iter().copied().collect()).collect())
                     }
-                    Teacher::Replan { .. } if features == PLAN_FEATURES => Guide::Hint,
-                    &Teacher::Replan { seed } => Guide::Replan {
-                        expert: Replan::new(seed),
-                        stale: false,
-                    },
+                    Teacher::Replan { .. } => Guide::Replan,
                     Teacher::Rollout { opts, seed } => {
                         Guide::Rollout(Box::new(Rollout::new("expert", opts.clone(), *seed)))
                     }
@@ -223,14 +206,14 @@ pub fn rollout(
                 retire,
                 features,
                 // Seeded as the teacher's solver where there is one: under the re-planner the
-                // hint is the expert ([`Guide::Hint`]), and its plan is the one the re-planning
-                // solver with that seed keeps.
-                hint: (features == PLAN_FEATURES).then(|| {
-                    PlanHint::new(match &slot.teacher {
-                        Teacher::Replan { seed } | Teacher::Rollout { seed, .. } => *seed,
-                        Teacher::None | Teacher::Tours(_) => idx as u64,
-                    })
-                }),
+                // plan is the expert's, the one the re-planning solver with that seed keeps.
+                plan: (features == PLAN_FEATURES || matches!(slot.teacher, Teacher::Replan { .. }))
+                    .then(|| {
+                        PlanHint::new(match &slot.teacher {
+                            Teacher::Replan { seed } | Teacher::Rollout { seed, .. } => *seed,
+                            Teacher::None | Teacher::Tours(_) => idx as u64,
+                        })
+                    }),
             };
             let g = slot.graph;
             let setup = slot.setup.clone();
