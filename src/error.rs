@@ -96,7 +96,7 @@ pub enum Error {
         message: String,
     },
     /// A scenario file that cannot be used: the key and line say where.
-    #[error("{}:{line}: {message}", path.display())]
+    #[error("{}", at_line(path, *line, message))]
     Scenario {
         /// Scenario file.
         path: PathBuf,
@@ -123,5 +123,13 @@ impl Error {
             path: path.into(),
             source,
         }
+    }
+}
+
+/// `file:line: message`, or `file: message` where the line is not known.
+fn at_line(path: &std::path::Path, line: usize, message: &str) -> String {
+    match line {
+        0 => format!("{}: {message}", path.display()),
+        l => format!("{}:{l}: {message}", path.display()),
     }
 }

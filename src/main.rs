@@ -23,6 +23,10 @@ fn main() {
     unsafe { marvin::sumo::prepare_process_environment() };
     let args = cli::Cli::parse();
     if let Err(e) = cli::run(args) {
+        if let Some(u) = e.downcast_ref::<cli::Unfinished>() {
+            eprintln!("{}", u.message);
+            std::process::exit(u.code);
+        }
         eprintln!("error: {}", one_line(&e));
         std::process::exit(1);
     }

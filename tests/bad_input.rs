@@ -317,3 +317,132 @@ fn sumo_run_without_the_feature_says_how_to_get_it() {
     );
     assert!(dir.path().join("macro/summary.json").is_file());
 }
+
+/// A gzip that inflates into gigabytes of bytes that are not XML is refused from the first
+/// megabytes, in bounded memory: the XML reader streams the inflated bytes and holds no more
+/// than one element. Under a 1 GiB address-space limit, inflating the whole file first fails.
+#[test]
+fn a_gzip_bomb_is_refused_in_bounded_memory() {
+    use std::io::Write as _;
+    use std::os::unix::process::CommandExt as _;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    gz.write_all(&vec![0u8; 64 << 20]).expect("deflate");
+    let member = gz.finish().expect("gzip");
+    // 24 gzip members of 64 MiB: 1.5 GiB once inflated.
+    let bomb = write(dir.path(), "bomb.osm.gz", &member.repeat(24));
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_marvin"));
+    cmd.args(["graph", "info"]).arg(&bomb);
+    // SAFETY: setrlimit is async-signal-safe and touches no parent memory.
+    unsafe {
+        cmd.pre_exec(|| {
+            let lim = libc::rlimit {
+                rlim_cur: 1 << 30,
+                rlim_max: 1 << 30,
+            };
+            if libc::setrlimit(libc::RLIMIT_AS, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let out = cmd.output().expect("marvin runs");
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{e}");
+    assert!(!e.contains("memory allocation"), "{e}");
+    assert!(e.contains("bomb.osm.gz") && e.contains("line 1"), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+}
+
+/// The gzip path still reads a real extract, with XML errors located by line.
+#[test]
+fn gzip_xml_reads_and_locates_errors() {
+    use std::io::Write as _;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let broken =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/broken.osm"))
+            .expect("fixture");
+    let plain = fails(&write(dir.path(), "broken.osm", &broken));
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    gz.write_all(&broken).expect("deflate");
+    let zipped = fails(&write(
+        dir.path(),
+        "broken.osm.gz",
+        &gz.finish().expect("gzip"),
+    ));
+    let at = |e: &str| e[e.find("line").expect("a line")..].to_string();
+    assert_eq!(at(&plain), at(&zipped), "{plain} / {zipped}");
+}
+
+/// A scenario of a single `[region]` line and a fleet, its network given absolutely.
+fn scenario(dir: &Path, region: &str, fleet: usize) -> PathBuf {
+    let text = format!(
+        "name = \"x\"\nnetwork = \"{}\"\nseed = 1\npasses = \"uniform:3\"\n[region]\n{region}\n\
+         [fleet]\nsize = {fleet}\nobjective = \"paper\"\n[traffic]\nmodel = \"macro\"\n\
+         [policy]\nname = \"greedy\"\n",
+        networks().join("bautzen.osm.pbf").display()
+    );
+    write(dir, "x.toml", text.as_bytes())
+}
+
+/// Runs `marvin run` on a scenario expected to be refused before it runs; returns stderr.
+fn run_refused(dir: &Path, sc: &Path, extra: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .arg("run")
+        .arg(sc)
+        .args(["--out", "r"])
+        .args(extra)
+        .current_dir(dir)
+        .output()
+        .expect("marvin runs");
+    let e = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(1), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    assert!(!dir.join("r").exists(), "nothing written: {e}");
+    e
+}
+
+#[test]
+fn a_region_no_fleet_can_drive_is_refused_at_its_key() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A bbox around one segment (44608017_0f, a motorway link): no cycle through it.
+    let sc = scenario(
+        dir.path(),
+        "bbox = [14.4127, 51.18769, 14.41342, 51.18781]",
+        1,
+    );
+    let e = run_refused(dir.path(), &sc, &[]);
+    assert!(
+        e.contains("x.toml:6: region.bbox") && e.contains("1 segment"),
+        "{e}"
+    );
+    let sc = scenario(dir.path(), "segments = 1", 1);
+    let e = run_refused(dir.path(), &sc, &[]);
+    assert!(e.contains("x.toml:6: region.segments"), "{e}");
+    // Outside the extract, and with lon and lat swapped: the error says where the roads are.
+    let sc = scenario(dir.path(), "bbox = [0.0, 0.0, 1.0, 1.0]", 1);
+    let e = run_refused(dir.path(), &sc, &[]);
+    assert!(
+        e.contains("x.toml:6: region.bbox") && e.contains("roads span lon 14.40"),
+        "{e}"
+    );
+    assert!(!e.contains("no drivable roads"), "{e}");
+    let sc = scenario(dir.path(), "bbox = [51.17, 14.40, 51.19, 14.44]", 1);
+    let e = run_refused(dir.path(), &sc, &[]);
+    assert!(e.contains("lon_min, lat_min"), "{e}");
+}
+
+#[test]
+fn scenario_errors_found_late_still_name_their_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = scenario(dir.path(), "", 60);
+    let e = run_refused(dir.path(), &sc, &[]);
+    assert!(
+        e.contains("x.toml:8: fleet.size") && e.contains("47 segments"),
+        "{e}"
+    );
+    let sc = scenario(dir.path(), "", 1);
+    let e = run_refused(dir.path(), &sc, &["--policy", "marvin"]);
+    assert!(e.contains("--policy marvin needs --weights"), "{e}");
+    assert!(!e.contains(":0:"), "{e}");
+}

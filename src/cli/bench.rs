@@ -256,6 +256,8 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
         traffic,
         seeds: a.seeds,
     };
+    let inputs: Vec<&std::path::Path> = grid.scenarios.iter().map(|p| p.as_path()).collect();
+    marvin::fsutil::check_output(&a.out, &marvin::scenario::bench::FOLDER, &inputs)?;
     let cells = grid.cells(&a.out)?;
     let exe = std::env::current_exe().context("finding the marvin binary")?;
     let todo: Vec<usize> = (0..cells.len())

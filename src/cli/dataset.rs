@@ -125,6 +125,11 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
                 val_fraction,
                 seed,
             };
+            marvin::fsutil::check_output(
+                &out,
+                &dataset::format::FOLDER,
+                &[params.networks.as_path()],
+            )?;
             let t = Instant::now();
             let bar = marvin::progress::bar(
                 0,

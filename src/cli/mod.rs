@@ -13,9 +13,27 @@ mod weights;
 
 use clap::{Parser, Subcommand};
 
+/// Exit codes of `marvin`, the same for every command (README.md lists them too).
+pub const EXIT_CODES: &str = "Exit codes: 0 done; 1 error (nothing was run, or the work failed: \
+the message says which); 2 bad command line; 3 a run ended unfinished (status `incomplete` or \
+`mapped`: segments unmapped or vehicles not back at the time limit; its result folder is \
+written); 4 a run aborted part-way (its result folder says `aborted` and holds what was \
+mapped).";
+
+/// A command that finished its work but not its job: a run that ended `incomplete` or
+/// `aborted`. Its result is written; the binary exits with `code` ([`EXIT_CODES`]).
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct Unfinished {
+    /// The process's exit code.
+    pub code: i32,
+    /// What ended unfinished, on one line.
+    pub message: String,
+}
+
 /// Route a fleet of mapping vehicles across real cities (MARVIN, ICML 2020).
 #[derive(Debug, Parser)]
-#[command(name = "marvin", version, about)]
+#[command(name = "marvin", version, about, after_help = EXIT_CODES)]
 pub struct Cli {
     #[command(subcommand)]
     command: Command,

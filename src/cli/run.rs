@@ -81,6 +81,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     let kind = a.traffic.unwrap_or(sc.traffic.model);
     let out = sc.output_dir(a.out.as_deref());
+    // Before any work: a run replaces only a result folder marvin wrote.
+    marvin::fsutil::check_output(
+        &out,
+        &marvin::scenario::result::FOLDER,
+        &[path.as_path(), sc.network_path().as_path()],
+    )?;
     let mut policy = sc.policy()?;
     // The run fills a hidden sibling of `out` that replaces it whole at the end, under a lock:
     // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
@@ -111,10 +117,32 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             sumo::cosim::run(&sc, policy.as_mut(), &opts)
         }
     };
-    // A failed run that still wrote its summary (status `aborted`) replaces the folder too.
-    let aborted = |dir: &std::path::Path| dir.join("summary.json").is_file();
-    let summary = marvin::fsutil::write_folder(&out, run, aborted)
-        .with_context(|| format!("running {}", path.display()))?;
+    // A failed run that still wrote its summary (status `aborted`; the summary is written
+    // last) replaces the folder too: it holds what was mapped. A failure to write is not an
+    // aborted run, and the previous result stays.
+    let kept = std::cell::Cell::new(false);
+    let aborted = |dir: &std::path::Path| {
+        kept.set(dir.join("summary.json").is_file());
+        kept.get()
+    };
+    let summary =
+        match marvin::fsutil::write_folder(&out, &marvin::scenario::result::FOLDER, run, aborted) {
+            Ok(s) => s,
+            Err(e) if kept.get() => {
+                return Err(crate::cli::Unfinished {
+                    code: 4,
+                    message: format!(
+                        "{}: the run aborted: {e}; what was mapped is in {}",
+                        path.display(),
+                        out.display()
+                    ),
+                }
+                .into())
+            }
+            Err(e) => {
+                return Err(anyhow::Error::new(e).context(format!("running {}", path.display())))
+            }
+        };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -131,10 +159,57 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             out.display()
         );
     }
+    if summary.status != "complete" {
+        return Err(crate::cli::Unfinished {
+            code: 3,
+            message: format!(
+                "{}: the run ended unfinished ({}): {}",
+                path.display(),
+                summary.status,
+                summary.statement
+            ),
+        }
+        .into());
+    }
     Ok(())
 }
 
+/// The result folder of each scenario of a several-scenario run, checked before any starts:
+/// two scenarios never share one, and each may be written.
+fn check_many_outputs(a: &RunArgs) -> anyhow::Result<()> {
+    let mut seen: Vec<(PathBuf, &PathBuf)> = Vec::new();
+    for p in &a.scenarios {
+        let sc = Scenario::load(p)?;
+        let out = match &a.out {
+            Some(o) => o.join(out_name(p)),
+            None => sc.output_dir(None),
+        };
+        if let Some((_, first)) = seen.iter().find(|(o, _)| *o == out) {
+            anyhow::bail!(
+                "{} and {} would both write {}; give the scenario files different names (or \
+                 `[output] dir`s), or run them one at a time with their own --out",
+                first.display(),
+                p.display(),
+                out.display()
+            );
+        }
+        marvin::fsutil::check_output(
+            &out,
+            &marvin::scenario::result::FOLDER,
+            &[p.as_path(), sc.network_path().as_path()],
+        )?;
+        seen.push((out, p));
+    }
+    Ok(())
+}
+
+/// The sub-folder of `--out` that one scenario of a several-scenario run writes.
+fn out_name(scenario: &std::path::Path) -> PathBuf {
+    scenario.file_stem().map(PathBuf::from).unwrap_or_default()
+}
+
 fn run_many(a: &RunArgs) -> anyhow::Result<()> {
+    check_many_outputs(a)?;
     let exe = std::env::current_exe().context("finding the marvin binary")?;
     let commands = a
         .scenarios
@@ -143,6 +218,7 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
         .collect();
     // Each child's output is printed whole when it ends, so two never interleave.
     let mut failed = Vec::new();
+    let mut unfinished = Vec::new();
     marvin::process::pool(commands, a.jobs, |i, out| {
         let p = a.scenarios[i].display().to_string();
         match out {
@@ -150,8 +226,10 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
                 use std::io::Write;
                 let _ = std::io::stdout().write_all(&out.stdout);
                 let _ = std::io::stderr().write_all(&out.stderr);
-                if !out.status.success() {
-                    failed.push(p);
+                match out.status.code() {
+                    Some(0) => {}
+                    Some(code @ (3 | 4)) => unfinished.push((code, p)),
+                    _ => failed.push(p),
                 }
             }
             Err(e) => {
@@ -162,6 +240,18 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
     });
     if !failed.is_empty() {
         anyhow::bail!("{} scenario(s) failed: {}", failed.len(), failed.join(", "));
+    }
+    if let Some(&(code, _)) = unfinished.iter().max() {
+        let names: Vec<&str> = unfinished.iter().map(|(_, p)| p.as_str()).collect();
+        return Err(crate::cli::Unfinished {
+            code,
+            message: format!(
+                "{} scenario(s) ended unfinished or aborted: {}",
+                names.len(),
+                names.join(", ")
+            ),
+        }
+        .into());
     }
     Ok(())
 }
@@ -174,8 +264,7 @@ fn child_command(exe: &std::path::Path, a: &RunArgs, scenario: &PathBuf) -> Comm
         cmd.arg("--traffic").arg(t.name());
     }
     if let Some(o) = &a.out {
-        let name = scenario.file_stem().map(PathBuf::from).unwrap_or_default();
-        cmd.arg("--out").arg(o.join(name));
+        cmd.arg("--out").arg(o.join(out_name(scenario)));
     }
     if let Some(s) = a.seed {
         cmd.arg("--seed").arg(s.to_string());
@@ -210,7 +299,8 @@ pub struct CompareArgs {
     a: PathBuf,
     /// Second result folder, e.g. the `--traffic sumo` run of the same scenario.
     b: PathBuf,
-    /// Also write the table as Markdown to this file (and FILE with .json as JSON).
+    /// Also write the table to this file: as JSON when it ends in `.json` (and as Markdown
+    /// beside it, with `.md`), else as Markdown (and as JSON beside it, with `.json`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Print JSON instead of the table.
@@ -223,8 +313,14 @@ pub fn compare(a: CompareArgs) -> anyhow::Result<()> {
     let md = c.markdown();
     let json = serde_json::to_string_pretty(&c)?;
     if let Some(out) = &a.out {
-        marvin::fsutil::write_atomic(out, md.as_bytes())?;
-        marvin::fsutil::write_atomic(&out.with_extension("json"), json.as_bytes())?;
+        // The two files never share a name, whatever extension `out` has.
+        let (md_path, json_path) = if out.extension().is_some_and(|e| e == "json") {
+            (out.with_extension("md"), out.clone())
+        } else {
+            (out.clone(), out.with_extension("json"))
+        };
+        marvin::fsutil::write_atomic(&md_path, md.as_bytes())?;
+        marvin::fsutil::write_atomic(&json_path, json.as_bytes())?;
     }
     if a.json {
         println!("{json}");

@@ -94,6 +94,7 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     } else {
         cwd.join(out)
     };
+    marvin::fsutil::check_output(&out, &sweep::FOLDER, &[a.file.as_path()])?;
     let cells = sw.cells(&cwd);
     let finished = cells
         .iter()

@@ -357,8 +357,22 @@ pub fn identity(dir: &Path) -> Result<String> {
 /// before (an older dataset and its imitation caches) stays untouched until the new folder is
 /// complete; a failed write removes its partial folder.
 pub fn write(dir: &Path, ds: &Dataset) -> Result<Manifest> {
-    crate::fsutil::write_folder(dir, |partial| write_into(partial, ds), |_| false)
+    crate::fsutil::write_folder(dir, &FOLDER, |partial| write_into(partial, ds), |_| false)
 }
+
+/// A dataset folder: the split files, the manifest, and the imitation caches training keeps
+/// beside them.
+pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a dataset",
+    markers: &["manifest.json"],
+    entries: &[
+        "manifest.json",
+        "train.bin",
+        "val.bin",
+        "test.bin",
+        "il-cache-*.bin",
+    ],
+};
 
 /// The files of [`write`], written straight into `dir`.
 fn write_into(dir: &Path, ds: &Dataset) -> Result<Manifest> {

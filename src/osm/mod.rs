@@ -262,10 +262,27 @@ pub fn detect_format(path: &Path, head: &[u8]) -> Result<Format> {
     })
 }
 
-/// Reads an extract in any supported format.
+/// The most bytes an XML extract may hold once inflated: far above any city's extract, and a
+/// bound on how long a gzip bomb keeps the parser busy.
+pub const MAX_XML_BYTES: u64 = 16 << 30;
+
+/// Reads an extract in any supported format. XML, plain or gzip, is streamed from the file
+/// (one element in memory at a time); PBF is read whole, as its decoder needs.
 pub fn read(path: &Path) -> Result<(OsmData, Format)> {
-    let bytes = crate::fsutil::read_input(path)?;
-    read_bytes(path, &bytes)
+    let mut file = std::io::BufReader::new(crate::fsutil::open_input(path)?);
+    let head = std::io::BufRead::fill_buf(&mut file).map_err(|e| Error::io(path, e))?;
+    let format = detect_format(path, &head[..head.len().min(64)])?;
+    let data = match format {
+        Format::Pbf => {
+            let mut bytes = Vec::new();
+            file.read_to_end(&mut bytes)
+                .map_err(|e| Error::io(path, e))?;
+            pbf::read(path, &bytes)?
+        }
+        Format::Xml => xml::read(path, xml::Counted::new(file, MAX_XML_BYTES))?,
+        Format::XmlGz => read_gz(path, file)?,
+    };
+    Ok((data, format))
 }
 
 /// Parses an extract already in memory; `path` only names it in errors.
@@ -273,17 +290,22 @@ pub fn read_bytes(path: &Path, bytes: &[u8]) -> Result<(OsmData, Format)> {
     let format = detect_format(path, &bytes[..bytes.len().min(64)])?;
     let data = match format {
         Format::Pbf => pbf::read(path, bytes)?,
-        Format::Xml => xml::read(path, bytes)?,
-        Format::XmlGz => {
-            let mut raw = Vec::with_capacity(bytes.len() * 8);
-            flate2::read::MultiGzDecoder::new(bytes)
-                .read_to_end(&mut raw)
-                .map_err(|e| Error::NotOsm {
-                    path: path.to_path_buf(),
-                    reason: format!("gzip stream is damaged: {e}"),
-                })?;
-            xml::read(path, &raw[..])?
-        }
+        Format::Xml => xml::read(path, xml::Counted::new(bytes, MAX_XML_BYTES))?,
+        Format::XmlGz => read_gz(path, bytes)?,
     };
     Ok((data, format))
+}
+
+/// Streams gzip-compressed XML through the parser, inflating as it goes and never past
+/// [`MAX_XML_BYTES`]; a damaged stream is reported as such, not as an XML error.
+fn read_gz(path: &Path, input: impl std::io::BufRead) -> Result<OsmData> {
+    let inflated = std::io::BufReader::new(flate2::bufread::MultiGzDecoder::new(input));
+    xml::read(path, xml::Counted::new(inflated, MAX_XML_BYTES)).map_err(|e| match e {
+        // The size bound is the one error of kind `Other` ([`xml::Counted`]).
+        Error::Io { source, .. } if source.kind() != std::io::ErrorKind::Other => Error::NotOsm {
+            path: path.to_path_buf(),
+            reason: format!("gzip stream is damaged: {source}"),
+        },
+        e => e,
+    })
 }

@@ -4,6 +4,7 @@ use super::{keep_relation_tag, keep_way_tag, Coord, Member, MemberKind, OsmData,
 use crate::error::{Error, Result};
 use quick_xml::events::{BytesStart, Event};
 use quick_xml::Reader;
+use std::io::BufRead as _;
 use std::path::Path;
 
 /// The element whose children (`tag`, `nd`, `member`) are being read.
@@ -29,40 +30,156 @@ enum Open {
     },
 }
 
-/// 1-based line and column of a byte offset.
-fn line_col(bytes: &[u8], offset: u64) -> (usize, usize) {
-    let end = (offset as usize).min(bytes.len());
-    let before = &bytes[..end];
-    let line = before.iter().filter(|&&b| b == b'\n').count() + 1;
-    let col = end
-        - before
-            .iter()
-            .rposition(|&b| b == b'\n')
-            .map_or(0, |p| p + 1)
-        + 1;
-    (line, col)
+/// A reader that counts what the XML parser has consumed, so that an error deep in a stream
+/// (a gzip inflating into gigabytes) is still located by line and column without the whole
+/// document in memory, and that bounds memory and time: no more than `limit` bytes in all,
+/// and no more than [`MAX_EVENT`] in one parser event (the parser buffers a whole tag or
+/// text run, so a run of gigabytes without a `<` would otherwise be held whole).
+pub(super) struct Counted<R> {
+    inner: R,
+    limit: u64,
+    consumed: u64,
+    /// Bytes consumed since the parser's last event.
+    in_event: u64,
+    /// Newlines before `consumed`.
+    lines: u64,
+    /// The last consumed bytes, to locate an error a little behind `consumed`.
+    recent: std::collections::VecDeque<u8>,
 }
 
-/// Reads a whole OSM XML document in one streaming pass.
-pub(super) fn read(path: &Path, bytes: &[u8]) -> Result<OsmData> {
-    let mut doc = Document::new(path, bytes);
-    let mut reader = Reader::from_reader(bytes);
+/// How far behind the read position an error is located exactly.
+const RECENT: usize = 1 << 16;
+
+/// The largest tag or text run between two tags that an extract may hold: OSM elements are a
+/// few hundred bytes.
+const MAX_EVENT: u64 = 64 << 20;
+
+impl<R: std::io::BufRead> Counted<R> {
+    pub(super) fn new(inner: R, limit: u64) -> Self {
+        Counted {
+            inner,
+            limit,
+            consumed: 0,
+            in_event: 0,
+            lines: 0,
+            recent: std::collections::VecDeque::with_capacity(RECENT),
+        }
+    }
+
+    /// 1-based line and column of byte `offset`, exact within the last [`RECENT`] bytes read.
+    fn line_col(&self, offset: u64) -> (usize, usize) {
+        let start = self.consumed - self.recent.len() as u64;
+        let at = offset.clamp(start, self.consumed);
+        let behind = (self.consumed - at) as usize;
+        let cut = self.recent.len() - behind;
+        let after = self.recent.range(cut..).filter(|&&b| b == b'\n').count() as u64;
+        let line = self.lines - after + 1;
+        // A line that began before the bytes kept is counted from the oldest one.
+        let col = match self.recent.range(..cut).rposition(|&b| b == b'\n') {
+            Some(p) => cut - p,
+            None => cut + 1,
+        };
+        (line as usize, col)
+    }
+}
+
+impl<R: std::io::BufRead> std::io::Read for Counted<R> {
+    fn read(&mut self, out: &mut [u8]) -> std::io::Result<usize> {
+        let n = {
+            let buf = self.fill_buf()?;
+            let n = buf.len().min(out.len());
+            out[..n].copy_from_slice(&buf[..n]);
+            n
+        };
+        self.consume(n);
+        Ok(n)
+    }
+}
+
+impl<R: std::io::BufRead> std::io::BufRead for Counted<R> {
+    fn fill_buf(&mut self) -> std::io::Result<&[u8]> {
+        if self.in_event > MAX_EVENT {
+            return Err(std::io::Error::other(format!(
+                "more than {} MiB without a complete tag at line {}; not OSM XML",
+                MAX_EVENT >> 20,
+                self.lines + 1
+            )));
+        }
+        if self.consumed >= self.limit {
+            // Whether anything lies beyond the limit decides between a complete document and
+            // one too large to read.
+            if !self.inner.fill_buf()?.is_empty() {
+                return Err(std::io::Error::other(format!(
+                    "the XML is larger than {} GiB; marvin reads extracts up to that size",
+                    self.limit >> 30
+                )));
+            }
+        }
+        self.inner.fill_buf()
+    }
+
+    fn consume(&mut self, amt: usize) {
+        if let Ok(buf) = self.inner.fill_buf() {
+            let taken = &buf[..amt.min(buf.len())];
+            self.lines += taken.iter().filter(|&&b| b == b'\n').count() as u64;
+            let keep = &taken[taken.len().saturating_sub(RECENT)..];
+            let overflow = (self.recent.len() + keep.len()).saturating_sub(RECENT);
+            self.recent.drain(..overflow);
+            self.recent.extend(keep);
+        }
+        self.consumed += amt as u64;
+        self.in_event += amt as u64;
+        self.inner.consume(amt);
+    }
+}
+
+/// Reads a whole OSM XML document in one streaming pass from `input`, never holding more than
+/// one element of it in memory.
+pub(super) fn read<R: std::io::BufRead>(path: &Path, input: Counted<R>) -> Result<OsmData> {
+    let mut doc = Document::new(path);
+    let mut reader = Reader::from_reader(input);
     let mut buf = Vec::with_capacity(1024);
     loop {
         let pos = reader.buffer_position();
-        let event = reader
-            .read_event_into(&mut buf)
-            .map_err(|e| doc.err_at(reader.error_position(), e.to_string()))?;
-        match event {
-            Event::Start(e) => doc.start(&e, pos, false)?,
-            Event::Empty(e) => doc.start(&e, pos, true)?,
-            Event::End(e) => doc.end(e.name().as_ref()),
+        let event = match reader.read_event_into(&mut buf) {
+            Ok(e) => e,
+            // Reading failed, not parsing: a disk error, a damaged gzip stream, the size bound.
+            Err(quick_xml::Error::Io(e)) => {
+                return Err(Error::io(
+                    path,
+                    std::io::Error::new(e.kind(), e.to_string()),
+                ))
+            }
+            Err(e) => {
+                let at = reader.error_position();
+                return Err(doc.err_at(reader.get_ref(), at, e.to_string()));
+            }
+        };
+        let done = match event {
+            Event::Start(e) => doc.start(&e, pos, false),
+            Event::Empty(e) => doc.start(&e, pos, true),
+            Event::End(e) => {
+                doc.end(e.name().as_ref());
+                Ok(())
+            }
             Event::Eof => break,
-            _ => {}
-        }
+            _ => Ok(()),
+        };
+        reader.get_mut().in_event = 0;
+        done.map_err(|m| match m {
+            Located::At(pos, message) => doc.err_at(reader.get_ref(), pos, message),
+            Located::Whole(e) => e,
+        })?;
         buf.clear();
     }
-    doc.into_data()
+    let end = reader.get_ref().consumed;
+    doc.into_data(reader.get_ref(), end)
+}
+
+/// An error of one element: at a byte offset (located by line when reported), or already whole.
+enum Located {
+    At(u64, String),
+    Whole(Error),
 }
 
 /// Whether an element is one of the three OSM objects (its children belong to it).
@@ -74,7 +191,6 @@ fn is_object(name: &str) -> bool {
 /// being read, and how many elements are open (so that a truncated file is noticed).
 struct Document<'a> {
     path: &'a Path,
-    bytes: &'a [u8],
     part: Partial,
     open: Open,
     depth: usize,
@@ -83,10 +199,9 @@ struct Document<'a> {
 
 impl<'a> Document<'a> {
     /// Before the first event: nothing kept, nothing open, no root seen.
-    fn new(path: &'a Path, bytes: &'a [u8]) -> Self {
+    fn new(path: &'a Path) -> Self {
         Document {
             path,
-            bytes,
             part: Partial::default(),
             open: Open::Nothing,
             depth: 0,
@@ -95,8 +210,13 @@ impl<'a> Document<'a> {
     }
 
     /// An XML error at a byte offset, located by line and column for the message.
-    fn err_at(&self, offset: u64, message: String) -> Error {
-        let (line, column) = line_col(self.bytes, offset);
+    fn err_at<R: std::io::BufRead>(
+        &self,
+        input: &Counted<R>,
+        offset: u64,
+        message: String,
+    ) -> Error {
+        let (line, column) = input.line_col(offset);
         Error::Xml {
             path: self.path.to_path_buf(),
             line,
@@ -108,24 +228,29 @@ impl<'a> Document<'a> {
 
     /// A start (or empty) tag at byte `pos`: the root is checked, anything else is read as an
     /// object or as a child of the open one; an empty object is complete at once.
-    fn start(&mut self, e: &BytesStart<'_>, pos: u64, is_empty: bool) -> Result<()> {
+    fn start(
+        &mut self,
+        e: &BytesStart<'_>,
+        pos: u64,
+        is_empty: bool,
+    ) -> std::result::Result<(), Located> {
         if !is_empty {
             self.depth += 1;
         }
         let name = e.name();
         if !self.seen_root {
             if name.as_ref() != "osm" {
-                return Err(Error::NotOsm {
+                return Err(Located::Whole(Error::NotOsm {
                     path: self.path.to_path_buf(),
                     reason: format!("the root element is <{}>, not <osm>", name.as_ref()),
-                });
+                }));
             }
             self.seen_root = true;
             return Ok(());
         }
-        let attrs = Attrs::parse(e).map_err(|m| self.err_at(pos, m))?;
+        let attrs = Attrs::parse(e).map_err(|m| Located::At(pos, m))?;
         self.element(name.as_ref(), &attrs)
-            .map_err(|m| self.err_at(pos, m))?;
+            .map_err(|m| Located::At(pos, m))?;
         if is_empty && is_object(name.as_ref()) {
             self.close_object();
         }
@@ -164,7 +289,7 @@ impl<'a> Document<'a> {
     }
 
     /// The end of the document: it must have had an `<osm>` root and closed every element.
-    fn into_data(self) -> Result<OsmData> {
+    fn into_data<R: std::io::BufRead>(self, input: &Counted<R>, end: u64) -> Result<OsmData> {
         if !self.seen_root {
             return Err(Error::NotOsm {
                 path: self.path.to_path_buf(),
@@ -173,7 +298,8 @@ impl<'a> Document<'a> {
         }
         if self.depth > 0 {
             return Err(self.err_at(
-                self.bytes.len() as u64,
+                input,
+                end,
                 format!(
                     "unexpected end of file with {} element(s) still open (truncated?)",
                     self.depth

@@ -344,6 +344,13 @@ fn json_err(path: &Path, e: serde_json::Error) -> Error {
     }
 }
 
+/// A report folder: the report, one JSON per experiment, its charts and the networks it trained.
+pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a report",
+    markers: &["report.md", "*.json"],
+    entries: &["report.md", "report.html", "*.json", "*.png", "trained"],
+};
+
 /// Runs (or resumes) the report and writes `report.md`, `report.html` and one JSON per
 /// experiment into `cfg.out`.
 pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
@@ -356,6 +363,11 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
             )));
         }
     }
+    crate::fsutil::check_output(
+        &cfg.out,
+        &FOLDER,
+        &[cfg.dataset.as_path(), cfg.models.as_path()],
+    )?;
     std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, e))?;
     let ds = crate::dataset::read(&cfg.dataset)?;
     if ds.split(Split::Test).is_empty() {

@@ -19,6 +19,19 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+/// A `bench scenarios` folder: one run folder per cell under `cells/`, and the tables.
+pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a bench scenarios",
+    markers: &["cells", "results.json"],
+    entries: &[
+        "cells",
+        "results.md",
+        "results.csv",
+        "results.json",
+        "results.png",
+    ],
+};
+
 /// What to run.
 #[derive(Debug, Clone)]
 pub struct Grid {
@@ -528,7 +541,8 @@ impl Table {
         }
     }
 
-    /// Writes `results.md`, `results.csv`, `results.json` and `results.png` into `out`.
+    /// Writes `results.md`, `results.csv`, `results.json` and `results.png` into `out`
+    /// (a [`FOLDER`]).
     pub fn write(&self, out: &Path) -> Result<()> {
         std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
         write_atomic(&out.join("results.md"), self.markdown().as_bytes())?;

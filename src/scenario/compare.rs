@@ -76,7 +76,9 @@ fn read_summary(path: &Path) -> Result<(PathBuf, Value)> {
     } else {
         path.to_path_buf()
     };
-    let text = std::fs::read_to_string(&file).map_err(|e| Error::io(&file, e))?;
+    // Through the reader that refuses FIFOs and devices (a FIFO would block for ever,
+    // /dev/zero would fill memory).
+    let text = crate::fsutil::read_input_text(&file)?;
     let v: Value = serde_json::from_str(&text).map_err(|e| Error::Json {
         path: file.clone(),
         source: e,

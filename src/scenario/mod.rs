@@ -468,6 +468,13 @@ impl Scenario {
     pub fn override_policy(&mut self, name: Option<&str>, weights: Option<&Path>) -> Result<()> {
         if let Some(n) = name {
             crate::policy::check_methods(&[n.to_string()])?;
+            if n == "marvin" && weights.is_none() {
+                return Err(Error::Invalid(
+                    "--policy marvin needs --weights FILE (marvin-il, marvin-rl and marvin-plan \
+                     run with the shipped weights)"
+                        .into(),
+                ));
+            }
             self.policy.name = n.to_string();
             self.policy.weights = None;
         }
@@ -524,11 +531,12 @@ impl Scenario {
         Ok(Some(match (&self.policy.weights, name) {
             (Some(w), _) => self.base.join(w),
             (None, "marvin") => {
-                return Err(Error::Scenario {
-                    path: self.file.clone(),
-                    line: 0,
-                    message: "policy \"marvin\" needs `weights = \"FILE\"` in [policy]".into(),
-                })
+                return Err(self.key_err(
+                    "policy.name",
+                    "policy \"marvin\" needs `weights = \"FILE\"` in [policy] (or run it \
+                     with --weights FILE)"
+                        .into(),
+                ))
             }
             (None, _) => crate::model::learned::weights_for(
                 Path::new(crate::model::learned::MODELS_DIR),
@@ -561,15 +569,14 @@ impl Scenario {
     /// a SUMO and a macro run so that the two are comparable.
     pub fn fleet_draws(&self, region: &Region, g: &EnvGraph) -> Result<(Vec<usize>, Vec<u32>)> {
         if self.fleet.size > g.n {
-            return Err(Error::Scenario {
-                path: self.file.clone(),
-                line: 0,
-                message: format!(
-                    "fleet.size: {} vehicles for a region of {} segments; every vehicle needs \
-                     its own start segment (objective {})",
+            return Err(self.key_err(
+                "fleet.size",
+                format!(
+                    "{} vehicles for a region of {} segments; every vehicle needs its own start \
+                     segment (objective {})",
                     self.fleet.size, g.n, self.fleet.objective
                 ),
-            });
+            ));
         }
         let starts = region.starts(
             &self.fleet.starts,
@@ -591,11 +598,87 @@ impl Scenario {
         }
     }
 
-    /// Imports the network and cuts the scenario's region out of it.
+    /// Imports the network and cuts the scenario's region out of it. A region a fleet cannot
+    /// drive is refused: a bbox that misses the extract (the error says where the extract
+    /// is), or a region of fewer than two segments, which has no cycle through its segments.
     pub fn region(&self) -> Result<Region> {
         let path = self.network_path();
         let g = graph::import(&path, RoadOptions::default())?;
-        Region::from_spec(&g, &self.region, &path)
+        if let Some(b) = self.region.bbox {
+            self.check_bbox_meets(&g, b, &path)?;
+        }
+        let region = Region::from_spec(&g, &self.region, &path)?;
+        if region.len() < 2 {
+            let key = if self.region.bbox.is_some() {
+                "region.bbox"
+            } else {
+                "region.segments"
+            };
+            return Err(self.key_err(
+                key,
+                format!(
+                    "the region's largest strongly connected part is {} segment, which no \
+                     vehicle can drive in a loop; a region needs at least two segments that \
+                     reach each other: widen it",
+                    region.len()
+                ),
+            ));
+        }
+        Ok(region)
+    }
+
+    /// Refuses a bbox that holds no segment of the extract, saying where the extract's roads
+    /// are and whether the bbox reads as lat/lon instead of lon/lat.
+    fn check_bbox_meets(&self, g: &RoadGraph, b: [f64; 4], network: &Path) -> Result<()> {
+        let inside = |b: [f64; 4]| {
+            g.graph.node_weights().any(|s| {
+                s.geometry
+                    .iter()
+                    .all(|p| p[0] >= b[0] && p[0] <= b[2] && p[1] >= b[1] && p[1] <= b[3])
+            })
+        };
+        if inside(b) {
+            return Ok(());
+        }
+        let mut span = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        for p in g.graph.node_weights().flat_map(|s| s.geometry.iter()) {
+            span = [
+                span[0].min(p[0]),
+                span[1].min(p[1]),
+                span[2].max(p[0]),
+                span[3].max(p[1]),
+            ];
+        }
+        let swapped = if inside([b[1], b[0], b[3], b[2]]) {
+            " — read as [lat_min, lon_min, lat_max, lon_max] it would: the order is \
+             [lon_min, lat_min, lon_max, lat_max]"
+        } else {
+            ""
+        };
+        Err(self.key_err(
+            "region.bbox",
+            format!(
+                "{b:?} holds no road segment of {}, whose roads span lon {:.4}..{:.4}, lat \
+                 {:.4}..{:.4}{swapped}",
+                network.display(),
+                span[0],
+                span[2],
+                span[1],
+                span[3]
+            ),
+        ))
+    }
+
+    /// An error at `key`'s line of the scenario file (line 0 where the file cannot be read
+    /// again or does not hold the key).
+    fn key_err(&self, key: &str, message: String) -> Error {
+        let text = crate::fsutil::read_input_text(&self.file).unwrap_or_default();
+        key_error(&text, &self.file, key, message)
     }
 }
 

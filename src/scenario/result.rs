@@ -339,7 +339,7 @@ fn offset_right(pts: &[[f64; 2]], d: f64) -> Vec<[f64; 2]> {
         .collect()
 }
 
-/// Writes the summary JSON alone (also used mid-run).
+/// Writes the summary JSON alone.
 pub fn write_summary(dir: &Path, s: &Summary) -> Result<()> {
     let path = dir.join("summary.json");
     let json = serde_json::to_vec_pretty(s).map_err(|e| Error::Json {
@@ -349,7 +349,26 @@ pub fn write_summary(dir: &Path, s: &Summary) -> Result<()> {
     write_atomic(&path, &json)
 }
 
-/// Writes every file of the result folder.
+/// A run's result folder: what [`write_all`] and the SUMO co-simulation write there.
+pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a run result",
+    markers: &["summary.json"],
+    entries: &[
+        "summary.json",
+        "routes.csv",
+        "coverage.csv",
+        "coverage.png",
+        "map.png",
+        "tripinfo.xml",
+        "sumo-summary.xml",
+        "sumo-errors.log",
+        "sumo",
+    ],
+};
+
+/// Writes every file of the result folder, the summary last: a folder with a summary holds
+/// every other file too, so a write that fails part-way (a full disk) leaves no summary and
+/// the previous result stands.
 pub fn write_all(
     dir: &Path,
     s: &Summary,
@@ -358,7 +377,6 @@ pub fn write_all(
     env: &Env<'_>,
     scenario: &Scenario,
 ) -> Result<()> {
-    write_summary(dir, s)?;
     write_coverage(dir, coverage)?;
     let mut csv = String::from("agent,order,time_s,segment\n");
     for a in &s.agents {
@@ -383,7 +401,8 @@ pub fn write_all(
         s.makespan_h,
         s.teleports
     );
-    map::render(&spec, &dir.join("map.png"), ImageFormat::Png)
+    map::render(&spec, &dir.join("map.png"), ImageFormat::Png)?;
+    write_summary(dir, s)
 }
 
 #[cfg(test)]

@@ -112,8 +112,30 @@ pub fn venv_ready(venv: &Path) -> bool {
     Install::locate(venv).is_ok()
 }
 
+/// A Python venv that `marvin sumo setup` creates or installs into: what `python -m venv` and
+/// pip put at its top level, and the requirements file marvin writes there.
+pub const VENV_FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a Python venv",
+    markers: &["pyvenv.cfg"],
+    entries: &[
+        "pyvenv.cfg",
+        "bin",
+        "include",
+        "lib",
+        "lib64",
+        "share",
+        "etc",
+        ".gitignore",
+        "marvin-requirements.txt",
+    ],
+};
+
 /// Creates the venv with the pinned packages, streaming pip's progress to the terminal.
+/// Refuses, before installing anything, a folder that is neither absent, empty nor a venv.
 pub fn setup(venv: &Path, python: &str) -> Result<()> {
+    // A venv is installed into, never replaced, so a link to one is as good as the venv.
+    let real = std::fs::canonicalize(venv).unwrap_or_else(|_| venv.to_path_buf());
+    crate::fsutil::check_output(&real, &VENV_FOLDER, &[])?;
     let req = venv.join("marvin-requirements.txt");
     let run = |cmd: &mut Command, what: &str| -> Result<()> {
         let status = cmd

@@ -327,6 +327,20 @@ impl SweepFile {
 /// Largest grid a sweep file may ask for.
 pub const MAX_CELLS: usize = 100_000;
 
+/// A sweep's folder: one folder per cell under `cells/`, the tables, and the Ray driver's plan.
+pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a sweep",
+    markers: &["cells", "results.json"],
+    entries: &[
+        "cells",
+        "plan.json",
+        "results.md",
+        "results.csv",
+        "results.json",
+        "results.png",
+    ],
+};
+
 /// The stable id of a cell: FNV-1a of its kind and options, as 16 hex digits.
 pub fn cell_id(kind: Kind, options: &BTreeMap<String, String>) -> String {
     let mut key = kind.name().to_string();

@@ -220,6 +220,22 @@ pub const RUN_FILES: [&str; 7] = [
     "train.json",
 ];
 
+/// A training run's folder: [`RUN_FILES`] and the validated networks.
+pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
+    what: "a training run",
+    markers: &["train.json", "checkpoint.safetensors"],
+    entries: &[
+        "checkpoint.safetensors",
+        "best.safetensors",
+        "last.safetensors",
+        "metrics.csv",
+        "loss.png",
+        "validation.png",
+        "train.json",
+        VALIDATED_DIR,
+    ],
+};
+
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
@@ -1052,6 +1068,10 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
         dataset_id: Some(dataset::identity(&cfg.dataset)?),
         ..cfg.clone()
     };
+    // Only a run folder marvin wrote, and one writer for the whole run: two trainings into
+    // one --out would mix their files.
+    crate::fsutil::check_output(&cfg.out, &FOLDER, &[cfg.dataset.as_path()])?;
+    let _lock = crate::fsutil::FolderLock::take(&cfg.out)?;
     let resume = prepare_run_folder(cfg, launch)?;
     let mut st = initial_state(cfg, resume)?;
     write_train_json(cfg)?;
