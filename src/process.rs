@@ -3,8 +3,20 @@
 //! libsumo holds one simulation per process, so parallel SUMO runs need processes, not threads;
 //! and a process that dies takes only its own work with it.
 
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, ExitStatus, Output, Stdio};
 use std::sync::mpsc;
+
+/// `marvin run`'s exit code for a run that ended unfinished (status `incomplete` or `mapped`):
+/// its result folder is written and is a result like any other.
+pub const EXIT_UNFINISHED: i32 = 3;
+
+/// `marvin run`'s exit code for a run that aborted part-way (status `aborted`).
+pub const EXIT_ABORTED: i32 = 4;
+
+/// Whether a `marvin run` child wrote a finished result: it exited 0 or [`EXIT_UNFINISHED`].
+pub fn run_wrote_result(status: ExitStatus) -> bool {
+    matches!(status.code(), Some(0) | Some(EXIT_UNFINISHED))
+}
 
 /// Runs every command, at most `jobs` at once, and calls `done(index, output)` in the calling
 /// thread as each one ends (in the order they end). Each child's stdout and stderr are

@@ -393,15 +393,21 @@ fn a_fleet_larger_than_its_region_is_refused() {
     }
 }
 
-/// Issue 17, finding 8: the macroscopic run ignored `max_time_s` and reported full coverage
-/// where SUMO stopped at 4%. It stops the fleet at the limit now and says so.
+/// The macroscopic run keeps `max_time_s` as SUMO does (it once reported full coverage where
+/// SUMO stopped at 4%): it stops the fleet at the limit, says so, and exits with the code of an
+/// unfinished run.
 #[test]
 fn the_macro_run_keeps_the_time_limit() {
     let dir = tempfile::tempdir().expect("tempdir");
     let sc = small_scenario(dir.path(), "max_time_s = 120");
     let out = dir.path().join("out");
     let o = run_macro(&sc, &out);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(marvin::process::EXIT_UNFINISHED),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let s = summary(&out);
     assert_eq!(s["status"], "incomplete", "{}", s["statement"]);
     let coverage = s["coverage"].as_f64().expect("coverage");

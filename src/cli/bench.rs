@@ -292,7 +292,8 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
             cell.scenario, cell.policy, cell.traffic
         ));
         let why = match out {
-            Ok(o) if o.status.success() => None,
+            // An unfinished run (time limit) is a result of the grid, not a failure.
+            Ok(o) if marvin::process::run_wrote_result(o.status) => None,
             Ok(o) => Some(format!(
                 "{}: {}",
                 o.status,

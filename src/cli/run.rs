@@ -130,7 +130,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             Ok(s) => s,
             Err(e) if kept.get() => {
                 return Err(crate::cli::Unfinished {
-                    code: 4,
+                    code: marvin::process::EXIT_ABORTED,
                     message: format!(
                         "{}: the run aborted: {e}; what was mapped is in {}",
                         path.display(),
@@ -161,7 +161,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     if summary.status != "complete" {
         return Err(crate::cli::Unfinished {
-            code: 3,
+            code: marvin::process::EXIT_UNFINISHED,
             message: format!(
                 "{}: the run ended unfinished ({}): {}",
                 path.display(),
@@ -228,7 +228,9 @@ fn run_many(a: &RunArgs) -> anyhow::Result<()> {
                 let _ = std::io::stderr().write_all(&out.stderr);
                 match out.status.code() {
                     Some(0) => {}
-                    Some(code @ (3 | 4)) => unfinished.push((code, p)),
+                    Some(
+                        code @ (marvin::process::EXIT_UNFINISHED | marvin::process::EXIT_ABORTED),
+                    ) => unfinished.push((code, p)),
                     _ => failed.push(p),
                 }
             }
