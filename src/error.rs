@@ -125,3 +125,13 @@ impl Error {
         }
     }
 }
+
+/// The message a panic carried (a `&str` or `String` payload, as `panic!` and the standard
+/// library's checks give), for an error that reports the panic instead of crashing.
+pub(crate) fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown".into())
+}

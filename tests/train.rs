@@ -190,13 +190,10 @@ fn retire_head_fine_tunes_from_weights_without_it() {
         let w = model::weights::named(m, "ret.w").expect("a retire head");
         w.flatten_all().unwrap().to_vec1::<f32>().unwrap()
     };
-    // One epoch at learning rate 0 writes the initial network.
     let mut cfg = config(Mode::Il, dir.path().join("zero"), 1);
     cfg.init = Some(init.clone());
     cfg.model.retire = true;
-    cfg.lr = 0.0;
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
-    let (start, _) = model::load(&dir.path().join("zero/last.safetensors")).unwrap();
+    let start = train::initial_network(&cfg).expect("the network a run starts from");
     assert!(start.has_retire());
     let shared = |m: &Marvin| -> Vec<f32> {
         m.named_vars()
@@ -253,10 +250,9 @@ fn paper_input_weights_fine_tune_into_a_home_network() {
     );
     let mut cfg = config(Mode::Il, dir.path().join("home"), 1);
     cfg.init = Some(init.clone());
-    cfg.lr = 0.0;
     assert_eq!(cfg.model.inputs, model::Inputs::Home);
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
-    let (start, _) = model::load(&dir.path().join("home/last.safetensors")).unwrap();
+    let start = train::initial_network(&cfg).expect("the network a run starts from");
+    model::save(&start, &dir.path().join("home.safetensors"), &[]).unwrap();
     assert_eq!(start.config.inputs, model::Inputs::Home);
     let enc = |m: &Marvin| {
         let w = model::weights::named(m, "enc.w").expect("encoder");
@@ -277,7 +273,7 @@ fn paper_input_weights_fine_tune_into_a_home_network() {
     };
     assert_eq!(rest(&start), rest(&paper));
     let mut back = config(Mode::Il, dir.path().join("paper-again"), 1);
-    back.init = Some(dir.path().join("home/last.safetensors"));
+    back.init = Some(dir.path().join("home.safetensors"));
     back.model.inputs = model::Inputs::Paper;
     let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
         .expect_err("a home network cannot lose its column");
@@ -678,16 +674,15 @@ fn a_narrow_network_fine_tunes_into_a_wider_one() {
     );
     let mut cfg = config(Mode::Il, dir.path().join("wide"), 1);
     cfg.init = Some(init.clone());
-    cfg.lr = 0.0;
     cfg.model.hidden = 32;
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
-    let (wide, _) = model::load(&dir.path().join("wide/last.safetensors")).unwrap();
+    let wide = train::initial_network(&cfg).expect("the network a run starts from");
+    model::save(&wide, &dir.path().join("wide.safetensors"), &[]).unwrap();
     assert_eq!(wide.config.hidden, 32);
     // Same decisions as the narrow network on an episode of the dataset.
     let drive = |m: &Marvin| greedy_routes(m, None, 4);
     assert_eq!(drive(&narrow), drive(&wide));
     let mut back = config(Mode::Il, dir.path().join("narrow-again"), 1);
-    back.init = Some(dir.path().join("wide/last.safetensors"));
+    back.init = Some(dir.path().join("wide.safetensors"));
     let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
         .expect_err("a wide network cannot be narrowed");
     assert!(e.to_string().contains("wider than --hidden"), "{e}");
@@ -712,8 +707,8 @@ fn a_checkpoint_reads_as_its_network() {
 }
 
 /// Issue 15, training at another K: `--iterations` with `--init` from weights trained at K = 5
-/// trains and saves a network that runs the requested K (the file's parameters unchanged at
-/// learning rate 0), and a K out of range is refused with the bound.
+/// starts from the file's function run at the requested K, trains and saves a network that
+/// runs that K, and a K out of range is refused with the bound.
 #[test]
 fn an_init_file_trains_at_the_requested_iterations() {
     let dir = tempfile::tempdir().unwrap();
@@ -728,11 +723,12 @@ fn an_init_file_trains_at_the_requested_iterations() {
     assert_eq!(five.config.iterations, 5);
     let mut cfg = config(Mode::Il, dir.path().join("k10"), 1);
     cfg.init = Some(init.clone());
-    cfg.lr = 0.0;
     cfg.model.iterations = 10;
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
-    let (ten, _) = model::load(&dir.path().join("k10/last.safetensors")).unwrap();
+    let ten = train::initial_network(&cfg).expect("the network a run starts from");
     assert_eq!(ten.config.iterations, 10);
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
+    let (trained, _) = model::load(&dir.path().join("k10/last.safetensors")).unwrap();
+    assert_eq!(trained.config.iterations, 10);
     // The same function as the file run at K = 10: same decisions on an episode.
     assert_eq!(
         greedy_routes(&five, Some(10), 4),

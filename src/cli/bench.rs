@@ -244,6 +244,7 @@ pub struct ScenariosArgs {
 
 /// `marvin bench scenarios`.
 fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
+    super::check_jobs(a.jobs)?;
     use marvin::scenario::bench::{table, Grid};
     use marvin::scenario::TrafficKind;
     let traffic = match a.traffic.as_str() {

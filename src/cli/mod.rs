@@ -55,6 +55,14 @@ enum Command {
     SweepCell(sweep::SweepCellArgs),
 }
 
+/// Refuses `--jobs 0`: no work would ever start.
+fn check_jobs(jobs: usize) -> anyhow::Result<()> {
+    if jobs == 0 {
+        anyhow::bail!("--jobs must be at least 1");
+    }
+    Ok(())
+}
+
 /// Runs one parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {

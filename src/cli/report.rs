@@ -50,9 +50,7 @@ pub struct ReportArgs {
 
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
     if let Some(j) = a.jobs {
-        if j == 0 {
-            anyhow::bail!("--jobs must be at least 1");
-        }
+        super::check_jobs(j)?;
         rayon::ThreadPoolBuilder::new()
             .num_threads(j)
             .build_global()

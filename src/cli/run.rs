@@ -62,6 +62,7 @@ pub struct RunArgs {
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
+    super::check_jobs(a.jobs)?;
     if a.scenarios.len() > 1 {
         return run_many(&a);
     }

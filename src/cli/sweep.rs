@@ -78,6 +78,7 @@ pub fn cell(a: SweepCellArgs) -> anyhow::Result<()> {
 }
 
 pub fn run(a: SweepArgs) -> anyhow::Result<()> {
+    super::check_jobs(a.jobs)?;
     let sw = SweepFile::load(&a.file)?;
     let name = a
         .file

@@ -78,16 +78,16 @@ pub struct TrainArgs {
     /// --out is an error).
     #[arg(long)]
     overwrite: bool,
-    /// Initial learning rate (Adam).
+    /// Initial learning rate (Adam), above 0.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
-    /// Epochs between ×--lr-decay decays of the learning rate.
+    /// Epochs between ×--lr-decay decays of the learning rate (at least 1).
     #[arg(long, default_value_t = 2000)]
     lr_decay_every: usize,
-    /// Learning-rate decay factor.
+    /// Learning-rate decay factor, above 0 and at most 1 (1 = no decay).
     #[arg(long, default_value_t = 0.1)]
     lr_decay: f64,
-    /// Gradient-norm clip (0 = none).
+    /// Gradient-norm clip, at least 0 (0 = none).
     #[arg(long, default_value_t = 1.0)]
     clip: f64,
     /// RL: advantage against the batch mean (SPEC §6), against the network's own greedy
@@ -98,7 +98,7 @@ pub struct TrainArgs {
     /// RL: weight of the policy's entropy in the loss (an exploration bonus; 0 = none).
     #[arg(long, default_value_t = 0.0)]
     entropy: f64,
-    /// Epochs between validations.
+    /// Epochs between validations (at least 1).
     #[arg(long, default_value_t = 100)]
     val_every: usize,
     /// Validation episodes (0 = no validation).
@@ -113,7 +113,7 @@ pub struct TrainArgs {
     /// normalised within each; with --baseline samples a multiple of 5).
     #[arg(long)]
     micro_batch: Option<usize>,
-    /// Epochs between checkpoints.
+    /// Epochs between checkpoints (at least 1).
     #[arg(long, default_value_t = 50)]
     checkpoint_every: usize,
     /// Use only the first N training graphs (IL solves only these with the oracle).
@@ -136,11 +136,6 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        a.entropy.is_finite() && a.entropy >= 0.0,
-        "--entropy {}: must be a finite number of at least 0",
-        a.entropy
-    );
     let cfg = TrainConfig {
         dataset_id: None,
         objective: a.objective,
@@ -180,7 +175,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         micro_batch: a.micro_batch,
         expert: a.expert,
     };
-    cfg.passes.parse::<marvin::env::passes::PassDist>()?;
+    // Checked before the progress bar shows: a bad setting is one line, not a bar and a line.
+    cfg.validate()?;
     let bar = marvin::progress::bar(
         cfg.epochs as u64,
         "{bar:30} {pos}/{len} epochs {elapsed} (eta {eta}) {msg}",
@@ -208,7 +204,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
 
 #[derive(Debug, Args)]
 pub struct BenchModelArgs {
-    /// Graph sizes for the inference timing.
+    /// Graph sizes for the inference timing, each from 2 to 10000 segments.
     #[arg(long, value_delimiter = ',', default_value = "25,100,1000")]
     sizes: Vec<usize>,
     /// Weights to time (default: a fresh network; the speed does not depend on the values).
@@ -223,10 +219,10 @@ pub struct BenchModelArgs {
     /// Training batches timed (batch of --batch graphs of --train-size segments, 2 agents).
     #[arg(long, default_value_t = 3)]
     train_batches: usize,
-    /// Graphs per training batch.
+    /// Graphs per training batch, from 1 to 1000.
     #[arg(long, default_value_t = 50)]
     batch: usize,
-    /// Segments per training graph.
+    /// Segments per training graph, from 2 to 1000.
     #[arg(long, default_value_t = 20)]
     train_size: usize,
     /// Time training with this many episodes rolled out and back-propagated at a time (as
@@ -239,6 +235,17 @@ pub struct BenchModelArgs {
 }
 
 pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
+    let opts = bench::BenchOptions {
+        sizes: a.sizes,
+        decisions: a.decisions,
+        candle: a.candle,
+        train_batches: a.train_batches,
+        batch: a.batch,
+        train_size: a.train_size,
+        micro_batch: a.micro_batch,
+    };
+    // Before the network is read or built: a bad size is one line, at once.
+    opts.validate()?;
     let model = match &a.weights {
         Some(p) => marvin::model::load(p)?.0,
         None => marvin::model::Marvin::new(
@@ -255,15 +262,6 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
         model.parameter_count(),
         model.parameter_count() as f64 * 4e-6
     );
-    let opts = bench::BenchOptions {
-        sizes: a.sizes,
-        decisions: a.decisions,
-        candle: a.candle,
-        train_batches: a.train_batches,
-        batch: a.batch,
-        train_size: a.train_size,
-        micro_batch: a.micro_batch,
-    };
     let bar = ProgressBar::new_spinner();
     let r = bench::bench(&model, &opts, &bar)?;
     println!("| n | path | ms / decision | reset ms | peak memory so far (MB) |");

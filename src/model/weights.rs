@@ -227,12 +227,15 @@ pub fn load_bytes(
     dtype: DType,
     device: &Device,
 ) -> Result<(Marvin, HashMap<String, String>)> {
-    let (tensors, meta) = from_bytes(path, bytes, dtype, device)?;
+    let (tensors, mut meta) = from_bytes(path, bytes, dtype, device)?;
     let config = config_from_meta(path, &meta)?;
     let model = Marvin::new(config, dtype, device)?;
     // A training checkpoint holds the network under "param." beside the Adam moments: it
     // evaluates like the weights file of its epoch.
     let checkpoint = meta.get("kind").map(String::as_str) == Some(CHECKPOINT_KIND);
+    if checkpoint {
+        checkpoint_provenance(&mut meta);
+    }
     let prefix = if checkpoint { CHECKPOINT_PARAM } else { "" };
     assign(path, &model, &tensors, prefix)?;
     let names: std::collections::HashSet<String> =
@@ -255,6 +258,33 @@ pub fn load_bytes(
         });
     }
     Ok((model, meta))
+}
+
+/// Provenance keys a checkpoint lacks (those written before checkpoints carried them), read
+/// from its own `train_config`, so that it is not taken for a network of another objective or
+/// mode. A configuration without an objective is of a run from before objectives existed,
+/// which trained for `fleet-hours`.
+fn checkpoint_provenance(meta: &mut HashMap<String, String>) {
+    let Some(cfg) = meta
+        .get("train_config")
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
+    else {
+        return;
+    };
+    for key in ["mode", super::learned::OBJECTIVE_KEY, "seed", "batch", "agents"] {
+        if meta.contains_key(key) {
+            continue;
+        }
+        let value = match cfg.get(key) {
+            Some(serde_json::Value::String(s)) => s.clone(),
+            Some(v) => v.to_string(),
+            None if key == super::learned::OBJECTIVE_KEY => {
+                crate::objective::Objective::FleetHours.name().to_string()
+            }
+            None => continue,
+        };
+        meta.insert(key.to_string(), value);
+    }
 }
 
 /// The `kind` metadata of a training checkpoint (`train::save_checkpoint`), which holds the

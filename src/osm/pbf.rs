@@ -36,14 +36,7 @@ fn guarded<T>(f: impl FnOnce() -> T) -> std::result::Result<T, String> {
     DECODING.with(|d| d.set(true));
     let out = catch_unwind(AssertUnwindSafe(f));
     DECODING.with(|d| d.set(false));
-    out.map_err(|p| {
-        let what = p
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| p.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "unknown".into());
-        format!("malformed block ({what})")
-    })
+    out.map_err(|p| format!("malformed block ({})", crate::error::panic_text(p.as_ref())))
 }
 
 /// Where the block starting at `offset` ends (so the next one starts): a 4-byte big-endian

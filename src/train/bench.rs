@@ -6,7 +6,7 @@ use super::rollout::{Slot, Teacher};
 use super::{adam::Adam, train_step, Mode, State, TrainConfig};
 use crate::env::graph::{synthetic, EnvGraph};
 use crate::env::{Env, EpisodeSetup};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::{GraphInput, Marvin, MarvinPolicy, PolicyOptions};
 use crate::objective::Objective;
 use crate::policy::Policy;
@@ -33,6 +33,44 @@ pub struct BenchOptions {
     pub train_size: usize,
     /// Episodes rolled out and back-propagated at a time ([`TrainConfig::micro_batch`]).
     pub micro_batch: Option<usize>,
+}
+
+/// Largest graph of the inference timing: the all-pairs matrices grow with n² (0.7 GB of
+/// peak memory at the 5,000-segment target, about 3 GB here).
+pub const MAX_SIZE: usize = 10_000;
+/// Largest graph of the training timing: a training episode holds its rollout's whole graph of
+/// n × n tensors for back-propagation.
+pub const MAX_TRAIN_SIZE: usize = 1_000;
+/// Most graphs in a timed training batch.
+pub const MAX_BATCH: usize = 1_000;
+
+impl BenchOptions {
+    /// Refuses what cannot be timed, or not in any sensible memory, naming the option and its
+    /// range.
+    pub fn validate(&self) -> Result<()> {
+        if let Some(&n) = self.sizes.iter().find(|n| !(AGENTS..=MAX_SIZE).contains(n)) {
+            return Err(Error::Invalid(format!(
+                "--sizes {n}: every size must be from {AGENTS} (the timed vehicles start on \
+                 different segments) to {MAX_SIZE} segments"
+            )));
+        }
+        if !(AGENTS..=MAX_TRAIN_SIZE).contains(&self.train_size) {
+            return Err(Error::Invalid(format!(
+                "--train-size {}: must be from {AGENTS} to {MAX_TRAIN_SIZE} segments",
+                self.train_size
+            )));
+        }
+        if !(1..=MAX_BATCH).contains(&self.batch) {
+            return Err(Error::Invalid(format!(
+                "--batch {}: must be from 1 to {MAX_BATCH} graphs",
+                self.batch
+            )));
+        }
+        if self.micro_batch == Some(0) {
+            return Err(Error::Invalid("--micro-batch 0: must be at least 1".into()));
+        }
+        Ok(())
+    }
 }
 
 /// Inference on one graph size with one path.
@@ -94,6 +132,7 @@ const AGENTS: usize = 2;
 /// Measures `model`: inference at every size, then training steps on copies of it (so that the
 /// weights timed are the weights given, and `model` itself is left as it was).
 pub fn bench(model: &Marvin, opts: &BenchOptions, progress: &ProgressBar) -> Result<BenchReport> {
+    opts.validate()?;
     let mut inference = Vec::new();
     for &n in &opts.sizes {
         let g = synthetic(n, n as u64);

@@ -1,8 +1,13 @@
 //! The IL cache: for each training graph, the hidden draws of its instance and the oracle's
 //! tours under one objective, solved once and kept next to the dataset in
-//! `DIR/il-cache-<seed>-<objective>.bin` (postcard).
+//! `DIR/il-cache-<seed>-<objective>.bin`.
 //! Solving is the dear part of imitation (tens of milliseconds per graph), so a second run with
 //! the same seed and settings starts training at once.
+//!
+//! The file is [`MAGIC`], the CRC-32 of the rest (4 bytes, little-endian), then the key and the
+//! instances (postcard). A file whose checksum does not match is solved again (with a note on
+//! stderr), never trained on; one that matches is still checked against the dataset's graphs
+//! (every index inside its graph), and refused if it does not fit them.
 
 use crate::dataset::GraphRecord;
 use crate::env::graph::EnvGraph;
@@ -22,7 +27,10 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Version of the cache layout.
-pub const CACHE_VERSION: u32 = 3;
+pub const CACHE_VERSION: u32 = 4;
+
+/// First bytes of a cache file.
+pub const MAGIC: &[u8; 16] = b"marvin-il-cache\n";
 
 /// One solved training instance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -132,8 +140,137 @@ pub fn solve_instance(
     })
 }
 
+/// Reads a cache file: `None` where there is none; an error naming the file where it is not a
+/// whole cache of this layout (another layout, cut short, or a checksum that does not match).
+pub fn read(path: &Path) -> Result<Option<(CacheKey, Vec<Solved>)>> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    let bad = |message: String| Error::Dataset {
+        path: path.to_path_buf(),
+        message,
+    };
+    let Some(rest) = bytes.strip_prefix(MAGIC.as_slice()) else {
+        return Err(bad("not an IL cache of this layout".into()));
+    };
+    let (Some(crc), Some(payload)) = (rest.get(..4), rest.get(4..)) else {
+        return Err(bad("cut short before its checksum".into()));
+    };
+    let stored = u32::from_le_bytes([crc[0], crc[1], crc[2], crc[3]]);
+    let got = crc32fast::hash(payload);
+    if got != stored {
+        return Err(bad(format!(
+            "its contents do not match its checksum (crc32:{got:08x}, stored crc32:{stored:08x}): \
+             the file is corrupt or was changed"
+        )));
+    }
+    let f: CacheFile =
+        postcard::from_bytes(payload).map_err(|e| bad(format!("cannot decode: {e}")))?;
+    Ok(Some((f.key, f.solved)))
+}
+
+/// Writes a cache file atomically, with its checksum.
+pub fn write(path: &Path, key: &CacheKey, solved: &[Solved]) -> Result<()> {
+    let payload = postcard::to_stdvec(&CacheFile {
+        key: key.clone(),
+        solved: solved.to_vec(),
+    })
+    .map_err(|e| Error::Dataset {
+        path: path.to_path_buf(),
+        message: format!("cannot encode the IL cache: {e}"),
+    })?;
+    let mut bytes = Vec::with_capacity(MAGIC.len() + 4 + payload.len());
+    bytes.extend_from_slice(MAGIC);
+    bytes.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+    bytes.extend_from_slice(&payload);
+    write_atomic(path, &bytes)
+}
+
+/// Checks that every cached instance fits its training graph: the graph's id, one start and
+/// one tour per vehicle, one pass count and congestion per segment, every segment index inside
+/// the graph and every pass count one the distribution can draw. A cache that passes its
+/// checksum but not this was not written by this marvin for this dataset.
+fn check(
+    path: &Path,
+    solved: &[Solved],
+    train: &[GraphRecord],
+    agents: usize,
+    passes: PassDist,
+) -> Result<()> {
+    let bad = |i: usize, message: String| Error::Dataset {
+        path: path.to_path_buf(),
+        message: format!(
+            "instance {i}: {message}; the cache does not fit the dataset (delete it and it is \
+             solved again)"
+        ),
+    };
+    if solved.len() > train.len() {
+        return Err(bad(
+            train.len(),
+            format!("the dataset has only {} training graphs", train.len()),
+        ));
+    }
+    let max_passes = passes.max_value();
+    for (i, (s, g)) in solved.iter().zip(train).enumerate() {
+        let n = g.len();
+        if s.graph_id != g.id {
+            return Err(bad(
+                i,
+                format!("graph id {}, the dataset's graph is {}", s.graph_id, g.id),
+            ));
+        }
+        if s.starts.len() != agents || s.tours.len() != agents {
+            return Err(bad(
+                i,
+                format!(
+                    "{} starts and {} tours for {agents} vehicles",
+                    s.starts.len(),
+                    s.tours.len()
+                ),
+            ));
+        }
+        if s.passes.len() != n || s.rho.len() != n {
+            return Err(bad(
+                i,
+                format!(
+                    "{} pass counts and {} congestion values for {n} segments",
+                    s.passes.len(),
+                    s.rho.len()
+                ),
+            ));
+        }
+        let outside = s
+            .starts
+            .iter()
+            .chain(s.tours.iter().flatten())
+            .find(|&&v| v as usize >= n);
+        if let Some(v) = outside {
+            return Err(bad(
+                i,
+                format!("segment {v} is outside its graph's 0..{n}"),
+            ));
+        }
+        if let Some(p) = s.passes.iter().find(|&&p| !(1..=max_passes).contains(&p)) {
+            return Err(bad(
+                i,
+                format!("pass count {p} is outside 1..={max_passes}"),
+            ));
+        }
+        if let Some(r) = s.rho.iter().find(|r| !(r.is_finite() && **r >= 0.0)) {
+            return Err(bad(i, format!("congestion {r} is not a finite number of at least 0")));
+        }
+        if !s.planned_s.is_finite() {
+            return Err(bad(i, format!("planned cost {} is not finite", s.planned_s)));
+        }
+    }
+    Ok(())
+}
+
 /// Loads the cache, solving (in parallel) and saving whatever of the first `count` training
-/// graphs it lacks.
+/// graphs it lacks. A cache for other settings is replaced; a damaged one is solved again,
+/// saying so on stderr; one whose instances do not fit `train` is an error.
 pub fn load_or_build(
     dataset: &Path,
     train: &[GraphRecord],
@@ -143,12 +280,16 @@ pub fn load_or_build(
 ) -> Result<Vec<Solved>> {
     let path = cache_path(dataset, key.seed, key.objective);
     let passes: PassDist = key.passes.parse()?;
-    let mut solved: Vec<Solved> = match std::fs::read(&path) {
-        Ok(bytes) => match postcard::from_bytes::<CacheFile>(&bytes) {
-            Ok(f) if f.key == key => f.solved,
-            _ => Vec::new(),
-        },
-        Err(_) => Vec::new(),
+    let mut solved: Vec<Solved> = match read(&path) {
+        Ok(Some((k, s))) if k == key => {
+            check(&path, &s, train, key.agents, passes)?;
+            s
+        }
+        Ok(_) => Vec::new(),
+        Err(e) => {
+            progress.suspend(|| eprintln!("note: {e}; solving its instances again"));
+            Vec::new()
+        }
     };
     let count = count.min(train.len());
     if solved.len() >= count {
@@ -168,15 +309,7 @@ pub fn load_or_build(
         })
         .collect::<Result<_>>()?;
     solved.extend(fresh);
-    let bytes = postcard::to_stdvec(&CacheFile {
-        key,
-        solved: solved.clone(),
-    })
-    .map_err(|e| Error::Dataset {
-        path: path.clone(),
-        message: format!("cannot encode the IL cache: {e}"),
-    })?;
-    write_atomic(&path, &bytes)?;
+    write(&path, &key, &solved)?;
     progress.finish_and_clear();
     Ok(solved)
 }

@@ -255,6 +255,118 @@ impl Default for TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// Refuses settings no run can train with, each error naming the option and the range it
+    /// takes; [`train`] calls it before it reads or writes anything.
+    pub fn validate(&self) -> Result<()> {
+        let at_least_one = [
+            ("--epochs", self.epochs),
+            ("--batch", self.batch),
+            ("--agents", self.agents),
+            ("--lr-decay-every", self.lr_decay_every),
+            ("--val-every", self.val_every),
+            ("--checkpoint-every", self.checkpoint_every),
+        ];
+        for (option, value) in at_least_one {
+            if value == 0 {
+                return Err(Error::Invalid(format!("{option} 0: must be at least 1")));
+            }
+        }
+        if let Some(0) = self.train_graphs {
+            return Err(Error::Invalid(
+                "--train-graphs 0: must be at least 1 (leave it out to train on every graph)"
+                    .into(),
+            ));
+        }
+        if self.fleet_mix.contains(&0) {
+            return Err(Error::Invalid(
+                "--fleet-mix: every size must be at least 1 vehicle".into(),
+            ));
+        }
+        // Adam's step is lr times a ratio of moments: a negative rate climbs the loss, zero
+        // trains nothing, and NaN or infinity turns every weight into NaN.
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(Error::Invalid(format!(
+                "--lr {}: must be a finite number above 0 (e.g. 1e-3)",
+                self.lr
+            )));
+        }
+        if !(self.lr_decay.is_finite() && self.lr_decay > 0.0 && self.lr_decay <= 1.0) {
+            return Err(Error::Invalid(format!(
+                "--lr-decay {}: must be above 0 and at most 1 (1 keeps the learning rate)",
+                self.lr_decay
+            )));
+        }
+        if !(self.clip.is_finite() && self.clip >= 0.0) {
+            return Err(Error::Invalid(format!(
+                "--clip {}: must be a finite number of at least 0 (0 = no clipping)",
+                self.clip
+            )));
+        }
+        if !(self.entropy.is_finite() && self.entropy >= 0.0) {
+            return Err(Error::Invalid(format!(
+                "--entropy {}: must be a finite number of at least 0",
+                self.entropy
+            )));
+        }
+        if !model::WIDTHS.contains(&self.model.hidden) {
+            return Err(Error::Invalid(format!(
+                "--hidden {}: must be one of {}",
+                self.model.hidden,
+                model::WIDTHS.map(|w| w.to_string()).join(", ")
+            )));
+        }
+        if !(1..=model::MAX_ITERATIONS).contains(&self.model.iterations) {
+            return Err(Error::Invalid(format!(
+                "--iterations {}: must be from 1 to {}",
+                self.model.iterations,
+                model::MAX_ITERATIONS
+            )));
+        }
+        if let Some(m) = self.micro_batch {
+            let samples = self.mode == Mode::Rl && self.baseline == Baseline::Samples;
+            if m == 0 || (samples && m % SAMPLE_GROUP != 0) {
+                return Err(Error::Invalid(format!(
+                    "--micro-batch {m}: it must be at least 1{}",
+                    if samples {
+                        format!(
+                            ", and with --baseline samples a multiple of {SAMPLE_GROUP} (an \
+                             instance's rollouts are each other's baseline, so they share a \
+                             micro-batch)"
+                        )
+                    } else {
+                        String::new()
+                    }
+                )));
+            }
+        }
+        if !self.mix_datasets.is_empty() && self.mix_datasets.len() != self.fleet_mix.len() {
+            return Err(Error::Invalid(format!(
+                "--mix-datasets names {} datasets for {} --fleet-mix sizes: give one per size",
+                self.mix_datasets.len(),
+                self.fleet_mix.len()
+            )));
+        }
+        if self.mode == Mode::Il && !self.fleet_mix.is_empty() {
+            return Err(Error::Invalid(
+                "--fleet-mix is for --mode rl and dagger: IL imitates oracle tours solved for \
+                 --agents vehicles"
+                    .into(),
+            ));
+        }
+        if self.mode == Mode::Dagger {
+            expert_teacher(&self.expert, 0)?;
+        } else if self.expert != default_expert() {
+            return Err(Error::Invalid(format!(
+                "--expert {}: only --mode dagger has an expert",
+                self.expert
+            )));
+        }
+        self.passes.parse::<PassDist>()?;
+        Ok(())
+    }
+}
+
 /// One row of `metrics.csv`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Metrics {
@@ -373,19 +485,20 @@ pub fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<()>
     let cfg_json = serde_json::to_string(cfg).map_err(|e| Error::Model {
         message: e.to_string(),
     })?;
-    let meta = model::weights::base_meta(
-        &st.model,
-        &[
-            ("kind", CHECKPOINT_KIND.to_string()),
-            ("train_config", cfg_json),
-            ("epoch", st.epoch.to_string()),
-            ("adam_step", st.adam.step.to_string()),
-            (
-                "best_val",
-                st.best_val.map_or(String::new(), |v| format!("{v:e}")),
-            ),
-        ],
-    )?;
+    // The run's provenance keys ride along, so that the checkpoint used as weights (`eval
+    // --weights`, `weights info`) says how it was trained, as the run's weights files do.
+    let mut extra = run_provenance(cfg);
+    extra.extend([
+        ("kind", CHECKPOINT_KIND.to_string()),
+        ("train_config", cfg_json),
+        ("epoch", st.epoch.to_string()),
+        ("adam_step", st.adam.step.to_string()),
+        (
+            "best_val",
+            st.best_val.map_or(String::new(), |v| format!("{v:e}")),
+        ),
+    ]);
+    let meta = model::weights::base_meta(&st.model, &extra)?;
     write_atomic(path, &model::weights::to_bytes(tensors, meta)?)
 }
 
@@ -642,6 +755,7 @@ pub fn train_step(
     let micro = cfg.micro_batch.map_or(b, |m| m.clamp(1, b.max(1)));
     let mut grads = GradStore::default();
     let (mut loss_v, mut report, mut cost_sum, mut decisions) = (0.0, 0.0, 0.0, 0usize);
+    let mut entropy_v = 0.0;
     for (part, ins) in slots.chunks(micro).zip(inputs.chunks(micro)) {
         let m = micro_loss(cfg, &st.model, part, ins, rng, b as f64)?;
         let g = m.loss.backward().map_err(model_err)?;
@@ -657,6 +771,7 @@ pub fn train_step(
             }
         }
         loss_v += scalar(&m.loss)?;
+        entropy_v += m.entropy_term;
         report += m.report;
         cost_sum += m.cost_sum_h;
         decisions += m.decisions;
@@ -666,11 +781,7 @@ pub fn train_step(
     // A non-finite gradient would turn every weight into NaN, and a NaN network still picks
     // moves (every logit ties): stop before the step, with the weights as they were.
     if !norm.is_finite() {
-        return Err(Error::Invalid(format!(
-            "epoch {}: the gradient is {norm}: training diverged; a lower learning rate than \
-             --lr {lr:e} (or --clip) keeps it finite",
-            st.epoch + 1
-        )));
+        return Err(diverged(cfg, st.epoch + 1, lr, norm, (loss_v, entropy_v)));
     }
     let scale = if cfg.clip > 0.0 && norm > cfg.clip {
         cfg.clip / norm
@@ -686,6 +797,44 @@ pub fn train_step(
     })
 }
 
+/// The error of a step whose gradient norm is not finite, naming what diverged (the loss, or
+/// only its gradient) and the settings that can cause it: the entropy weight where the entropy
+/// term is what grew out of bounds, else the learning rate and the clip that weights grow by.
+fn diverged(cfg: &TrainConfig, epoch: usize, lr: f64, norm: f64, loss: (f64, f64)) -> Error {
+    let (total, entropy_term) = loss;
+    let what = if total.is_finite() {
+        format!("the gradient norm is {norm} (the loss is {total:e})")
+    } else {
+        format!("the loss is {total} and the gradient norm {norm}")
+    };
+    // The entropy term is −β·H with H at most a few tens of nats per episode: where it is not
+    // finite, or outweighs the cost term by orders of magnitude, the weight β is the cause.
+    let cost_term = total - entropy_term;
+    let entropy_grew = cfg.entropy > 0.0
+        && (!entropy_term.is_finite() || entropy_term.abs() > 1e6 * cost_term.abs().max(1.0));
+    let cause = if entropy_grew {
+        format!(
+            "the entropy term ({entropy_term:e}) of --entropy {:e} swamps the cost term \
+             ({cost_term:e}); a weight below 1 (e.g. 0.01) keeps it finite",
+            cfg.entropy
+        )
+    } else {
+        if cfg.clip > 0.0 {
+            format!(
+                "a lower learning rate than --lr {lr:e} keeps it finite (the gradient is \
+                 clipped at --clip {:e})",
+                cfg.clip
+            )
+        } else {
+            format!(
+                "a lower learning rate than --lr {lr:e}, or clipping the gradient (--clip 1; \
+                 it is off), keeps it finite"
+            )
+        }
+    };
+    Error::Invalid(format!("epoch {epoch}: {what}: training diverged; {cause}"))
+}
+
 /// One micro-batch's share of a batch's loss (divided by the whole batch's size `b`, so that
 /// the micro-batches' gradients add up to the batch's).
 struct MicroLoss {
@@ -693,6 +842,8 @@ struct MicroLoss {
     /// Summed over the micro-batch's decisions: the teacher's log-likelihood loss (IL, DAgger)
     /// or the sampled actions' log-probability (RL).
     report: f64,
+    /// The entropy bonus's share of `loss` (−β · mean entropy; 0 without the bonus).
+    entropy_term: f64,
     cost_sum_h: f64,
     decisions: usize,
 }
@@ -718,6 +869,7 @@ fn micro_loss(
     // The reward is minus the episode's cost under the objective.
     let costs: Vec<f64> = results.iter().map(|r| r.objective_cost_h()).collect();
     let cost_sum_h = costs.iter().sum::<f64>();
+    let mut entropy_term = 0.0;
     let (loss, report) = match cfg.mode {
         Mode::Il | Mode::Dagger => {
             let sum = acc.sum_all().map_err(model_err)?;
@@ -750,7 +902,9 @@ fn micro_loss(
                 .map_err(model_err)?;
             if let Some(h) = &entropy {
                 let mean_h = (h.sum_all().map_err(model_err)? / b).map_err(model_err)?;
-                loss = (loss - (mean_h * cfg.entropy).map_err(model_err)?).map_err(model_err)?;
+                let term = (mean_h * cfg.entropy).map_err(model_err)?;
+                entropy_term = -scalar(&term)?;
+                loss = (loss - term).map_err(model_err)?;
             }
             (loss, scalar(&acc.sum_all().map_err(model_err)?)?)
         }
@@ -758,6 +912,7 @@ fn micro_loss(
     Ok(MicroLoss {
         loss,
         report,
+        entropy_term,
         cost_sum_h,
         decisions,
     })
@@ -956,13 +1111,50 @@ fn check_resume(stored: &TrainConfig, cfg: &TrainConfig) -> Result<()> {
         }
     }
     if a != b {
+        let as_json = |c: &TrainConfig| serde_json::to_value(c).unwrap_or_default();
+        let mut differ = Vec::new();
+        config_diff("", &as_json(&a), &as_json(&b), &mut differ);
         return Err(Error::Invalid(format!(
             "--resume: the run in {} was started with other settings ({}); use the same ones",
             cfg.out.display(),
-            serde_json::to_string(stored).unwrap_or_default()
+            differ.join("; ")
         )));
     }
     Ok(())
+}
+
+/// Every setting in which two configurations (as JSON) differ, as `--key: was W, now N`
+/// (nested keys by their last name, as the command line spells them: `model.hidden` is
+/// `--hidden`).
+fn config_diff(key: &str, was: &serde_json::Value, now: &serde_json::Value, out: &mut Vec<String>) {
+    use serde_json::Value;
+    match (was, now) {
+        (Value::Object(w), Value::Object(n)) => {
+            let mut keys: Vec<&String> = w.keys().chain(n.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            for k in keys {
+                let (a, b) = (
+                    w.get(k).unwrap_or(&Value::Null),
+                    n.get(k).unwrap_or(&Value::Null),
+                );
+                config_diff(k, a, b, out);
+            }
+        }
+        (w, n) if w != n => {
+            let shown = |v: &Value| match v {
+                Value::String(s) => s.clone(),
+                Value::Null => "none".into(),
+                v => v.to_string(),
+            };
+            let line = format!("--{}: was {}, now {}", key.replace('_', "-"), shown(w), shown(n));
+            // The model's seed is the run's: one line for both.
+            if !out.contains(&line) {
+                out.push(line);
+            }
+        }
+        _ => {}
+    }
 }
 
 /// What `launch` allows given what `out` holds: whether to resume. A run folder is never
@@ -1003,50 +1195,7 @@ fn prepare_run_folder(cfg: &TrainConfig, launch: Launch) -> Result<bool> {
 /// Trains as configured; see [`Launch`] for how an existing run folder is treated.
 pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Result<Summary> {
     let start = Instant::now();
-    if cfg.batch == 0 || cfg.epochs == 0 || cfg.agents == 0 || cfg.fleet_mix.contains(&0) {
-        return Err(Error::Invalid(
-            "--batch, --epochs, --agents and every --fleet-mix size must be at least 1".into(),
-        ));
-    }
-    if let Some(m) = cfg.micro_batch {
-        let samples = cfg.mode == Mode::Rl && cfg.baseline == Baseline::Samples;
-        if m == 0 || (samples && m % SAMPLE_GROUP != 0) {
-            return Err(Error::Invalid(format!(
-                "--micro-batch {m}: it must be at least 1{}",
-                if samples {
-                    format!(
-                        ", and with --baseline samples a multiple of {SAMPLE_GROUP} (an \
-                         instance's rollouts are each other's baseline, so they share a \
-                         micro-batch)"
-                    )
-                } else {
-                    String::new()
-                }
-            )));
-        }
-    }
-    if !cfg.mix_datasets.is_empty() && cfg.mix_datasets.len() != cfg.fleet_mix.len() {
-        return Err(Error::Invalid(format!(
-            "--mix-datasets names {} datasets for {} --fleet-mix sizes: give one per size",
-            cfg.mix_datasets.len(),
-            cfg.fleet_mix.len()
-        )));
-    }
-    if cfg.mode == Mode::Il && !cfg.fleet_mix.is_empty() {
-        return Err(Error::Invalid(
-            "--fleet-mix is for --mode rl and dagger: IL imitates oracle tours solved for \
-             --agents vehicles"
-                .into(),
-        ));
-    }
-    if cfg.mode == Mode::Dagger {
-        expert_teacher(&cfg.expert, 0)?;
-    } else if cfg.expert != default_expert() {
-        return Err(Error::Invalid(format!(
-            "--expert {}: only --mode dagger has an expert",
-            cfg.expert
-        )));
-    }
+    cfg.validate()?;
     let passes: PassDist = cfg.passes.parse()?;
     let cfg = &TrainConfig {
         dataset_id: Some(dataset::identity(&cfg.dataset)?),
@@ -1091,10 +1240,7 @@ fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
         check_resume(&stored, cfg)?;
         return Ok(st);
     }
-    let model = match &cfg.init {
-        Some(p) => init_model(cfg, p)?,
-        None => Marvin::new(cfg.model.clone(), DType::F32, &Device::Cpu)?,
-    };
+    let model = initial_network(cfg)?;
     let adam = Adam::new(&model)?;
     Ok(State {
         model,
@@ -1102,6 +1248,15 @@ fn initial_state(cfg: &TrainConfig, resume: bool) -> Result<State> {
         epoch: 0,
         best_val: None,
     })
+}
+
+/// The network a new run starts from: a fresh one of `cfg.model`, or the `--init` weights as
+/// [`init_model`] adapts them.
+pub fn initial_network(cfg: &TrainConfig) -> Result<Marvin> {
+    match &cfg.init {
+        Some(p) => init_model(cfg, p),
+        None => Marvin::new(cfg.model.clone(), DType::F32, &Device::Cpu),
+    }
 }
 
 /// The `--init` weights, which must be of the requested variant and communication. Given a
@@ -1408,9 +1563,19 @@ fn provenance(
     val: Option<f64>,
     oracle: f64,
 ) -> Vec<(&'static str, String)> {
-    let mut v = vec![
-        ("mode", format!("{:?}", cfg.mode).to_lowercase()),
-        ("epoch", epoch.to_string()),
+    let mut v = run_provenance(cfg);
+    v.push(("epoch", epoch.to_string()));
+    v.push(("oracle_val_cost_h", format!("{oracle:.6}")));
+    if let Some(x) = val {
+        v.push(("val_cost_h", format!("{x:.6}")));
+    }
+    v
+}
+
+/// The provenance keys of a run, the same at every epoch (weights files and checkpoints).
+fn run_provenance(cfg: &TrainConfig) -> Vec<(&'static str, String)> {
+    vec![
+        ("mode", crate::names::name(&cfg.mode)),
         ("seed", cfg.seed.to_string()),
         ("batch", cfg.batch.to_string()),
         ("agents", cfg.agents.to_string()),
@@ -1418,12 +1583,7 @@ fn provenance(
             crate::model::learned::OBJECTIVE_KEY,
             cfg.objective.name().to_string(),
         ),
-        ("oracle_val_cost_h", format!("{oracle:.6}")),
-    ];
-    if let Some(x) = val {
-        v.push(("val_cost_h", format!("{x:.6}")));
-    }
-    v
+    ]
 }
 
 #[cfg(test)]

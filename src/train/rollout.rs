@@ -219,9 +219,21 @@ pub fn rollout(
             let setup = slot.setup.clone();
             let objective = slot.objective;
             s.spawn(move || {
-                let r = Env::new(g, setup).and_then(|env| {
-                    env.with_objective(objective)
-                        .run(&mut remote, Execution::Sync)
+                // A panic in the episode (a bad index in its draws or tours) is reported as its
+                // result: otherwise the trainer would wait for ever for its next request.
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    Env::new(g, setup).and_then(|env| {
+                        env.with_objective(objective)
+                            .run(&mut remote, Execution::Sync)
+                    })
+                }))
+                .unwrap_or_else(|p| {
+                    Err(Error::Model {
+                        message: format!(
+                            "episode {idx} of the batch failed: {}",
+                            crate::error::panic_text(p.as_ref())
+                        ),
+                    })
                 });
                 // The trainer may have stopped on an error; nothing is left to tell then.
                 let _ = tx.send(Event::Done(idx, r));
@@ -267,4 +279,56 @@ pub fn rollout(
             })
             .collect()
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::graph::synthetic;
+    use crate::model::Inputs;
+    use crate::traffic::Congestion;
+    use std::time::Duration;
+
+    /// Two teacher-forced episodes on a small synthetic graph, the second one's first tour
+    /// being `bad`; the rollout's outcome as text, or `None` if it has not ended after a minute.
+    fn rollout_with(bad: Vec<usize>) -> Option<std::result::Result<usize, String>> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let g = synthetic(8, 1);
+            let slot = |tours: Vec<Vec<usize>>| Slot {
+                graph: &g,
+                setup: EpisodeSetup {
+                    starts: vec![0, 4],
+                    passes: vec![1; g.n],
+                    congestion: Congestion::free_flow(g.n),
+                },
+                teacher: Teacher::Tours(tours),
+                objective: Objective::FleetHours,
+            };
+            let slots = vec![
+                slot(vec![(0..g.n).collect(), Vec::new()]),
+                slot(vec![bad, (0..g.n).collect()]),
+            ];
+            let r = rollout(&slots, false, Inputs::Home.features(), |asks: &[Ask]| {
+                Ok(asks.iter().map(|a| a.target.unwrap_or(0)).collect())
+            });
+            let _ = tx.send(r.map(|done| done.len()).map_err(|e| e.to_string()));
+        });
+        rx.recv_timeout(Duration::from_secs(60)).ok()
+    }
+
+    #[test]
+    fn a_panicking_episode_ends_the_rollout_with_an_error() {
+        // The same batch with good tours runs to the end...
+        assert_eq!(rollout_with(vec![1, 2]), Some(Ok(2)));
+        // ...and with a segment the graph does not have, the second episode's thread panics on
+        // the index: the rollout ends with that as its error instead of waiting for ever.
+        let e = rollout_with(vec![107])
+            .expect("the rollout ended")
+            .expect_err("the bad episode fails");
+        assert!(
+            e.contains("episode 1 of the batch failed") && e.contains("index out of bounds"),
+            "{e}"
+        );
+    }
 }
