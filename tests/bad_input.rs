@@ -317,3 +317,110 @@ fn sumo_run_without_the_feature_says_how_to_get_it() {
     );
     assert!(dir.path().join("macro/summary.json").is_file());
 }
+
+/// `marvin ARGS` run in a scratch folder, asserting it failed in one line without a panic;
+/// returns that line.
+fn refused(args: &[&str]) -> String {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(args)
+        .current_dir(dir.path())
+        .output()
+        .expect("marvin runs");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(!out.status.success(), "{args:?}: expected failure");
+    assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    assert_eq!(
+        stderr.trim().lines().count(),
+        1,
+        "{args:?}: one line: {stderr}"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path()).expect("list").count(),
+        0,
+        "{args:?} wrote into the folder"
+    );
+    stderr
+}
+
+/// `bench model` refuses an empty batch (it panicked) and sizes past its bounds (they ran
+/// until memory was gone), saying the range, which --help states too.
+#[test]
+fn bench_model_sizes_are_bounded() {
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &["--batch", "0"],
+            "--batch 0: must be from 1 to 1000 graphs",
+        ),
+        (
+            &["--batch", "5000"],
+            "--batch 5000: must be from 1 to 1000 graphs",
+        ),
+        (
+            &["--sizes", "25,200000"],
+            "--sizes 200000: every size must be from 2",
+        ),
+        (&["--sizes", "0"], "--sizes 0: every size must be from 2"),
+        (
+            &["--train-size", "100000"],
+            "--train-size 100000: must be from 2 to 1000",
+        ),
+        (
+            &["--train-size", "0"],
+            "--train-size 0: must be from 2 to 1000",
+        ),
+        (
+            &["--micro-batch", "0"],
+            "--micro-batch 0: must be at least 1",
+        ),
+    ];
+    for (args, want) in cases {
+        let e = refused(&[&["bench", "model"], *args].concat());
+        assert!(e.contains(want), "{args:?}: {e}");
+    }
+    let e = refused(&["bench", "model", "--sizes", "20000"]);
+    assert!(e.contains("to 10000 segments"), "{e}");
+    let help = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["bench", "model", "--help"])
+        .output()
+        .expect("marvin runs");
+    let help = String::from_utf8_lossy(&help.stdout);
+    for bound in [
+        "from 2 to 10000 segments",
+        "from 1 to 1000",
+        "from 2 to 1000",
+    ] {
+        assert!(help.contains(bound), "--help does not say {bound}: {help}");
+    }
+}
+
+/// `--jobs 0` is refused by every command that has it, in the words of `report`'s check (it
+/// was taken for 1 by `run`, `sweep` and `bench scenarios`).
+#[test]
+fn zero_jobs_are_refused_everywhere() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let scenario = root.join("scenarios/bautzen.toml");
+    let sweep = root.join("sweeps/train.toml");
+    let (scenario, sweep) = (
+        scenario.to_str().expect("utf8"),
+        sweep.to_str().expect("utf8"),
+    );
+    for args in [
+        &["run", scenario, "--jobs", "0"][..],
+        &["run", scenario, scenario, "--jobs", "0"],
+        &["sweep", sweep, "--jobs", "0"],
+        &["bench", "scenarios", "--scenarios", scenario, "--jobs", "0"],
+        &[
+            "report",
+            "--dataset",
+            "data",
+            "--out",
+            "report",
+            "--jobs",
+            "0",
+        ],
+    ] {
+        let e = refused(args);
+        assert!(e.contains("--jobs must be at least 1"), "{args:?}: {e}");
+    }
+}

@@ -949,3 +949,314 @@ fn micro_batches_add_up_to_the_batchs_step() {
     let e = train::train(&split, train::Launch::Overwrite, &ProgressBar::hidden()).unwrap_err();
     assert!(e.to_string().contains("multiple of 5"), "{e}");
 }
+
+/// `marvin train` with `args` (after `--mode il`, `dataset`, `--out out` and, unless `args`
+/// say otherwise, a run of one epoch of two graphs without validation), waited for at most
+/// `limit` seconds: a hung run fails the test instead of hanging it.
+fn marvin_train(dataset: &Path, out: &Path, args: &[&str], limit: u64) -> std::process::Output {
+    let short = [("--epochs", "1"), ("--batch", "2"), ("--val-episodes", "0")]
+        .into_iter()
+        .filter(|(k, _)| !args.contains(k))
+        .flat_map(|(k, v)| [k, v]);
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["train", "--mode", "il", "--dataset"])
+        .arg(dataset)
+        .arg("--out")
+        .arg(out)
+        .args(short)
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("marvin train starts");
+    let pid = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(std::time::Duration::from_secs(limit)) {
+        Ok(out) => out.expect("marvin train runs"),
+        Err(_) => {
+            // SAFETY: signalling the child this test started, by its id.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+            panic!("marvin train {args:?} still running after {limit} s");
+        }
+    }
+}
+
+/// A copy of the tiny dataset's files (without its IL caches) in a folder of its own, so that
+/// a test can damage its cache without disturbing the others.
+fn own_dataset() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(dataset_dir()).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        if p.is_file() && !name.starts_with("il-cache") {
+            std::fs::copy(&p, dir.path().join(&name)).unwrap();
+        }
+    }
+    dir
+}
+
+/// Nonsense learning settings (a negative, zero or non-finite learning rate, a decay outside
+/// (0, 1], a negative or NaN clip, zero intervals and sizes) are refused in one line that names
+/// the option and its range, before the run folder exists; and a refused --overwrite leaves the
+/// run it would have replaced.
+#[test]
+fn nonsense_learning_settings_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &["--lr=-0.01"],
+            "--lr -0.01: must be a finite number above 0",
+        ),
+        (&["--lr", "0"], "--lr 0: must be a finite number above 0"),
+        (
+            &["--lr", "nan"],
+            "--lr NaN: must be a finite number above 0",
+        ),
+        (
+            &["--lr", "inf"],
+            "--lr inf: must be a finite number above 0",
+        ),
+        (
+            &["--lr-decay=-5"],
+            "--lr-decay -5: must be above 0 and at most 1",
+        ),
+        (
+            &["--lr-decay", "2"],
+            "--lr-decay 2: must be above 0 and at most 1",
+        ),
+        (
+            &["--clip=-1"],
+            "--clip -1: must be a finite number of at least 0",
+        ),
+        (
+            &["--clip", "nan"],
+            "--clip NaN: must be a finite number of at least 0",
+        ),
+        (
+            &["--lr-decay-every", "0"],
+            "--lr-decay-every 0: must be at least 1",
+        ),
+        (
+            &["--checkpoint-every", "0"],
+            "--checkpoint-every 0: must be at least 1",
+        ),
+        (&["--val-every", "0"], "--val-every 0: must be at least 1"),
+        (&["--epochs", "0"], "--epochs 0: must be at least 1"),
+        (&["--batch", "0"], "--batch 0: must be at least 1"),
+        (&["--agents", "0"], "--agents 0: must be at least 1"),
+        (
+            &["--train-graphs", "0"],
+            "--train-graphs 0: must be at least 1",
+        ),
+        (
+            &["--entropy=-1"],
+            "--entropy -1: must be a finite number of at least 0",
+        ),
+        (
+            &["--hidden", "20"],
+            "--hidden 20: must be one of 16, 32, 64",
+        ),
+        (
+            &["--iterations", "0"],
+            "--iterations 0: must be from 1 to 100",
+        ),
+    ];
+    for (i, (args, want)) in cases.iter().enumerate() {
+        let out = dir.path().join(format!("run-{i}"));
+        let o = marvin_train(dataset_dir(), &out, args, 120);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?} was accepted: {e}");
+        assert_eq!(e.trim().lines().count(), 1, "{args:?}: one line: {e}");
+        assert!(e.contains(want), "{args:?}: {e}");
+        assert!(!out.exists(), "{args:?}: the run folder was created");
+    }
+    // The library refuses them too, for callers without the command line.
+    let cfg = TrainConfig {
+        lr: -0.01,
+        ..config(Mode::Il, dir.path().join("lib"), 1)
+    };
+    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    assert!(e.to_string().contains("--lr -0.01"), "{e}");
+    assert!(!dir.path().join("lib").exists());
+
+    let run = dir.path().join("kept");
+    let o = marvin_train(dataset_dir(), &run, &[], 300);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let before = std::fs::read(run.join("checkpoint.safetensors")).unwrap();
+    let o = marvin_train(dataset_dir(), &run, &["--overwrite", "--clip", "nan"], 120);
+    assert!(!o.status.success());
+    assert_eq!(
+        std::fs::read(run.join("checkpoint.safetensors")).unwrap(),
+        before,
+        "a refused --overwrite deleted the run"
+    );
+}
+
+/// A flipped byte in the IL cache is caught by its checksum: the next run says so, naming the
+/// file, and solves the instances again (the same tours, so the same file), never training on
+/// altered ones. A cache whose checksum holds but whose tours name a segment outside their
+/// graph is refused by name, at once, instead of panicking in an episode thread and hanging.
+#[test]
+fn a_damaged_imitation_cache_is_never_trained_on() {
+    let data = own_dataset();
+    let runs = tempfile::tempdir().unwrap();
+    let o = marvin_train(data.path(), &runs.path().join("a"), &[], 300);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cache = train::cache::cache_path(data.path(), 0, Objective::Paper);
+    let good = std::fs::read(&cache).expect("the cache was written");
+
+    let mut flipped = good.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0x10;
+    std::fs::write(&cache, &flipped).unwrap();
+    let o = marvin_train(data.path(), &runs.path().join("b"), &[], 300);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(
+        e.contains(&cache.display().to_string()) && e.contains("checksum"),
+        "the damage is reported: {e}"
+    );
+    assert_eq!(std::fs::read(&cache).unwrap(), good, "solved again");
+
+    let (key, mut solved) = train::cache::read(&cache).unwrap().expect("a cache");
+    let tour = solved[0]
+        .tours
+        .iter_mut()
+        .find(|t| !t.is_empty())
+        .expect("a tour");
+    tour[0] = 999;
+    train::cache::write(&cache, &key, &solved).unwrap();
+    let o = marvin_train(data.path(), &runs.path().join("c"), &[], 120);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "trained on a foreign cache: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+    assert!(
+        e.contains(&cache.display().to_string())
+            && e.contains("instance 0: segment 999 is outside"),
+        "{e}"
+    );
+}
+
+/// A checkpoint used as weights reports the run's own provenance: `weights info` and `eval
+/// --weights` read the objective and mode of its training configuration (they took it for a
+/// fleet-hours network), also from a checkpoint written before checkpoints carried the keys.
+#[test]
+fn a_checkpoint_used_as_weights_says_how_it_was_trained() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        objective: Objective::Makespan,
+        ..config(Mode::Il, run.path().to_path_buf(), 2)
+    };
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let ckpt = run.path().join("checkpoint.safetensors");
+    let marvin = |args: &[&std::ffi::OsStr]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_marvin"))
+            .args(args)
+            .output()
+            .expect("marvin runs");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        o
+    };
+    let info = |file: &Path| -> serde_json::Value {
+        let o = marvin(&[
+            "weights".as_ref(),
+            "info".as_ref(),
+            file.as_os_str(),
+            "--json".as_ref(),
+        ]);
+        serde_json::from_slice(&o.stdout).expect("json")
+    };
+    let meta = &info(&ckpt)["metadata"];
+    assert_eq!(meta["objective"], "makespan", "{meta}");
+    assert_eq!(meta["mode"], "il", "{meta}");
+    assert_eq!(meta["epoch"], "2", "{meta}");
+    let o = marvin(&[
+        "eval".as_ref(),
+        "--dataset".as_ref(),
+        dataset_dir().as_os_str(),
+        "--split".as_ref(),
+        "val".as_ref(),
+        "--episodes".as_ref(),
+        "1".as_ref(),
+        "--methods".as_ref(),
+        "marvin".as_ref(),
+        "--weights".as_ref(),
+        ckpt.as_os_str(),
+        "--objective".as_ref(),
+        "paper".as_ref(),
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("trained for the makespan objective") && !e.contains("fleet-hours"),
+        "{e}"
+    );
+
+    // The same checkpoint without the provenance keys, as checkpoints were written before.
+    let bytes = std::fs::read(&ckpt).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut old_meta = header.metadata().clone().expect("metadata");
+    for k in ["mode", "objective", "seed", "batch", "agents"] {
+        old_meta.remove(k);
+    }
+    let tensors: Vec<(String, candle_core::Tensor)> =
+        candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .collect();
+    let old = run.path().join("old-checkpoint.safetensors");
+    std::fs::write(&old, model::weights::to_bytes(tensors, old_meta).unwrap()).unwrap();
+    let meta = &info(&old)["metadata"];
+    assert_eq!(meta["objective"], "makespan", "{meta}");
+    assert_eq!(meta["mode"], "il", "{meta}");
+}
+
+/// A resumed run with other settings is refused naming each setting that differs, with its
+/// value then and now, not the whole stored configuration.
+#[test]
+fn a_resume_with_other_settings_names_what_differs() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = config(Mode::Il, run.path().to_path_buf(), 2);
+    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let mut other = TrainConfig {
+        epochs: 4,
+        lr: 1e-3,
+        seed: 3,
+        ..cfg.clone()
+    };
+    other.model.hidden = 32;
+    other.model.seed = 3;
+    let e = train::train(&other, train::Launch::Resume, &ProgressBar::hidden())
+        .expect_err("refused")
+        .to_string();
+    assert!(
+        e.contains("--lr: was 0.003, now 0.001")
+            && e.contains("--hidden: was 16, now 32")
+            && e.contains("--seed: was 0, now 3"),
+        "{e}"
+    );
+    assert_eq!(e.matches("--seed").count(), 1, "{e}");
+    assert!(
+        !e.contains("uniform:3") && !e.contains("--epochs"),
+        "the whole configuration: {e}"
+    );
+}
+
+/// Divergence caused by the entropy weight names it, not the learning rate.
+#[test]
+fn divergence_from_the_entropy_weight_names_it() {
+    let run = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        entropy: 1e30,
+        ..config(Mode::Rl, run.path().to_path_buf(), 4)
+    };
+    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden())
+        .expect_err("diverges")
+        .to_string();
+    assert!(
+        e.contains("training diverged") && e.contains("--entropy 1e30") && !e.contains("--lr"),
+        "{e}"
+    );
+}

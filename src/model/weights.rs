@@ -271,7 +271,13 @@ fn checkpoint_provenance(meta: &mut HashMap<String, String>) {
     else {
         return;
     };
-    for key in ["mode", super::learned::OBJECTIVE_KEY, "seed", "batch", "agents"] {
+    for key in [
+        "mode",
+        super::learned::OBJECTIVE_KEY,
+        "seed",
+        "batch",
+        "agents",
+    ] {
         if meta.contains_key(key) {
             continue;
         }

@@ -247,10 +247,7 @@ fn check(
             .chain(s.tours.iter().flatten())
             .find(|&&v| v as usize >= n);
         if let Some(v) = outside {
-            return Err(bad(
-                i,
-                format!("segment {v} is outside its graph's 0..{n}"),
-            ));
+            return Err(bad(i, format!("segment {v} is outside its graph's 0..{n}")));
         }
         if let Some(p) = s.passes.iter().find(|&&p| !(1..=max_passes).contains(&p)) {
             return Err(bad(
@@ -259,10 +256,16 @@ fn check(
             ));
         }
         if let Some(r) = s.rho.iter().find(|r| !(r.is_finite() && **r >= 0.0)) {
-            return Err(bad(i, format!("congestion {r} is not a finite number of at least 0")));
+            return Err(bad(
+                i,
+                format!("congestion {r} is not a finite number of at least 0"),
+            ));
         }
         if !s.planned_s.is_finite() {
-            return Err(bad(i, format!("planned cost {} is not finite", s.planned_s)));
+            return Err(bad(
+                i,
+                format!("planned cost {} is not finite", s.planned_s),
+            ));
         }
     }
     Ok(())

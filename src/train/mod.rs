@@ -803,7 +803,7 @@ pub fn train_step(
 fn diverged(cfg: &TrainConfig, epoch: usize, lr: f64, norm: f64, loss: (f64, f64)) -> Error {
     let (total, entropy_term) = loss;
     let what = if total.is_finite() {
-        format!("the gradient norm is {norm} (the loss is {total:e})")
+        format!("the gradient norm is {norm} (the loss is {total:.3e})")
     } else {
         format!("the loss is {total} and the gradient norm {norm}")
     };
@@ -814,8 +814,9 @@ fn diverged(cfg: &TrainConfig, epoch: usize, lr: f64, norm: f64, loss: (f64, f64
         && (!entropy_term.is_finite() || entropy_term.abs() > 1e6 * cost_term.abs().max(1.0));
     let cause = if entropy_grew {
         format!(
-            "the entropy term ({entropy_term:e}) of --entropy {:e} swamps the cost term \
-             ({cost_term:e}); a weight below 1 (e.g. 0.01) keeps it finite",
+            "the entropy term of the loss ({entropy_term:.3e}: --entropy {:e} times the \
+             policy's entropy) swamps its cost term; a weight below 1 (e.g. 0.01) keeps it \
+             finite",
             cfg.entropy
         )
     } else {
@@ -1147,7 +1148,12 @@ fn config_diff(key: &str, was: &serde_json::Value, now: &serde_json::Value, out:
                 Value::Null => "none".into(),
                 v => v.to_string(),
             };
-            let line = format!("--{}: was {}, now {}", key.replace('_', "-"), shown(w), shown(n));
+            let line = format!(
+                "--{}: was {}, now {}",
+                key.replace('_', "-"),
+                shown(w),
+                shown(n)
+            );
             // The model's seed is the run's: one line for both.
             if !out.contains(&line) {
                 out.push(line);
