@@ -3,7 +3,9 @@
 Each task runs `marvin sweep-cell DIR` on whichever node Ray picks: the same command the local
 engine runs, so both engines give the same results. A task whose process fails or dies (kill -9,
 a lost node) is retried up to the plan's `retries`; after that the cell is recorded in its
-folder's failed.json with the tail of its stderr. Cells that already hold done.json are skipped.
+folder's failed.json with the tail of its stderr. A cell whose command refused its arguments
+(`marvin sweep-cell` exits with 2) is not retried: it would fail the same way. Cells that
+already hold done.json are skipped, and a cell that finished after all is never recorded failed.
 
 A training sweep with a `[scheduler]` runs under Ray Tune instead: each cell is a trial whose
 function runs the same `marvin sweep-cell DIR`, tails the cell's `out/metrics.csv` and reports
@@ -45,11 +47,40 @@ def die_with_parent():
     ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)
 
 
-def write_failed(cell_dir, attempts, stderr_tail):
-    """The cell's failed.json (atomically), as the Rust engine writes it."""
+# `marvin sweep-cell`'s exit status when the cell's command refused its arguments.
+EXIT_USAGE = 2
+
+
+class CellFailed(RuntimeError):
+    """An attempt that failed in a way another attempt may not (a crash, a kill): retried."""
+
+
+class CellRefused(RuntimeError):
+    """The cell's command refused its arguments: never retried."""
+
+
+def cell_error(returncode, stderr):
+    kind = CellRefused if returncode == EXIT_USAGE else CellFailed
+    return kind(tail(stderr) or f"exit status {returncode}")
+
+
+def attempts_made(cell_dir):
+    """Attempts at the cell so far, by every sweep that ran it (its stderr-<k>.log files), the
+    numbering `marvin sweep-cell` uses."""
+    k = 0
+    while os.path.exists(os.path.join(cell_dir, f"stderr-{k + 1}.log")):
+        k += 1
+    return max(k, 1)
+
+
+def write_failed(cell_dir, stderr_tail):
+    """The cell's failed.json (atomically), as the Rust engine writes it; nothing for a cell
+    that finished after all (a cell is done or failed, never both)."""
+    if os.path.exists(os.path.join(cell_dir, "done.json")):
+        return
     with open(os.path.join(cell_dir, "cell.json")) as f:
         described = json.load(f)
-    record = {"cell": described, "attempts": attempts, "stderr_tail": stderr_tail}
+    record = {"cell": described, "attempts": attempts_made(cell_dir), "stderr_tail": stderr_tail}
     path = os.path.join(cell_dir, "failed.json")
     with open(path + ".tmp", "w") as f:
         json.dump(record, f, indent=2)
@@ -114,7 +145,7 @@ def run_tune(plan):
                 time.sleep(0.5)
             if rc != 0:
                 err.seek(0)
-                raise RuntimeError(tail(err.read()) or f"exit status {rc}")
+                raise cell_error(rc, err.read())
 
     asha = ASHAScheduler(
         time_attr="epoch",
@@ -160,7 +191,7 @@ def run_tune(plan):
             continue
         if result.error is not None:
             failed += 1
-            write_failed(cell_dir, plan["retries"] + 1, tail(str(result.error)))
+            write_failed(cell_dir, tail(str(result.error)))
             continue
         node = (result.metrics or {}).get("node_id")
         strategy = (
@@ -194,12 +225,12 @@ def main():
         num_cpus=plan["num_cpus"],
         num_gpus=plan["num_gpus"],
         max_retries=plan["retries"],
-        retry_exceptions=True,
+        retry_exceptions=[CellFailed],
     )
     def run_cell(exe, cell_dir):
         r = subprocess.run([exe, "sweep-cell", cell_dir], capture_output=True, text=True)
         if r.returncode != 0:
-            raise RuntimeError(tail(r.stderr) or f"exit status {r.returncode}")
+            raise cell_error(r.returncode, r.stderr)
         return os.uname().nodename
 
     if plan.get("scheduler"):
@@ -223,7 +254,7 @@ def main():
             except Exception as e:  # the task's last attempt failed
                 failed += 1
                 why = tail(str(getattr(e, "cause", e) or e))
-                write_failed(cell["dir"], plan["retries"] + 1, why)
+                write_failed(cell["dir"], why)
                 print(f"cell {cell['id']} failed: {why}", file=sys.stderr, flush=True)
     ray.shutdown()
     print(f"{len(todo)} cells run, {failed} failed, {time.time() - t0:.1f} s", flush=True)

@@ -154,6 +154,17 @@ pub fn read_input_text(path: &Path) -> Result<String> {
     })
 }
 
+/// CRC-32 of some bytes, as `crc32:<8 hex digits>` (a dataset manifest's per-file checksums,
+/// and what resumable work records of the files it read).
+pub fn checksum(bytes: &[u8]) -> String {
+    format!("crc32:{:08x}", crc32fast::hash(bytes))
+}
+
+/// [`checksum`] of a whole input file ([`read_input`]).
+pub fn file_checksum(path: &Path) -> Result<String> {
+    Ok(checksum(&read_input(path)?))
+}
+
 /// A lock on an output folder: `.<name>.lock` beside it holds the owner's pid. Dropping the
 /// guard releases it; a lock whose owner is no longer running is taken over.
 #[derive(Debug)]
@@ -162,6 +173,15 @@ pub struct FolderLock {
 }
 
 impl FolderLock {
+    /// The pid of the running process that holds the lock on `dir`, if one does.
+    pub fn holder(dir: &Path) -> Option<i32> {
+        let (parent, name) = split_dir(dir);
+        std::fs::read_to_string(parent.join(format!(".{name}.lock")))
+            .ok()
+            .and_then(|s| s.trim().parse::<i32>().ok())
+            .filter(|&pid| process_alive(pid))
+    }
+
     /// Takes the lock on `dir`, or fails naming the process that holds it.
     pub fn take(dir: &Path) -> Result<Self> {
         let (parent, name) = split_dir(dir);

@@ -53,6 +53,35 @@ pub fn pool(
     }
 }
 
+/// Makes the child `cmd` starts die (SIGKILL) when this process dies, so that nothing it runs
+/// goes on as an orphan when it is killed: a sweep's `marvin sweep-cell` processes, and the
+/// command each of those runs. The kernel sends the signal when the *thread* that spawned the
+/// child ends, so spawn from a thread that outlives the child (the main thread, or the thread
+/// that waits for it).
+#[cfg(target_os = "linux")]
+pub fn die_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: prctl(PR_SET_PDEATHSIG) and getppid are async-signal-safe and touch no memory of
+    // the parent.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The parent died between fork and prctl: the signal will never come.
+            if libc::getppid() != parent {
+                return Err(std::io::Error::other("the parent process has ended"));
+            }
+            Ok(())
+        });
+    }
+}
+
+/// Elsewhere a child may run on after its parent is killed.
+#[cfg(not(target_os = "linux"))]
+pub fn die_with_parent(_cmd: &mut Command) {}
+
 /// The last `lines` non-empty lines of a child's stderr, for error messages.
 pub fn stderr_tail(out: &Output, lines: usize) -> String {
     last_lines(&String::from_utf8_lossy(&out.stderr), lines)

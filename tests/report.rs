@@ -173,3 +173,76 @@ fn quick_report_runs_every_experiment_and_resumes() {
         .unwrap()
         .contains("Table 1"));
 }
+
+/// A stored section counts only on the inputs it read, by content: `--only table3` resumes it
+/// while nothing changed, and runs it again (saying why) after the dataset was regenerated in
+/// place, and after a weights file was rewritten with other weights and its old modification
+/// time.
+#[test]
+fn a_section_runs_again_when_its_dataset_or_weights_change() {
+    let nets = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let models = tempfile::tempdir().unwrap();
+    let out = tempfile::tempdir().unwrap();
+    tiny_dataset(nets.path(), data.path());
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let weights = models.path().join("marvin-rl.safetensors");
+    std::fs::copy(shipped.join("marvin-rl.safetensors"), &weights).unwrap();
+    let cfg = ReportConfig {
+        dataset: data.path().to_path_buf(),
+        models: models.path().to_path_buf(),
+        out: out.path().to_path_buf(),
+        quick: true,
+        seed: 1,
+        train_epochs: 0,
+        networks: nets.path().to_path_buf(),
+        city: "aberdeen".into(),
+        city_segments: Some(60),
+        only: vec!["table3".into()],
+        objective: marvin::objective::Objective::Paper,
+    };
+    let table3 = || read_json(&out.path().join("table3.json"))["data"].clone();
+    let first = report::run(&cfg, &ProgressBar::hidden()).expect("report runs");
+    assert_eq!(first.ran, ["table3"]);
+    let before = table3();
+    let same = report::run(&cfg, &ProgressBar::hidden()).expect("resumes");
+    assert!(
+        same.ran.is_empty() && same.rerun.is_empty(),
+        "{:?}",
+        same.ran
+    );
+    assert!(same.resumed.contains(&"table3".to_string()));
+
+    common::tiny_dataset_seeded(nets.path(), data.path(), 11);
+    let regenerated = report::run(&cfg, &ProgressBar::hidden()).expect("runs again");
+    assert_eq!(regenerated.ran, ["table3"]);
+    assert_eq!(regenerated.rerun.len(), 1, "{:?}", regenerated.rerun);
+    assert_eq!(regenerated.rerun[0].0, "table3");
+    assert!(
+        regenerated.rerun[0].1.contains("dataset_manifest"),
+        "{:?}",
+        regenerated.rerun
+    );
+    let after = table3();
+    assert_ne!(before, after, "the old dataset's numbers");
+
+    // Other weights under the same name and modification time.
+    let stamp = std::fs::metadata(&weights).unwrap().modified().unwrap();
+    std::fs::copy(shipped.join("paper/marvin-rl.safetensors"), &weights).unwrap();
+    std::fs::File::options()
+        .write(true)
+        .open(&weights)
+        .unwrap()
+        .set_modified(stamp)
+        .unwrap();
+    let rewritten = report::run(&cfg, &ProgressBar::hidden()).expect("runs again");
+    assert_eq!(rewritten.ran, ["table3"]);
+    assert!(
+        rewritten
+            .rerun
+            .iter()
+            .any(|(id, what)| id == "table3" && what.contains("nets")),
+        "{:?}",
+        rewritten.rerun
+    );
+}

@@ -415,3 +415,413 @@ fn every_shipped_sweep_parses() {
     }
     assert!(n >= 4, "only {n} sweeps shipped");
 }
+
+/// The pid a file holds, once it holds one.
+fn wait_for_pid(path: &Path) -> i32 {
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(p) = std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+        {
+            return p;
+        }
+        assert!(t0.elapsed().as_secs() < 120, "no pid in {}", path.display());
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+/// Whether `pid` runs (a zombie has ended).
+#[cfg(target_os = "linux")]
+fn alive(pid: i32) -> bool {
+    // SAFETY: kill(pid, 0) only asks whether the process exists.
+    let exists = unsafe { libc::kill(pid, 0) } == 0;
+    exists && !zombie(pid)
+}
+
+/// A `run` sweep of one Krems cell under the macroscopic model (some seconds of work) in a fresh
+/// folder, with `retries` retries.
+fn krems_sweep(retries: u32) -> (tempfile::TempDir, marvin::sweep::Cell) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("run.toml"),
+        format!(
+            "kind = \"run\"\nmetric = \"fleet_cost_h\"\n[resources]\nretries = {retries}\n\
+             [fixed]\ntraffic = \"macro\"\npolicy = \"replan\"\n[axes]\nscenario = [{:?}]\n",
+            root().join("scenarios/krems.toml").display().to_string()
+        ),
+    )
+    .expect("sweep file");
+    let sw = marvin::sweep::SweepFile::load(&dir.path().join("run.toml")).expect("sweep");
+    let cell = sw.cells(dir.path()).remove(0);
+    (dir, cell)
+}
+
+/// kill -9 of `marvin sweep` takes its cells with it: neither the cell's `marvin sweep-cell`
+/// nor the command it runs survives, and `--resume` then finishes the cell (not recorded as
+/// failed, and only done).
+#[cfg(target_os = "linux")]
+#[test]
+fn a_killed_sweep_leaves_no_cell_running_and_resume_finishes_it() {
+    let (dir, cell) = krems_sweep(0);
+    let mut sweep = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["sweep", "run.toml", "--out", "out"])
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("sweep starts");
+    let out = dir.path().join("out");
+    let cell_dir = cell.dir(&out);
+    let command = wait_for_pid(&cell_dir.join("attempt.pid"));
+    let runner = wait_for_pid(&out.join("cells").join(format!(".{}.lock", cell.id)));
+    assert!(alive(command) && alive(runner));
+    sweep.kill().expect("kill -9 the sweep");
+    sweep.wait().expect("reaped");
+    let t0 = std::time::Instant::now();
+    while (alive(runner) || alive(command)) && t0.elapsed().as_secs() < 10 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(
+        !alive(runner),
+        "the cell's sweep-cell {runner} outlived its sweep"
+    );
+    assert!(
+        !alive(command),
+        "the cell's command {command} outlived its sweep"
+    );
+    assert!(!cell_dir.join("done.json").exists());
+    let log = ok(&marvin(
+        &["sweep", "run.toml", "--out", "out", "--resume"],
+        dir.path(),
+    ));
+    let done = marvin::sweep::done(&cell_dir).expect("done.json");
+    assert_eq!(done.attempt, 2, "{log}");
+    assert!(!cell_dir.join("failed.json").exists(), "{log}");
+}
+
+/// A cell that another process is still running (a runner whose sweep was killed) is waited
+/// for, not failed: the sweep spends no attempt on it, and the cell ends done, not failed.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_cell_another_runner_holds_is_waited_for_not_failed() {
+    let (dir, cell) = krems_sweep(0);
+    let out = dir.path().join("out");
+    let cell_dir = marvin::sweep::prepare_cell(&cell, &out).expect("cell");
+    let mut stray = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .arg("sweep-cell")
+        .arg(&cell_dir)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("sweep-cell starts");
+    wait_for_pid(&cell_dir.join("attempt.pid"));
+    let log = ok(&marvin(&["sweep", "run.toml", "--out", "out"], dir.path()));
+    assert!(log.contains("is running it"), "{log}");
+    assert!(stray.wait().expect("the stray runner ends").success());
+    let done = marvin::sweep::done(&cell_dir).expect("done.json");
+    assert_eq!(done.attempt, 1, "{log}");
+    assert!(!cell_dir.join("stderr-2.log").exists(), "{log}");
+    assert!(!cell_dir.join("failed.json").exists(), "{log}");
+    let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
+    assert!(md.contains("1 results") && md.contains("0 failed"), "{md}");
+}
+
+/// The cost of a one-row sweep's results.csv.
+fn only_value(dir: &Path) -> f64 {
+    let csv = std::fs::read_to_string(dir.join("results.csv")).expect("results.csv");
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 1, "{csv}");
+    rows[0]
+        .rsplit(',')
+        .next()
+        .and_then(|v| v.parse().ok())
+        .expect("a number")
+}
+
+/// A finished cell counts only on the inputs it read: resumed after its dataset was
+/// regenerated (other graphs, the same path), the sweep says so, runs it again and reports the
+/// new dataset's numbers; resumed again, nothing runs.
+#[test]
+fn a_resumed_sweep_reruns_a_cell_whose_dataset_changed() {
+    let dir = dir_with_tiny_dataset();
+    std::fs::write(
+        dir.path().join("eval.toml"),
+        "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[fixed]\ndataset = \"data\"\nepisodes = 4\n\
+         methods = \"greedy\"\n[axes]\nseed = [1]\n",
+    )
+    .expect("sweep file");
+    ok(&marvin(&["sweep", "eval.toml", "--out", "out"], dir.path()));
+    let out = dir.path().join("out");
+    let before = only_value(&out);
+    let same = ok(&marvin(
+        &["sweep", "eval.toml", "--out", "out", "--resume"],
+        dir.path(),
+    ));
+    assert!(!same.contains("running it again"), "{same}");
+    common::tiny_dataset_seeded(&dir.path().join("nets"), &dir.path().join("data"), 11);
+    let log = ok(&marvin(
+        &["sweep", "eval.toml", "--out", "out", "--resume"],
+        dir.path(),
+    ));
+    assert!(
+        log.contains("dataset data changed since it ran; running it again"),
+        "{log}"
+    );
+    let after = only_value(&out);
+    assert!(
+        after.is_finite() && after != before,
+        "{before} then {after}"
+    );
+    // The same numbers as a fresh sweep on the new dataset.
+    ok(&marvin(
+        &["sweep", "eval.toml", "--out", "fresh"],
+        dir.path(),
+    ));
+    assert_eq!(only_value(&dir.path().join("fresh")), after);
+}
+
+/// Writes `text` as a sweep file and returns marvin sweep's error on it (it must fail).
+fn refused(dir: &Path, text: &str) -> String {
+    std::fs::write(dir.join("s.toml"), text).expect("sweep file");
+    let o = marvin(&["sweep", "s.toml", "--out", "out"], dir);
+    assert!(!o.status.success(), "accepted:\n{text}");
+    assert!(
+        !dir.join("out/cells").exists(),
+        "cells were prepared for:\n{text}"
+    );
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Nonsense in a sweep file is refused when it is read, before any cell runs, naming the file,
+/// the key and its line: a metric no cell records, a value listed twice (two cells, one
+/// folder), a table of settings that sets an option an axis also sets, and options or values
+/// the cell's command does not take (checked with the command's own parser).
+#[test]
+fn nonsense_in_a_sweep_file_is_refused_before_anything_runs() {
+    let dir = dir_with_tiny_dataset();
+    let d = dir.path();
+    let head = "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[fixed]\ndataset = \"data\"\n\
+                episodes = 2\n";
+    let e = refused(
+        d,
+        "kind = \"eval\"\nmetric = \"mean_cots_h\"\n[fixed]\ndataset = \"data\"\n",
+    );
+    assert!(
+        e.contains("s.toml:2: metric") && e.contains("mean_cost_h"),
+        "{e}"
+    );
+    let e = refused(d, &format!("{head}[axes]\nseed = [1, 1]\n"));
+    assert!(
+        e.contains("s.toml:7: axes.seed") && e.contains("twice"),
+        "{e}"
+    );
+    let e = refused(
+        d,
+        &format!(
+            "{head}[axes]\nmax_size = [25, 50]\n\
+             setting = [{{ max_size = 100, agents = 5 }}, {{ max_size = 25, agents = 2 }}]\n"
+        ),
+    );
+    assert!(
+        e.contains("s.toml:8: axes.setting") && e.contains("max_size"),
+        "{e}"
+    );
+    let e = refused(
+        d,
+        &format!("{head}methodz = \"greedy\"\n[axes]\nseed = [1]\n"),
+    );
+    assert!(
+        e.contains("s.toml:6: fixed.methodz") && e.contains("--methodz"),
+        "{e}"
+    );
+    let e = refused(
+        d,
+        &format!("{head}[axes]\nobjective = [\"paper\", \"fastest\"]\n"),
+    );
+    assert!(
+        e.contains("s.toml:7: axes.objective") && e.contains("fastest"),
+        "{e}"
+    );
+    let e = refused(
+        d,
+        &format!("{head}[axes]\nsetting = [{{ agents = \"two\" }}]\n"),
+    );
+    assert!(
+        e.contains("s.toml:7: axes.setting") && e.contains("two"),
+        "{e}"
+    );
+}
+
+/// A cell whose command refuses its command line (clap's usage error, exit status 2) fails the
+/// same way every time: `marvin sweep-cell` says so by its own exit status 2, which the
+/// engines do not retry, after one attempt.
+#[test]
+fn a_cell_whose_command_refuses_its_arguments_says_so_by_its_status() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut options = std::collections::BTreeMap::new();
+    options.insert("dataset".to_string(), "data".to_string());
+    options.insert("no_such_option".to_string(), "1".to_string());
+    let cell = marvin::sweep::Cell {
+        id: marvin::sweep::cell_id(marvin::sweep::Kind::Eval, &options),
+        kind: marvin::sweep::Kind::Eval,
+        options,
+        axes: Default::default(),
+        cwd: dir.path().to_path_buf(),
+    };
+    let cell_dir = marvin::sweep::prepare_cell(&cell, &dir.path().join("out")).expect("cell");
+    let o = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .arg("sweep-cell")
+        .arg(&cell_dir)
+        .output()
+        .expect("sweep-cell runs");
+    assert_eq!(
+        o.status.code(),
+        Some(marvin::sweep::EXIT_USAGE),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("attempt 1"));
+    assert!(!cell_dir.join("done.json").exists());
+}
+
+/// A failing cell's messages number its attempts one way: the cell's own "attempt N", the
+/// sweep's "failed after N attempts", failed.json and results.md agree, also when a later
+/// sweep tries it again.
+#[test]
+fn a_failing_cell_counts_its_attempts_one_way() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[resources]\nretries = 1\n[fixed]\n\
+         dataset = \"no-such-dataset\"\n[axes]\nseed = [1]\n",
+    )
+    .expect("sweep file");
+    let first = marvin(&["sweep", "s.toml", "--out", "out"], dir.path());
+    assert!(!first.status.success());
+    let log = String::from_utf8_lossy(&first.stderr);
+    assert!(
+        log.contains("attempt 1 failed") && log.contains("retrying"),
+        "{log}"
+    );
+    assert!(
+        log.contains("failed after 2 attempts") && log.contains("attempt 2:"),
+        "{log}"
+    );
+    assert!(!log.contains("attempt 3"), "{log}");
+    let failed = |d: &Path| -> serde_json::Value {
+        let cells = d.join("out/cells");
+        let cell = std::fs::read_dir(&cells)
+            .expect("cells")
+            .flatten()
+            .map(|e| e.path())
+            .find(|p| p.is_dir())
+            .expect("a cell");
+        serde_json::from_str(&std::fs::read_to_string(cell.join("failed.json")).expect("failed"))
+            .expect("json")
+    };
+    assert_eq!(failed(dir.path())["attempts"], 2);
+    let md = std::fs::read_to_string(dir.path().join("out/results.md")).expect("md");
+    assert!(md.contains("after 2 attempts"), "{md}");
+    let again = marvin(&["sweep", "s.toml", "--out", "out", "--resume"], dir.path());
+    let log = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        log.contains("attempt 3 failed") && log.contains("failed after 4 attempts"),
+        "{log}"
+    );
+    assert_eq!(failed(dir.path())["attempts"], 4);
+}
+
+/// `--copy-best FILE` never replaces an existing file: refused before the sweep runs, naming
+/// the way out.
+#[test]
+fn copy_best_refuses_an_existing_file_before_running() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("s.toml"),
+        "kind = \"eval\"\nmetric = \"mean_cost_h\"\n[fixed]\ndataset = \"data\"\n[axes]\n\
+         seed = [1]\n",
+    )
+    .expect("sweep file");
+    std::fs::write(dir.path().join("best.safetensors"), b"mine").expect("file");
+    let o = marvin(
+        &[
+            "sweep",
+            "s.toml",
+            "--out",
+            "out",
+            "--copy-best",
+            "best.safetensors",
+        ],
+        dir.path(),
+    );
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("best.safetensors") && e.contains("remove it first"),
+        "{e}"
+    );
+    assert!(!dir.path().join("out").exists(), "the sweep ran");
+    assert_eq!(
+        std::fs::read(dir.path().join("best.safetensors")).expect("kept"),
+        b"mine"
+    );
+}
+
+/// `marvin bench scenarios` reuses a finished cell only while its scenario is the same: after
+/// the scenario's fleet size changed, the cell runs again (and says so) with the new fleet.
+#[test]
+fn bench_scenarios_reruns_a_cell_whose_scenario_changed() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let network = root().join("networks/bautzen.osm.pbf");
+    let scenario = |size: usize| {
+        format!(
+            "name = \"bz\"\nnetwork = {:?}\nseed = 1\n[fleet]\nsize = {size}\n\
+             objective = \"paper\"\n[traffic]\nmodel = \"macro\"\n",
+            network.display().to_string()
+        )
+    };
+    let file = dir.path().join("bz.toml");
+    std::fs::write(&file, scenario(2)).expect("scenario");
+    let bench = || {
+        marvin(
+            &[
+                "bench",
+                "scenarios",
+                "--scenarios",
+                "bz.toml",
+                "--policies",
+                "greedy",
+                "--traffic",
+                "macro",
+                "--seeds",
+                "1",
+                "--out",
+                "bench",
+            ],
+            dir.path(),
+        )
+    };
+    let vehicles = || -> usize {
+        let s: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(
+                dir.path()
+                    .join("bench/cells/bz/greedy-macro-s1/summary.json"),
+            )
+            .expect("summary"),
+        )
+        .expect("json");
+        s["agents"].as_array().expect("agents").len()
+    };
+    ok(&bench());
+    assert_eq!(vehicles(), 2);
+    let same = ok(&bench());
+    assert!(same.contains("1 already finished"), "{same}");
+    std::fs::write(&file, scenario(3)).expect("scenario");
+    let log = ok(&bench());
+    assert!(
+        log.contains("scenario changed since it ran; running it again"),
+        "{log}"
+    );
+    assert!(log.contains("0 already finished"), "{log}");
+    assert_eq!(vehicles(), 3);
+}

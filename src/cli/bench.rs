@@ -258,6 +258,11 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
     };
     let cells = grid.cells(&a.out)?;
     let exe = std::env::current_exe().context("finding the marvin binary")?;
+    for c in &cells {
+        if let Some(why) = c.changed_inputs() {
+            eprintln!("{}: {why}; running it again", c.dir.display());
+        }
+    }
     let todo: Vec<usize> = (0..cells.len())
         .filter(|&i| cells[i].finished().is_none())
         .collect();

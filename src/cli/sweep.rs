@@ -61,7 +61,15 @@ pub fn cell(a: SweepCellArgs) -> anyhow::Result<()> {
         sweep::finish_stopped(&a.dir, a.wall_s)?
     } else {
         let exe = std::env::current_exe().context("finding the marvin binary")?;
-        sweep::run_cell(&exe, &a.dir)?
+        match sweep::run_cell(&exe, &a.dir) {
+            Ok(d) => d,
+            // Its own status, so that engines know another attempt would fail the same way.
+            Err(sweep::AttemptError::Usage(m)) => {
+                eprintln!("error: {m}");
+                std::process::exit(sweep::EXIT_USAGE);
+            }
+            Err(sweep::AttemptError::Other(e)) => return Err(e.into()),
+        }
     };
     println!(
         "{} {} (attempt {}, {:.1} s)",
@@ -94,7 +102,17 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     } else {
         cwd.join(out)
     };
+    if let Some(dest) = &a.copy_best {
+        if std::fs::symlink_metadata(dest).is_ok() {
+            bail!(
+                "--copy-best {}: the file exists; remove it first or name another file (a \
+                 weights file is never overwritten)",
+                dest.display()
+            );
+        }
+    }
     let cells = sw.cells(&cwd);
+    check_options(&sw, &cells, &out)?;
     let finished = cells
         .iter()
         .filter(|c| sweep::done(&c.dir(&out)).is_some())
@@ -107,6 +125,19 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
             cells.len()
         );
     }
+    // A finished cell answers for its options only on the inputs it read.
+    for c in &cells {
+        if let Some(d) = sweep::done(&c.dir(&out)) {
+            if let Some(why) = sweep::changed_inputs(c, &d) {
+                eprintln!("cell {}: {why}; running it again", c.id);
+                sweep::reset_cell(c, &out)?;
+            }
+        }
+    }
+    let finished = cells
+        .iter()
+        .filter(|c| sweep::done(&c.dir(&out)).is_some())
+        .count();
     for c in &cells {
         sweep::prepare_cell(c, &out)?;
         // A retry after an earlier sweep gave up starts afresh.
@@ -162,7 +193,7 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
                 .join("cells")
                 .join(&best.cell)
                 .join("out/best.safetensors");
-            std::fs::copy(&src, dest)
+            copy_new(&src, dest)
                 .with_context(|| format!("copying {} to {}", src.display(), dest.display()))?;
             eprintln!("copied {} to {}", src.display(), dest.display());
         }
@@ -173,8 +204,69 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Copies `src` to `dest`, which must not exist (checked before the sweep ran; a file that
+/// appeared since is not overwritten either).
+fn copy_new(src: &Path, dest: &Path) -> std::io::Result<()> {
+    let mut from = std::fs::File::open(src)?;
+    let mut to = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(dest)?;
+    let copied = std::io::copy(&mut from, &mut to).and_then(|_| to.sync_all());
+    if copied.is_err() {
+        // Half a weights file is worse than none.
+        let _ = std::fs::remove_file(dest);
+    }
+    copied
+}
+
+/// Checks every cell's command line with the CLI's own parser before anything runs: an option
+/// the command does not take, or a value it cannot parse, is an error naming the sweep file
+/// and the line of the key that sets it.
+fn check_options(sw: &SweepFile, cells: &[Cell], out: &Path) -> anyhow::Result<()> {
+    use clap::error::{ContextKind, ContextValue};
+    use clap::Parser;
+    for c in cells {
+        let args = c.command_args(&c.dir(out));
+        let Err(e) = super::Cli::try_parse_from(std::iter::once("marvin".to_string()).chain(args))
+        else {
+            continue;
+        };
+        let flag = match e.get(ContextKind::InvalidArg) {
+            Some(ContextValue::String(s)) => s.clone(),
+            Some(ContextValue::Strings(v)) => v.first().cloned().unwrap_or_default(),
+            _ => String::new(),
+        };
+        let flag = flag.split([' ', '=']).next().unwrap_or_default();
+        let option = c
+            .options
+            .keys()
+            .find(|k| flag == format!("--{}", k.replace('_', "-")))
+            .cloned()
+            .unwrap_or_default();
+        // clap's message up to its usage block, on one line.
+        let said = e.to_string();
+        let first = said
+            .lines()
+            .take_while(|l| !l.trim().is_empty() && !l.starts_with("Usage:"))
+            .map(str::trim)
+            .collect::<Vec<_>>()
+            .join(" ");
+        let first = first.trim_start_matches("error: ");
+        return Err(sw
+            .option_error(
+                &option,
+                format!("marvin {} refuses it: {first}", c.kind.name()),
+            )
+            .into());
+    }
+    Ok(())
+}
+
 /// The local engine: `marvin sweep-cell` processes, `jobs` at a time, each failed cell retried
-/// up to the sweep's limit; the results are rewritten as cells finish.
+/// up to the sweep's limit (a cell whose command refused its arguments is not: it would fail
+/// the same way again); the results are rewritten as cells finish. The cells' processes die
+/// with this one, so a killed sweep leaves nothing running in their folders.
 fn local(
     sw: &SweepFile,
     cells: &[Cell],
@@ -182,7 +274,9 @@ fn local(
     exe: &Path,
     jobs: usize,
 ) -> anyhow::Result<()> {
-    let mut attempts = vec![0u32; cells.len()];
+    // Runs of each cell in this sweep; the attempt numbers are those of the cell's folder,
+    // counted over every sweep that ran it (what the cell's own messages say).
+    let mut runs = vec![0u32; cells.len()];
     let mut collector = sweep::Collector::new(cells.len());
     for i in 0..cells.len() {
         collector.refresh(sw, cells, out, i);
@@ -190,39 +284,61 @@ fn local(
     let mut todo: Vec<usize> = (0..cells.len())
         .filter(|&i| !collector.is_done(i))
         .collect();
+    for &i in &todo {
+        if let Some(pid) = sweep::busy(&cells[i].dir(out)) {
+            eprintln!(
+                "cell {}: another process (pid {pid}) is running it; its runner waits for it",
+                cells[i].id
+            );
+        }
+    }
     while !todo.is_empty() {
         let commands = todo
             .iter()
             .map(|&i| {
                 let mut c = Command::new(exe);
                 c.arg("sweep-cell").arg(cells[i].dir(out));
+                // Spawned from this thread, which outlives every cell of the pool.
+                marvin::process::die_with_parent(&mut c);
                 c
             })
             .collect();
         let mut again = Vec::new();
         marvin::process::pool(commands, jobs, |k, res| {
             let i = todo[k];
-            attempts[i] += 1;
-            let why = match res {
-                Ok(o) if o.status.success() => None,
-                Ok(o) => Some(marvin::process::stderr_tail(&o, 3)),
-                Err(e) => Some(format!("cannot start: {e}")),
+            runs[i] += 1;
+            let (why, usage) = match res {
+                Ok(o) if o.status.success() => (None, false),
+                Ok(o) => (
+                    Some(marvin::process::stderr_tail(&o, 3)),
+                    o.status.code() == Some(sweep::EXIT_USAGE),
+                ),
+                Err(e) => (Some(format!("cannot start: {e}")), false),
             };
+            let id = &cells[i].id;
+            let attempt = sweep::attempts_made(&cells[i].dir(out)).max(1);
             match why {
                 None => {
                     collector.refresh(sw, cells, out, i);
                     let _ = collector.results(sw).write(out);
                 }
-                Some(w) if attempts[i] <= sw.resources.retries => {
-                    eprintln!("cell {} failed ({w}); retrying", cells[i].id);
+                Some(w) if !usage && runs[i] <= sw.resources.retries => {
+                    eprintln!(
+                        "cell {id} attempt {attempt} failed ({w}); retrying ({} of {} retries)",
+                        runs[i], sw.resources.retries
+                    );
                     again.push(i);
                 }
                 Some(w) => {
-                    eprintln!(
-                        "cell {} failed after {} attempts: {w}",
-                        cells[i].id, attempts[i]
-                    );
-                    let _ = sweep::record_failure(&cells[i], out, attempts[i], &w);
+                    if usage {
+                        eprintln!(
+                            "cell {id} failed at attempt {attempt}, not retried (its command \
+                             refused its arguments): {w}"
+                        );
+                    } else {
+                        eprintln!("cell {id} failed after {attempt} attempts: {w}");
+                    }
+                    let _ = sweep::record_failure(&cells[i], out, attempt, &w);
                     collector.refresh(sw, cells, out, i);
                 }
             }

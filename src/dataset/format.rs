@@ -23,7 +23,7 @@
 
 use super::{Dataset, GraphRecord, Header, Split};
 use crate::error::{Error, Result};
-use crate::fsutil::write_atomic;
+use crate::fsutil::{checksum, write_atomic};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -197,11 +197,6 @@ pub fn read_split(dir: &Path, split: Split) -> Result<(Header, Vec<GraphRecord>)
 pub fn read_file(path: &Path) -> Result<(Header, Split, Vec<GraphRecord>)> {
     let bytes = crate::fsutil::read_input(path)?;
     decode_split(path, &bytes)
-}
-
-/// CRC-32 of a file's bytes as written in the manifest.
-fn checksum(bytes: &[u8]) -> String {
-    format!("crc32:{:08x}", crc32fast::hash(bytes))
 }
 
 /// Reads and checks `manifest.json`.

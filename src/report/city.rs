@@ -95,10 +95,15 @@ struct CityData {
     snapshots: Vec<(usize, f64)>,
 }
 
+/// The extract of the whole-city picture's city.
+pub(super) fn network_file(cfg: &super::ReportConfig) -> std::path::PathBuf {
+    cfg.networks.join(format!("{}.osm.pbf", cfg.city))
+}
+
 /// Section 10 of the report.
 pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
     let cfg = ctx.cfg;
-    let path = cfg.networks.join(format!("{}.osm.pbf", cfg.city));
+    let path = network_file(cfg);
     if !path.exists() {
         return Ok(not_run(format!("no city extract {}", path.display())));
     }

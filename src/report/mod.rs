@@ -1,8 +1,9 @@
 //! `marvin report`: the paper's evaluation suite (SPEC §8) on our test city in one command.
 //!
 //! Each experiment is a [`Section`] written to `OUT/<id>.json` as soon as it is finished; a
-//! rerun with the same settings (and the same weights files available) loads it instead of
-//! running it again, so an interrupted report resumes where it stopped. `OUT/report.md` and
+//! rerun with the same settings on the same inputs (the dataset's manifest, the weights files
+//! and the city's network, by their checksums) loads it instead of running it again, so an
+//! interrupted report resumes where it stopped; a section whose inputs changed runs again. `OUT/report.md` and
 //! `OUT/report.html` (images inline) are assembled from the sections at the end of every run.
 //!
 //! Learned methods use the shipped weights (`models/<name>.safetensors`); a method without its
@@ -326,6 +327,8 @@ pub struct Outcome {
     pub ran: Vec<String>,
     /// Experiments loaded from an earlier run.
     pub resumed: Vec<String>,
+    /// Experiments run again because what they read changed since they ran: (id, what).
+    pub rerun: Vec<(String, String)>,
     /// Path of report.md.
     pub markdown: PathBuf,
     /// Path of report.html.
@@ -392,21 +395,30 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
     };
 
     let mut sections: Vec<Section> = Vec::new();
-    let (mut ran, mut resumed) = (Vec::new(), Vec::new());
+    let (mut ran, mut resumed, mut rerun) = (Vec::new(), Vec::new(), Vec::new());
     overall.set_length(EXPERIMENTS.len() as u64);
     for (id, title) in EXPERIMENTS {
         overall.set_message(title.to_string());
         let path = cfg.out.join(format!("{id}.json"));
-        let fingerprint = fingerprint(&ctx, id);
+        let fingerprint = fingerprint(&ctx, id)?;
         let stored: Option<Section> = std::fs::read(&path)
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok());
+        let selected = cfg.only.is_empty() || cfg.only.iter().any(|o| o == id);
+        if let Some(s) = stored
+            .as_ref()
+            .filter(|s| selected && s.fingerprint != fingerprint)
+        {
+            let what = changed(&s.fingerprint, &fingerprint);
+            overall.suspend(|| eprintln!("{id}: {what} changed since it ran; running it again"));
+            rerun.push((id.to_string(), what));
+        }
         let section = match stored {
             Some(s) if s.fingerprint == fingerprint => {
                 resumed.push(id.to_string());
                 s
             }
-            _ if !cfg.only.is_empty() && !cfg.only.iter().any(|o| o == id) => Section {
+            _ if !selected => Section {
                 id: id.into(),
                 title: title.into(),
                 fingerprint: String::new(),
@@ -442,6 +454,7 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
     Ok(Outcome {
         ran,
         resumed,
+        rerun,
         markdown: md_path,
         html: html_path,
         seconds: start.elapsed().as_secs_f64(),
@@ -459,41 +472,68 @@ fn table1_pool(cfg: &ReportConfig, objective: Objective) -> Result<Pool> {
     Ok(pool)
 }
 
-/// What decides whether a stored section is still valid: the settings that matter and the
-/// weights files it could see (a weights file appearing later reruns the tables it feeds).
-fn fingerprint(ctx: &Ctx<'_>, id: &str) -> String {
+/// What decides whether a stored section is still valid: the settings that matter and what
+/// it read, by content: the dataset's manifest (which holds its files' CRC-32s), the weights
+/// files it could see (a weights file appearing later reruns the tables it feeds) and, for the
+/// whole-city picture, the city's network.
+fn fingerprint(ctx: &Ctx<'_>, id: &str) -> Result<String> {
     // The Table 1 variants read their own objective's weights.
     let own = experiments::table1_objective(id).map(|o| &ctx.table1_pools[&o]);
-    let nets: Vec<String> = own
-        .unwrap_or(&ctx.pool)
-        .nets
-        .iter()
-        .map(|(k, n)| {
-            let stamp = std::fs::metadata(&n.path)
-                .and_then(|m| m.modified())
-                .ok()
-                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-                .map_or(0, |d| d.as_secs());
-            format!("{k}@{}:{stamp}", n.path.display())
-        })
-        .collect();
+    let mut nets = Vec::new();
+    for (k, n) in &own.unwrap_or(&ctx.pool).nets {
+        nets.push(format!(
+            "{k}@{}:{}",
+            n.path.display(),
+            crate::fsutil::file_checksum(&n.path)?
+        ));
+    }
     let city = if id == "city" {
-        format!("{}:{}", ctx.cfg.city, ctx.sizes.city_segments)
+        let network = city::network_file(ctx.cfg);
+        let sum = if network.is_file() {
+            crate::fsutil::file_checksum(&network)?
+        } else {
+            "missing".into()
+        };
+        format!("{}:{}:{sum}", ctx.cfg.city, ctx.sizes.city_segments)
     } else {
         String::new()
     };
-    serde_json::json!({
-        "version": 2,
+    let manifest = ctx.cfg.dataset.join(crate::dataset::format::MANIFEST);
+    Ok(serde_json::json!({
+        "version": 3,
         "id": id,
         "objective": ctx.cfg.objective,
         "dataset": ctx.cfg.dataset,
+        "dataset_manifest": crate::fsutil::file_checksum(&manifest)?,
         "quick": ctx.cfg.quick,
         "seed": ctx.cfg.seed,
         "sizes": ctx.sizes,
         "nets": nets,
         "city": city,
     })
-    .to_string()
+    .to_string())
+}
+
+/// Which parts of two fingerprints differ ("dataset_manifest, nets"), for the line that says
+/// why a section runs again.
+fn changed(was: &str, now: &str) -> String {
+    let parse = |s: &str| -> BTreeMap<String, serde_json::Value> {
+        serde_json::from_str(s).unwrap_or_default()
+    };
+    let (was, now) = (parse(was), parse(now));
+    let keys: Vec<&str> = now
+        .keys()
+        .chain(was.keys())
+        .filter(|k| was.get(*k) != now.get(*k))
+        .map(String::as_str)
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    if keys.is_empty() {
+        "its settings".into()
+    } else {
+        keys.join(", ")
+    }
 }
 
 fn assemble(ctx: &Ctx<'_>, sections: &[Section], seconds: f64) -> String {

@@ -82,10 +82,13 @@ const VI: [Spec; 4] = [
     },
 ];
 
-fn trained_dir(cfg: &ReportConfig, name: &str) -> PathBuf {
+/// Where the report trains a variant: one folder per dataset (by its identity), so that
+/// weights trained on a dataset since regenerated are never taken for the current one's.
+fn trained_dir(cfg: &ReportConfig, name: &str, dataset: &str) -> PathBuf {
+    let dataset = dataset.strip_prefix("crc32:").unwrap_or(dataset);
     cfg.out
         .join("trained")
-        .join(format!("{name}-e{}", cfg.train_epochs))
+        .join(format!("{name}-e{}-d{dataset}", cfg.train_epochs))
 }
 
 /// Loads the shipped variant weights and trains the missing groups (`--train-epochs`).
@@ -110,8 +113,9 @@ pub fn prepare(cfg: &ReportConfig, pool: &mut Pool, bar: &ProgressBar) -> Result
             }
         }
     }
+    let dataset = crate::dataset::identity(&cfg.dataset)?;
     for s in todo {
-        let dir = trained_dir(cfg, s.name);
+        let dir = trained_dir(cfg, s.name, &dataset);
         let best = dir.join("best.safetensors");
         if !best.exists() {
             bar.set_message(format!("training {} ({} epochs)", s.name, cfg.train_epochs));

@@ -49,6 +49,9 @@ pub struct Cell {
     pub seed: u64,
     /// Result folder of the run.
     pub dir: PathBuf,
+    /// Checksums of the files the run reads ([`Scenario::inputs`]); a finished run that read
+    /// other ones is out of date and runs again.
+    pub inputs: BTreeMap<String, String>,
 }
 
 impl Grid {
@@ -59,6 +62,9 @@ impl Grid {
         for file in &self.scenarios {
             let sc = Scenario::load(file)?;
             for policy in &self.policies {
+                let mut as_run = sc.clone();
+                as_run.override_policy(Some(policy), None)?;
+                let inputs = as_run.inputs(Path::new(""))?;
                 for &traffic in &self.traffic {
                     for &seed in &self.seeds {
                         let dir = out
@@ -73,6 +79,7 @@ impl Grid {
                             traffic,
                             seed,
                             dir,
+                            inputs: inputs.clone(),
                         });
                     }
                 }
@@ -100,11 +107,46 @@ impl Cell {
         a
     }
 
-    /// The cell's summary, if its run finished (any status but `aborted`).
+    /// The cell's summary, if its run finished (any status but `aborted`) on the inputs the
+    /// cell reads now.
     pub fn finished(&self) -> Option<Value> {
+        self.summary().filter(|v| self.changed(v).is_none())
+    }
+
+    /// What changed since the cell's run finished, if it finished on other inputs (one line).
+    pub fn changed_inputs(&self) -> Option<String> {
+        self.summary().and_then(|v| self.changed(&v))
+    }
+
+    fn summary(&self) -> Option<Value> {
         let text = std::fs::read_to_string(self.dir.join("summary.json")).ok()?;
         let v: Value = serde_json::from_str(&text).ok()?;
         (v["status"].as_str().is_some_and(|s| s != "aborted")).then_some(v)
+    }
+
+    fn changed(&self, summary: &Value) -> Option<String> {
+        let ran: BTreeMap<String, String> =
+            serde_json::from_value(summary["inputs"].clone()).unwrap_or_default();
+        if ran == self.inputs {
+            return None;
+        }
+        let what: Vec<&str> = self
+            .inputs
+            .keys()
+            .chain(ran.keys())
+            .filter(|k| self.inputs.get(*k) != ran.get(*k))
+            .map(String::as_str)
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        Some(format!(
+            "its {} changed since it ran",
+            if what.is_empty() {
+                "inputs".to_string()
+            } else {
+                what.join(", ")
+            }
+        ))
     }
 }
 

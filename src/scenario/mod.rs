@@ -26,7 +26,7 @@ use petgraph::visit::EdgeRef;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 /// A parsed scenario file.
@@ -536,6 +536,25 @@ impl Scenario {
                 self.fleet.objective,
             ),
         }))
+    }
+
+    /// Checksums of the files a run of the scenario reads: the scenario file itself, its
+    /// network and, for a learned policy, its weights (where that file exists), each resolved
+    /// against `cwd` (the folder the run starts in). A finished run whose inputs differ from
+    /// these is out of date.
+    pub fn inputs(&self, cwd: &Path) -> Result<BTreeMap<String, String>> {
+        let mut inputs = BTreeMap::new();
+        let sum = crate::fsutil::file_checksum;
+        inputs.insert("scenario".to_string(), sum(&cwd.join(&self.file))?);
+        inputs.insert("network".to_string(), sum(&cwd.join(self.network_path()))?);
+        // A learned policy without a weights file has nothing to checksum; the run itself
+        // reports what is missing.
+        if let Some(w) = self.weights_path().ok().flatten().map(|w| cwd.join(w)) {
+            if w.is_file() {
+                inputs.insert("weights".to_string(), sum(&w)?);
+            }
+        }
+        Ok(inputs)
     }
 
     /// The network file, resolved against the scenario's folder.

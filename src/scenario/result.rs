@@ -14,6 +14,7 @@ use crate::viz::chart::{Chart, Curve};
 use crate::viz::map::{self, ImageFormat, Line, MapSpec, Marker};
 use plotters::prelude::*;
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -101,6 +102,9 @@ pub struct Summary {
     /// The weights file the policy ran with (empty for a baseline).
     #[serde(default)]
     pub weights: String,
+    /// Checksums of the files the run read ([`Scenario::inputs`]): what decides whether a
+    /// finished run still answers for its scenario (`marvin bench scenarios` resumes by them).
+    pub inputs: BTreeMap<String, String>,
     /// Scenario seed.
     pub seed: u64,
     /// `complete`, `mapped`, `incomplete`, `aborted`.
@@ -194,6 +198,8 @@ impl Summary {
             weights: scenario
                 .weights_path()?
                 .map_or(String::new(), |p| p.display().to_string()),
+            // A scenario parsed from text has no file to checksum: no inputs, never current.
+            inputs: scenario.inputs(Path::new("")).unwrap_or_default(),
             seed: scenario.seed,
             segments: n,
             transitions: env.graph().edge_count(),

@@ -20,6 +20,11 @@
 //! methods = ["greedy", "replan"]
 //! ```
 //!
+//! [`SweepFile::load`] checks the whole grid before anything runs: the metric must be one a cell
+//! of the kind records ([`metrics_of`]), no axis may list a value twice and no option may be
+//! set in two places (two cells with one folder, or rows labelled with values they did not run
+//! with), and errors name the file, the key and its line.
+//!
 //! Whatever the engine, a cell is one `marvin sweep-cell DIR/cells/<id>` process ([`run_cell`]):
 //! it runs the cell's command as its child (logs in the cell folder), reads the metrics the
 //! command wrote, and writes `done.json` last, atomically — the cell's complete marker. A cell
@@ -28,13 +33,17 @@
 //! last checkpoint) or, once the retries are spent, recorded in `failed.json` with the tail of
 //! its stderr. The id is a stable hash of the
 //! cell's kind and options, so the same cell has the same folder in every sweep that holds it.
+//! `done.json` also records checksums of the files the cell read ([`cell_inputs`]: a dataset's
+//! manifest, a scenario, its network and weights): a resumed sweep runs a finished cell again
+//! when they changed. One runner at a time works in a cell's folder (a [`FolderLock`] on it);
+//! another waits for it instead of failing.
 
 use crate::error::{Error, Result};
-use crate::fsutil::write_atomic;
+use crate::fsutil::{file_checksum, write_atomic, FolderLock};
 use crate::viz::chart::{Chart, Curve};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -51,7 +60,8 @@ pub enum Kind {
 }
 
 impl Kind {
-    fn name(self) -> &'static str {
+    /// The sub-command a cell of this kind runs.
+    pub fn name(self) -> &'static str {
         match self {
             Kind::Eval => "eval",
             Kind::Run => "run",
@@ -153,6 +163,9 @@ pub struct SweepFile {
     /// Early stopping of training cells (Ray engine only).
     #[serde(default)]
     pub scheduler: Option<Scheduler>,
+    /// The file it was read from, and its text: errors found later name the key's line.
+    #[serde(skip)]
+    source: (PathBuf, String),
 }
 
 /// The stored description of one cell (`cell.json` in its folder).
@@ -210,13 +223,67 @@ impl SweepFile {
                 return Err(bad(&format!("axes.{k}"), "is also in [fixed]".into()));
             }
         }
-        for k in s.fixed.keys().chain(s.axes.keys()) {
-            if ["out", "json", "quiet"].contains(&k.as_str()) {
+        let mut set_by: BTreeMap<&str, String> = BTreeMap::new();
+        for k in s.fixed.keys() {
+            set_by.insert(k, format!("fixed.{k}"));
+        }
+        for k in s.axes.keys() {
+            set_by.insert(k, format!("axes.{k}"));
+        }
+        for (k, values) in &s.axes {
+            let mut seen = BTreeSet::new();
+            for v in values {
+                let t = self::text(v);
+                if !seen.insert(t.clone()) {
+                    return Err(bad(
+                        &format!("axes.{k}"),
+                        format!("lists {t:?} twice; each value is one cell, and two cells cannot share one folder"),
+                    ));
+                }
+            }
+            // A table value sets several options: none of them may be set anywhere else, or
+            // the rows would be labelled with values the cell did not run with.
+            let mut mine = BTreeSet::new();
+            for v in values.iter().filter_map(toml::Value::as_table) {
+                for key in v.keys() {
+                    if !mine.insert(key.as_str()) {
+                        continue;
+                    }
+                    if let Some(other) = set_by
+                        .get(key.as_str())
+                        .filter(|o| **o != format!("axes.{k}"))
+                    {
+                        return Err(bad(
+                            &format!("axes.{k}"),
+                            format!(
+                                "sets the option `{key}`, which {other} sets too; give each option \
+                                 one place in the file"
+                            ),
+                        ));
+                    }
+                    set_by.insert(key.as_str(), format!("axes.{k}"));
+                }
+            }
+        }
+        for (k, from) in &set_by {
+            if ["out", "json", "quiet"].contains(k) {
                 return Err(bad(
-                    k,
-                    "is set by the sweep itself (each cell's own folder)".into(),
+                    from,
+                    format!("`{k}` is set by the sweep itself (each cell's own folder)"),
                 ));
             }
+        }
+        let metrics = metrics_of(s.kind);
+        if !metrics.contains(&s.metric) {
+            return Err(bad(
+                "metric",
+                format!(
+                    "{:?} is not a metric that `marvin {}` cells record; one of: {}",
+                    s.metric,
+                    s.kind.name(),
+                    metrics.join(", ")
+                ),
+            ));
         }
         if s.kind == Kind::Run
             && !s.fixed.contains_key("scenario")
@@ -277,7 +344,48 @@ impl SweepFile {
                 ));
             }
         }
+        {
+            let mut ids = BTreeSet::new();
+            for c in s.cells(Path::new(".")) {
+                if !ids.insert(c.id.clone()) {
+                    return Err(bad(
+                        "axes",
+                        format!(
+                            "two cells run with the same options ({}); they would share one folder",
+                            c.axes
+                                .iter()
+                                .map(|(k, v)| format!("{k}={v}"))
+                                .collect::<Vec<_>>()
+                                .join(" ")
+                        ),
+                    ));
+                }
+            }
+        }
+        let mut s = s;
+        s.source = (path.to_path_buf(), text);
         Ok(s)
+    }
+
+    /// An error about the option `option` of the cells, naming the sweep file and the line of
+    /// the key that sets it (`fixed.x`, `axes.x`, or the axis whose tables set it).
+    pub fn option_error(&self, option: &str, message: String) -> Error {
+        let key = if self.fixed.contains_key(option) {
+            format!("fixed.{option}")
+        } else if self.axes.contains_key(option) {
+            format!("axes.{option}")
+        } else if let Some((axis, _)) = self.axes.iter().find(|(_, vs)| {
+            vs.iter()
+                .any(|v| v.as_table().is_some_and(|t| t.contains_key(option)))
+        }) {
+            format!("axes.{axis}")
+        } else if !self.fixed.is_empty() {
+            "fixed".into()
+        } else {
+            "kind".into()
+        };
+        let (path, text) = &self.source;
+        crate::scenario::key_error(text, path, &key, message)
     }
 
     /// The scheduler's last epoch: its `max_t`, else the largest `epochs` any cell runs.
@@ -326,6 +434,130 @@ impl SweepFile {
 
 /// Largest grid a sweep file may ask for.
 pub const MAX_CELLS: usize = 100_000;
+
+/// The numbers a cell of this kind records, which a sweep can rank by: the fields of an eval
+/// method's row, of a run's `summary.json`, and the columns of a training run's `metrics.csv`.
+pub fn metrics_of(kind: Kind) -> Vec<String> {
+    let numeric_keys = |v: std::result::Result<Value, serde_json::Error>| -> Vec<String> {
+        match v {
+            Ok(Value::Object(m)) => m
+                .into_iter()
+                .filter(|(_, x)| x.is_number())
+                .map(|(k, _)| k)
+                .collect(),
+            _ => Vec::new(),
+        }
+    };
+    match kind {
+        Kind::Eval => numeric_keys(serde_json::to_value(crate::eval::MethodRow {
+            name: String::new(),
+            mean_cost_h: 0.0,
+            mean_fleet_hours: 0.0,
+            mean_makespan_h: 0.0,
+            idle_episodes: 0,
+            ci95_h: 0.0,
+            gap: Some(0.0),
+            runtime_ms: 0.0,
+            ms_per_decision: 0.0,
+            gini: 0.0,
+            gini_max: 0.0,
+            episodes: 0,
+        })),
+        Kind::Run => numeric_keys(serde_json::to_value(
+            crate::scenario::result::Summary::default(),
+        )),
+        Kind::Train => crate::train::CSV_HEADER
+            .split(',')
+            .map(str::to_string)
+            .collect(),
+    }
+}
+
+/// Checksums of the files a cell's command reads, by what they are: every option naming a
+/// dataset folder (its `manifest.json`, which holds its files' CRC-32s) or a file (its
+/// bytes), a run cell's scenario with its network and weights, and an eval cell's default
+/// weights of its learned methods. Paths are relative to the cell's folder of origin.
+pub fn cell_inputs(cell: &Cell) -> Result<BTreeMap<String, String>> {
+    let mut inputs = BTreeMap::new();
+    let at = |v: &str| cell.cwd.join(v);
+    for (k, v) in &cell.options {
+        if cell.kind == Kind::Run && k == "scenario" {
+            let mut sc = crate::scenario::Scenario::load(&at(v))?;
+            let weights = cell.options.get("weights").map(|w| at(w));
+            sc.override_policy(
+                cell.options.get("policy").map(String::as_str),
+                weights.as_deref(),
+            )?;
+            for (what, sum) in sc.inputs(&cell.cwd)? {
+                inputs.insert(format!("scenario {v}: {what}"), sum);
+            }
+            continue;
+        }
+        for part in v.split(',') {
+            let p = at(part);
+            let manifest = p.join(crate::dataset::format::MANIFEST);
+            if manifest.is_file() {
+                inputs.insert(format!("{k} {part}"), file_checksum(&manifest)?);
+            } else if p.is_file() {
+                inputs.insert(format!("{k} {part}"), file_checksum(&p)?);
+            }
+        }
+    }
+    if cell.kind == Kind::Eval {
+        let models = at(cell
+            .options
+            .get("models")
+            .map_or(crate::model::learned::MODELS_DIR, String::as_str));
+        let objective = match cell.options.get("objective") {
+            Some(o) => o.parse()?,
+            None => crate::objective::Objective::Paper,
+        };
+        let methods = cell
+            .options
+            .get("methods")
+            .map_or("", String::as_str)
+            .split(',');
+        for m in methods.filter(|m| *m != "marvin" && crate::policy::LEARNED.contains(m)) {
+            let w = crate::model::learned::weights_for(&models, m, objective);
+            if w.is_file() {
+                inputs.insert(format!("weights of {m}"), file_checksum(&w)?);
+            }
+        }
+    }
+    Ok(inputs)
+}
+
+/// What changed in a finished cell's inputs since it ran, if anything did (one line).
+pub fn changed_inputs(cell: &Cell, done: &Done) -> Option<String> {
+    match cell_inputs(cell) {
+        Err(e) => Some(format!("its inputs cannot be read ({e})")),
+        Ok(now) if now == done.inputs => None,
+        Ok(now) => {
+            let changed: BTreeSet<&String> = now
+                .keys()
+                .chain(done.inputs.keys())
+                .filter(|k| now.get(*k) != done.inputs.get(*k))
+                .collect();
+            Some(format!(
+                "{} changed since it ran",
+                changed
+                    .into_iter()
+                    .map(String::as_str)
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            ))
+        }
+    }
+}
+
+/// Empties a cell's folder (whatever an earlier run of it left) and writes its description
+/// again, so that it runs from the start.
+pub fn reset_cell(cell: &Cell, out: &Path) -> Result<PathBuf> {
+    let dir = cell.dir(out);
+    let _lock = FolderLock::take(&dir)?;
+    std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    prepare_cell(cell, out)
+}
 
 /// The stable id of a cell: FNV-1a of its kind and options, as 16 hex digits.
 pub fn cell_id(kind: Kind, options: &BTreeMap<String, String>) -> String {
@@ -399,6 +631,10 @@ pub struct Done {
     /// point it reached.
     #[serde(default)]
     pub stopped_early: bool,
+    /// Checksums of the files the cell read ([`cell_inputs`]), taken as it started: a resumed
+    /// sweep runs the cell again when they no longer match.
+    #[serde(default)]
+    pub inputs: BTreeMap<String, String>,
 }
 
 /// A cell given up after its retries.
@@ -406,7 +642,7 @@ pub struct Done {
 pub struct Failed {
     /// The cell.
     pub cell: Cell,
-    /// Attempts made.
+    /// Attempts made at the cell, by every sweep that ran it: the number of the last one.
     pub attempts: u32,
     /// What the last attempt printed last on stderr.
     pub stderr_tail: String,
@@ -444,14 +680,36 @@ pub fn done(dir: &Path) -> Option<Done> {
     read_json(&dir.join("done.json")).ok()
 }
 
+/// Exit status of `marvin sweep-cell` when the cell's command refused its command line (clap's
+/// usage errors exit with 2): running it again cannot help, so engines do not retry it.
+pub const EXIT_USAGE: i32 = 2;
+
+/// Why an attempt of a cell did not finish it.
+#[derive(Debug, thiserror::Error)]
+pub enum AttemptError {
+    /// The command refused its arguments: the same command fails the same way every time.
+    #[error("{0}")]
+    Usage(String),
+    /// Anything else (a crash, a kill, a full disk): another attempt may succeed.
+    #[error(transparent)]
+    Other(#[from] Error),
+}
+
 /// One attempt of a cell (the body of `marvin sweep-cell DIR`): runs its command with `exe` as
 /// a child (stdout and stderr into the folder, the child's pid in `attempt.pid` while it runs),
-/// reads its metrics and writes `done.json`. A cell already done is not run again.
-pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
+/// reads its metrics and writes `done.json`. A cell already done is not run again. While
+/// another process runs the cell (a runner whose sweep was killed, or its command), this waits
+/// for it to end, and then returns what it finished, if it did.
+pub fn run_cell(exe: &Path, dir: &Path) -> std::result::Result<Done, AttemptError> {
+    if let Some(d) = done(dir) {
+        return Ok(d);
+    }
+    let _lock = lock_cell(dir)?;
     if let Some(d) = done(dir) {
         return Ok(d);
     }
     let cell: Cell = read_json(&dir.join("cell.json"))?;
+    let inputs = cell_inputs(&cell)?;
     let attempt = next_attempt(dir);
     let log = |name: &str| -> Result<std::fs::File> {
         let p = dir.join(format!("{name}-{attempt}.log"));
@@ -475,7 +733,7 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
         .stdin(std::process::Stdio::null())
         .stdout(log("stdout")?)
         .stderr(log("stderr")?);
-    die_with_parent(&mut cmd);
+    crate::process::die_with_parent(&mut cmd);
     let mut child = cmd.spawn().map_err(|e| Error::io(exe, e))?;
     write_atomic(&dir.join("attempt.pid"), child.id().to_string().as_bytes())?;
     let status = child.wait().map_err(|e| Error::io(exe, e))?;
@@ -483,22 +741,85 @@ pub fn run_cell(exe: &Path, dir: &Path) -> Result<Done> {
     if !status.success() {
         let stderr =
             std::fs::read_to_string(dir.join(format!("stderr-{attempt}.log"))).unwrap_or_default();
-        return Err(Error::Invalid(format!(
+        let message = format!(
             "cell {} attempt {attempt}: marvin {} exited with {status}: {}",
             cell.id,
             cell.kind.name(),
             crate::process::last_lines(&stderr, 3).replace('\n', " | ")
-        )));
+        );
+        return Err(if status.code() == Some(EXIT_USAGE) {
+            AttemptError::Usage(message)
+        } else {
+            AttemptError::Other(Error::Invalid(message))
+        });
     }
     let d = Done {
         rows: metrics(&cell, &dir.join("out"))?,
         wall_s: t0.elapsed().as_secs_f64(),
         attempt,
         stopped_early: false,
+        inputs,
         cell,
     };
-    write_json(&dir.join("done.json"), &d)?;
+    write_done(dir, &d)?;
     Ok(d)
+}
+
+/// Writes the complete marker, which supersedes a failure recorded earlier: a cell is done or
+/// failed, never both.
+fn write_done(dir: &Path, d: &Done) -> Result<()> {
+    write_json(&dir.join("done.json"), d)?;
+    match std::fs::remove_file(dir.join("failed.json")) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io(dir, e)),
+        _ => Ok(()),
+    }
+}
+
+/// Takes the lock of a cell's folder, waiting while another process works in it: a runner that
+/// holds the lock, or a command an earlier runner started that outlived it (its pid is in
+/// `attempt.pid`). Waiting, not failing: such a process was started to finish this very cell.
+fn lock_cell(dir: &Path) -> Result<FolderLock> {
+    let mut told = false;
+    loop {
+        if let Some(pid) = busy(dir) {
+            if !told {
+                eprintln!(
+                    "{}: another process (pid {pid}) is running this cell; waiting for it to end",
+                    dir.display()
+                );
+                told = true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(200));
+            continue;
+        }
+        match FolderLock::take(dir) {
+            Ok(lock) => return Ok(lock),
+            // Another runner took it in between: wait for that one.
+            Err(_) if FolderLock::holder(dir).is_some() => continue,
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// The pid of a process other than this one working in the cell's folder, if one does: a
+/// runner holding its lock, or a command an earlier runner started that outlived it.
+pub fn busy(dir: &Path) -> Option<i32> {
+    FolderLock::holder(dir).or_else(|| stray_command(dir))
+}
+
+/// The pid in the cell's `attempt.pid` if that process still runs the cell's command (its
+/// command line names the cell's folder, which a process that took over a reused pid does not).
+fn stray_command(dir: &Path) -> Option<i32> {
+    let pid = std::fs::read_to_string(dir.join("attempt.pid"))
+        .ok()?
+        .trim()
+        .parse::<i32>()
+        .ok()?;
+    let id = dir.file_name()?.to_string_lossy().into_owned();
+    let names_cell = std::fs::read(format!("/proc/{pid}/cmdline"))
+        .map(|c| String::from_utf8_lossy(&c).contains(&id))
+        .unwrap_or(true);
+    (running(pid) && names_cell).then_some(pid)
 }
 
 /// How long [`finish_stopped`] waits for a stopped attempt's command to end by itself.
@@ -523,16 +844,22 @@ pub fn finish_stopped(dir: &Path, wall_s: f64) -> Result<Done> {
         )));
     }
     end_attempt(dir);
+    // The stopped attempt's runner ends with its command; then the folder is this one's.
+    let _lock = lock_cell(dir)?;
+    if let Some(d) = done(dir) {
+        return Ok(d);
+    }
     let mut row = best_validation(&dir.join("out/metrics.csv"))?;
     row.insert("stopped_early".into(), Value::Bool(true));
     let d = Done {
         rows: vec![row],
         wall_s,
-        attempt: next_attempt(dir).saturating_sub(1).max(1),
+        attempt: attempts_made(dir).max(1),
         stopped_early: true,
+        inputs: cell_inputs(&cell)?,
         cell,
     };
-    write_json(&dir.join("done.json"), &d)?;
+    write_done(dir, &d)?;
     Ok(d)
 }
 
@@ -571,32 +898,16 @@ fn running(pid: i32) -> bool {
     state != Some("Z")
 }
 
-/// Makes the cell's command die with this process: when an engine stops a cell (Ray cancels or
-/// kills a task, a user kills `marvin sweep-cell`), its command does not run on as an orphan.
-#[cfg(target_os = "linux")]
-fn die_with_parent(cmd: &mut std::process::Command) {
-    use std::os::unix::process::CommandExt;
-    // SAFETY: prctl(PR_SET_PDEATHSIG) is async-signal-safe and touches no memory of the parent.
-    unsafe {
-        cmd.pre_exec(|| {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) == 0 {
-                Ok(())
-            } else {
-                Err(std::io::Error::last_os_error())
-            }
-        });
-    }
-}
-
-/// Elsewhere a stopped cell's command may run on until it ends.
-#[cfg(not(target_os = "linux"))]
-fn die_with_parent(_cmd: &mut std::process::Command) {}
-
 /// Attempts are numbered by the logs already in the folder.
 fn next_attempt(dir: &Path) -> u32 {
     (1..)
         .find(|k| !dir.join(format!("stderr-{k}.log")).exists())
         .unwrap_or(1)
+}
+
+/// Attempts made at a cell so far, by every sweep that ran it: the number of the last one.
+pub fn attempts_made(dir: &Path) -> u32 {
+    next_attempt(dir) - 1
 }
 
 /// The metric rows a finished command left in `out`.
@@ -800,14 +1111,26 @@ fn sorted_results(
     }
 }
 
-/// Records a cell given up after its retries.
-pub fn record_failure(cell: &Cell, out: &Path, attempts: u32, stderr_tail: &str) -> Result<()> {
+/// Records a cell given up after its retries, unless it is done after all or another process
+/// is running it (then nothing is recorded and this returns false): a cell is done or failed,
+/// never both.
+pub fn record_failure(cell: &Cell, out: &Path, attempts: u32, stderr_tail: &str) -> Result<bool> {
+    let dir = cell.dir(out);
+    let _lock = match FolderLock::take(&dir) {
+        Ok(l) => l,
+        Err(_) if FolderLock::holder(&dir).is_some() => return Ok(false),
+        Err(e) => return Err(e),
+    };
+    if dir.join("done.json").exists() {
+        return Ok(false);
+    }
     let f = Failed {
         cell: cell.clone(),
         attempts,
         stderr_tail: stderr_tail.to_string(),
     };
-    write_json(&cell.dir(out).join("failed.json"), &f)
+    write_json(&dir.join("failed.json"), &f)?;
+    Ok(true)
 }
 
 impl Results {

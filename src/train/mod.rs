@@ -278,7 +278,8 @@ pub struct Metrics {
     pub graphs_per_s: f64,
 }
 
-const CSV_HEADER: &str =
+/// The columns of a training run's `metrics.csv`, in order.
+pub const CSV_HEADER: &str =
     "epoch,loss,per_decision,train_cost_h,lr,grad_norm,val_cost_h,val_gap,graphs_per_s";
 
 impl Metrics {
