@@ -1,7 +1,8 @@
 //! A pool of child processes, at most `jobs` at a time, each one's output collected whole: the
 //! one way marvin runs work in other processes (`marvin run --jobs`, `marvin bench scenarios`).
 //! libsumo holds one simulation per process, so parallel SUMO runs need processes, not threads;
-//! and a process that dies takes only its own work with it.
+//! and a process that dies takes only its own work with it. A killed parent takes its children
+//! with it ([`die_with_parent`]), so no run goes on writing into a folder nobody watches.
 
 use std::process::{Command, ExitStatus, Output, Stdio};
 use std::sync::mpsc;
@@ -37,6 +38,9 @@ pub fn pool(
             let Some((i, mut cmd)) = queue.pop() else {
                 break;
             };
+            // Spawned from this thread, which waits for every child: a killed parent takes
+            // its runs with it instead of leaving them writing on.
+            die_with_parent(&mut cmd);
             let child = cmd
                 .stdin(Stdio::null())
                 .stdout(Stdio::piped())
