@@ -116,6 +116,21 @@ fn run_refuses_a_folder_with_foreign_files_and_the_special_places() {
         );
         refused(&o, out);
     }
+    // A mount point, and a home folder (even an empty one).
+    let o = marvin(
+        &["run", &bautzen(), "--traffic", "macro", "--out", "/proc"],
+        &sub,
+    );
+    assert!(refused(&o, "/proc").contains("mount point"));
+    let home = dir.path().join("home");
+    std::fs::create_dir_all(&home).expect("home");
+    let o = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(["run", &bautzen(), "--traffic", "macro", "--out", "home"])
+        .env("HOME", &home)
+        .current_dir(dir.path())
+        .output()
+        .expect("marvin runs");
+    assert!(refused(&o, "home").contains("home folder"));
     // A file, a symbolic link (even to a result folder of marvin's own).
     std::fs::write(dir.path().join("f"), "data").expect("file");
     let o = marvin(

@@ -1093,6 +1093,26 @@ fn nonsense_learning_settings_are_refused_before_anything_is_written() {
         before,
         "a refused --overwrite deleted the run"
     );
+    // Nor does an --init file that cannot be read.
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, b"not weights").unwrap();
+    let o = marvin_train(
+        dataset_dir(),
+        &run,
+        &["--overwrite", "--init", bad.to_str().unwrap()],
+        120,
+    );
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("bad.safetensors"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(
+        std::fs::read(run.join("checkpoint.safetensors")).unwrap(),
+        before,
+        "a bad --init cost --overwrite the run"
+    );
 }
 
 /// A flipped byte in the IL cache is caught by its checksum: the next run says so, naming the

@@ -435,13 +435,15 @@ impl SweepFile {
 /// Largest grid a sweep file may ask for.
 pub const MAX_CELLS: usize = 100_000;
 
-/// A sweep's folder: one folder per cell under `cells/`, the tables, and the Ray driver's plan.
+/// A sweep's folder: one folder per cell under `cells/`, the tables, and the Ray driver's plan
+/// and Ray Tune's own records (`tune/`).
 pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
     what: "a sweep",
     markers: &["cells", "results.json"],
     entries: &[
         "cells",
         "plan.json",
+        "tune",
         "results.md",
         "results.csv",
         "results.json",
@@ -753,8 +755,8 @@ pub fn run_cell(exe: &Path, dir: &Path) -> std::result::Result<Done, AttemptErro
     let status = child.wait().map_err(|e| Error::io(exe, e))?;
     let _ = std::fs::remove_file(dir.join("attempt.pid"));
     // A run that ended unfinished (its time limit) wrote a result like any other.
-    let finished = status.success()
-        || (cell.kind == Kind::Run && crate::process::run_wrote_result(status));
+    let finished =
+        status.success() || (cell.kind == Kind::Run && crate::process::run_wrote_result(status));
     if !finished {
         let stderr =
             std::fs::read_to_string(dir.join(format!("stderr-{attempt}.log"))).unwrap_or_default();

@@ -1228,6 +1228,11 @@ pub fn train(cfg: &TrainConfig, launch: Launch, progress: &ProgressBar) -> Resul
     // one --out would mix their files.
     crate::fsutil::check_output(&cfg.out, &FOLDER, &[cfg.dataset.as_path()])?;
     let _lock = crate::fsutil::FolderLock::take(&cfg.out)?;
+    // `--init` is read before the folder is touched: a bad file never costs `--overwrite` the
+    // run it would have replaced.
+    if cfg.init.is_some() && !matches!(launch, Launch::Resume) {
+        initial_network(cfg)?;
+    }
     let resume = prepare_run_folder(cfg, launch)?;
     let mut st = initial_state(cfg, resume)?;
     write_train_json(cfg)?;
