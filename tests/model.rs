@@ -1244,23 +1244,22 @@ fn averaged_weights_are_the_mean_of_their_sources() {
     );
     assert!(meta.iter().any(|(k, v)| *k == "mode" && v == "rl"));
 
-    // A 64-wide paper network (shipped until session 17) is another shape.
-    let wide = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("models/checkpoints/paper-rl-h64-mix125/epoch-00600.safetensors");
+    // The shipped 64-wide paper network (route inputs) is another shape.
+    let wide = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/paper/marvin-rl.safetensors");
     let mixed = vec![paths[0].clone(), wide];
     let e = model::average(&mixed)
         .expect_err("shapes differ")
         .to_string();
     assert!(
-        e.contains("epoch-00600.safetensors") && e.contains("one network shape"),
+        e.contains("marvin-rl.safetensors") && e.contains("one network shape"),
         "{e}"
     );
     assert!(model::average(&[]).is_err());
 }
 
-/// `marvin weights average` and `marvin weights info` on committed files (two 64-wide `home`
-/// networks of the paper objective): the average records its sources, an existing output is
-/// never overwritten, and a file that is not weights is refused by name.
+/// `marvin weights average` and `marvin weights info` on shipped files (the 64-wide `route`
+/// networks of fleet-hours and makespan, one shape): the average records its sources, an
+/// existing output is never overwritten, and a file that is not weights is refused by name.
 #[test]
 fn weights_average_and_info_through_the_cli() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -1272,15 +1271,15 @@ fn weights_average_and_info_through_the_cli() {
             .output()
             .expect("marvin runs")
     };
-    let shipped = root.join("models/checkpoints/paper-rl-h64-mix125/epoch-00600.safetensors");
-    let earlier = root.join("models/checkpoints/paper-rl-h64-ent/best.safetensors");
+    let fleet_hours = root.join("models/fleet-hours/marvin-rl.safetensors");
+    let makespan = root.join("models/makespan/marvin-rl.safetensors");
     let average = [
         "weights".as_ref(),
         "average".as_ref(),
         "--out".as_ref(),
         out.as_os_str(),
-        shipped.as_os_str(),
-        earlier.as_os_str(),
+        fleet_hours.as_os_str(),
+        makespan.as_os_str(),
     ];
     let o = marvin(&average);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -1294,10 +1293,7 @@ fn weights_average_and_info_through_the_cli() {
     let doc: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
     assert_eq!(doc["config"]["hidden"], 64);
     let from = doc["metadata"]["averaged_from"].as_str().expect("sources");
-    assert!(
-        from.starts_with("epoch-00600.safetensors@600,best.safetensors@"),
-        "{from}"
-    );
+    assert_eq!(from, "marvin-rl.safetensors@400,marvin-rl.safetensors@100");
     assert!(
         doc["metadata"].get("val_cost_h").is_none(),
         "nothing validated it"

@@ -321,11 +321,11 @@ pub const AVERAGED_FROM_KEY: &str = "averaged_from";
 
 /// The element-wise mean of the parameters of several weights files of one network shape
 /// (e.g. the networks a run kept at its last validations), as in stochastic weight averaging
-/// (for MARVIN it measured no better than the best single network: models/README.md, sessions
-/// 4 and 15). Every file must have the first one's
-/// configuration (the seed of the initial weights aside). The result carries the first file's
-/// provenance (mode, objective, agents, batch), no validation cost (nothing validated it), and
-/// under [`AVERAGED_FROM_KEY`] each source's file name and epoch.
+/// (within one MARVIN run it measured no better than the best single network; two runs from one
+/// start averaged into the shipped `paper/marvin-rl`: models/README.md). Every file must have
+/// the first one's configuration (the seed of the initial weights aside). The result carries
+/// the first file's provenance (mode, objective, agents, batch), no validation cost (nothing
+/// validated it), and under [`AVERAGED_FROM_KEY`] each source's file name and epoch.
 pub fn average(paths: &[std::path::PathBuf]) -> Result<(Marvin, Vec<(&'static str, String)>)> {
     let (first, rest) = paths.split_first().ok_or_else(|| Error::Model {
         message: "nothing to average: name at least one weights file".into(),
