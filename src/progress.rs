@@ -1,8 +1,8 @@
 //! Progress bars for the long subcommands, and a plain log of them where nobody sees the bar.
 //!
 //! indicatif draws nothing when stderr is not a terminal, so `marvin train … > log 2>&1` (a
-//! background run, a sweep cell, CI) used to write nothing until the run ended, and a run killed
-//! for memory left an empty log. Where stderr is not a terminal, a bar made here also writes one
+//! background run, a sweep cell, CI) would write nothing until the run ended, and a run killed
+//! for memory would leave an empty log. Where stderr is not a terminal, a bar made here also writes one
 //! line (position, length, elapsed time and message) every [`LOG_EVERY`], while the bar lives.
 
 use std::io::IsTerminal;

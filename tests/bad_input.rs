@@ -182,9 +182,8 @@ fn fuzz_found_overflowing_block_is_an_error() {
     assert!(e.contains("PBF block 1 "), "{e}");
 }
 
-/// Issue 17, finding 6: every output was written by renaming a temporary file over the path,
-/// so `-o` naming a FIFO or a symlink replaced it with a regular file (and, as root, `-o
-/// /dev/full` replaced the device). Now a FIFO is refused and left as it is, a symlink is
+/// Outputs are written by renaming a temporary file over the path, which must never replace
+/// what is not a regular file: a FIFO given to `-o` is refused and left as it is, a symlink is
 /// written through and stays a link, and `-` writes to standard output.
 #[test]
 fn outputs_never_replace_what_is_not_a_regular_file() {
@@ -246,8 +245,8 @@ fn outputs_never_replace_what_is_not_a_regular_file() {
     assert!(!Path::new("-").exists(), "wrote a file named -");
 }
 
-/// Issue 17, finding 8: `graph info /dev/zero` read until memory was gone and a FIFO without a
-/// writer blocked for ever. Inputs that cannot be files of a finite size are refused at once.
+/// Inputs that cannot be files of a finite size are refused at once: `graph info /dev/zero`
+/// would read until memory is gone, and a FIFO without a writer would block for ever.
 #[test]
 fn devices_and_fifos_are_not_inputs() {
     let e = fails(Path::new("/dev/zero"));
@@ -259,8 +258,8 @@ fn devices_and_fifos_are_not_inputs() {
     assert!(e.contains("a FIFO"), "{e}");
 }
 
-/// Issue 17, finding 9: a PBF block that cannot be read was reported at the byte offset of the
-/// block before it. The offset named is the bad block's own start now.
+/// A PBF block that cannot be read is reported at its own start offset, not at the offset of
+/// the block before it.
 #[test]
 fn a_bad_pbf_block_is_named_by_its_own_offset() {
     let pbf = std::fs::read(networks().join("bautzen.osm.pbf")).expect("shipped");

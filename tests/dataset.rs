@@ -234,7 +234,7 @@ fn stored_matrices_follow_their_definitions() {
     for g in ds().graphs() {
         let n = g.len();
         let cells = (n * n) as f64;
-        // D is dist_s with the shortest cycles on its diagonal (issue 15).
+        // D is dist_s with the shortest cycles on its diagonal (docs/design.md §8).
         for i in 0..n {
             assert!(
                 close(g.cycle_s[i], brute_force_cycle(g, i)),
@@ -428,9 +428,8 @@ fn copy_of_dataset() -> tempfile::TempDir {
     d
 }
 
-/// Issue 17, finding 7: before checksums, 44 of 60 random 3-byte corruptions of `val.bin` were
-/// read without complaint (some changed travel times silently). Now every one is refused,
-/// naming the file.
+/// Random 3-byte corruptions of `val.bin` (without checksums most of them read without
+/// complaint, some changing travel times silently) are all refused, naming the file.
 #[test]
 fn corrupt_files_are_refused() {
     let d = copy_of_dataset();
@@ -454,8 +453,8 @@ fn corrupt_files_are_refused() {
     assert_eq!(&dataset::read(d.path()).expect("intact again"), ds());
 }
 
-/// Issue 17, finding 5: readers ignored `manifest.json`, so a folder without one (a generation
-/// that did not finish) or with a garbage one was read. Now it is refused.
+/// Readers trust only what `manifest.json` vouches for: a folder without one (a generation that
+/// did not finish) or with a garbage one is refused.
 #[test]
 fn a_folder_without_a_valid_manifest_is_refused() {
     let d = copy_of_dataset();
@@ -483,7 +482,7 @@ fn a_folder_without_a_valid_manifest_is_refused() {
     assert!(e.contains("regenerate"), "{e}");
 }
 
-/// Issue 17, finding 5: a regeneration over an existing dataset is written beside it and
+/// A regeneration over an existing dataset is written beside it and
 /// swapped in whole: what the folder held before (the old files, an imitation cache) is gone
 /// only once the new dataset is complete, and no partial folder is left behind, also not one
 /// that a killed writer left.
@@ -512,7 +511,7 @@ fn a_regeneration_replaces_the_folder_whole() {
     assert_eq!(left, ["data"], "left behind: {left:?}");
 }
 
-/// Issue 17, finding 5, through the binary: `dataset generate` killed at any moment while it
+/// Through the binary: `dataset generate` killed at any moment while it
 /// regenerates over an existing dataset leaves a folder that reads as the old dataset or the new
 /// one, never a mix and never nothing.
 #[test]

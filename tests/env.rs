@@ -248,7 +248,7 @@ fn assert_prefix(env: &Env, wide: usize, fewer: usize) {
     }
 }
 
-/// Issue 15, the `fleet` inputs: "mapped" is what the whole fleet has mapped, which the paper's
+/// The `fleet` inputs: "mapped" is what the whole fleet has mapped, which the paper's
 /// per-agent columns cannot tell from unexplored, and "nearer_other" marks the segments another
 /// working vehicle is strictly nearer to; the first eleven columns are the `home` observation.
 #[test]
@@ -276,7 +276,7 @@ fn fleet_columns_show_what_the_fleet_mapped_and_who_is_nearer() {
     assert_prefix(&env, f, HOME_FEATURES);
 }
 
-/// Issue 15, the `route` inputs: "home_distance" is the time from each segment back to the
+/// The `route` inputs: "home_distance" is the time from each segment back to the
 /// agent's home (0 on home), "next_unmapped" the time from it to the nearest other unmapped
 /// segment, each scaled by its maximum; the first thirteen columns are the `fleet` observation.
 #[test]
@@ -318,7 +318,7 @@ fn route_columns_show_the_way_home_and_the_stragglers() {
     assert_prefix(&env, f, FLEET_FEATURES);
 }
 
-/// Issue 15, the `plan` inputs: "plan_next" marks the re-planner's next target for the agent
+/// The `plan` inputs: "plan_next" marks the re-planner's next target for the agent
 /// and "plan_order" its plan from 1 down to 1/m; the environment leaves both zero and the first
 /// fifteen columns are the `route` observation.
 #[test]
@@ -576,7 +576,7 @@ fn eval_reports_every_method_on_the_same_draws() {
     );
     assert!(json["paired"][0].get("mean_diff_h").is_some());
     assert!(a.markdown().contains("Against replan on the same episodes"));
-    // Issue 17, finding 9: the header said "Test city" whatever the split.
+    // The header names the split that ran, not "Test city" whatever it was.
     let mut val = setting.clone();
     val.split = Split::Val;
     val.max_size = 25;

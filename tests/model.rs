@@ -617,7 +617,7 @@ fn set_hint(m: &Marvin, w: [f32; 2]) {
     .unwrap();
 }
 
-/// Issue 15, the `plan` inputs: a network whose "plan_next" weight outweighs the rest of its
+/// The `plan` inputs: a network whose "plan_next" weight outweighs the rest of its
 /// logits is the re-planner (same seed), under every objective, retirements included; with
 /// the weight at zero it is not.
 #[test]
@@ -836,9 +836,9 @@ fn write_with_config(
     std::fs::write(path, bytes).expect("write");
 }
 
-/// Issue 17, finding 7: a bit-flipped weights file loaded with other weights, NaN weights
-/// loaded, and weights whose configuration says GAT but whose tensors are MARVIN's loaded.
-/// Each is refused now, naming the file; and a method name must match its file's variant.
+/// A bit-flipped weights file (its checksum fails), NaN weights, and weights whose configuration
+/// says GAT but whose tensors are MARVIN's are each refused, naming the file; and a method name
+/// must match its file's variant.
 #[test]
 fn damaged_or_mismatched_weights_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -916,8 +916,8 @@ fn shipped_weights_are_sealed() {
     assert!(seen >= 4, "only {seen} weights files");
 }
 
-/// Issue 17, finding 8: `iterations = 1e9` in a weights file's metadata, `eval --iterations
-/// 1e8` and `--sample 1e8` never finished. Each is refused before any work.
+/// Counts that would never finish are refused before any work: `iterations = 1e9` in a weights
+/// file's metadata, `eval --iterations 1e8` and `--sample 1e8`.
 #[test]
 fn absurd_iteration_and_sample_counts_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -946,8 +946,8 @@ fn absurd_iteration_and_sample_counts_are_refused() {
     assert!(load(Some(10), 8).is_ok());
 }
 
-/// Issue 15: a network copied into one that reads more columns (`paper` → `home` → `fleet` →
-/// `route`, and `paper` → `fleet` at once) computes the same logits whatever the new columns hold, since
+/// A network copied into one that reads more columns (`paper` → `home` → `fleet` → `route`, and
+/// `paper` → `fleet` at once) computes the same logits whatever the new columns hold, since
 /// their encoder rows start at zero; and a weights file without `inputs` in its configuration
 /// (written before the home column) reads as `paper`.
 #[test]
@@ -1025,7 +1025,7 @@ fn a_network_widened_to_more_columns_keeps_its_function() {
     assert_eq!(ModelConfig::default().inputs, Inputs::Home);
 }
 
-/// Issue 15, wider channels: a network widened from 16 to 32 or 64 computes the same logits and
+/// Wider channels: a network widened from 16 to 32 or 64 computes the same logits and
 /// messages as the one it came from, and the new units are not stuck at their start: the loss
 /// has a gradient on Q's new columns and on the rows from the new units into the decoder.
 #[test]
@@ -1095,7 +1095,7 @@ fn a_widened_network_keeps_its_function_and_can_learn_with_its_new_units() {
     assert!(e.contains("hidden must be one of"), "{e}");
 }
 
-/// Issue 15: A has the shortest cycle through each segment on its diagonal (choosing the
+/// A has the shortest cycle through each segment on its diagonal (choosing the
 /// segment one is on drives that cycle), as the original code's dense matrix does.
 #[test]
 fn the_dense_matrix_carries_the_shortest_cycles_on_its_diagonal() {
@@ -1126,9 +1126,9 @@ fn the_dense_matrix_carries_the_shortest_cycles_on_its_diagonal() {
     }
 }
 
-/// Issue 15: every per-objective weights file (`models/<objective>/<method>.safetensors`) was
-/// trained for the objective its folder names, is the network its method names, reads the home
-/// column (`home` or `fleet` inputs), and drives an episode.
+/// Every per-objective weights file (`models/<objective>/<method>.safetensors`) was trained for
+/// the objective its folder names, is the network its method names, reads the home column
+/// (`home`, `fleet`, `route` or `plan` inputs), and drives an episode.
 #[test]
 fn per_objective_weights_match_their_folder() {
     use marvin::model::learned::{check_variant, trained_objective};
@@ -1244,7 +1244,7 @@ fn averaged_weights_are_the_mean_of_their_sources() {
     );
     assert!(meta.iter().any(|(k, v)| *k == "mode" && v == "rl"));
 
-    // A 64-wide paper network (shipped until session 17) is another shape.
+    // A 64-wide paper network is another shape.
     let wide = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("models/checkpoints/paper-rl-h64-mix125/epoch-00600.safetensors");
     let mixed = vec![paths[0].clone(), wide];

@@ -1,5 +1,5 @@
-//! The rollout planner and the expected-cost re-planner (issue #20): they never read the hidden
-//! state, and with every sampled world equal to the truth the rollout makes the
+//! The rollout planner and the expected-cost re-planner (docs/design.md §7): they never read the
+//! hidden state, and with every sampled world equal to the truth the rollout makes the
 //! full-information choice.
 
 mod common;

@@ -293,7 +293,7 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
         assert_eq!(s["policy"], "marvin");
         assert_eq!(s["traffic"], traffic);
         assert_eq!(s["objective"], "fleet-hours");
-        // The summary names the file that ran (issue 17, finding 7).
+        // The summary names the weights file that ran.
         assert!(s["weights"]
             .as_str()
             .expect("weights")
@@ -453,10 +453,9 @@ fn spawn_run(sc: &Path, out: &Path, seed: &str) -> std::process::Child {
         .expect("marvin starts")
 }
 
-/// Issue 17, findings 1 and 2: a SUMO run killed mid-way left the previous run's summary.json
-/// ("complete, seed 1") beside its own truncated XML, and two runs into one `--out` both
-/// succeeded and left XML that was not well-formed. Now a run writes a hidden sibling folder
-/// swapped in whole at its end, under a lock.
+/// A SUMO run killed mid-way leaves the previous result whole (never the previous run's
+/// summary.json beside its own truncated XML), and of two runs into one `--out` the second
+/// stops: a run writes a hidden sibling folder under a lock and swaps it in whole at its end.
 #[test]
 fn killed_and_concurrent_runs_never_mix_a_result_folder() {
     require_venv();
@@ -506,8 +505,8 @@ fn killed_and_concurrent_runs_never_mix_a_result_folder() {
     assert!(left.is_empty(), "the lock was not released: {left:?}");
 }
 
-/// Issue 16: a macro run's `routes.csv` had only its header and its coverage curve two points.
-/// Both come from every pass and its time now.
+/// A macro run's `routes.csv` and coverage curve come from every pass and its time (not a bare
+/// header and a two-point curve).
 #[test]
 fn a_macro_result_folder_has_real_routes_and_coverage() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -542,7 +541,7 @@ fn a_macro_result_folder_has_real_routes_and_coverage() {
     );
 }
 
-/// Issue 16: `--policy` overrides the scenario's policy, and `marvin run --jobs N` forwards
+/// `--policy` overrides the scenario's policy, and `marvin run --jobs N` forwards
 /// every option to its child processes and prints each child's output whole (two JSON
 /// summaries that parse one after the other, not interleaved lines).
 #[test]

@@ -235,9 +235,9 @@ fn retire_head_fine_tunes_from_weights_without_it() {
 
 #[test]
 fn paper_input_weights_fine_tune_into_a_home_network() {
-    // Issue 15: weights of the paper's ten columns (the shipped files before the home column)
-    // given to a run with the default home inputs start that run as their own function: every
-    // parameter copied, the encoder's home row zero. The reverse drops a column and is refused.
+    // Weights of the paper's ten columns (the `paper` inputs) given to a run with the default
+    // home inputs start that run as their own function: every parameter copied, the encoder's
+    // home row zero. The reverse drops a column and is refused.
     let dir = tempfile::tempdir().unwrap();
     let (paper, init) = saved_net(
         dir.path(),
@@ -479,9 +479,9 @@ fn dagger_lowers_the_loss_on_the_experts_labels() {
     assert!(s.metrics.iter().all(|m| m.train_cost_h > 0.0));
 }
 
-/// Issue 17, finding 3: `--resume` without a checkpoint started from scratch over the run
-/// (metrics.csv 150 rows -> 3), a new run into an existing folder wiped it, and `--resume` with
-/// another dataset was accepted. Each is refused now, and the folder is left as it was.
+/// A run folder is never replaced unasked: `--resume` without a checkpoint (which would start
+/// from scratch over the run), a new run into an existing folder, and `--resume` with another
+/// dataset are each refused, and the folder is left as it was.
 #[test]
 fn run_folders_are_never_replaced_unasked() {
     let run = tempfile::tempdir().unwrap();
@@ -532,9 +532,9 @@ fn copy_regenerated(out: &Path, seed: u64) {
     common::tiny_dataset_seeded(nets.path(), out, seed);
 }
 
-/// Issue 17, finding 4: the imitation cache was keyed on the first and last graph ids only, so
-/// after a regeneration in place it served the tours of other graphs. It is keyed on the
-/// dataset's identity now: an old cache put back beside a regenerated dataset is solved again.
+/// The imitation cache is keyed on the dataset's identity (keyed on graph ids alone, it would
+/// serve the tours of other graphs after a regeneration in place): an old cache put back beside
+/// a regenerated dataset is solved again.
 #[test]
 fn a_stale_imitation_cache_is_not_reused() {
     let data = tempfile::tempdir().unwrap();
@@ -577,8 +577,8 @@ fn a_stale_imitation_cache_is_not_reused() {
     );
 }
 
-/// Issue 17, finding 7: a bit-flipped checkpoint resumed with different weights. Its checksum
-/// refuses it now.
+/// A bit-flipped checkpoint is refused by its checksum instead of resuming with different
+/// weights.
 #[test]
 fn a_damaged_checkpoint_is_not_resumed() {
     let run = tempfile::tempdir().unwrap();
@@ -659,7 +659,7 @@ fn validation_points_are_written_when_measured() {
     assert!(rows >= 2, "{rows} validation points on disk after 120 s");
 }
 
-/// Issue 15, wider channels: `--hidden 32` with `--init` from 16-wide weights starts the run
+/// Wider channels: `--hidden 32` with `--init` from 16-wide weights starts the run
 /// as their function (the widening of `Marvin::widened`); a narrower width is refused.
 #[test]
 fn a_narrow_network_fine_tunes_into_a_wider_one() {
@@ -706,7 +706,7 @@ fn a_checkpoint_reads_as_its_network() {
     assert_eq!(params(&last), params(&ckpt));
 }
 
-/// Issue 15, training at another K: `--iterations` with `--init` from weights trained at K = 5
+/// Training at another K: `--iterations` with `--init` from weights trained at K = 5
 /// starts from the file's function run at the requested K, trains and saves a network that
 /// runs that K, and a K out of range is refused with the bound.
 #[test]
@@ -742,7 +742,7 @@ fn an_init_file_trains_at_the_requested_iterations() {
     assert!(e.to_string().contains("from 1 to 100"), "{e}");
 }
 
-/// Issue 15, entropy regularisation: with a dominant entropy weight, RL flattens the policy
+/// Entropy regularisation: with a dominant entropy weight, RL flattens the policy
 /// (the spread of its logits over the open segments shrinks), and without it, it does not.
 #[test]
 fn the_entropy_bonus_flattens_the_policy() {

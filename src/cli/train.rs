@@ -1,4 +1,4 @@
-//! `marvin train`: imitation or reinforcement training of the MARVIN network (SPEC §6).
+//! `marvin train`: imitation or reinforcement training of the MARVIN network (docs/design.md §9).
 
 use clap::Args;
 use indicatif::ProgressBar;
@@ -55,9 +55,9 @@ pub struct TrainArgs {
     /// --init from weights without one, the head is added and the rest copied.
     #[arg(long)]
     retire: bool,
-    /// Observation columns: home (the ten of SPEC §4 plus where the vehicle's home is), paper
-    /// (the ten alone: the exact encoder of SPEC §5, which the original weights fit) or fleet
-    /// (home plus what the fleet has mapped and where another vehicle is nearer) or route (fleet
+    /// Observation columns (docs/design.md §6): home (the paper's ten plus where the vehicle's
+    /// home is), paper (the ten alone: the paper's exact encoder, which the original weights
+    /// fit) or fleet (home plus what the fleet has mapped and where another vehicle is nearer) or route (fleet
     /// plus the time from each segment back home and to the nearest other unmapped one) or plan
     /// (route plus the re-planning solver's plan for the vehicle, kept beside the network: its
     /// next target and its order). With --init from weights that read fewer columns, the network
@@ -90,7 +90,7 @@ pub struct TrainArgs {
     /// Gradient-norm clip, at least 0 (0 = none).
     #[arg(long, default_value_t = 1.0)]
     clip: f64,
-    /// RL: advantage against the batch mean (SPEC §6), against the network's own greedy
+    /// RL: advantage against the batch mean (docs/design.md §9), against the network's own greedy
     /// rollout on the same instance (self-critical), or against the mean of the other sampled
     /// rollouts of the same instance (`samples`: 5 rollouts per instance in each batch).
     #[arg(long, default_value = "batch")]

@@ -1,4 +1,5 @@
-//! Datasets of small strongly connected road graphs drawn from many cities (paper §7, Table 4).
+//! Datasets of small strongly connected road graphs drawn from many cities (docs/design.md §3;
+//! paper §5 and Table 4).
 //!
 //! # What is generated
 //! Every `*.osm.pbf` directly inside the networks folder is a city (name = file stem before
@@ -29,10 +30,12 @@
 //! Nodes are the kept segments in ascending segment order; node i is `segment_ids[i]`.
 //! Stored: city, seed segment, segment ids and keys, lengths, speeds, free-flow times, lanes,
 //! projected midpoints (metres, the city's own projection) and lon/lat midpoints, the induced
-//! edges with their weights (free-flow seconds of the target), the all-pairs shortest times `dist_s` and the
-//! `next_hop` matrix ([`apsp`]), the shortest cycle through each segment `cycle_s`, the dense
-//! matrix `dense_norm` = (D − mean) / std over all n² entries of D, which is `dist_s` with
-//! `cycle_s` on its diagonal as in the original implementation (SPEC §5; std 0 is replaced by 1), and the static node features of SPEC §4.
+//! edges with their weights (free-flow seconds of the target), the all-pairs shortest times
+//! `dist_s` and the `next_hop` matrix ([`apsp`]), the shortest cycle through each segment
+//! `cycle_s`, the dense matrix `dense_norm` = (D − mean) / std over all n² entries of D, which
+//! is `dist_s` with `cycle_s` on its diagonal as in the original implementation
+//! (docs/design.md §8; std 0 is replaced by 1), and the static node features of
+//! docs/design.md §6.
 //!
 //! # Files ([`format`](mod@format))
 //! `DIR/train.bin`, `DIR/val.bin`, `DIR/test.bin` and `DIR/manifest.json`; see [`format`](mod@format) for
@@ -66,7 +69,7 @@ pub use format::{identity, read, read_split, write, FORMAT_VERSION, MAGIC};
 /// Attempts allowed per wanted graph and city before the city counts as exhausted.
 pub const MAX_ATTEMPTS_PER_GRAPH: u64 = 50;
 
-/// Number of static node features per node (SPEC §4).
+/// Number of static node features per node (docs/design.md §6).
 pub const STATIC_FEATURES: usize = 4;
 
 /// Names of the static feature columns, in order.

@@ -25,7 +25,8 @@ pub struct EnvGraph {
     /// Shortest free-flow cycle through each segment, seconds: leave it and enter it again,
     /// which is what choosing the segment one is on costs (the diagonal of D the network reads).
     pub cycle_s: Vec<f64>,
-    /// Static node features of SPEC §4 (in/out weight sums, in/out degrees), unscaled, n x 4.
+    /// Static node features of docs/design.md §6 (in/out weight sums, in/out degrees),
+    /// unscaled, n x 4.
     pub static_features: DMatrix<f64>,
 }
 

@@ -1,5 +1,5 @@
-//! The mapping environment of SPEC §3–4: hidden pass counts and congestion, what each agent
-//! knows, shortest-path driving where every entered segment is a pass, synchronous and
+//! The mapping environment of docs/design.md §5–6: hidden pass counts and congestion, what each
+//! agent knows, shortest-path driving where every entered segment is a pass, synchronous and
 //! asynchronous execution, the return to the start, costs and load balance.
 //!
 //! A decision is executed whole: the agent drives the shortest path (by the times it believes:
@@ -24,7 +24,7 @@ use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BinaryHeap;
 
-/// Number of node features per agent without the communication channels (SPEC §4): the
+/// Number of node features per agent without the communication channels (docs/design.md §6): the
 /// columns of the `paper` inputs.
 pub const NODE_FEATURES: usize = 10;
 
@@ -727,8 +727,8 @@ impl<'g> Env<'g> {
         &self.routes
     }
 
-    /// Writes agent `agent`'s observation (SPEC §4, each column scaled by its maximum) into
-    /// `out` as n rows of `features` columns ([`NODE_FEATURES`]; [`HOME_FEATURES`] with the
+    /// Writes agent `agent`'s observation (docs/design.md §6, each column scaled by its maximum)
+    /// into `out` as n rows of `features` columns ([`NODE_FEATURES`]; [`HOME_FEATURES`] with the
     /// home column; [`FLEET_FEATURES`] with the fleet's columns too; [`ROUTE_FEATURES`] with the
     /// route columns too; [`PLAN_FEATURES`] with two more, left zero for the plan's columns),
     /// row-major; nothing is allocated.

@@ -303,7 +303,8 @@ mod tests {
             "ceil(Exp(2)) has mean ~2.5: {mean}"
         );
         assert!("uniform:0".parse::<PassDist>().is_err());
-        // Issue 17, finding 8: `uniform:4294967295` grew memory without end.
+        // Counts beyond MAX_PASSES are refused: `uniform:4294967295` would grow memory without
+        // end.
         for huge in [
             "uniform:4294967295",
             "only:101",

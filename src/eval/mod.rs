@@ -85,7 +85,8 @@ pub struct MethodRow {
     pub episodes: usize,
 }
 
-/// The method every other one is paired with: the issue's bar is "cheaper than re-planning".
+/// The method every other one is paired with: the bar a method has to clear is "cheaper than
+/// re-planning".
 pub const PAIRED_REFERENCE: &str = "replan";
 
 /// One method against [`PAIRED_REFERENCE`] on the same episodes. Both ran on identical draws,

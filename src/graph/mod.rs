@@ -1,4 +1,4 @@
-//! The directed segment graph of SPEC §2, built from an OSM extract.
+//! The directed segment graph of docs/design.md §2, built from an OSM extract.
 //!
 //! Pipeline: classify ways ([`road`]) -> cut them at junctions and at missing node references
 //! -> one directed segment per open direction of each piece -> legal transitions (no U-turn onto

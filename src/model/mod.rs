@@ -1,5 +1,5 @@
-//! The MARVIN network of SPEC §5 in candle: encoder, K value iterations of pairwise attention
-//! fused with the dense adjacency through the MLP g, a 2-layer LSTM over nodes, the masked value
+//! The MARVIN network of docs/design.md §8 in candle: encoder, K value iterations of pairwise
+//! attention fused with the dense adjacency through the MLP g, a 2-layer LSTM over nodes, the masked value
 //! decoder, the message head and the attention over the agents' messages.
 //!
 //! Tensors are batched over graphs padded to the largest n: node tensors are (B, n, ·), pair
@@ -41,8 +41,8 @@ use serde::{Deserialize, Serialize};
 
 /// Width of the node encodings in the paper (and the default).
 pub const HIDDEN: usize = 16;
-/// The node widths a network may have (`marvin train --hidden`): the paper's 16 and the wider
-/// variants of issue 15. The hand-written inference path has a fixed-size kernel for each.
+/// The node widths a network may have (`marvin train --hidden`): the paper's 16 and two wider
+/// ones. The hand-written inference path has a fixed-size kernel for each.
 pub const WIDTHS: [usize; 3] = [16, 32, 64];
 /// Most value iterations K a network may run (weights metadata and `--iterations`); the paper
 /// sweeps 1–10.
@@ -86,7 +86,7 @@ pub enum Variant {
 /// would need 10⁵ steps to reach the few units of logit that following a plan takes.
 pub const HINT_SCALE: f64 = 300.0;
 
-/// Which observation the network reads (issue 15).
+/// Which observation the network reads (docs/design.md §6).
 ///
 /// All carry the corrected inputs of the original implementation: the distance to the agent's
 /// own segment and the diagonal of A are the shortest cycle through it, and "adjacent" marks
@@ -94,7 +94,8 @@ pub const HINT_SCALE: f64 = 300.0;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Inputs {
-    /// The ten columns of SPEC §4: the exact 26 → 16 encoder, so the original weights load.
+    /// The paper's ten columns (docs/design.md §6): the exact 26 → 16 encoder, so the original
+    /// weights load.
     Paper,
     /// The ten columns plus "home" (1 on the segment the vehicle must return to): 27 → 16.
     Home,

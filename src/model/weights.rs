@@ -171,7 +171,7 @@ pub(crate) fn config_from_meta(path: &Path, meta: &HashMap<String, String>) -> R
         path: path.to_path_buf(),
         message: format!("bad {CONFIG_KEY}: {e}"),
     })?;
-    // Issue 17, finding 8: `iterations = 1e9` in the metadata never finished a decision.
+    // Sizes in the metadata are bounded: `iterations = 1e9` would never finish a decision.
     let bounded = [
         ("iterations", config.iterations, super::MAX_ITERATIONS),
         ("hidden", config.hidden, MAX_WIDTH),
@@ -321,9 +321,9 @@ pub const AVERAGED_FROM_KEY: &str = "averaged_from";
 
 /// The element-wise mean of the parameters of several weights files of one network shape
 /// (e.g. the networks a run kept at its last validations), as in stochastic weight averaging
-/// (for MARVIN it measured no better than the best single network: models/README.md, sessions
-/// 4 and 15). Every file must have the first one's
-/// configuration (the seed of the initial weights aside). The result carries the first file's
+/// (for MARVIN it measured no better than the best single network; see models/README.md).
+/// Every file must have the first one's configuration (the seed of the initial weights
+/// aside). The result carries the first file's
 /// provenance (mode, objective, agents, batch), no validation cost (nothing validated it), and
 /// under [`AVERAGED_FROM_KEY`] each source's file name and epoch.
 pub fn average(paths: &[std::path::PathBuf]) -> Result<(Marvin, Vec<(&'static str, String)>)> {

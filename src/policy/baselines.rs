@@ -1,4 +1,4 @@
-//! The reference methods of SPEC §7: Random, Greedy, the full-information oracle and the
+//! The reference methods of docs/design.md §7: Random, Greedy, the full-information oracle and the
 //! re-planning solver (the paper's "LKH3" row).
 
 use super::Policy;

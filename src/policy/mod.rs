@@ -1,9 +1,9 @@
 //! Fleet policies: the one interface that MARVIN, the baselines and the SUMO coupling all use.
 //!
 //! A policy is asked for the next target of one agent whenever that agent has reached its last
-//! target (SPEC §3). It sees the environment only through [`Env`]'s public knowledge accessors;
-//! full-information methods (the oracle) say so through [`Policy::full_information`] and may read
-//! [`Env::hidden`].
+//! target (docs/design.md §5). It sees the environment only through [`Env`]'s public knowledge
+//! accessors; full-information methods (the oracle) say so through
+//! [`Policy::full_information`] and may read [`Env::hidden`].
 
 mod baselines;
 mod hint;

@@ -1,4 +1,5 @@
-//! Rollout planning on sampled worlds (issue #20), and the expected-cost re-planner beside it.
+//! Rollout planning on sampled worlds (docs/design.md §7, docs/rollout.md), and the
+//! expected-cost re-planner beside it.
 //!
 //! # `rollout`
 //! At each decision the planner draws W worlds from the posterior of what the fleet has not seen

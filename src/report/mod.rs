@@ -1,4 +1,5 @@
-//! `marvin report`: the paper's evaluation suite (SPEC §8) on our test city in one command.
+//! `marvin report`: the paper's evaluation suite (docs/design.md §10) on our test city in one
+//! command.
 //!
 //! Each experiment is a [`Section`] written to `OUT/<id>.json` as soon as it is finished; a
 //! rerun with the same settings on the same inputs (the dataset's manifest, the weights files

@@ -632,7 +632,8 @@ mod tests {
 
     /// A group of three seeds of the krems scenario under SUMO, all complete, with these costs
     /// (fleet-hours: the numbers of `marvin bench scenarios --scenarios scenarios/krems.toml
-    /// --policies replan,marvin-plan --traffic sumo --seeds 1,2,3`, session 21).
+    /// --policies replan,marvin-plan --traffic sumo --seeds 1,2,3` in
+    /// docs/bench-krems-plan/results.md).
     fn krems(policy: &str, costs: [f64; 3], complete: usize) -> Group {
         let zero = Stat::default();
         Group {

@@ -1,4 +1,5 @@
-//! Scenario files (SPEC §10): one TOML file per city run, and the region of the city it covers.
+//! Scenario files (docs/design.md §11): one TOML file per city run, and the region of the city
+//! it covers.
 //!
 //! Paths inside a scenario are relative to the scenario file's folder, so a scenario and its
 //! network can be moved together. Every table rejects unknown keys; errors name the file, the key
@@ -1007,8 +1008,9 @@ size = 2
         }
     }
 
-    /// Issue 17, findings 8 and 9: absurd numbers hung a run (`warmup_s = 1e9`, `demand = 1e7`)
-    /// or were accepted (`time_to_teleport_s = nan`, negative); each is refused with its key.
+    /// Every number has a range: absurd values that would hang a run (`warmup_s = 1e9`,
+    /// `demand = 1e7`) or mean nothing (`time_to_teleport_s = nan`, negative) are refused with
+    /// their key.
     #[test]
     fn every_number_has_a_range() {
         let with = |section: &str, line: &str| {
@@ -1066,8 +1068,8 @@ size = 2
         assert!(msg.starts_with("s.toml:5:"), "{msg}");
     }
 
-    /// Issue 18: an error in `[policy] name` pointed at the top-level `name`, the first line
-    /// starting with the key's name; the parser's spans point at the key itself.
+    /// An error in `[policy] name` names the line of that key, not the top-level `name` (the
+    /// first line starting with the key's name): the parser's spans point at the key itself.
     #[test]
     fn errors_point_at_the_offending_key_not_a_namesake() {
         let text = format!("name = \"x\"\n{OK}[traffic]\nstep_s = 0\n[policy]\nname = \"nope\"\n");

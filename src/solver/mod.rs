@@ -1,4 +1,4 @@
-//! Multi-vehicle closed-tour solver: the oracle and the re-planning baseline of SPEC §7.
+//! Multi-vehicle closed-tour solver: the oracle and the re-planning baseline of docs/design.md §7.
 //!
 //! # Problem
 //! Locations are road segments; `cost[(a, b)]` is the shortest time from a to b (entering b) and

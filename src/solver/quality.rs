@@ -2,7 +2,7 @@
 //!
 //! An instance of N segments is a strongly connected region of the city ([`sampler::draw`]: a
 //! breadth-first region from a random seed segment, largest SCC of the induced subgraph, 90–100%
-//! of N segments), with SPEC §3 congestion (rho ~ U(0,1), entering v costs
+//! of N segments), with docs/design.md §5 congestion (rho ~ U(0,1), entering v costs
 //! t_v / max(1 - rho^3, 0.25)), pass counts uniform in 1..=k expanded into sites, and distinct
 //! random starts. The default options are timed one instance at a time on one thread; the
 //! reference is the best of several long runs (other seeds, a multiple of the iteration budget)

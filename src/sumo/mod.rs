@@ -1,5 +1,5 @@
-//! SUMO co-simulation (SPEC §9): the region as a SUMO network ([`net`]), background traffic
-//! ([`demand`]), and the co-simulation loop that dispatches fleet vehicles by a [`Policy`]
+//! SUMO co-simulation (docs/design.md §12): the region as a SUMO network ([`net`]), background
+//! traffic ([`demand`]), and the co-simulation loop that dispatches fleet vehicles by a [`Policy`]
 //! ([`cosim`]); the result folder is the scenario's ([`crate::scenario::result`]), the same
 //! whichever traffic model ran.
 //!

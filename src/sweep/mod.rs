@@ -753,8 +753,8 @@ pub fn run_cell(exe: &Path, dir: &Path) -> std::result::Result<Done, AttemptErro
     let status = child.wait().map_err(|e| Error::io(exe, e))?;
     let _ = std::fs::remove_file(dir.join("attempt.pid"));
     // A run that ended unfinished (its time limit) wrote a result like any other.
-    let finished = status.success()
-        || (cell.kind == Kind::Run && crate::process::run_wrote_result(status));
+    let finished =
+        status.success() || (cell.kind == Kind::Run && crate::process::run_wrote_result(status));
     if !finished {
         let stderr =
             std::fs::read_to_string(dir.join(format!("stderr-{attempt}.log"))).unwrap_or_default();

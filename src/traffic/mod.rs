@@ -1,7 +1,7 @@
 //! Traffic: where the hidden congestion of every segment comes from.
 //!
-//! [`MacroModel`] is the built-in macroscopic model of SPEC §3 (paper §5, "Traffic simulation"):
-//! a first-order node flow model in the style of the cell transmission model. Densities start
+//! [`MacroModel`] is the built-in macroscopic model of docs/design.md §5 (paper §5, "Traffic
+//! simulation"): a first-order node flow model in the style of the cell transmission model. Densities start
 //! uniform at random in [0, 1]; each of the 10 steps solves one linear program that moves as much
 //! traffic as the junctions allow, then updates the densities. The result is the equilibrium
 //! congestion the episode is played in; the time to enter a segment is its free-flow time times

@@ -1,5 +1,5 @@
-//! Training of SPEC §6: imitation of the oracle (teacher forcing, cross-entropy of the oracle's
-//! next target summed over the rollout, averaged over the batch) and REINFORCE (reward = −total
+//! Training of docs/design.md §9: imitation of the oracle (teacher forcing, cross-entropy of the
+//! oracle's next target summed over the rollout, averaged over the batch) and REINFORCE (reward = −total
 //! cost normalised across the mini-batch, gradients through the messages, gradient-norm
 //! clipping); and DAgger, imitation of the re-planning solver on the network's own states.
 //! Adam, lr decayed ×0.1 every 2000 epochs by default.
@@ -66,7 +66,7 @@ pub enum Mode {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Baseline {
-    /// The batch's mean cost (SPEC §6: reward normalised across the mini-batch).
+    /// The batch's mean cost (docs/design.md §9: reward normalised across the mini-batch).
     #[default]
     Batch,
     /// The cost of the current network's greedy rollout on the same instance (self-critical
