@@ -171,7 +171,7 @@ pub(crate) fn config_from_meta(path: &Path, meta: &HashMap<String, String>) -> R
         path: path.to_path_buf(),
         message: format!("bad {CONFIG_KEY}: {e}"),
     })?;
-    // Issue 17, finding 8: `iterations = 1e9` in the metadata never finished a decision.
+    // Sizes in the metadata are bounded: `iterations = 1e9` would never finish a decision.
     let bounded = [
         ("iterations", config.iterations, super::MAX_ITERATIONS),
         ("hidden", config.hidden, MAX_WIDTH),
