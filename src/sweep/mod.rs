@@ -206,31 +206,46 @@ fn options_of(axis: &str, v: &toml::Value) -> Vec<(String, String)> {
 }
 
 impl SweepFile {
-    /// Reads a sweep file; errors name the file, the key and its line.
+    /// Reads a sweep file and checks the whole grid before anything runs; errors name the
+    /// file, the key and its line.
     pub fn load(path: &Path) -> Result<SweepFile> {
         let text = crate::fsutil::read_input_text(path)?;
         let bad =
             |key: &str, message: String| crate::scenario::key_error(&text, path, key, message);
-        let s: SweepFile = crate::scenario::parse_toml(&text, path)?;
-        for (k, v) in &s.axes {
+        let mut s: SweepFile = crate::scenario::parse_toml(&text, path)?;
+        s.check_axes(&bad)?;
+        s.check_metric(&bad)?;
+        s.check_size_and_resources(&bad)?;
+        s.check_scheduler(&bad)?;
+        s.check_cells_differ(&bad)?;
+        s.source = (path.to_path_buf(), text);
+        Ok(s)
+    }
+
+    /// Every axis has values, each value once, and every option has one place in the file:
+    /// a table value sets several options, none of which may be set anywhere else, or the rows
+    /// would be labelled with values the cell did not run with. The sweep's own options
+    /// (`out`, `json`, `quiet`) are set nowhere.
+    fn check_axes(&self, bad: &dyn Fn(&str, String) -> Error) -> Result<()> {
+        for (k, v) in &self.axes {
             if v.is_empty() {
                 return Err(bad(
                     &format!("axes.{k}"),
                     "an axis needs at least one value".into(),
                 ));
             }
-            if s.fixed.contains_key(k) {
+            if self.fixed.contains_key(k) {
                 return Err(bad(&format!("axes.{k}"), "is also in [fixed]".into()));
             }
         }
         let mut set_by: BTreeMap<&str, String> = BTreeMap::new();
-        for k in s.fixed.keys() {
+        for k in self.fixed.keys() {
             set_by.insert(k, format!("fixed.{k}"));
         }
-        for k in s.axes.keys() {
+        for k in self.axes.keys() {
             set_by.insert(k, format!("axes.{k}"));
         }
-        for (k, values) in &s.axes {
+        for (k, values) in &self.axes {
             let mut seen = BTreeSet::new();
             for v in values {
                 let t = self::text(v);
@@ -241,8 +256,6 @@ impl SweepFile {
                     ));
                 }
             }
-            // A table value sets several options: none of them may be set anywhere else, or
-            // the rows would be labelled with values the cell did not run with.
             let mut mine = BTreeSet::new();
             for v in values.iter().filter_map(toml::Value::as_table) {
                 for key in v.keys() {
@@ -273,98 +286,117 @@ impl SweepFile {
                 ));
             }
         }
-        let metrics = metrics_of(s.kind);
-        if !metrics.contains(&s.metric) {
+        Ok(())
+    }
+
+    /// The metric is one that cells of the sweep's kind record, and a `run` sweep names its
+    /// scenario.
+    fn check_metric(&self, bad: &dyn Fn(&str, String) -> Error) -> Result<()> {
+        let metrics = metrics_of(self.kind);
+        if !metrics.contains(&self.metric) {
             return Err(bad(
                 "metric",
                 format!(
                     "{:?} is not a metric that `marvin {}` cells record; one of: {}",
-                    s.metric,
-                    s.kind.name(),
+                    self.metric,
+                    self.kind.name(),
                     metrics.join(", ")
                 ),
             ));
         }
-        if s.kind == Kind::Run
-            && !s.fixed.contains_key("scenario")
-            && !s.axes.contains_key("scenario")
+        if self.kind == Kind::Run
+            && !self.fixed.contains_key("scenario")
+            && !self.axes.contains_key("scenario")
         {
             return Err(bad(
                 "kind",
                 "a `run` sweep needs the option `scenario`".into(),
             ));
         }
-        let cells: usize = s.axes.values().map(Vec::len).product();
+        Ok(())
+    }
+
+    /// At most [`MAX_CELLS`] cells, and resources a scheduler can give.
+    fn check_size_and_resources(&self, bad: &dyn Fn(&str, String) -> Error) -> Result<()> {
+        let cells: usize = self.axes.values().map(Vec::len).product();
         if cells > MAX_CELLS {
             return Err(bad("axes", format!("{cells} cells; at most {MAX_CELLS}")));
         }
-        if !(s.resources.num_cpus > 0.0 && s.resources.num_gpus >= 0.0) {
+        if !(self.resources.num_cpus > 0.0 && self.resources.num_gpus >= 0.0) {
             return Err(bad(
                 "resources",
                 "num_cpus must be positive, num_gpus not negative".into(),
             ));
         }
-        if let Some(sc) = &s.scheduler {
-            if s.kind != Kind::Train {
+        Ok(())
+    }
+
+    /// Early stopping only for training sweeps ranked by a validation column, with rungs that
+    /// fit in the run.
+    fn check_scheduler(&self, bad: &dyn Fn(&str, String) -> Error) -> Result<()> {
+        let Some(sc) = &self.scheduler else {
+            return Ok(());
+        };
+        if self.kind != Kind::Train {
+            return Err(bad(
+                "scheduler",
+                "early stopping needs validation points: only `train` sweeps take a scheduler"
+                    .into(),
+            ));
+        }
+        if !VALIDATION_METRICS.contains(&self.metric.as_str()) {
+            return Err(bad(
+                "metric",
+                format!(
+                    "a scheduler ranks trials while they run, by a validation column of \
+                     metrics.csv: one of {}",
+                    VALIDATION_METRICS.join(", ")
+                ),
+            ));
+        }
+        if sc.grace_period == 0 || sc.reduction_factor.is_nan() || sc.reduction_factor <= 1.0 {
+            return Err(bad(
+                "scheduler",
+                "grace_period must be at least 1 and reduction_factor above 1".into(),
+            ));
+        }
+        let Some(max_t) = self.max_t() else {
+            return Err(bad(
+                "scheduler",
+                "needs max_t, or the option `epochs` in [fixed] or [axes]".into(),
+            ));
+        };
+        if max_t < sc.grace_period {
+            return Err(bad(
+                "scheduler",
+                format!(
+                    "max_t ({max_t}) is below grace_period ({})",
+                    sc.grace_period
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// No two cells run with the same options: they would share one folder.
+    fn check_cells_differ(&self, bad: &dyn Fn(&str, String) -> Error) -> Result<()> {
+        let mut ids = BTreeSet::new();
+        for c in self.cells(Path::new(".")) {
+            if !ids.insert(c.id.clone()) {
                 return Err(bad(
-                    "scheduler",
-                    "early stopping needs validation points: only `train` sweeps take a scheduler"
-                        .into(),
-                ));
-            }
-            if !VALIDATION_METRICS.contains(&s.metric.as_str()) {
-                return Err(bad(
-                    "metric",
+                    "axes",
                     format!(
-                        "a scheduler ranks trials while they run, by a validation column of \
-                         metrics.csv: one of {}",
-                        VALIDATION_METRICS.join(", ")
-                    ),
-                ));
-            }
-            if sc.grace_period == 0 || sc.reduction_factor.is_nan() || sc.reduction_factor <= 1.0 {
-                return Err(bad(
-                    "scheduler",
-                    "grace_period must be at least 1 and reduction_factor above 1".into(),
-                ));
-            }
-            let Some(max_t) = s.max_t() else {
-                return Err(bad(
-                    "scheduler",
-                    "needs max_t, or the option `epochs` in [fixed] or [axes]".into(),
-                ));
-            };
-            if max_t < sc.grace_period {
-                return Err(bad(
-                    "scheduler",
-                    format!(
-                        "max_t ({max_t}) is below grace_period ({})",
-                        sc.grace_period
+                        "two cells run with the same options ({}); they would share one folder",
+                        c.axes
+                            .iter()
+                            .map(|(k, v)| format!("{k}={v}"))
+                            .collect::<Vec<_>>()
+                            .join(" ")
                     ),
                 ));
             }
         }
-        {
-            let mut ids = BTreeSet::new();
-            for c in s.cells(Path::new(".")) {
-                if !ids.insert(c.id.clone()) {
-                    return Err(bad(
-                        "axes",
-                        format!(
-                            "two cells run with the same options ({}); they would share one folder",
-                            c.axes
-                                .iter()
-                                .map(|(k, v)| format!("{k}={v}"))
-                                .collect::<Vec<_>>()
-                                .join(" ")
-                        ),
-                    ));
-                }
-            }
-        }
-        let mut s = s;
-        s.source = (path.to_path_buf(), text);
-        Ok(s)
+        Ok(())
     }
 
     /// An error about the option `option` of the cells, naming the sweep file and the line of
