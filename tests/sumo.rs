@@ -366,6 +366,133 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
     assert!(err.contains("missing.safetensors"), "{err}");
 }
 
+/// A corner of Monaco holding way 176334440, a closed way with a single junction: SUMO cannot
+/// hold its two self-loops and leaves the whole way out (its other piece is cut off with them).
+/// The way sits in the middle of the region's order, and the seed's random starts after it.
+fn monaco_corner(dir: &Path) -> PathBuf {
+    let net = root().join("networks/monaco.osm.pbf");
+    let text = format!(
+        r#"name = "monaco-corner"
+network = "{}"
+seed = 4
+passes = "uniform:2"
+
+[region]
+bbox = [7.4372, 43.7440, 7.4514, 43.7582]
+
+[fleet]
+size = 2
+
+[traffic]
+demand = "light"
+warmup_s = 60
+"#,
+        net.display()
+    );
+    let p = dir.join("corner.toml");
+    std::fs::write(&p, text).expect("write scenario");
+    p
+}
+
+/// The macro and the SUMO run of one scenario are the same draw when SUMO leaves segments out:
+/// the starts and every segment's pass count agree by key, the segments left out are listed
+/// and are no work for the fleet, and `marvin compare` says so.
+#[test]
+fn macro_and_sumo_draw_the_same_when_sumo_leaves_segments_out() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = monaco_corner(dir.path());
+    let mut outs = Vec::new();
+    for traffic in ["macro", "sumo"] {
+        let out = dir.path().join(traffic);
+        let o = marvin(&[
+            "run",
+            sc.to_str().expect("utf8"),
+            "--traffic",
+            traffic,
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        outs.push(out);
+    }
+    let (m, s) = (summary(&outs[0]), summary(&outs[1]));
+    let dropped: Vec<(&str, &str)> = s["dropped_segments"]
+        .as_array()
+        .expect("dropped_segments")
+        .iter()
+        .map(|d| {
+            let text = |k: &str| d[k].as_str().expect("text");
+            (text("key"), text("reason"))
+        })
+        .collect();
+    let keys: Vec<&str> = dropped.iter().map(|d| d.0).collect();
+    assert_eq!(
+        keys,
+        [
+            "176334440_0f",
+            "176334440_0b",
+            "176334440_1f",
+            "176334440_1b"
+        ]
+    );
+    for (key, reason) in &dropped {
+        let why = if key.starts_with("176334440_1") {
+            "self-loop"
+        } else {
+            "cut off"
+        };
+        assert!(reason.contains(why), "{key}: {reason}");
+    }
+    assert_eq!(m["dropped_segments"], serde_json::json!([]));
+    assert_eq!(m["segments"], 73);
+    assert_eq!(s["segments"], 69);
+    // The same starts, and the same count on every segment of the scenario's region.
+    assert_eq!(
+        m["starts"],
+        serde_json::json!(["353889383_0f", "199714864_0b"])
+    );
+    assert_eq!(s["starts"], m["starts"]);
+    for run in [&m, &s] {
+        let agents: Vec<&serde_json::Value> = run["agents"]
+            .as_array()
+            .expect("agents")
+            .iter()
+            .map(|a| &a["start"])
+            .collect();
+        assert_eq!(serde_json::json!(agents), run["starts"]);
+    }
+    let passes = m["passes"].as_object().expect("passes");
+    assert_eq!(passes.len(), 73);
+    assert_eq!(s["passes"], m["passes"]);
+    // What is left out is no work: SUMO's run needs the passes of what it kept, and maps all of
+    // it.
+    let count = |k: &str| passes[k].as_u64().expect("count");
+    let all: u64 = passes.keys().map(|k| count(k)).sum();
+    let out: u64 = keys.iter().map(|k| count(k)).sum();
+    assert_eq!(m["passes_needed"], all);
+    assert_eq!(s["passes_needed"], all - out);
+    assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
+    assert_eq!(s["unmapped"], serde_json::json!([]));
+    let o = marvin(&[
+        "compare",
+        outs[0].to_str().expect("utf8"),
+        outs[1].to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("same draw: the same starts and pass counts on all 73 segments"),
+        "{table}"
+    );
+    assert!(
+        table.contains("B (sumo) left out 4 segment(s) A (macro) kept"),
+        "{table}"
+    );
+    assert!(!table.contains("Not like for like"), "{table}");
+}
+
 /// A fleet larger than its region is a clear error naming the scenario and the key, before any
 /// simulation starts.
 #[test]

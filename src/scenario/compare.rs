@@ -3,7 +3,9 @@
 //! table instead of two JSON files read by eye.
 //!
 //! The summaries are read as JSON values rather than as [`crate::scenario::result::Summary`], so
-//! that folders written by an older or newer marvin still compare on the keys they share.
+//! that folders written by an older or newer marvin still compare on the keys they share. Beside
+//! the table it checks the draw by segment key: the starts, every segment's hidden pass count
+//! and the segments each run left out.
 
 use crate::error::{Error, Result};
 use serde::Serialize;
@@ -65,8 +67,199 @@ pub struct Comparison {
     pub seed: [Option<u64>; 2],
     /// Differences that make the two runs not like for like (different scenario, seed, ...).
     pub warnings: Vec<String>,
+    /// Whether the two runs drew the same starts and pass counts, and which segments each left
+    /// out.
+    pub draw: DrawCheck,
     /// The compared quantities.
     pub rows: Vec<Row>,
+}
+
+/// The two runs' draws compared by segment key: starts, hidden pass counts, dropped segments.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct DrawCheck {
+    /// True when the starts and the pass counts agree on every key; `None` when a summary does
+    /// not record them (written by an older marvin).
+    pub same: Option<bool>,
+    /// Vehicles whose start differs: vehicle, start in A, start in B (`-` where a run has no
+    /// such vehicle).
+    pub starts_differ: Vec<(usize, String, String)>,
+    /// Segments whose pass count differs, or that only one run drew.
+    pub passes_differ: Vec<String>,
+    /// Segments A left out and B did not.
+    pub dropped_in_a_only: Vec<String>,
+    /// Segments B left out and A did not.
+    pub dropped_in_b_only: Vec<String>,
+    /// What the table says about the draw, one finding a line.
+    pub lines: Vec<String>,
+}
+
+/// Keys listed in one line of the table before the rest is left to the JSON.
+const LISTED: usize = 20;
+
+/// Up to [`LISTED`] items, and how many more there are.
+fn listed(items: &[String]) -> String {
+    let mut s = items[..items.len().min(LISTED)].join(", ");
+    if items.len() > LISTED {
+        let _ = write!(s, " and {} more (all in the JSON)", items.len() - LISTED);
+    }
+    s
+}
+
+/// The run's starts by key: `starts`, or the agents' `start` in summaries that predate it.
+fn starts_of(v: &Value) -> Option<Vec<String>> {
+    let strings = |list: &Vec<Value>, f: &dyn Fn(&Value) -> Option<String>| {
+        list.iter().map(f).collect::<Option<Vec<String>>>()
+    };
+    if let Some(list) = v.get("starts").and_then(Value::as_array) {
+        return strings(list, &|x| x.as_str().map(str::to_string));
+    }
+    let agents = v.get("agents").and_then(Value::as_array)?;
+    strings(agents, &|a| {
+        a.get("start").and_then(Value::as_str).map(str::to_string)
+    })
+}
+
+/// The hidden pass counts by key (`passes`), absent from summaries that predate them.
+fn passes_of(v: &Value) -> Option<std::collections::BTreeMap<String, Option<u64>>> {
+    let map = v.get("passes").and_then(Value::as_object)?;
+    Some(map.iter().map(|(k, n)| (k.clone(), n.as_u64())).collect())
+}
+
+/// The segments the run left out, with their reasons: `dropped_segments`, or the bare keys of
+/// `not_in_sumo` in summaries that predate it.
+fn dropped_of(v: &Value) -> std::collections::BTreeMap<String, String> {
+    if let Some(list) = v.get("dropped_segments").and_then(Value::as_array) {
+        return list
+            .iter()
+            .filter_map(|d| {
+                let key = d.get("key").and_then(Value::as_str)?;
+                Some((key.to_string(), text(d, "reason")))
+            })
+            .collect();
+    }
+    v.get("not_in_sumo")
+        .and_then(Value::as_array)
+        .map(|list| {
+            list.iter()
+                .filter_map(Value::as_str)
+                .map(|k| (k.to_string(), "?".to_string()))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Compares the draws of two summaries; `names` are how the lines name the runs.
+fn check_draw(va: &Value, vb: &Value, names: [&str; 2]) -> DrawCheck {
+    let mut c = DrawCheck::default();
+    let [na, nb] = names;
+    let (sa, sb) = (starts_of(va), starts_of(vb));
+    if let (Some(x), Some(y)) = (&sa, &sb) {
+        for i in 0..x.len().max(y.len()) {
+            let get = |l: &[String]| l.get(i).cloned().unwrap_or_else(|| "-".into());
+            let (p, q) = (get(x), get(y));
+            if p != q {
+                c.starts_differ.push((i, p, q));
+            }
+        }
+    }
+    let (pa, pb) = (passes_of(va), passes_of(vb));
+    if let (Some(x), Some(y)) = (&pa, &pb) {
+        let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+        c.passes_differ = keys
+            .into_iter()
+            .filter(|k| x.get(*k) != y.get(*k))
+            .cloned()
+            .collect();
+    }
+    if sa.is_some() && sb.is_some() && pa.is_some() && pb.is_some() {
+        c.same = Some(c.starts_differ.is_empty() && c.passes_differ.is_empty());
+    }
+    if c.same == Some(true) {
+        let n = pa.as_ref().map_or(0, |m| m.len());
+        c.lines.push(format!(
+            "same draw: the same starts and pass counts on all {n} segments"
+        ));
+    }
+    let (da, db) = (dropped_of(va), dropped_of(vb));
+    if !c.starts_differ.is_empty() {
+        let items: Vec<String> = c
+            .starts_differ
+            .iter()
+            .map(|(i, p, q)| {
+                // A start on a segment the other run left out was moved there, not redrawn.
+                let moved = if db.contains_key(p) {
+                    format!(" ({nb} left {p} out and moved the start)")
+                } else if da.contains_key(q) {
+                    format!(" ({na} left {q} out and moved the start)")
+                } else {
+                    String::new()
+                };
+                format!("vehicle {i} {p} vs {q}{moved}")
+            })
+            .collect();
+        c.lines.push(format!(
+            "starts differ for {} vehicle(s): {}",
+            items.len(),
+            listed(&items)
+        ));
+    }
+    if let (Some(x), Some(y)) = (&pa, &pb) {
+        if !c.passes_differ.is_empty() {
+            let count = |m: &std::collections::BTreeMap<String, Option<u64>>, k: &String| {
+                m.get(k)
+                    .copied()
+                    .flatten()
+                    .map_or("-".to_string(), |n| n.to_string())
+            };
+            let items: Vec<String> = c
+                .passes_differ
+                .iter()
+                .map(|k| format!("{k} {} vs {}", count(x, k), count(y, k)))
+                .collect();
+            c.lines.push(format!(
+                "pass counts differ on {} segment(s): {}",
+                items.len(),
+                listed(&items)
+            ));
+        }
+    }
+    for (name, have) in [(na, &pa), (nb, &pb)] {
+        if have.is_none() {
+            c.lines.push(format!(
+                "{name} records no pass counts (written by an older marvin): the draw is \
+                 compared by its starts only"
+            ));
+        }
+    }
+    c.dropped_in_a_only = da
+        .keys()
+        .filter(|k| !db.contains_key(*k))
+        .cloned()
+        .collect();
+    c.dropped_in_b_only = db
+        .keys()
+        .filter(|k| !da.contains_key(*k))
+        .cloned()
+        .collect();
+    for (name, other, only, reasons) in [
+        (na, nb, &c.dropped_in_a_only, &da),
+        (nb, na, &c.dropped_in_b_only, &db),
+    ] {
+        if only.is_empty() {
+            continue;
+        }
+        let items: Vec<String> = only
+            .iter()
+            .map(|k| format!("{k} ({})", reasons[k]))
+            .collect();
+        c.lines.push(format!(
+            "{name} left out {} segment(s) {other} kept, so its coverage and passes needed \
+             count without them: {}",
+            items.len(),
+            listed(&items)
+        ));
+    }
+    c
 }
 
 /// Reads `summary.json` from a result folder (or the file itself).
@@ -158,6 +351,14 @@ pub fn compare(a: &Path, b: &Path) -> Result<Comparison> {
     if aa.len() != ab.len() {
         warnings.push(format!("fleet sizes differ: {} vs {}", aa.len(), ab.len()));
     }
+    let names = [
+        format!("A ({})", text(&va, "traffic")),
+        format!("B ({})", text(&vb, "traffic")),
+    ];
+    let draw = check_draw(&va, &vb, [&names[0], &names[1]]);
+    if draw.same == Some(false) && seed(&va) == seed(&vb) {
+        warnings.push("same seed, different starts or pass counts (see the draw)".into());
+    }
     Ok(Comparison {
         a: fa,
         b: fb,
@@ -166,6 +367,7 @@ pub fn compare(a: &Path, b: &Path) -> Result<Comparison> {
         policy: [text(&va, "policy"), text(&vb, "policy")],
         seed: [seed(&va), seed(&vb)],
         warnings,
+        draw,
         rows,
     })
 }
@@ -202,6 +404,12 @@ impl Comparison {
             let _ = writeln!(s, "**Not like for like:** {w}  ");
         }
         if !self.warnings.is_empty() {
+            s.push('\n');
+        }
+        for l in &self.draw.lines {
+            let _ = writeln!(s, "**Draw:** {l}  ");
+        }
+        if !self.draw.lines.is_empty() {
             s.push('\n');
         }
         let _ = writeln!(
@@ -260,9 +468,71 @@ mod tests {
         assert!(c
             .markdown()
             .contains("| fleet cost (h) | 0.5000 | 0.7500 | 0.2500 | 1.500 |"));
+        // Neither records its draw: nothing is claimed about it.
+        assert_eq!(c.draw.same, None);
         std::fs::write(tmp.join("junk.json"), "{\"a\": 1}").unwrap();
         let e = compare(&tmp.join("a"), &tmp.join("junk.json")).unwrap_err();
         assert!(e.to_string().contains("not a marvin run summary"), "{e}");
         let _ = std::fs::remove_dir_all(&tmp);
+    }
+
+    /// Starts, pass counts and dropped segments are compared by key; a summary that predates
+    /// them still compares, on its agents' starts and `not_in_sumo`.
+    #[test]
+    fn the_draw_is_compared_by_key() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = |n: &str| tmp.path().join(n);
+        let macro_run = serde_json::json!({"scenario": "x", "traffic": "macro", "seed": 1,
+            "coverage": 1.0, "starts": ["1_0f", "2_0b"], "dropped_segments": [],
+            "passes": {"1_0f": 2, "2_0b": 1, "3_0f": 3},
+            "agents": [{"start": "1_0f"}, {"start": "2_0b"}]});
+        let mut sumo = macro_run.clone();
+        sumo["traffic"] = "sumo".into();
+        sumo["dropped_segments"] = serde_json::json!([{"key": "3_0f", "reason": "self-loop"}]);
+        write(&dir("m"), &macro_run);
+        write(&dir("s"), &sumo);
+        let c = compare(&dir("m"), &dir("s")).unwrap();
+        assert_eq!(c.draw.same, Some(true), "{:?}", c.draw);
+        assert_eq!(c.draw.dropped_in_b_only, ["3_0f"]);
+        let md = c.markdown();
+        assert!(md.contains("same draw: the same starts and pass counts on all 3 segments"));
+        assert!(
+            md.contains("B (sumo) left out 1 segment(s) A (macro) kept"),
+            "{md}"
+        );
+        assert!(md.contains("3_0f (self-loop)"), "{md}");
+        assert!(c.warnings.is_empty(), "{:?}", c.warnings);
+        // One count and one start off: named by key, and the runs are not like for like.
+        sumo["passes"]["2_0b"] = 4.into();
+        sumo["starts"][1] = "3_0f".into();
+        write(&dir("s"), &sumo);
+        let c = compare(&dir("m"), &dir("s")).unwrap();
+        assert_eq!(c.draw.same, Some(false));
+        assert_eq!(c.draw.passes_differ, ["2_0b"]);
+        assert_eq!(c.draw.starts_differ, [(1, "2_0b".into(), "3_0f".into())]);
+        let md = c.markdown();
+        assert!(
+            md.contains("pass counts differ on 1 segment(s): 2_0b 1 vs 4"),
+            "{md}"
+        );
+        assert!(
+            md.contains("starts differ for 1 vehicle(s): vehicle 1 2_0b vs 3_0f"),
+            "{md}"
+        );
+        assert!(!md.contains("same draw"), "{md}");
+        assert!(md.contains("Not like for like"), "{md}");
+        // An older summary: starts from its agents, dropped segments from `not_in_sumo`, and no
+        // pass counts to check.
+        let old = serde_json::json!({"scenario": "x", "traffic": "sumo", "seed": 1,
+            "coverage": 1.0, "not_in_sumo": ["3_0f"],
+            "agents": [{"start": "1_0f"}, {"start": "9_0f"}]});
+        write(&dir("old"), &old);
+        let c = compare(&dir("m"), &dir("old")).unwrap();
+        assert_eq!(c.draw.same, None);
+        assert_eq!(c.draw.starts_differ, [(1, "2_0b".into(), "9_0f".into())]);
+        assert_eq!(c.draw.dropped_in_b_only, ["3_0f"]);
+        let md = c.markdown();
+        assert!(md.contains("B (sumo) records no pass counts"), "{md}");
+        assert!(!md.contains("same draw"), "{md}");
     }
 }

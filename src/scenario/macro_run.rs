@@ -1,5 +1,6 @@
-//! A scenario under the built-in macroscopic traffic model: the same region, starts and pass
-//! counts as the SUMO run of the same seed, so the two summaries are comparable.
+//! A scenario under the built-in macroscopic traffic model: the same region and the same draw
+//! (starts and pass counts by segment key, [`Scenario::fleet_draw`]) as the SUMO run of the same
+//! seed, so the two summaries are comparable.
 
 use super::result::{self, AgentSummary, CoveragePoint, Summary};
 use super::Scenario;
@@ -23,7 +24,10 @@ pub fn run_macro(
     let wall = Instant::now();
     let region = scenario.region()?;
     let g = region.env_graph();
-    let (starts, passes) = scenario.fleet_draws(&region, &g)?;
+    // The macro model holds the whole region: the draw places on it as drawn.
+    let placed = scenario.fleet_draw(&region)?.onto(&region, &region)?;
+    let starts = placed.starts.clone();
+    let passes = placed.passes.clone();
     let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
     let congestion = traffic.model()?.congestion(&g, &mut trng)?;
@@ -107,6 +111,7 @@ pub fn run_macro(
         policy.name(),
         &env_done,
         &keys,
+        &placed,
         agents,
     )?;
     summary.status = status.into();

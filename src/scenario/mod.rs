@@ -585,16 +585,20 @@ impl Scenario {
         })
     }
 
-    /// The fleet's start segments and every segment's hidden pass count, drawn the same way for
-    /// a SUMO and a macro run so that the two are comparable.
-    pub fn fleet_draws(&self, region: &Region, g: &EnvGraph) -> Result<(Vec<usize>, Vec<u32>)> {
-        if self.fleet.size > g.n {
+    /// The fleet's start segments and every segment's hidden pass count, drawn over the
+    /// scenario's whole region (what [`Scenario::region`] returns) and keyed by segment, so
+    /// that every traffic model runs the same draw: a backend that has to leave segments out
+    /// maps it onto what it keeps with [`FleetDraw::onto`], never draws again over less.
+    pub fn fleet_draw(&self, region: &Region) -> Result<FleetDraw> {
+        if self.fleet.size > region.len() {
             return Err(self.key_err(
                 "fleet.size",
                 format!(
                     "{} vehicles for a region of {} segments; every vehicle needs its own start \
                      segment (objective {})",
-                    self.fleet.size, g.n, self.fleet.objective
+                    self.fleet.size,
+                    region.len(),
+                    self.fleet.objective
                 ),
             ));
         }
@@ -605,8 +609,17 @@ impl Scenario {
         )?;
         let dist = self.pass_dist()?;
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
-        let passes = (0..g.n).map(|_| dist.sample(&mut rng)).collect();
-        Ok((starts, passes))
+        // One count per segment in the region's order: the region's order is fixed by the
+        // network and the region spec alone, so the same scenario always draws the same counts.
+        let passes = region
+            .segments
+            .iter()
+            .map(|s| (s.key(), dist.sample(&mut rng)))
+            .collect();
+        Ok(FleetDraw {
+            starts: starts.iter().map(|&i| region.segments[i].key()).collect(),
+            passes,
+        })
     }
 
     /// The result folder: `--out`, the scenario's `output.dir`, or `runs/<name>`.
@@ -969,6 +982,154 @@ impl Region {
     }
 }
 
+/// The fleet's draw over a scenario's whole region, by segment key: what makes two runs of one
+/// scenario comparable whichever traffic model ran them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetDraw {
+    /// Start segment of each vehicle.
+    pub starts: Vec<String>,
+    /// Hidden pass count of every segment of the region.
+    pub passes: BTreeMap<String, u32>,
+}
+
+/// A vehicle whose drawn start is a segment the run's region left out, and where it starts
+/// instead.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MovedStart {
+    /// The vehicle.
+    pub agent: usize,
+    /// The drawn start, left out of the run's region.
+    pub from: String,
+    /// The segment it starts on instead.
+    pub to: String,
+    /// Free-flow seconds of driving from `from` to `to`.
+    pub away_s: f64,
+}
+
+/// A [`FleetDraw`] placed on the region a run holds (local indices of that region).
+#[derive(Debug, Clone)]
+pub struct PlacedDraw {
+    /// The draw itself, over the scenario's whole region.
+    pub draw: FleetDraw,
+    /// Start segment of each vehicle in the run's region.
+    pub starts: Vec<usize>,
+    /// Hidden pass count of each segment of the run's region.
+    pub passes: Vec<u32>,
+    /// Starts that fell on a segment the run's region left out, moved to the nearest kept one.
+    pub moved: Vec<MovedStart>,
+}
+
+impl FleetDraw {
+    /// Places the draw on `kept`, a part of the scenario's region `full` (the segments a backend
+    /// can hold): pass counts by key, so every kept segment keeps its own count and the
+    /// segments left out are no work for the fleet. A start on a segment left out moves to the
+    /// nearest kept segment no other vehicle starts on (fewest free-flow seconds of driving from
+    /// it through `full`, ties to the lower index of `full`): deterministic, so every run of the
+    /// scenario on that backend starts there, and each move is returned for the record.
+    pub fn onto(&self, full: &Region, kept: &Region) -> Result<PlacedDraw> {
+        let passes = kept
+            .segments
+            .iter()
+            .map(|s| {
+                let k = s.key();
+                self.passes.get(&k).copied().ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "segment {k} of the run's region is not in the scenario's region"
+                    ))
+                })
+            })
+            .collect::<Result<Vec<u32>>>()?;
+        if self.starts.len() > kept.len() {
+            return Err(Error::Invalid(format!(
+                "{} vehicles for the {} segments this traffic model can hold of the region's {}; \
+                 every vehicle needs its own start segment",
+                self.starts.len(),
+                kept.len(),
+                full.len()
+            )));
+        }
+        let mut starts: Vec<Option<usize>> = self
+            .starts
+            .iter()
+            .map(|k| kept.by_key.get(k).copied())
+            .collect();
+        let mut taken: HashSet<usize> = starts.iter().flatten().copied().collect();
+        let mut moved = Vec::new();
+        for (agent, (start, from)) in starts.iter_mut().zip(&self.starts).enumerate() {
+            if start.is_some() {
+                continue;
+            }
+            let &src = full.by_key.get(from).ok_or_else(|| {
+                Error::Invalid(format!(
+                    "start segment {from:?} is not in the scenario's region"
+                ))
+            })?;
+            let (to, away_s) = nearest(full, src, |s| {
+                kept.by_key
+                    .get(&s.key())
+                    .copied()
+                    .filter(|i| !taken.contains(i))
+            })
+            .ok_or_else(|| {
+                Error::Invalid(format!(
+                    "vehicle {agent}'s start {from} is left out and no free segment of the \
+                     run's region can be reached from it"
+                ))
+            })?;
+            taken.insert(to);
+            *start = Some(to);
+            moved.push(MovedStart {
+                agent,
+                from: from.clone(),
+                to: kept.segments[to].key(),
+                away_s,
+            });
+        }
+        Ok(PlacedDraw {
+            draw: self.clone(),
+            starts: starts.into_iter().flatten().collect(),
+            passes,
+            moved,
+        })
+    }
+}
+
+/// The segment nearest `src` in free-flow seconds of driving through `region` for which `pick`
+/// answers (what it answers, and the seconds); ties go to the lower index of `region`.
+fn nearest(
+    region: &Region,
+    src: usize,
+    pick: impl Fn(&Segment) -> Option<usize>,
+) -> Option<(usize, f64)> {
+    use std::cmp::Reverse;
+    let mut out = vec![Vec::new(); region.len()];
+    for &(a, b) in &region.transitions {
+        out[a].push(b);
+    }
+    let mut best = vec![f64::INFINITY; region.len()];
+    // Non-negative finite seconds order like their bit patterns.
+    let mut heap = std::collections::BinaryHeap::new();
+    best[src] = 0.0;
+    heap.push(Reverse((0.0f64.to_bits(), src)));
+    while let Some(Reverse((bits, v))) = heap.pop() {
+        let d = f64::from_bits(bits);
+        if d > best[v] {
+            continue;
+        }
+        if let Some(found) = pick(&region.segments[v]) {
+            return Some((found, d));
+        }
+        for &u in &out[v] {
+            let du = d + region.segments[u].free_flow_s().max(0.0);
+            if du < best[u] {
+                best[u] = du;
+                heap.push(Reverse((du.to_bits(), u)));
+            }
+        }
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1091,6 +1252,116 @@ size = 2
         assert!(policy > 1);
         assert!(
             e.starts_with(&format!("s.toml:{policy}: policy.name")),
+            "{e}"
+        );
+    }
+
+    /// A corner of Monaco around way 176334440, a closed way with one junction: SUMO cannot
+    /// hold its two self-loops and leaves out the way's other piece, cut off with them. The
+    /// seed's random starts put vehicle 1 on one of the self-loops.
+    const MONACO_CORNER: &str = r#"
+network = "../networks/monaco.osm.pbf"
+seed = 4
+passes = "uniform:5"
+[region]
+bbox = [7.4392, 43.7460, 7.4494, 43.7562]
+[fleet]
+size = 2
+"#;
+
+    /// Free-flow seconds of driving from `src` to every segment of `r` (entering a segment costs
+    /// its free-flow time), by plain relaxation: the reference the nearest start is checked by.
+    fn driving_s(r: &Region, src: usize) -> Vec<f64> {
+        let mut d = vec![f64::INFINITY; r.len()];
+        d[src] = 0.0;
+        for _ in 0..r.len() {
+            for &(a, b) in &r.transitions {
+                d[b] = d[b].min(d[a] + r.segments[b].free_flow_s());
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn the_draw_is_placed_on_a_trimmed_region_by_key() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/corner.toml");
+        let sc = Scenario::parse(MONACO_CORNER, &path).expect("parses");
+        let full = sc.region().expect("region");
+        let draw = sc.fleet_draw(&full).expect("draw");
+        assert_eq!(draw.passes.len(), full.len());
+        assert_eq!(
+            draw.starts[1], "176334440_1f",
+            "the seed starts on the self-loop"
+        );
+        let (kept, lost) = full.without(|s| s.from_node == s.to_node);
+        assert_eq!(
+            lost,
+            [
+                "176334440_0f",
+                "176334440_0b",
+                "176334440_1f",
+                "176334440_1b"
+            ]
+        );
+        // Segments after the left-out ones sit at other positions: a draw by position would
+        // give them other counts.
+        assert_ne!(full.segments[17].key(), kept.segments[17].key());
+        let placed = draw.onto(&full, &kept).expect("placed");
+        assert_eq!(placed.passes.len(), kept.len());
+        for (i, s) in kept.segments.iter().enumerate() {
+            assert_eq!(placed.passes[i], draw.passes[&s.key()], "{}", s.key());
+        }
+        // Vehicle 0 keeps its start; vehicle 1 moves to the nearest kept segment that is not
+        // vehicle 0's.
+        assert_eq!(kept.segments[placed.starts[0]].key(), draw.starts[0]);
+        assert_eq!(placed.moved.len(), 1, "{:?}", placed.moved);
+        let m = &placed.moved[0];
+        assert_eq!((m.agent, m.from.as_str()), (1, "176334440_1f"));
+        assert_eq!(kept.segments[placed.starts[1]].key(), m.to);
+        assert_ne!(placed.starts[0], placed.starts[1]);
+        let d = driving_s(&full, full.by_key["176334440_1f"]);
+        let to = full.by_key[&m.to];
+        assert!((d[to] - m.away_s).abs() < 1e-9, "{} vs {}", d[to], m.away_s);
+        assert!(m.away_s > 0.0);
+        for s in &kept.segments {
+            let k = s.key();
+            if k != m.to && k != draw.starts[0] {
+                assert!(
+                    d[full.by_key[&k]] >= m.away_s,
+                    "{k} is nearer than {}",
+                    m.to
+                );
+            }
+        }
+        // Placing again gives the same; on the whole region the draw stays as drawn.
+        let again = draw.onto(&full, &kept).expect("placed");
+        assert_eq!((again.starts, again.moved), (placed.starts, placed.moved));
+        let whole = draw.onto(&full, &full).expect("placed");
+        assert!(whole.moved.is_empty());
+        assert_eq!(
+            whole.starts,
+            draw.starts
+                .iter()
+                .map(|k| full.by_key[k])
+                .collect::<Vec<_>>()
+        );
+        let counts: Vec<u32> = full
+            .segments
+            .iter()
+            .map(|s| draw.passes[&s.key()])
+            .collect();
+        assert_eq!(whole.passes, counts);
+        // A fleet larger than what is kept cannot be placed.
+        let mut big = draw.clone();
+        big.starts = full
+            .segments
+            .iter()
+            .take(kept.len() + 1)
+            .map(|s| s.key())
+            .collect();
+        let e = big.onto(&full, &kept).expect_err("too few segments");
+        assert!(
+            e.to_string().contains("every vehicle needs its own start"),
             "{e}"
         );
     }

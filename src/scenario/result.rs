@@ -7,7 +7,7 @@ use crate::env::Env;
 use crate::error::{Error, Result};
 use crate::fsutil::write_atomic;
 use crate::objective::Objective;
-use crate::scenario::{Region, Scenario};
+use crate::scenario::{PlacedDraw, Region, Scenario};
 use crate::sumo::demand::DemandReport;
 use crate::sumo::net::NetReport;
 use crate::viz::chart::{Chart, Curve};
@@ -43,6 +43,15 @@ pub struct AgentSummary {
     pub route_times_s: Vec<f64>,
 }
 
+/// A segment of the scenario's region that a run left out.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DroppedSegment {
+    /// Segment key.
+    pub key: String,
+    /// Why it was left out.
+    pub reason: String,
+}
+
 /// One noteworthy event.
 #[derive(Debug, Clone, Serialize)]
 pub struct Incident {
@@ -50,7 +59,8 @@ pub struct Incident {
     pub time_s: f64,
     /// Agent concerned, if any.
     pub agent: Option<usize>,
-    /// `teleport`, `collision`, `removed`, `stuck`, `insertion`, `lost`, `time_limit`.
+    /// `teleport`, `collision`, `removed`, `stuck`, `insertion`, `lost`, `time_limit`,
+    /// `start_moved`.
     pub kind: String,
     /// What happened and what was done.
     pub detail: String,
@@ -119,9 +129,16 @@ pub struct Summary {
     pub coverage: f64,
     /// Keys of the segments left unmapped.
     pub unmapped: Vec<String>,
-    /// Segments of the scenario's region left out because SUMO cannot represent them
-    /// (self-loops) or because removing those cut them off.
-    pub not_in_sumo: Vec<String>,
+    /// Segments of the scenario's region the traffic model left out (SUMO cannot represent
+    /// self-loops, and removing them can cut others off), and why: they are neither started on
+    /// nor work left for the fleet.
+    pub dropped_segments: Vec<DroppedSegment>,
+    /// Start segment of each vehicle as the run placed it (a drawn start on a dropped segment
+    /// moves to the nearest kept one: a `start_moved` incident says so).
+    pub starts: Vec<String>,
+    /// The hidden pass count of every segment of the scenario's region, dropped segments
+    /// included: the draw, by key, the same for every traffic model of one scenario.
+    pub passes: BTreeMap<String, u32>,
     /// Passes the hidden pass counts required.
     pub passes_needed: u64,
     /// Passes made.
@@ -186,6 +203,7 @@ impl Summary {
         policy: &str,
         env: &Env<'_>,
         keys: &[String],
+        placed: &PlacedDraw,
         agents: Vec<AgentSummary>,
     ) -> Result<Summary> {
         let n = env.graph().n;
@@ -211,6 +229,22 @@ impl Summary {
             gini: crate::env::gini(&times),
             warmup_s: scenario.traffic.warmup_s,
             agents,
+            starts: placed.starts.iter().map(|&v| keys[v].clone()).collect(),
+            passes: placed.draw.passes.clone(),
+            incidents: placed
+                .moved
+                .iter()
+                .map(|m| Incident {
+                    time_s: 0.0,
+                    agent: Some(m.agent),
+                    kind: "start_moved".into(),
+                    detail: format!(
+                        "drawn start {} is not in the run's network; starts on {}, the nearest \
+                         segment it holds ({:.0} s of free-flow driving away)",
+                        m.from, m.to, m.away_s
+                    ),
+                })
+                .collect(),
             ..Summary::default()
         })
     }

@@ -15,8 +15,10 @@ use super::{bridge_err, sumo_err, venv_path};
 use crate::env::{Env, EpisodeSetup};
 use crate::error::Result;
 use crate::policy::Policy;
-use crate::scenario::result::{self as report, AgentSummary, CoveragePoint, Incident, Summary};
-use crate::scenario::{Region, Scenario};
+use crate::scenario::result::{
+    self as report, AgentSummary, CoveragePoint, DroppedSegment, Incident, Summary,
+};
+use crate::scenario::{PlacedDraw, Region, Scenario};
 use crate::traffic::{Congestion, MIN_SPEED_FRACTION};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -185,8 +187,10 @@ pub fn run(_scenario: &Scenario, _policy: &mut dyn Policy, _opts: &RunOptions) -
 pub struct Prepared {
     /// The scenario's region without what SUMO cannot represent.
     pub region: Region,
-    /// Keys of the segments left out (see [`Summary::not_in_sumo`]).
-    pub not_in_sumo: Vec<String>,
+    /// The segments left out, and why (see [`Summary::dropped_segments`]).
+    pub dropped: Vec<DroppedSegment>,
+    /// The scenario's draw placed on `region`.
+    pub draw: PlacedDraw,
     /// What netconvert built.
     pub net: NetReport,
     /// The background demand written for SUMO.
@@ -199,38 +203,88 @@ fn say(opts: &RunOptions, m: &str) {
     }
 }
 
-/// The scenario's region as SUMO will hold it, and the keys of what had to be left out.
-pub fn sumo_region(scenario: &Scenario, opts: &RunOptions) -> Result<(Region, Vec<String>)> {
-    let region = scenario.region()?;
+/// The scenario's region as SUMO will hold it, what had to be left out, and the scenario's draw
+/// placed on what is left.
+pub struct SumoRegion {
+    /// The scenario's region without what SUMO cannot represent.
+    pub region: Region,
+    /// The segments left out, and why.
+    pub dropped: Vec<DroppedSegment>,
+    /// The draw over the scenario's whole region, placed on `region` by key.
+    pub draw: PlacedDraw,
+}
+
+/// Why a segment SUMO cannot hold is left out.
+const SELF_LOOP: &str = "self-loop: SUMO has no edge that starts and ends at one junction";
+/// Why a segment cut off by the self-loops' removal is left out.
+const CUT_OFF: &str =
+    "cut off from the rest of the region when the self-loops SUMO cannot hold were left out";
+
+/// The scenario's region as SUMO will hold it. The draw is made over the whole region first and
+/// placed on what SUMO keeps by key, so a SUMO run draws what a macro run of the scenario draws.
+pub fn sumo_region(scenario: &Scenario, opts: &RunOptions) -> Result<SumoRegion> {
+    let full = scenario.region()?;
     say(
         opts,
         &format!(
             "region: {} segments, {} transitions, {:.1} lane-km",
-            region.len(),
-            region.transitions.len(),
-            region.lane_km()
+            full.len(),
+            full.transitions.len(),
+            full.lane_km()
         ),
     );
+    let drawn = scenario.fleet_draw(&full)?;
     // SUMO has no edge that starts and ends at the same junction (closed ways with a single
     // junction): netconvert drops them, so they leave the region before it is built.
-    let (trimmed, not_in_sumo) = region.without(|s| s.from_node == s.to_node);
-    let region = if not_in_sumo.is_empty() {
-        region
-    } else {
+    let self_loop = |s: &crate::graph::Segment| s.from_node == s.to_node;
+    let (trimmed, lost) = full.without(self_loop);
+    if lost.is_empty() {
+        let draw = drawn.onto(&full, &full)?;
+        return Ok(SumoRegion {
+            region: full,
+            dropped: Vec::new(),
+            draw,
+        });
+    }
+    say(
+        opts,
+        &format!(
+            "{} segment(s) cannot be SUMO edges (self-loops) or were cut off with them: {}",
+            lost.len(),
+            lost.join(", ")
+        ),
+    );
+    if trimmed.is_empty() {
+        return Err(sumo_err("the region has no segments SUMO can represent"));
+    }
+    let dropped = lost
+        .into_iter()
+        .map(|key| {
+            let reason = match full.by_key.get(&key) {
+                Some(&i) if self_loop(&full.segments[i]) => SELF_LOOP,
+                _ => CUT_OFF,
+            };
+            DroppedSegment {
+                key,
+                reason: reason.into(),
+            }
+        })
+        .collect();
+    let draw = drawn.onto(&full, &trimmed)?;
+    for m in &draw.moved {
         say(
             opts,
             &format!(
-                "{} segment(s) cannot be SUMO edges (self-loops) or were cut off with them: {}",
-                not_in_sumo.len(),
-                not_in_sumo.join(", ")
+                "vehicle {}: drawn start {} is not in the SUMO network; it starts on {}",
+                m.agent, m.from, m.to
             ),
         );
-        trimmed
-    };
-    if region.is_empty() {
-        return Err(sumo_err("the region has no segments SUMO can represent"));
     }
-    Ok((region, not_in_sumo))
+    Ok(SumoRegion {
+        region: trimmed,
+        dropped,
+        draw,
+    })
 }
 
 /// Builds the SUMO network and the background demand under `opts.out/sumo`.
@@ -239,7 +293,11 @@ pub fn prepare(
     install: &marvin_bridge::Install,
     opts: &RunOptions,
 ) -> Result<Prepared> {
-    let (mut region, not_in_sumo) = sumo_region(scenario, opts)?;
+    let SumoRegion {
+        mut region,
+        dropped,
+        draw,
+    } = sumo_region(scenario, opts)?;
     let net_dir = opts.out.join("sumo");
     let netrep: NetReport = net::build(&region, install, &net_dir)?;
     netrep.check(&region)?;
@@ -265,7 +323,8 @@ pub fn prepare(
     let demand = demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
     Ok(Prepared {
         region,
-        not_in_sumo,
+        dropped,
+        draw,
         net: netrep,
         demand,
     })
@@ -320,7 +379,8 @@ pub fn co_simulate<S: Simulation>(
 ) -> Result<Summary> {
     let region = &prepared.region;
     let g = region.env_graph();
-    let (starts, passes) = scenario.fleet_draws(region, &g)?;
+    let starts = prepared.draw.starts.clone();
+    let passes = prepared.draw.passes.clone();
     let total_passes: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let setup = EpisodeSetup {
         starts: starts.clone(),
@@ -955,15 +1015,24 @@ impl<S: Simulation> Loop<'_, S> {
         wall: Instant,
     ) -> Result<Summary> {
         let agents = self.agent_summaries(end_time);
-        let mut s = Summary::of_run(scenario, "sumo", policy.name(), env, &self.keys, agents)?;
+        let mut s = Summary::of_run(
+            scenario,
+            "sumo",
+            policy.name(),
+            env,
+            &self.keys,
+            &prepared.draw,
+            agents,
+        )?;
         (s.status, s.statement) = self.status(s.segments, s.unmapped.len());
-        s.not_in_sumo = prepared.not_in_sumo.clone();
+        s.dropped_segments = prepared.dropped.clone();
         s.passes_needed = self.total_passes;
         s.passes_made = self.done_passes;
         s.teleports = self.agents.iter().map(|a| a.teleports).sum();
         s.background_teleports = self.background_teleports;
         s.collisions = self.collisions;
-        s.incidents = self.incidents.clone();
+        // The starts moved before the run (from `of_run`) come first: incidents in time order.
+        s.incidents.extend(self.incidents.iter().cloned());
         s.sim_time_s = end_time;
         s.wall_s = wall.elapsed().as_secs_f64();
         s.sim_wall_s = sim_wall_s;
@@ -1089,7 +1158,11 @@ mod tests {
         edit(&mut sc);
         let dir = tempfile::tempdir().expect("tempdir");
         let opts = RunOptions::new(dir.path());
-        let (region, not_in_sumo) = sumo_region(&sc, &opts).expect("region");
+        let SumoRegion {
+            region,
+            dropped,
+            draw,
+        } = sumo_region(&sc, &opts).expect("region");
         let edges = region
             .segments
             .iter()
@@ -1097,7 +1170,8 @@ mod tests {
             .collect();
         let prepared = Prepared {
             region,
-            not_in_sumo,
+            dropped,
+            draw,
             net: NetReport::default(),
             demand: DemandReport::default(),
         };
