@@ -491,6 +491,60 @@ fn macro_and_sumo_draw_the_same_when_sumo_leaves_segments_out() {
         "{table}"
     );
     assert!(!table.contains("Not like for like"), "{table}");
+    // Seed 3 draws vehicle 1's start on a segment SUMO leaves out: under SUMO it starts on the
+    // nearest kept segment, the summary and compare say so, and the pass counts still agree.
+    let text = std::fs::read_to_string(&sc).expect("read");
+    std::fs::write(&sc, text.replace("seed = 4", "seed = 3")).expect("write");
+    let mut outs = Vec::new();
+    for traffic in ["macro", "sumo"] {
+        let out = dir.path().join(format!("{traffic}-3"));
+        let o = marvin(&[
+            "run",
+            sc.to_str().expect("utf8"),
+            "--traffic",
+            traffic,
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        outs.push(out);
+    }
+    let (m, s) = (summary(&outs[0]), summary(&outs[1]));
+    assert_eq!(m["starts"][1], "176334440_0b");
+    let moved: Vec<&serde_json::Value> = s["incidents"]
+        .as_array()
+        .expect("incidents")
+        .iter()
+        .filter(|i| i["kind"] == "start_moved")
+        .collect();
+    assert_eq!(moved.len(), 1, "{}", s["incidents"]);
+    assert_eq!(moved[0]["agent"], 1);
+    let to = s["starts"][1].as_str().expect("start");
+    assert!(
+        to != "176334440_0b" && !to.starts_with("176334440_"),
+        "{to}"
+    );
+    let detail = moved[0]["detail"].as_str().expect("detail");
+    assert!(
+        detail.contains("176334440_0b") && detail.contains(to),
+        "{detail}"
+    );
+    assert_eq!(s["starts"][0], m["starts"][0]);
+    assert_eq!(s["passes"], m["passes"]);
+    let o = marvin(&[
+        "compare",
+        outs[0].to_str().expect("utf8"),
+        outs[1].to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    let line = format!(
+        "starts differ for 1 vehicle(s): vehicle 1 176334440_0b vs {to} (B (sumo) left \
+         176334440_0b out and moved the start)"
+    );
+    assert!(table.contains(&line), "{table}");
+    assert!(!table.contains("same draw"), "{table}");
 }
 
 /// A fleet larger than its region is a clear error naming the scenario and the key, before any
