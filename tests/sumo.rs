@@ -605,3 +605,74 @@ fn policy_override_and_jobs_forward_every_option() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("baseline"));
 }
+
+/// Several vehicles departing from one depot segment: SUMO inserts them one after another on
+/// that edge, and the run completes with every vehicle starting and ending there.
+#[test]
+fn a_shared_depot_runs_under_sumo() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let net = dir.path().join("bautzen.osm.pbf");
+    std::fs::copy(root().join("networks/bautzen.osm.pbf"), &net).expect("copy");
+    let g = marvin::graph::import(&net, Default::default()).expect("import");
+    let region =
+        marvin::scenario::Region::from_spec(&g, &Default::default(), &net).expect("region");
+    // A point beside a street in the middle of the town: the depot's yard.
+    let m = marvin::graph::geo::polyline_midpoint(&region.segments[region.len() / 2].geometry);
+    let depot = [m[0] + 0.00003, m[1] + 0.00002];
+    let sc = dir.path().join("depot.toml");
+    let o = marvin(&[
+        "scenario",
+        "new",
+        net.to_str().expect("utf8"),
+        "--bbox",
+        "14.3,51.1,14.5,51.3",
+        "--fleet",
+        "3",
+        "--depot",
+        &format!("{},{}", depot[0], depot[1]),
+        "--passes",
+        "uniform:2",
+        "--out",
+        sc.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = dir.path().join("res");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--traffic",
+        "sumo",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    assert_eq!(s["status"], "complete", "{}", s["statement"]);
+    let agents = s["agents"].as_array().expect("agents");
+    assert_eq!(agents.len(), 3);
+    let first = agents[0]["start"].as_str().expect("start");
+    for a in agents {
+        assert_eq!(a["start"], first, "every vehicle leaves the depot");
+        assert_eq!(a["status"], "home", "{a}");
+        assert_eq!(a["reinserts"], 0, "inserted without the watchdog: {a}");
+        assert!(a["time_s"].as_f64().expect("time") > 0.0);
+    }
+    // SUMO inserted the three one after another on the depot's edge.
+    let trips = std::fs::read_to_string(out.join("tripinfo.xml")).expect("tripinfo");
+    let mut departs: Vec<f64> = trips
+        .lines()
+        .filter(|l| l.contains("<tripinfo id=\"fleet"))
+        .filter_map(|l| {
+            let at = l.find(" depart=\"")? + 9;
+            l[at..].split('"').next()?.parse().ok()
+        })
+        .collect();
+    departs.sort_by(f64::total_cmp);
+    assert_eq!(departs.len(), 3, "{trips}");
+    assert!(
+        departs[0] < departs[1] && departs[1] < departs[2],
+        "{departs:?}"
+    );
+}

@@ -6,6 +6,7 @@ mod eval;
 mod graph;
 mod report;
 mod run;
+mod scenario;
 mod sumo;
 mod sweep;
 pub(crate) mod train;
@@ -59,6 +60,9 @@ enum Command {
     Sumo(sumo::SumoCmd),
     /// Run scenario files (SUMO co-simulation or the macroscopic model) into result folders.
     Run(run::RunArgs),
+    /// Scenario files: write a new one for an extract, a region and a fleet.
+    #[command(subcommand)]
+    Scenario(scenario::ScenarioCmd),
     /// Compare two result folders of a scenario (e.g. `--traffic macro` against `sumo`).
     Compare(run::CompareArgs),
     /// The paper's evaluation suite on the test city: report.md, report.html, JSON, plots.
@@ -93,6 +97,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(a) => run::run(a),
         Command::Report(a) => report::run(a),
         Command::Compare(a) => run::compare(a),
+        Command::Scenario(c) => scenario::run(c),
         Command::Sweep(a) => sweep::run(a),
         Command::Weights(c) => weights::run(c),
         Command::SweepCell(a) => sweep::cell(a),

@@ -104,3 +104,49 @@ mod tests {
         assert!((m[1] - 0.0015).abs() < 1e-9);
     }
 }
+
+/// Metres from `p` to the nearest point of the (lon, lat) polyline `line`, in `proj`'s plane
+/// (a start point is snapped to the street it is nearest to, not to the street's nearest
+/// vertex: long straight segments have few vertices).
+pub fn distance_to_polyline_m(proj: &Projection, p: [f64; 2], line: &[[f64; 2]]) -> f64 {
+    let q = proj.project(p);
+    let pts: Vec<[f64; 2]> = line.iter().map(|&v| proj.project(v)).collect();
+    let to_point = |a: [f64; 2]| ((q[0] - a[0]).powi(2) + (q[1] - a[1]).powi(2)).sqrt();
+    match pts.as_slice() {
+        [] => f64::INFINITY,
+        [a] => to_point(*a),
+        _ => pts
+            .windows(2)
+            .map(|w| {
+                let (a, b) = (w[0], w[1]);
+                let d = [b[0] - a[0], b[1] - a[1]];
+                let len2 = d[0] * d[0] + d[1] * d[1];
+                let t = if len2 > 0.0 {
+                    (((q[0] - a[0]) * d[0] + (q[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                to_point([a[0] + t * d[0], a[1] + t * d[1]])
+            })
+            .fold(f64::INFINITY, f64::min),
+    }
+}
+
+/// Whether (lon, lat) `p` lies inside the area the rings enclose, by the even-odd rule: inside
+/// an odd number of rings. A GeoJSON Polygon's holes and a MultiPolygon's parts need no
+/// bookkeeping that way. Rings need not repeat their first point at the end.
+pub fn inside_rings(rings: &[Vec<[f64; 2]>], p: [f64; 2]) -> bool {
+    let mut inside = false;
+    for ring in rings {
+        let n = ring.len();
+        for i in 0..n {
+            let (a, b) = (ring[i], ring[(i + 1) % n]);
+            if (a[1] > p[1]) != (b[1] > p[1])
+                && p[0] < a[0] + (p[1] - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
+            {
+                inside = !inside;
+            }
+        }
+    }
+    inside
+}

@@ -165,6 +165,7 @@ impl CityRegion {
             bbox: None,
             segments: Some(ctx.sizes.city_segments),
             seed: Some(cfg.seed.wrapping_add(1)),
+            ..RegionSpec::default()
         };
         let region = Region::from_spec(&g, &spec, path)?;
         let graph = region.env_graph();

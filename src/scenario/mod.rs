@@ -8,6 +8,7 @@
 pub mod bench;
 pub mod compare;
 mod macro_run;
+pub mod new;
 pub mod result;
 
 pub use macro_run::run_macro;
@@ -77,16 +78,157 @@ fn default_passes() -> String {
     "uniform:3".into()
 }
 
-/// The region of the city: the whole SCC, a bounding box, or a grown compact region.
+/// The region of the city: the whole SCC, a bounding box, a polygon, a grown compact region,
+/// or the segments nearest a centre.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RegionSpec {
-    /// `[lon_min, lat_min, lon_max, lat_max]`: segments whose midpoint lies inside.
+    /// `[lon_min, lat_min, lon_max, lat_max]`: segments whose geometry lies inside.
     pub bbox: Option<[f64; 4]>,
-    /// Grow a compact region of about this many segments breadth-first from a seed segment.
+    /// Grow a compact region of about this many segments breadth-first from a seed segment;
+    /// with `centre`, the segments nearest the centre.
     pub segments: Option<usize>,
     /// Seed of the growth (which segment it starts from).
     pub seed: Option<u64>,
+    /// `[lon, lat]`: with `segments`, the region is the segments nearest this point.
+    pub centre: Option<[f64; 2]>,
+    /// Segments whose geometry lies inside this polygon.
+    pub polygon: Option<Polygon>,
+}
+
+/// A region's outline: one ring of `[lon, lat]` points, or several rings (a GeoJSON Polygon's
+/// outline and holes, a MultiPolygon's parts), where a point is inside if it is inside an odd
+/// number of rings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Polygon {
+    /// One ring.
+    Ring(Vec<[f64; 2]>),
+    /// Several rings.
+    Rings(Vec<Vec<[f64; 2]>>),
+}
+
+impl Polygon {
+    /// The rings, one or several.
+    pub fn rings(&self) -> Vec<Vec<[f64; 2]>> {
+        match self {
+            Polygon::Ring(r) => vec![r.clone()],
+            Polygon::Rings(rs) => rs.clone(),
+        }
+    }
+
+    /// Why the outline cannot enclose anything, if it cannot: every ring needs three distinct
+    /// points, each a finite longitude and latitude.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let rings = self.rings();
+        if rings.is_empty() {
+            return Err("holds no ring of [lon, lat] points".into());
+        }
+        for (i, r) in rings.iter().enumerate() {
+            if let Some(p) = r.iter().find(|p| !valid_lon_lat(**p)) {
+                return Err(format!(
+                    "ring {i}: {p:?} is not a [lon, lat] point (lon -180..180, lat -90..90)"
+                ));
+            }
+            let mut distinct: Vec<[f64; 2]> = Vec::new();
+            for p in r {
+                if !distinct.contains(p) {
+                    distinct.push(*p);
+                }
+            }
+            if distinct.len() < 3 {
+                return Err(format!(
+                    "ring {i} has {} distinct points; a ring needs at least 3",
+                    distinct.len()
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Whether a scenario name may name its result folder: it becomes a folder under runs/, so one
+/// plain path component only.
+pub(crate) fn valid_name(name: &str) -> bool {
+    let plain = |c: char| c.is_ascii_alphanumeric() || "._-".contains(c);
+    !name.is_empty() && name.chars().all(plain) && !name.starts_with('.') && name.len() <= 100
+}
+
+/// Whether `[lon, lat]` is a point on Earth.
+fn valid_lon_lat(p: [f64; 2]) -> bool {
+    (-180.0..=180.0).contains(&p[0]) && (-90.0..=90.0).contains(&p[1])
+}
+
+/// A place on the network: a segment key (`"3515023_0f"`) or a `[lon, lat]` point, which
+/// stands for the region's segment nearest to it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Place {
+    /// A segment key `<way>_<piece><f|b>`.
+    Key(String),
+    /// A `[lon, lat]` point.
+    Point([f64; 2]),
+}
+
+impl std::fmt::Display for Place {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Place::Key(k) => write!(f, "{k:?}"),
+            Place::Point(p) => write!(f, "[{}, {}]", p[0], p[1]),
+        }
+    }
+}
+
+/// A start point may lie this far from the nearest street of the region, metres: a depot yard
+/// or a car park is off the street graph, but a point further away is a typo or the wrong city.
+pub const MAX_SNAP_M: f64 = 300.0;
+
+/// One vehicle's start as the scenario gives it, and where the file gives it (for errors found
+/// only once the region is known).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Start {
+    /// The place.
+    pub place: Place,
+    /// The file, key and line it came from; empty for a start made in code.
+    #[serde(skip)]
+    pub origin: Origin,
+}
+
+impl From<Place> for Start {
+    fn from(place: Place) -> Self {
+        Start {
+            place,
+            origin: Origin::default(),
+        }
+    }
+}
+
+/// Where a value stands in a scenario file.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Origin {
+    /// The scenario file.
+    pub file: PathBuf,
+    /// The dotted key (`fleet.depot`, `fleet.starts[2]`).
+    pub key: String,
+    /// Its 1-based line (0 when unknown).
+    pub line: usize,
+}
+
+impl Origin {
+    /// An error about the value: at its key's line of the file, or a plain one for a value
+    /// made in code.
+    fn error(&self, message: String) -> Error {
+        if self.file.as_os_str().is_empty() {
+            Error::Invalid(message)
+        } else {
+            Error::Scenario {
+                path: self.file.clone(),
+                line: self.line,
+                message: format!("{}: {message}", self.key),
+            }
+        }
+    }
 }
 
 /// The fleet.
@@ -95,9 +237,13 @@ pub struct RegionSpec {
 pub struct FleetSpec {
     /// Number of vehicles.
     pub size: usize,
-    /// Start segments by key (`<way>_<piece><f|b>`); random distinct segments if empty.
+    /// One start per vehicle: a segment key (`<way>_<piece><f|b>`) or a `[lon, lat]` point
+    /// (the region's nearest segment); the same one may repeat. Random distinct segments if
+    /// empty. With `depot`, every vehicle's start (filled in when the file is read).
     #[serde(default)]
-    pub starts: Vec<String>,
+    pub starts: Vec<Start>,
+    /// Where every vehicle starts: a segment key or a `[lon, lat]` point. Instead of `starts`.
+    pub depot: Option<Place>,
     /// Seed of the random starts.
     pub seed: Option<u64>,
     /// What the run is judged by and the policy plans for: `paper` (default), `fleet-hours`
@@ -329,6 +475,78 @@ pub(crate) fn key_error(text: &str, path: &Path, key: &str, message: String) -> 
     }
 }
 
+/// Checks the fleet's starts and depot as written and records where each stands in the file;
+/// a depot becomes every vehicle's start, so that starts are resolved in one place
+/// ([`Region::starts`]) whichever way the file gives them.
+fn check_places(fleet: &mut FleetSpec, text: &str, path: &Path) -> Result<()> {
+    let check = |place: &Place, key: &str, line: usize| -> Result<()> {
+        let why = match place {
+            Place::Key(k) if k.trim().is_empty() => "a segment key is not empty".to_string(),
+            Place::Point(p) if !valid_lon_lat(*p) => {
+                format!("{place} is not a [lon, lat] point (lon -180..180, lat -90..90)")
+            }
+            _ => return Ok(()),
+        };
+        Err(Error::Scenario {
+            path: path.to_path_buf(),
+            line,
+            message: format!("{key}: {why}"),
+        })
+    };
+    for (i, st) in fleet.starts.iter_mut().enumerate() {
+        st.origin = Origin {
+            file: path.to_path_buf(),
+            key: format!("fleet.starts[{i}]"),
+            line: item_line(text, &["fleet", "starts"], i),
+        };
+        check(&st.place, &st.origin.key, st.origin.line)?;
+    }
+    if let Some(d) = &fleet.depot {
+        let origin = Origin {
+            file: path.to_path_buf(),
+            key: "fleet.depot".into(),
+            line: key_line(text, &["fleet", "depot"]),
+        };
+        check(d, &origin.key, origin.line)?;
+        fleet.starts = vec![
+            Start {
+                place: d.clone(),
+                origin,
+            };
+            fleet.size
+        ];
+    }
+    Ok(())
+}
+
+/// The 1-based line of element `index` of the array at `path` in the TOML `text` (an array
+/// written over several lines names the element's own line); the key's line where the element
+/// has no span.
+fn item_line(text: &str, path: &[&str], index: usize) -> usize {
+    let at_key = key_line(text, path);
+    let Ok(doc) = toml_edit::ImDocument::parse(text) else {
+        return at_key;
+    };
+    let mut item: Option<&toml_edit::Item> = None;
+    let mut table: &dyn toml_edit::TableLike = doc.as_table();
+    for (i, name) in path.iter().enumerate() {
+        let Some(it) = table.get(name) else {
+            return at_key;
+        };
+        if i + 1 == path.len() {
+            item = Some(it);
+        } else if let Some(t) = it.as_table_like() {
+            table = t;
+        } else {
+            return at_key;
+        }
+    }
+    item.and_then(|it| it.as_array())
+        .and_then(|a| a.get(index))
+        .and_then(|v| v.span())
+        .map_or(at_key, |r| line_of(text, r.start))
+}
+
 /// The 1-based line of the key at `path` (`["policy", "name"]`) in the TOML `text`, from the
 /// parser's spans; 0 where the key is not in the file (its value is the default).
 fn key_line(text: &str, path: &[&str]) -> usize {
@@ -377,9 +595,7 @@ impl Scenario {
         // `key` is the dotted path of the offending key (`policy.name`): the error names it and
         // points at its line.
         let bad = |key: &str, message: String| key_error(text, path, key, message);
-        // The name becomes a folder under runs/: one plain path component only.
-        let plain = |c: char| c.is_ascii_alphanumeric() || "._-".contains(c);
-        if named && (!s.name.chars().all(plain) || s.name.starts_with('.') || s.name.len() > 100) {
+        if named && !valid_name(&s.name) {
             return Err(bad(
                 "name",
                 format!(
@@ -399,21 +615,64 @@ impl Scenario {
                 ),
             ));
         }
+        if s.fleet.depot.is_some() && !s.fleet.starts.is_empty() {
+            return Err(bad(
+                "fleet.depot",
+                "give either depot (every vehicle starts there) or starts (one per vehicle), \
+                 not both"
+                    .into(),
+            ));
+        }
         if !s.fleet.starts.is_empty() && s.fleet.starts.len() != s.fleet.size {
             return Err(bad(
                 "fleet.starts",
                 format!(
-                    "{} start segments for a fleet of {}",
+                    "{} starts for a fleet of {}",
                     s.fleet.starts.len(),
                     s.fleet.size
                 ),
             ));
         }
-        if s.region.bbox.is_some() && s.region.segments.is_some() {
+        check_places(&mut s.fleet, text, path)?;
+        let r = &s.region;
+        if r.bbox.is_some() && (r.segments.is_some() || r.polygon.is_some() || r.centre.is_some()) {
             return Err(bad(
                 "region.bbox",
-                "give either bbox or segments, not both".into(),
+                "give one of bbox, polygon or segments (with centre or seed), not several".into(),
             ));
+        }
+        if let Some(p) = &r.polygon {
+            if r.segments.is_some() || r.centre.is_some() {
+                return Err(bad(
+                    "region.polygon",
+                    "give either polygon or segments (with centre or seed), not both".into(),
+                ));
+            }
+            p.check().map_err(|m| bad("region.polygon", m))?;
+        }
+        if let Some(c) = r.centre {
+            if !valid_lon_lat(c) {
+                return Err(bad(
+                    "region.centre",
+                    format!("{c:?} is not a [lon, lat] point (lon -180..180, lat -90..90)"),
+                ));
+            }
+            if r.segments.is_none() {
+                return Err(bad(
+                    "region.centre",
+                    "needs region.segments: how many segments nearest the centre the region \
+                     holds"
+                        .into(),
+                ));
+            }
+            if r.seed.is_some() {
+                return Err(bad(
+                    "region.seed",
+                    "a region around a centre is not drawn at random: remove the seed (or the \
+                     centre)"
+                        .into(),
+                ));
+            }
         }
         if let Some(b) = s.region.bbox {
             if !(b[0] < b[2] && b[1] < b[3]) {
@@ -631,6 +890,8 @@ impl Scenario {
         if region.len() < 2 {
             let key = if self.region.bbox.is_some() {
                 "region.bbox"
+            } else if self.region.polygon.is_some() {
+                "region.polygon"
             } else {
                 "region.segments"
             };
@@ -725,7 +986,21 @@ impl Region {
     /// Cuts the region a spec asks for out of a city graph, keeping its largest SCC.
     pub fn from_spec(g: &RoadGraph, spec: &RegionSpec, path: &Path) -> Result<Region> {
         let n = g.graph.node_count();
-        let chosen: Vec<u32> = if let Some(b) = spec.bbox {
+        let chosen: Vec<u32> = if let Some(poly) = &spec.polygon {
+            let rings = poly.rings();
+            g.graph
+                .node_indices()
+                .filter(|&i| {
+                    g.graph[i]
+                        .geometry
+                        .iter()
+                        .all(|&p| graph::geo::inside_rings(&rings, p))
+                })
+                .map(|i| i.index() as u32)
+                .collect()
+        } else if let (Some(c), Some(k)) = (spec.centre, spec.segments) {
+            return Self::around(g, c, k, path);
+        } else if let Some(b) = spec.bbox {
             let mut keep = Vec::new();
             for i in g.graph.node_indices() {
                 let s = &g.graph[i];
@@ -772,6 +1047,37 @@ impl Region {
             });
         }
         Ok(region)
+    }
+
+    /// The region of at least `k` segments (or the whole city) nearest `centre`: the largest
+    /// strongly connected part of the nearest segments, taking in more of them until it holds
+    /// `k`. Nearness is the distance to a segment's geometry, so the region is a compact patch
+    /// of streets around the centre.
+    fn around(g: &RoadGraph, centre: [f64; 2], k: usize, path: &Path) -> Result<Region> {
+        let proj = Projection {
+            lon0: centre[0],
+            lat0: centre[1],
+        };
+        let mut order: Vec<(f64, u32)> = g
+            .graph
+            .node_indices()
+            .map(|i| {
+                let d = graph::geo::distance_to_polyline_m(&proj, centre, &g.graph[i].geometry);
+                (d, i.index() as u32)
+            })
+            .collect();
+        order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let nodes: Vec<u32> = order.iter().map(|&(_, v)| v).collect();
+        let mut take = k.min(nodes.len());
+        loop {
+            let region = Self::induced(g, &nodes[..take], path)?;
+            if region.len() >= k || take == nodes.len() {
+                return Ok(region);
+            }
+            // Streets at the edge of the patch lack their way back until more of the patch is
+            // in: grow by a quarter at a time, so that the region overshoots `k` little.
+            take = (take + take / 4 + 1).min(nodes.len());
+        }
     }
 
     /// The largest SCC of the subgraph induced by `nodes` (petgraph indices).
@@ -943,29 +1249,88 @@ impl Region {
         )
     }
 
-    /// Start segments: the given keys, or distinct random ones drawn with `seed`.
-    pub fn starts(&self, keys: &[String], size: usize, seed: u64) -> Result<Vec<usize>> {
+    /// Start segments: the given places (keys, or points snapped to the nearest segment of the
+    /// region; several vehicles may share one), or distinct random ones drawn with `seed`.
+    pub fn starts(&self, places: &[Start], size: usize, seed: u64) -> Result<Vec<usize>> {
         crate::env::check_agents(self.len(), size)?;
-        if keys.is_empty() {
+        if places.is_empty() {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             return Ok(rand::seq::index::sample(&mut rng, self.len(), size).into_vec());
         }
-        let mut out = Vec::with_capacity(keys.len());
-        for k in keys {
-            let &i = self.by_key.get(k).ok_or_else(|| {
-                Error::Invalid(format!(
-                    "start segment {k:?} is not in the scenario's region ({} segments)",
-                    self.len()
-                ))
-            })?;
-            if out.contains(&i) {
-                return Err(Error::Invalid(format!(
-                    "start segment {k:?} is given twice"
-                )));
-            }
+        let mut out = Vec::with_capacity(places.len());
+        // A depot is one place given for every vehicle: snap it once.
+        let mut last: Option<(&Place, usize)> = None;
+        for st in places {
+            let i = match last {
+                Some((p, i)) if *p == st.place => i,
+                _ => self.resolve(st)?,
+            };
+            last = Some((&st.place, i));
             out.push(i);
         }
         Ok(out)
+    }
+
+    /// The segment a start stands for: its key's, or the region's segment nearest its point
+    /// (within [`MAX_SNAP_M`]).
+    fn resolve(&self, st: &Start) -> Result<usize> {
+        match &st.place {
+            Place::Key(k) => self.by_key.get(k).copied().ok_or_else(|| {
+                let whole = if self.outside.iter().any(|s| s.key() == *k) {
+                    "is a segment of the extract outside the scenario's region"
+                } else {
+                    "is no segment of the extract (keys read <way>_<piece><f|b>, as in \
+                     `marvin graph export`)"
+                };
+                st.origin.error(format!(
+                    "start segment {k:?} {whole} ({} segments in the region)",
+                    self.len()
+                ))
+            }),
+            Place::Point(p) => {
+                let (d, i) = self.nearest(*p);
+                if d <= MAX_SNAP_M {
+                    return Ok(i);
+                }
+                let outside = self
+                    .outside
+                    .iter()
+                    .map(|s| graph::geo::distance_to_polyline_m(&self.projection, *p, &s.geometry))
+                    .fold(f64::INFINITY, f64::min);
+                let mut why = format!(
+                    "{} is {d:.0} m from the nearest street of the scenario's region ({} \
+                     segments, nearest {}); a start must lie within {MAX_SNAP_M:.0} m of one",
+                    st.place,
+                    self.len(),
+                    self.segments[i].key()
+                );
+                if outside <= MAX_SNAP_M {
+                    why.push_str(&format!(
+                        "; it is {outside:.0} m from a street of the extract outside the region: \
+                         widen the region or move the start"
+                    ));
+                }
+                if self.nearest([p[1], p[0]]).0 <= MAX_SNAP_M {
+                    why.push_str(
+                        "; read as [lat, lon] it would lie in the region: points are [lon, lat]",
+                    );
+                }
+                Err(st.origin.error(why))
+            }
+        }
+    }
+
+    /// Metres from `p` (`[lon, lat]`) to the nearest segment of the region, and that segment
+    /// (the first of equals: a two-way street's two directions share their geometry).
+    pub fn nearest(&self, p: [f64; 2]) -> (f64, usize) {
+        let mut best = (f64::INFINITY, 0);
+        for (i, s) in self.segments.iter().enumerate() {
+            let d = graph::geo::distance_to_polyline_m(&self.projection, p, &s.geometry);
+            if d < best.0 {
+                best = (d, i);
+            }
+        }
+        best
     }
 }
 
@@ -1093,6 +1458,65 @@ size = 2
             e.starts_with(&format!("s.toml:{policy}: policy.name")),
             "{e}"
         );
+    }
+
+    /// A depot becomes every vehicle's start; each start keeps its own line for errors found
+    /// once the region is known.
+    #[test]
+    fn starts_and_depots_keep_their_lines() {
+        let text = OK.replace("size = 2", "size = 3\ndepot = [14.41, 51.19]");
+        let s = Scenario::parse(&text, Path::new("x.toml")).expect("parses");
+        assert_eq!(s.fleet.starts.len(), 3);
+        assert!(s
+            .fleet
+            .starts
+            .iter()
+            .all(|st| st.place == Place::Point([14.41, 51.19])
+                && st.origin.key == "fleet.depot"
+                && st.origin.line == 5));
+        let text = OK.replace(
+            "size = 2",
+            "size = 2\nstarts = [\n  \"1_0f\",\n  [14.4, 51.2],\n]",
+        );
+        let s = Scenario::parse(&text, Path::new("x.toml")).expect("parses");
+        assert_eq!(s.fleet.starts[0].place, Place::Key("1_0f".into()));
+        assert_eq!(s.fleet.starts[1].origin.line, 7);
+        assert_eq!(s.fleet.starts[1].origin.key, "fleet.starts[1]");
+        let text = OK.replace(
+            "size = 2",
+            "size = 2\nstarts = [\"a\", \"b\"]\ndepot = \"a\"",
+        );
+        let e = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("x.toml:6: fleet.depot"), "{e}");
+        let text = OK.replace("size = 2", "size = 2\nstarts = [\"a\", [95.0, 200.0]]");
+        let e = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("x.toml:5: fleet.starts[1]"), "{e}");
+    }
+
+    #[test]
+    fn polygons_need_three_points_on_earth() {
+        let with = |r: &str| Scenario::parse(&format!("{OK}[region]\n{r}\n"), Path::new("x.toml"));
+        assert!(with("polygon = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]").is_ok());
+        assert!(with("polygon = [[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]], [[0.2, 0.2], [0.3, 0.2], [0.3, 0.3]]]").is_ok());
+        for bad in [
+            "polygon = [[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]]",
+            "polygon = [[0.0, 0.0], [1.0, 0.0], [1.0, 99.0]]",
+            "polygon = []",
+        ] {
+            let e = with(bad).unwrap_err().to_string();
+            assert!(e.contains("region.polygon"), "{bad}: {e}");
+        }
+        let rings = vec![
+            vec![[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]],
+            vec![[1.0, 1.0], [2.0, 1.0], [2.0, 2.0], [1.0, 2.0]],
+        ];
+        assert!(graph::geo::inside_rings(&rings, [3.0, 3.0]));
+        assert!(!graph::geo::inside_rings(&rings, [1.5, 1.5]), "in the hole");
+        assert!(!graph::geo::inside_rings(&rings, [5.0, 1.5]));
     }
 
     #[test]
