@@ -911,48 +911,10 @@ impl Scenario {
     /// Refuses a bbox that holds no segment of the extract, saying where the extract's roads
     /// are and whether the bbox reads as lat/lon instead of lon/lat.
     fn check_bbox_meets(&self, g: &RoadGraph, b: [f64; 4], network: &Path) -> Result<()> {
-        let inside = |b: [f64; 4]| {
-            g.graph.node_weights().any(|s| {
-                s.geometry
-                    .iter()
-                    .all(|p| p[0] >= b[0] && p[0] <= b[2] && p[1] >= b[1] && p[1] <= b[3])
-            })
-        };
-        if inside(b) {
-            return Ok(());
+        match bbox_miss(g, b, network) {
+            Some(m) => Err(self.key_err("region.bbox", m)),
+            None => Ok(()),
         }
-        let mut span = [
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        ];
-        for p in g.graph.node_weights().flat_map(|s| s.geometry.iter()) {
-            span = [
-                span[0].min(p[0]),
-                span[1].min(p[1]),
-                span[2].max(p[0]),
-                span[3].max(p[1]),
-            ];
-        }
-        let swapped = if inside([b[1], b[0], b[3], b[2]]) {
-            " — read as [lat_min, lon_min, lat_max, lon_max] it would: the order is \
-             [lon_min, lat_min, lon_max, lat_max]"
-        } else {
-            ""
-        };
-        Err(self.key_err(
-            "region.bbox",
-            format!(
-                "{b:?} holds no road segment of {}, whose roads span lon {:.4}..{:.4}, lat \
-                 {:.4}..{:.4}{swapped}",
-                network.display(),
-                span[0],
-                span[2],
-                span[1],
-                span[3]
-            ),
-        ))
     }
 
     /// An error at `key`'s line of the scenario file (line 0 where the file cannot be read
@@ -961,6 +923,50 @@ impl Scenario {
         let text = crate::fsutil::read_input_text(&self.file).unwrap_or_default();
         key_error(&text, &self.file, key, message)
     }
+}
+
+/// Why a bbox holds no segment of the extract, if it holds none: where the extract's roads are,
+/// and whether the bbox reads as lat/lon instead of lon/lat.
+pub(crate) fn bbox_miss(g: &RoadGraph, b: [f64; 4], network: &Path) -> Option<String> {
+    let inside = |b: [f64; 4]| {
+        g.graph.node_weights().any(|s| {
+            s.geometry
+                .iter()
+                .all(|p| p[0] >= b[0] && p[0] <= b[2] && p[1] >= b[1] && p[1] <= b[3])
+        })
+    };
+    if inside(b) {
+        return None;
+    }
+    let mut span = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    for p in g.graph.node_weights().flat_map(|s| s.geometry.iter()) {
+        span = [
+            span[0].min(p[0]),
+            span[1].min(p[1]),
+            span[2].max(p[0]),
+            span[3].max(p[1]),
+        ];
+    }
+    let swapped = if inside([b[1], b[0], b[3], b[2]]) {
+        " — read as [lat_min, lon_min, lat_max, lon_max] it would: the order is \
+         [lon_min, lat_min, lon_max, lat_max]"
+    } else {
+        ""
+    };
+    Some(format!(
+        "{b:?} holds no road segment of {}, whose roads span lon {:.4}..{:.4}, lat \
+         {:.4}..{:.4}{swapped}",
+        network.display(),
+        span[0],
+        span[2],
+        span[1],
+        span[3]
+    ))
 }
 
 /// A strongly connected part of a city: what one run maps. Indices are local (0..n).

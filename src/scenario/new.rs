@@ -82,6 +82,13 @@ pub fn write(draft: &Draft, out: &Path, force: bool) -> Result<Written> {
         .parse::<crate::env::passes::PassDist>()
         .map_err(|e| Error::Invalid(format!("--passes: {e}")))?;
     let g = graph::import(&draft.network, RoadOptions::default())?;
+    if let Some(m) = draft
+        .region
+        .bbox
+        .and_then(|b| super::bbox_miss(&g, b, &draft.network))
+    {
+        return Err(Error::Invalid(format!("--bbox: {m}")));
+    }
     let region = Region::from_spec(&g, &draft.region, &draft.network)?;
     if region.len() < 2 {
         return Err(Error::NoRoads {
