@@ -207,7 +207,7 @@ fn scenario_new_refuses_what_would_not_run() {
         m[0] + 0.01,
         m[1] + 0.01
     );
-    let cases: [(Vec<String>, &str); 3] = [
+    let cases: [(Vec<String>, &str); 4] = [
         // 5 km north of the streets.
         (
             vec![
@@ -218,19 +218,24 @@ fn scenario_new_refuses_what_would_not_run() {
             ],
             "--depot",
         ),
-        // A box around one point of a street holds no loop.
+        // A box around one segment (44608017_0f, a motorway link): no loop through it.
+        (
+            vec!["--bbox".into(), "14.4127,51.18769,14.41342,51.18781".into()],
+            "1 segment, which no vehicle can drive in a loop",
+        ),
+        // Longitude and latitude swapped: the message gives the order.
         (
             vec![
                 "--bbox".into(),
                 format!(
                     "{},{},{},{}",
-                    m[0] - 1e-6,
-                    m[1] - 1e-6,
-                    m[0] + 1e-6,
-                    m[1] + 1e-6
+                    m[1] - 0.01,
+                    m[0] - 0.01,
+                    m[1] + 0.01,
+                    m[0] + 0.01
                 ),
             ],
-            "region",
+            "the order is [lon_min, lat_min, lon_max, lat_max]",
         ),
         (
             vec!["--polygon".into(), "missing.geojson".into()],

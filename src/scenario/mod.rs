@@ -994,13 +994,18 @@ impl Region {
         let n = g.graph.node_count();
         let chosen: Vec<u32> = if let Some(poly) = &spec.polygon {
             let rings = poly.rings();
+            // Most of a city lies outside a detailed outline's box: test the box first.
+            let (lo, hi) = graph::geo::bbox(rings.iter().flatten()).unwrap_or_default();
+            let in_box =
+                |p: [f64; 2]| p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1];
             g.graph
                 .node_indices()
                 .filter(|&i| {
-                    g.graph[i]
-                        .geometry
-                        .iter()
-                        .all(|&p| graph::geo::inside_rings(&rings, p))
+                    let geometry = &g.graph[i].geometry;
+                    geometry.iter().all(|&p| in_box(p))
+                        && geometry
+                            .iter()
+                            .all(|&p| graph::geo::inside_rings(&rings, p))
                 })
                 .map(|i| i.index() as u32)
                 .collect()
