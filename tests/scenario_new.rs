@@ -362,7 +362,7 @@ fn bad_starts_and_conflicting_keys_name_their_line() {
             "fleet.depot",
         ),
         (
-            format!("size = 2\ndepot = [200.0, 10.0]"),
+            "size = 2\ndepot = [200.0, 10.0]".to_string(),
             "depot =",
             "fleet.depot",
         ),

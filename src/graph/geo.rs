@@ -88,23 +88,6 @@ pub fn polyline_midpoint(points: &[[f64; 2]]) -> [f64; 2] {
     points.first().copied().unwrap_or([0.0, 0.0])
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn haversine_one_degree_of_latitude() {
-        let d = haversine_m([0.0, 0.0], [0.0, 1.0]);
-        assert!((d - 111_195.0).abs() < 1.0, "{d}");
-    }
-
-    #[test]
-    fn midpoint_of_straight_line() {
-        let m = polyline_midpoint(&[[0.0, 0.0], [0.0, 0.001], [0.0, 0.003]]);
-        assert!((m[1] - 0.0015).abs() < 1e-9);
-    }
-}
-
 /// Metres from `p` to the nearest point of the (lon, lat) polyline `line`, in `proj`'s plane
 /// (a start point is snapped to the street it is nearest to, not to the street's nearest
 /// vertex: long straight segments have few vertices).
@@ -149,4 +132,21 @@ pub fn inside_rings(rings: &[Vec<[f64; 2]>], p: [f64; 2]) -> bool {
         }
     }
     inside
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn haversine_one_degree_of_latitude() {
+        let d = haversine_m([0.0, 0.0], [0.0, 1.0]);
+        assert!((d - 111_195.0).abs() < 1.0, "{d}");
+    }
+
+    #[test]
+    fn midpoint_of_straight_line() {
+        let m = polyline_midpoint(&[[0.0, 0.0], [0.0, 0.001], [0.0, 0.003]]);
+        assert!((m[1] - 0.0015).abs() < 1e-9);
+    }
 }
