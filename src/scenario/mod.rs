@@ -130,10 +130,14 @@ impl Polygon {
                     "ring {i}: {p:?} is not a [lon, lat] point (lon -180..180, lat -90..90)"
                 ));
             }
+            // Three are enough: an outline of thousands of points is not compared pairwise.
             let mut distinct: Vec<[f64; 2]> = Vec::new();
             for p in r {
                 if !distinct.contains(p) {
                     distinct.push(*p);
+                    if distinct.len() == 3 {
+                        break;
+                    }
                 }
             }
             if distinct.len() < 3 {
