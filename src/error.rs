@@ -73,6 +73,14 @@ pub enum Error {
         /// What the drawing backend reported.
         message: String,
     },
+    /// Encoding a route file (GPX, CSV) failed.
+    #[error("{}: cannot write: {message}", path.display())]
+    Export {
+        /// Output file.
+        path: PathBuf,
+        /// What the encoder reported.
+        message: String,
+    },
     /// A dataset file that cannot be read: wrong magic, other format version, or corrupt.
     #[error("{}: {message}", path.display())]
     Dataset {

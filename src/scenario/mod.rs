@@ -9,6 +9,7 @@ pub mod bench;
 pub mod compare;
 mod macro_run;
 pub mod result;
+pub mod routes;
 
 pub use macro_run::run_macro;
 
@@ -105,6 +106,30 @@ pub struct FleetSpec {
     /// whatever it is.
     #[serde(default)]
     pub objective: Objective,
+    /// When the fleet starts, RFC 3339 (`2026-01-05T08:00:00Z`): the clock of the GPX tracks
+    /// and of the legs. Default [`DEFAULT_START_TIME`], a fixed time so that the route files
+    /// of a run are reproducible.
+    #[serde(default)]
+    pub start_time: Option<String>,
+}
+
+/// The fleet's start time where a scenario gives none: a Monday morning, fixed so that two
+/// runs of one scenario write the same route files.
+pub const DEFAULT_START_TIME: &str = "2026-01-05T08:00:00Z";
+
+/// Parses an RFC 3339 time (`2026-01-05T08:00:00Z`, `2026-01-05T09:00:00+01:00`).
+pub fn parse_start_time(text: &str) -> std::result::Result<time::OffsetDateTime, String> {
+    time::OffsetDateTime::parse(text, &time::format_description::well_known::Rfc3339).map_err(|e| {
+        format!("{text:?} is not an RFC 3339 time such as \"{DEFAULT_START_TIME}\" ({e})")
+    })
+}
+
+impl FleetSpec {
+    /// The moment the fleet starts: `start_time`, or [`DEFAULT_START_TIME`].
+    pub fn start_time(&self) -> Result<time::OffsetDateTime> {
+        parse_start_time(self.start_time.as_deref().unwrap_or(DEFAULT_START_TIME))
+            .map_err(|m| Error::Invalid(format!("fleet.start_time: {m}")))
+    }
 }
 
 /// Background demand: a level or vehicles per hour.
@@ -408,6 +433,9 @@ impl Scenario {
                     s.fleet.size
                 ),
             ));
+        }
+        if let Some(st) = &s.fleet.start_time {
+            parse_start_time(st).map_err(|m| bad("fleet.start_time", m))?;
         }
         if s.region.bbox.is_some() && s.region.segments.is_some() {
             return Err(bad(
@@ -988,6 +1016,32 @@ size = 2
         assert_eq!(
             s.network_path(),
             Path::new("scenarios/../networks/bautzen.osm.pbf")
+        );
+    }
+
+    /// The start time is RFC 3339 with its offset kept; a bad one names its key and line.
+    #[test]
+    fn the_fleet_start_time_is_checked_on_its_line() {
+        let s = Scenario::parse(OK, Path::new("x.toml")).expect("parses");
+        let default = s.fleet.start_time().expect("default");
+        assert_eq!(
+            default.unix_timestamp(),
+            1_767_600_000,
+            "2026-01-05T08:00:00Z"
+        );
+        let text = OK.replace(
+            "size = 2",
+            "size = 2\nstart_time = \"2026-03-02T06:30:00+01:00\"",
+        );
+        let s = Scenario::parse(&text, Path::new("x.toml")).expect("parses");
+        let t = s.fleet.start_time().expect("given");
+        assert_eq!(t.unix_timestamp(), 1_772_429_400);
+        let text = OK.replace("size = 2", "size = 2\nstart_time = \"2026-03-02 06:30\"");
+        let e = Scenario::parse(&text, Path::new("x.toml")).expect_err("not RFC 3339");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("x.toml:5") && msg.contains("fleet.start_time"),
+            "{msg}"
         );
     }
 

@@ -1,5 +1,6 @@
-//! The result folder of a run, whichever traffic model ran it: `summary.json`, `routes.csv`, `coverage.csv` and
-//! `coverage.png`, `map.png`; SUMO's own `tripinfo.xml` and `sumo-summary.xml` sit beside them.
+//! The result folder of a run, whichever traffic model ran it: `summary.json`, `routes.csv`, the
+//! route files for drivers and GIS tools (`routes.geojson`, `routes.gpx`, `legs.csv`, see
+//! [`super::routes`]), `coverage.csv` and `coverage.png`, `map.png`; SUMO's own `tripinfo.xml` and `sumo-summary.xml` sit beside them.
 //! Every file is written atomically, and the coverage CSV is rewritten as the run goes, so an
 //! aborted run still leaves what it had simulated.
 
@@ -253,10 +254,20 @@ pub fn vehicle_color(i: usize) -> RGBColor {
     crate::viz::map::distinct_color(i, 10)
 }
 
+/// What the route map says under its title: how to read order and direction.
+pub const ROUTES_MAP_KEY: &str = "shade = order in which each vehicle first drove a street \
+                                  (light = first, dark = last); arrows point the way driven; dots \
+                                  mark the starts";
+
 /// The map of the routes: the rest of the city in faint grey, the region in light grey, each
 /// vehicle's driven segments in its colour. Every segment is drawn a little to the right of its
 /// centre line, so the two directions of a street are two lines and two vehicles on the same
-/// street in opposite directions are both visible.
+/// street in opposite directions are both visible; vehicles on the same street in the same
+/// direction are drawn side by side. Order and direction are drawn too, so that
+/// a route can be followed on the picture: the colour runs from a light tint of the vehicle's
+/// colour at its start to a dark shade at its end (a segment driven more than once is shaded by
+/// its first pass), and an arrowhead at the middle of each segment long enough to hold one points the
+/// way it was driven.
 pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpec {
     let p = &region.projection;
     let proj = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
@@ -264,9 +275,9 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
     };
     let drawn: Vec<Vec<[f64; 2]>> = region.segments.iter().map(proj).collect();
     let (lo, hi) = crate::graph::geo::bbox(drawn.iter().flatten()).unwrap_or(([0.0; 2], [1.0; 2]));
-    // Three pixels of a 1400-pixel-wide map, in metres.
-    let offset = 3.0 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0) / 1400.0;
-    let right: Vec<Vec<[f64; 2]>> = drawn.iter().map(|l| offset_right(l, offset)).collect();
+    // One pixel of a 1400-pixel-wide map, in metres.
+    let px = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0) / 1400.0;
+    let right: Vec<Vec<[f64; 2]>> = drawn.iter().map(|l| offset_right(l, 3.0 * px)).collect();
     // The city around the region, within a fifth of its size beyond its edges.
     let pad = [0.2 * (hi[0] - lo[0]), 0.2 * (hi[1] - lo[1])];
     let near = |pts: &[[f64; 2]]| {
@@ -289,24 +300,43 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
         color: RGBColor(200, 200, 200),
         width: 3,
     }));
+    let mut arrows = Vec::new();
     let mut markers = Vec::new();
     let mut legend = Vec::new();
-    // Later vehicles are drawn thinner on top so that shared segments show both colours.
     for (i, r) in routes.iter().enumerate() {
-        let width = (4u32).saturating_sub((i as u32).min(2)).max(2);
+        // Vehicles in three lanes side by side (3, 6 and 9 pixels right of the centre line), so
+        // that two vehicles on one street are two parallel lines, neither hiding the other.
+        let lane = 3.0 * (1 + i % 3) as f64 * px;
+        let moved: std::collections::HashMap<usize, Vec<[f64; 2]>> = r
+            .iter()
+            .map(|&v| (v, offset_right(&drawn[v], lane)))
+            .collect();
+        // A segment driven more than once is shaded by its first pass, and the shades run by
+        // the order in which segments were first driven: that order is what the picture can
+        // tell (shading by the time of the last pass would paint a route that covers every
+        // street three times in its last shade, by the time of the first pass mostly in the
+        // first, as most streets are first reached early).
         let mut seen = std::collections::HashSet::new();
-        for &v in r {
-            if seen.insert(v) {
-                lines.push(Line {
-                    points: right[v].clone(),
-                    color: vehicle_color(i),
-                    width,
+        let first: Vec<usize> = r.iter().copied().filter(|&v| seen.insert(v)).collect();
+        let last = first.len().saturating_sub(1).max(1) as f64;
+        for (k, &v) in first.iter().enumerate() {
+            let color = ramp(vehicle_color(i), k as f64 / last);
+            lines.push(Line {
+                points: moved[&v].clone(),
+                color,
+                width: 3,
+            });
+            if let Some(head) = arrowhead(&moved[&v], 7.0 * px) {
+                arrows.push(Line {
+                    points: head,
+                    color: shade(color, 0.8),
+                    width: 2,
                 });
             }
         }
         if let Some(&s) = r.first() {
             markers.push(Marker {
-                at: right[s][0],
+                at: moved[&s][0],
                 color: vehicle_color(i),
                 radius: 6,
                 label: Some(format!("{i}")),
@@ -317,14 +347,62 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
             vehicle_color(i),
         ));
     }
+    // Arrowheads above every line, so a later vehicle's segment does not hide the direction.
+    lines.extend(arrows);
     MapSpec {
         title: title.to_string(),
-        subtitle: format!("{} segments; dots mark the starts", region.len()),
+        subtitle: format!("{} segments; {ROUTES_MAP_KEY}", region.len()),
         lines,
         markers,
         legend,
         width: 1400,
     }
+}
+
+/// A vehicle's colour at fraction `t` of its route: a light tint at 0, the colour itself near
+/// the middle, a dark shade at 1.
+fn ramp(c: RGBColor, t: f64) -> RGBColor {
+    let t = t.clamp(0.0, 1.0);
+    let light = |x: u8| f64::from(x) + 0.6 * (255.0 - f64::from(x));
+    // Not darker than half: the darkest shades of two vehicles must still differ in hue.
+    let dark = |x: u8| 0.5 * f64::from(x);
+    let mix = |x: u8| (light(x) + t * (dark(x) - light(x))).round() as u8;
+    RGBColor(mix(c.0), mix(c.1), mix(c.2))
+}
+
+/// `c` with each channel times `f`.
+fn shade(c: RGBColor, f: f64) -> RGBColor {
+    let m = |x: u8| (f64::from(x) * f).round() as u8;
+    RGBColor(m(c.0), m(c.1), m(c.2))
+}
+
+/// An arrowhead `size` metres long at the middle of a polyline, pointing along it: the two
+/// barbs and the tip as one polyline; `None` where the polyline is too short to hold one
+/// clear of its ends.
+fn arrowhead(pts: &[[f64; 2]], size: f64) -> Option<Vec<[f64; 2]>> {
+    let seg_len = |w: &[[f64; 2]]| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+    let total: f64 = pts.windows(2).map(seg_len).sum();
+    if total < 3.0 * size {
+        return None;
+    }
+    // The tip sits half an arrow beyond the middle, so the head is centred on the segment.
+    let mut left = (total + size) / 2.0;
+    for w in pts.windows(2) {
+        let l = seg_len(w);
+        if left <= l && l > 0.0 {
+            let d = [(w[1][0] - w[0][0]) / l, (w[1][1] - w[0][1]) / l];
+            let tip = [w[0][0] + d[0] * left, w[0][1] + d[1] * left];
+            let back = [tip[0] - d[0] * size, tip[1] - d[1] * size];
+            let (nx, ny) = (-d[1] * 0.6 * size, d[0] * 0.6 * size);
+            return Some(vec![
+                [back[0] + nx, back[1] + ny],
+                tip,
+                [back[0] - nx, back[1] - ny],
+            ]);
+        }
+        left -= l;
+    }
+    None
 }
 
 /// A polyline moved `d` metres to the right of its direction of travel (each vertex along the
@@ -362,6 +440,9 @@ pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
     entries: &[
         "summary.json",
         "routes.csv",
+        "routes.geojson",
+        "routes.gpx",
+        "legs.csv",
         "coverage.csv",
         "coverage.png",
         "map.png",
@@ -391,6 +472,7 @@ pub fn write_all(
         }
     }
     write_atomic(&dir.join("routes.csv"), csv.as_bytes())?;
+    super::routes::write(dir, s, region, scenario.fleet.start_time()?)?;
     let title = format!(
         "{} ({} traffic, {}): coverage {:.1}%",
         scenario.name,
@@ -401,7 +483,7 @@ pub fn write_all(
     plot_coverage(&dir.join("coverage.png"), coverage, &title)?;
     let mut spec = routes_map(region, env.routes(), &title);
     spec.subtitle = format!(
-        "{} segments, fleet {:.2} h, makespan {:.2} h, {} teleports; dots mark the starts",
+        "{} segments, fleet {:.2} h, makespan {:.2} h, {} teleports; {ROUTES_MAP_KEY}",
         region.len(),
         s.fleet_cost_h,
         s.makespan_h,
@@ -413,7 +495,31 @@ pub fn write_all(
 
 #[cfg(test)]
 mod tests {
-    use super::offset_right;
+    use super::{arrowhead, offset_right, ramp};
+    use plotters::style::RGBColor;
+
+    /// The ramp runs from light to dark, so the order of a route can be read off its shade.
+    #[test]
+    fn the_ramp_darkens_along_the_route() {
+        let c = RGBColor(228, 26, 28);
+        let sum = |c: RGBColor| u32::from(c.0) + u32::from(c.1) + u32::from(c.2);
+        let shades: Vec<u32> = (0..=4).map(|k| sum(ramp(c, f64::from(k) / 4.0))).collect();
+        assert!(shades.windows(2).all(|w| w[0] > w[1]), "{shades:?}");
+    }
+
+    /// The arrowhead's tip points the way the polyline runs; short polylines get none.
+    #[test]
+    fn arrowheads_point_along_the_segment() {
+        let head = arrowhead(&[[0.0, 0.0], [100.0, 0.0]], 10.0).expect("room for a head");
+        assert_eq!(head[1], [55.0, 0.0], "tip");
+        assert!(
+            head[0][0] < head[1][0] && head[2][0] < head[1][0],
+            "{head:?}"
+        );
+        let back = arrowhead(&[[100.0, 0.0], [0.0, 0.0]], 10.0).expect("room for a head");
+        assert!(back[0][0] > back[1][0], "{back:?}");
+        assert!(arrowhead(&[[0.0, 0.0], [20.0, 0.0]], 10.0).is_none());
+    }
 
     /// Eastbound is moved south, westbound north: the two directions of a street part.
     #[test]
