@@ -19,6 +19,7 @@ pub mod osm;
 pub mod policy;
 pub mod process;
 pub mod progress;
+pub mod project;
 pub mod report;
 pub mod scenario;
 pub mod seed;

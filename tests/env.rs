@@ -622,7 +622,8 @@ fn eval_reports_every_method_on_the_same_draws() {
 fn every_objective_is_won_by_its_oracle() {
     let ds = small_dataset();
     let bar = indicatif::ProgressBar::hidden();
-    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let models =
+        marvin::project::models(Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models")));
     let mut methods: Vec<String> = policy::BASELINES.iter().map(|s| s.to_string()).collect();
     methods.push("marvin-rl".into());
     let learned =

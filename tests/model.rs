@@ -935,9 +935,12 @@ fn absurd_iteration_and_sample_counts_are_refused() {
     let methods = vec!["marvin-rl".to_string()];
     let objective = marvin::objective::Objective::FleetHours;
     let load = |iterations, samples| {
-        marvin::model::Learned::load(&methods, None, (&models, objective), iterations, samples)
-            .map(|_| ())
-            .map_err(|e| e.to_string())
+        {
+            let models = marvin::project::models(Some(&models));
+            marvin::model::Learned::load(&methods, None, (&models, objective), iterations, samples)
+        }
+        .map(|_| ())
+        .map_err(|e| e.to_string())
     };
     let e = load(Some(100_000_000), 0).expect_err("iterations");
     assert!(e.contains("--iterations"), "{e}");
@@ -1176,7 +1179,8 @@ fn a_method_without_weights_names_where_it_looked() {
     use marvin::objective::Objective;
     let dir = tempfile::tempdir().expect("tempdir");
     let methods = ["marvin-plan".to_string()];
-    let Err(e) = Learned::load(&methods, None, (dir.path(), Objective::Paper), None, 1) else {
+    let models = marvin::project::models(Some(dir.path()));
+    let Err(e) = Learned::load(&methods, None, (&models, Objective::Paper), None, 1) else {
         panic!("loaded weights from an empty folder");
     };
     let e = e.to_string();

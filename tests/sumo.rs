@@ -16,8 +16,9 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// The venv the binary uses: `$MARVIN_VENV`, else this checkout's `.venv`.
 fn venv() -> PathBuf {
-    sumo::venv_path(&root())
+    marvin::project::venv().path
 }
 
 fn require_venv() {

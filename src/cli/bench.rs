@@ -269,14 +269,14 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
     let todo: Vec<usize> = (0..cells.len())
         .filter(|&i| cells[i].finished().is_none())
         .collect();
-    eprintln!(
+    marvin::progress::note(format!(
         "{} cells, {} already finished in {}; running {} with {} at a time",
         cells.len(),
         cells.len() - todo.len(),
         a.out.display(),
         todo.len(),
         a.jobs
-    );
+    ));
     let bar = marvin::progress::bar(
         todo.len() as u64,
         "{bar:40} {pos}/{len} cells {elapsed} (eta {eta}) {msg}",
@@ -316,7 +316,7 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
     let t = table(cells, failed);
     t.write(&a.out)?;
     print!("{}", t.markdown());
-    eprintln!("results in {}", a.out.join("results.md").display());
+    marvin::progress::note(format!("results in {}", a.out.join("results.md").display()));
     if !t.failed.is_empty() {
         bail!("{} cell(s) failed (listed in results.md)", t.failed.len());
     }

@@ -66,9 +66,10 @@ pub struct EvalArgs {
     /// makespan (the last vehicle home, ties broken by the sum).
     #[arg(long, default_value = "paper")]
     objective: marvin::objective::Objective,
-    /// Folder of the default weights of the learned methods.
-    #[arg(long, default_value = marvin::model::learned::MODELS_DIR)]
-    models: PathBuf,
+    /// Folder of the default weights of the learned methods (default: $MARVIN_MODELS, else
+    /// models/ of marvin's project).
+    #[arg(long)]
+    models: Option<PathBuf>,
 }
 
 pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
@@ -81,10 +82,11 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
     if a.agents == 0 {
         anyhow::bail!("--agents must be at least 1");
     }
+    let models = marvin::project::models(a.models.as_deref());
     let learned = marvin::model::Learned::load(
         &a.methods,
         a.weights.as_deref(),
-        (&a.models, a.objective),
+        (&models, a.objective),
         a.iterations,
         a.sample,
     )?;
@@ -119,6 +121,7 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
         None => marvin::policy::baseline(name, seed),
     };
     let report = eval::run_with(&ds, &setting, &factory, &bar)?;
+    bar.finish_and_clear();
     let md = report.markdown();
     print!("{md}");
     if let Some(p) = &a.json {

@@ -37,6 +37,10 @@ pub struct Unfinished {
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// No progress on stderr (bars, progress lines, stage notes); errors and warnings still
+    /// print.
+    #[arg(long, global = true)]
+    quiet: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -83,6 +87,7 @@ fn check_jobs(jobs: usize) -> anyhow::Result<()> {
 
 /// Runs one parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
+    marvin::progress::set_quiet(cli.quiet);
     match cli.command {
         Command::Graph(c) => graph::run(c),
         Command::Bench(c) => bench::run(c),

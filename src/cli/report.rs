@@ -9,9 +9,10 @@ pub struct ReportArgs {
     /// Dataset folder (from `marvin dataset generate`); its test split is the test city.
     #[arg(long)]
     dataset: PathBuf,
-    /// Folder of the shipped weights (`<method>.safetensors`).
-    #[arg(long, default_value = marvin::model::learned::MODELS_DIR)]
-    models: PathBuf,
+    /// Folder of the shipped weights (`<method>.safetensors`; default: $MARVIN_MODELS, else
+    /// models/ of marvin's project).
+    #[arg(long)]
+    models: Option<PathBuf>,
     /// Report folder: report.md, report.html, one JSON per experiment, the plots.
     #[arg(long)]
     out: PathBuf,
@@ -58,7 +59,7 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
     }
     let cfg = ReportConfig {
         dataset: a.dataset,
-        models: a.models,
+        models: marvin::project::models(a.models.as_deref()).path,
         out: a.out,
         quick: a.quick,
         seed: a.seed,
@@ -71,6 +72,7 @@ pub fn run(a: ReportArgs) -> anyhow::Result<()> {
     };
     let bar = marvin::progress::bar(0, "{bar:30} {pos}/{len} experiments: {msg} ({elapsed})");
     let out = report::run(&cfg, &bar)?;
+    bar.finish_and_clear();
     println!(
         "report written to {} and {} in {:.0} s (ran: {}; resumed: {})",
         out.markdown.display(),

@@ -53,12 +53,13 @@ pub struct RunArgs {
     #[arg(long)]
     policy: Option<String>,
     /// Weights file for a learned --policy (relative to the current folder); without it the
-    /// method's file in models/ for the objective.
+    /// method's file for the objective in the models folder (--models).
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// No progress lines on stderr.
+    /// Folder of the default weights of a learned policy (default: $MARVIN_MODELS, else
+    /// models/ of marvin's project).
     #[arg(long)]
-    quiet: bool,
+    models: Option<PathBuf>,
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
@@ -77,6 +78,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         sc.fleet.objective = o;
     }
     sc.override_policy(a.policy.as_deref(), a.weights.as_deref())?;
+    sc.models.clone_from(&a.models);
     if let Some(t) = a.time_to_teleport {
         marvin::scenario::check_time_to_teleport(t)?;
     }
@@ -97,8 +99,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         }
         TrafficKind::Sumo if !sumo::AVAILABLE => Err(sumo::without_feature()),
         TrafficKind::Sumo => {
-            let root = sumo::project_root();
-            let venv = sumo::venv_path(&root);
+            let venv = marvin::project::venv().path;
             if !sumo::venv_ready(&venv) {
                 eprintln!(
                     "SUMO is not set up yet ({} is missing): running `marvin sumo setup` first",
@@ -114,7 +115,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
                 Read::Subscribe => ReadMode::Subscribe,
             };
             opts.time_to_teleport_s = a.time_to_teleport;
-            opts.progress = !a.quiet;
+            opts.progress = !marvin::progress::quiet();
             sumo::cosim::run(&sc, policy.as_mut(), &opts)
         }
     };
@@ -287,6 +288,9 @@ fn child_command(exe: &std::path::Path, a: &RunArgs, scenario: &PathBuf) -> Comm
     }
     if let Some(w) = &a.weights {
         cmd.arg("--weights").arg(w);
+    }
+    if let Some(m) = &a.models {
+        cmd.arg("--models").arg(m);
     }
     if a.json {
         cmd.arg("--json");

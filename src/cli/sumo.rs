@@ -16,18 +16,19 @@ pub enum SumoCmd {
 }
 
 pub fn run(cmd: SumoCmd) -> anyhow::Result<()> {
-    let venv = sumo::venv_path(&sumo::project_root());
+    let found = marvin::project::venv();
+    let venv = &found.path;
     match cmd {
         SumoCmd::Setup { python } => {
-            sumo::setup(&venv, &python)?;
+            sumo::setup(venv, &python)?;
             println!("SUMO {SUMO_VERSION} ready in {}", venv.display());
             Ok(())
         }
         SumoCmd::Doctor => {
-            println!("venv:            {}", venv.display());
+            println!("venv:            {found}");
             println!("pinned version:  {SUMO_VERSION}");
-            let (install, v) = sumo::probe(&venv)
-                .map_err(|e| anyhow::anyhow!("{e}\n(run `marvin sumo setup`)"))?;
+            let (install, v) =
+                sumo::probe(venv).map_err(|e| anyhow::anyhow!("{e}\n(run `marvin sumo setup`)"))?;
             println!("site-packages:   {}", install.site_packages.display());
             println!("SUMO_HOME:       {}", install.sumo_home.display());
             println!(

@@ -145,13 +145,13 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
         // A retry after an earlier sweep gave up starts afresh.
         let _ = std::fs::remove_file(c.dir(&out).join("failed.json"));
     }
-    eprintln!(
+    marvin::progress::note(format!(
         "{}: {} cells ({finished} finished) with the {:?} engine; results in {}",
         a.file.display(),
         cells.len(),
         a.engine,
         out.display()
-    );
+    ));
     let exe = std::env::current_exe().context("finding the marvin binary")?;
     if sw.scheduler.is_some() && a.engine == Engine::Local {
         eprintln!(
@@ -168,12 +168,12 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     let results = sweep::collect(&sw, &cells, &out);
     results.write(&out)?;
     print!("{}", results.markdown());
-    eprintln!(
+    marvin::progress::note(format!(
         "{} cells in {:.1} s; results in {}",
         cells.len(),
         t0.elapsed().as_secs_f64(),
         out.join("results.md").display()
-    );
+    ));
     if let Some(best) = results.best() {
         eprintln!(
             "best: cell {} ({}{}) {} = {}",
@@ -286,6 +286,7 @@ fn local(
     let mut todo: Vec<usize> = (0..cells.len())
         .filter(|&i| !collector.is_done(i))
         .collect();
+    let bar = cells_bar(cells.len(), cells.len() - todo.len());
     for &i in &todo {
         if let Some(pid) = sweep::busy(&cells[i].dir(out)) {
             eprintln!(
@@ -323,6 +324,8 @@ fn local(
                 None => {
                     collector.refresh(sw, cells, out, i);
                     let _ = collector.results(sw).write(out);
+                    bar.inc(1);
+                    bar.set_message(format!("cell {id} done"));
                 }
                 Some(w) if !usage && runs[i] <= sw.resources.retries => {
                     eprintln!(
@@ -342,12 +345,22 @@ fn local(
                     }
                     let _ = sweep::record_failure(&cells[i], out, attempt, &w);
                     collector.refresh(sw, cells, out, i);
+                    bar.inc(1);
+                    bar.set_message(format!("cell {id} failed"));
                 }
             }
         });
         todo = again;
     }
+    bar.finish_and_clear();
     Ok(())
+}
+
+/// The bar of a sweep's cells, `done` of `len` already finished.
+fn cells_bar(len: usize, done: usize) -> marvin::progress::Bar {
+    let bar = marvin::progress::bar(len as u64, "{bar:40} {pos}/{len} cells {elapsed} {msg}");
+    bar.set_position(done as u64);
+    bar
 }
 
 /// The Ray engine: writes the plan and runs the project's driver in the venv's Python.
@@ -359,15 +372,26 @@ fn ray(
     address: Option<&str>,
     cpus: Option<usize>,
 ) -> anyhow::Result<()> {
-    let root = marvin::sumo::project_root();
-    let python = marvin::sumo::venv_path(&root).join("bin/python");
-    let driver = root.join("scripts/ray_sweep.py");
+    let venv = marvin::project::venv();
+    let python = venv.path.join("bin/python");
+    let driver = marvin::project::script("ray_sweep.py");
     if !python.is_file() {
         bail!(
-            "{} is missing: run scripts/setup-sumo.sh (it installs Ray into the venv)",
-            python.display()
+            "{} is missing (the venv {venv}): run scripts/setup-sumo.sh (it installs Ray into \
+             the venv), or name another venv with ${}",
+            python.display(),
+            marvin::project::VENV_VAR
         );
     }
+    if !driver.path.is_file() {
+        bail!(
+            "the Ray driver {} is missing ({}); set ${} to a marvin checkout",
+            driver.path.display(),
+            driver.source,
+            marvin::project::HOME_VAR
+        );
+    }
+    let driver = driver.path;
     let scheduler = sw.scheduler.as_ref().map(|s| {
         serde_json::json!({
             "kind": s.kind,
@@ -405,6 +429,7 @@ fn ray(
     // cells write their complete markers into the shared folder, which is watched here.
     let mut collector = sweep::Collector::new(cells.len());
     let mut open: Vec<usize> = (0..cells.len()).collect();
+    let bar = cells_bar(cells.len(), 0);
     let status = loop {
         let exited = child
             .try_wait()
@@ -414,6 +439,8 @@ fn ray(
             let dir = cells[i].dir(out);
             if dir.join("done.json").is_file() || dir.join("failed.json").is_file() {
                 collector.refresh(sw, cells, out, i);
+                bar.inc(1);
+                bar.set_message(format!("cell {} ended", cells[i].id));
                 false
             } else {
                 true
@@ -423,7 +450,10 @@ fn ray(
             let _ = collector.results(sw).write(out);
         }
         match exited {
-            Some(status) => break status,
+            Some(status) => {
+                bar.finish_and_clear();
+                break status;
+            }
             None => std::thread::sleep(std::time::Duration::from_millis(500)),
         }
     };

@@ -1,7 +1,6 @@
 //! `marvin train`: imitation or reinforcement training of the MARVIN network (docs/design.md §9).
 
 use clap::Args;
-use indicatif::ProgressBar;
 use marvin::eval::TrafficKind;
 use marvin::model::{Comm, Inputs, ModelConfig, Variant};
 use marvin::train::{self, bench, Mode, TrainConfig};
@@ -187,6 +186,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         (false, false) => train::Launch::Start,
     };
     let s = train::train(&cfg, launch, &bar)?;
+    bar.finish();
     println!(
         "trained {} epochs in {:.0} s; {}; weights in {}",
         s.epochs,
@@ -262,7 +262,7 @@ pub fn bench_model(a: BenchModelArgs) -> anyhow::Result<()> {
         model.parameter_count(),
         model.parameter_count() as f64 * 4e-6
     );
-    let bar = ProgressBar::new_spinner();
+    let bar = marvin::progress::bar(0, "{spinner} {msg} ({elapsed})");
     let r = bench::bench(&model, &opts, &bar)?;
     println!("| n | path | ms / decision | reset ms | peak memory so far (MB) |");
     println!("|---|---|---|---|---|");

@@ -12,9 +12,6 @@ use std::path::{Path, PathBuf};
 /// Most sampled rollouts per episode (`--sample`): each one is a whole episode.
 pub const MAX_SAMPLES: usize = 10_000;
 
-/// Folder of the shipped weights, relative to the repository root.
-pub const MODELS_DIR: &str = "models";
-
 /// Default weights file of a learned method: `models/<name>.safetensors` (`marvin` has none;
 /// it is the method name for `--weights FILE`). These files were trained for `fleet-hours`.
 pub fn default_weights(models_dir: &Path, name: &str) -> PathBuf {
@@ -37,6 +34,27 @@ pub fn weights_for(models_dir: &Path, name: &str, objective: Objective) -> PathB
     } else {
         default_weights(models_dir, name)
     }
+}
+
+/// The error of a learned method without weights for `objective` in `models`: the files looked
+/// for, in order, where the folder came from, and how to get weights.
+pub fn missing_weights(
+    name: &str,
+    objective: Objective,
+    models: &crate::project::Located,
+) -> Error {
+    let own = objective_weights(&models.path, name, objective);
+    Error::Invalid(format!(
+        "{name} has no weights for objective {o}: looked for {}, then {} (models folder {models}); \
+         name another models folder with --models DIR or ${}, give a weights file with \
+         --weights FILE, or train one (`marvin train --mode rl --objective {o} --dataset DIR \
+         --out RUN`) and copy RUN/best.safetensors to {}",
+        own.display(),
+        default_weights(&models.path, name).display(),
+        crate::project::MODELS_VAR,
+        own.display(),
+        o = objective.name(),
+    ))
 }
 
 /// Checks that a learned method's weights are the network its name promises (`gvin` and `gat`
@@ -99,7 +117,7 @@ impl Learned {
     pub fn load(
         methods: &[String],
         weights: Option<&Path>,
-        (models_dir, objective): (&Path, Objective),
+        (models_dir, objective): (&crate::project::Located, Objective),
         iterations: Option<usize>,
         samples: usize,
     ) -> Result<Self> {
@@ -115,17 +133,9 @@ impl Learned {
                     return Err(Error::Invalid("method marvin needs --weights FILE".into()))
                 }
                 (name, _) => {
-                    let path = weights_for(models_dir, name, objective);
+                    let path = weights_for(&models_dir.path, name, objective);
                     if !path.is_file() {
-                        // Say where both places are: the file was not missing from one.
-                        return Err(Error::Invalid(format!(
-                            "method {name} has no weights for objective {}: neither {} nor {} \
-                             exists; evaluate a file of your own with --methods marvin \
-                             --weights FILE",
-                            objective.name(),
-                            objective_weights(models_dir, name, objective).display(),
-                            path.display()
-                        )));
+                        return Err(missing_weights(name, objective, models_dir));
                     }
                     path
                 }

@@ -314,7 +314,7 @@ impl Ctx<'_> {
     }
 
     /// A progress bar for one experiment.
-    pub fn bar(&self, what: &str) -> ProgressBar {
+    pub fn bar(&self, what: &str) -> crate::progress::Bar {
         let bar = crate::progress::bar(0, "{prefix:>12} {bar:30} {pos}/{len} {msg} ({elapsed})");
         bar.set_prefix(what.to_string());
         bar

@@ -65,6 +65,10 @@ pub struct Scenario {
     /// The file itself; not part of the file.
     #[serde(skip)]
     pub file: PathBuf,
+    /// Folder of the default weights given on the command line (`marvin run --models`); not
+    /// part of the file. Without it [`crate::project::models`] finds one.
+    #[serde(skip)]
+    pub models: Option<PathBuf>,
 }
 
 fn default_model() -> TrafficKind {
@@ -492,7 +496,7 @@ impl Scenario {
 
     /// The fleet policy the scenario names: a baseline, or a learned method with its weights
     /// (`policy.weights`, relative to the scenario file, else the file for the scenario's
-    /// objective in `models/` relative to the current folder, like `marvin eval`). Weights
+    /// objective in the models folder, found like `marvin eval`'s). Weights
     /// trained for another objective are used with a note on stderr.
     pub fn policy(&self) -> Result<Box<dyn crate::policy::Policy>> {
         let name = self.policy.name.as_str();
@@ -523,7 +527,9 @@ impl Scenario {
     }
 
     /// The weights file a learned policy runs with (`None` for a baseline): `policy.weights`
-    /// relative to the scenario file, else the file for the scenario's objective in `models/`.
+    /// relative to the scenario file, else the file for the scenario's objective in the models
+    /// folder ([`Scenario::models`], else [`crate::project::models`]); an error naming where
+    /// it looked where that folder has none.
     pub fn weights_path(&self) -> Result<Option<PathBuf>> {
         let name = self.policy.name.as_str();
         if !crate::policy::LEARNED.contains(&name) {
@@ -539,11 +545,19 @@ impl Scenario {
                         .into(),
                 ))
             }
-            (None, _) => crate::model::learned::weights_for(
-                Path::new(crate::model::learned::MODELS_DIR),
-                name,
-                self.fleet.objective,
-            ),
+            (None, _) => {
+                let models = crate::project::models(self.models.as_deref());
+                let path =
+                    crate::model::learned::weights_for(&models.path, name, self.fleet.objective);
+                if !path.is_file() {
+                    return Err(crate::model::learned::missing_weights(
+                        name,
+                        self.fleet.objective,
+                        &models,
+                    ));
+                }
+                path
+            }
         }))
     }
 

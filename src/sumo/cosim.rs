@@ -11,7 +11,7 @@
 use super::demand::{self, shortest_path, DemandReport};
 use super::net::{self, NetReport};
 use super::simulation::{ReadMode, Simulation, StepReport, VehicleState};
-use super::{bridge_err, sumo_err, venv_path};
+use super::{bridge_err, sumo_err};
 use crate::env::{Env, EpisodeSetup};
 use crate::error::Result;
 use crate::policy::Policy;
@@ -42,7 +42,7 @@ impl RunOptions {
     pub fn new(out: &Path) -> Self {
         RunOptions {
             out: out.to_path_buf(),
-            venv: venv_path(&super::project_root()),
+            venv: crate::project::venv().path,
             read: ReadMode::Poll,
             time_to_teleport_s: None,
             progress: false,

@@ -17,27 +17,8 @@ pub mod simulation;
 
 use crate::error::{Error, Result};
 pub use marvin_bridge::{Install, ReadMode, Versions, SUMO_VERSION};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
-
-/// The venv to use: `$MARVIN_VENV` if set, else `<root>/.venv`.
-pub fn venv_path(root: &Path) -> PathBuf {
-    match std::env::var_os("MARVIN_VENV") {
-        Some(v) if !v.is_empty() => PathBuf::from(v),
-        _ => root.join(".venv"),
-    }
-}
-
-/// The repository root when running from a checkout (where `bridge/requirements.txt` is), else
-/// the current directory.
-pub fn project_root() -> PathBuf {
-    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    if manifest.join("bridge").join("requirements.txt").is_file() {
-        manifest
-    } else {
-        PathBuf::from(".")
-    }
-}
 
 pub(crate) fn sumo_err(message: impl Into<String>) -> Error {
     Error::Sumo {
@@ -69,7 +50,7 @@ pub(crate) fn tool_output(out: &Output) -> String {
 /// # Safety
 /// No other thread may be running (or reading the environment) when this is called.
 pub unsafe fn prepare_process_environment() {
-    let Ok(install) = Install::locate(&venv_path(&project_root())) else {
+    let Ok(install) = Install::locate(&crate::project::venv().path) else {
         return;
     };
     for (key, value) in install.environment() {

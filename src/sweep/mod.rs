@@ -504,6 +504,7 @@ pub fn cell_inputs(cell: &Cell) -> Result<BTreeMap<String, String>> {
                 cell.options.get("policy").map(String::as_str),
                 weights.as_deref(),
             )?;
+            sc.models = cell.options.get("models").map(|m| at(m));
             for (what, sum) in sc.inputs(&cell.cwd)? {
                 inputs.insert(format!("scenario {v}: {what}"), sum);
             }
@@ -520,10 +521,9 @@ pub fn cell_inputs(cell: &Cell) -> Result<BTreeMap<String, String>> {
         }
     }
     if cell.kind == Kind::Eval {
-        let models = at(cell
-            .options
-            .get("models")
-            .map_or(crate::model::learned::MODELS_DIR, String::as_str));
+        // The folder the cell's `marvin eval` reads: its --models, else the project's.
+        let given = cell.options.get("models").map(|m| at(m));
+        let models = crate::project::models(given.as_deref()).path;
         let objective = match cell.options.get("objective") {
             Some(o) => o.parse()?,
             None => crate::objective::Objective::Paper,
