@@ -18,7 +18,7 @@ fn root() -> PathBuf {
 fn marvin(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_marvin"))
         .args(args)
-        .env("MARVIN_VENV", marvin::sumo::venv_path(&root()))
+        .env("MARVIN_VENV", marvin::project::venv().path)
         .output()
         .expect("run marvin")
 }
@@ -255,7 +255,7 @@ fn a_macro_run_writes_route_files_that_gis_crates_read_back() {
 #[test]
 fn a_sumo_run_writes_route_files_counted_from_the_fleet_start() {
     assert!(
-        marvin::sumo::venv_ready(&marvin::sumo::venv_path(&root())),
+        marvin::sumo::venv_ready(&marvin::project::venv().path),
         "SUMO venv missing: run scripts/setup-sumo.sh (CI does)"
     );
     let dir = tempfile::tempdir().expect("tempdir");
