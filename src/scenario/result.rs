@@ -377,7 +377,11 @@ pub fn routes_map(region: &Region, routes: &[Vec<usize>], title: &str) -> MapSpe
             });
         }
         legend.push((
-            format!("vehicle {i} ({} segments entered)", r.len()),
+            format!(
+                "vehicle {i} ({} segment{} entered)",
+                r.len(),
+                if r.len() == 1 { "" } else { "s" }
+            ),
             vehicle_color(i),
         ));
     }
