@@ -608,3 +608,31 @@ fn compare_writes_json_and_markdown_to_two_files_and_refuses_a_fifo() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("device"), "{}", stderr(&o));
 }
+
+/// `marvin dataset show` draws one graph of a dataset, and refuses a negative margin unless
+/// the whole city is drawn.
+#[test]
+fn dataset_show_draws_a_graph_and_checks_its_margin() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nets = dir.path().join("nets");
+    std::fs::create_dir_all(&nets).expect("nets");
+    common::tiny_dataset(&nets, &dir.path().join("data"));
+    let show = |extra: &[&str]| {
+        let mut args = vec!["dataset", "show", "data", "0", "-o", "g.png"];
+        args.extend_from_slice(extra);
+        marvin(&args, dir.path())
+    };
+    ok(&show(&[]));
+    let png = std::fs::read(dir.path().join("g.png")).expect("g.png");
+    assert_eq!(&png[1..4], b"PNG");
+    let o = show(&["--margin=-1"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("--margin must be at least 0"),
+        "{}",
+        stderr(&o)
+    );
+    ok(&show(&["--margin=-1", "--whole-city"]));
+    let o = show(&["--margin=nan"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+}

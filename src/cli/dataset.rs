@@ -125,36 +125,7 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
                 val_fraction,
                 seed,
             };
-            marvin::fsutil::check_output(
-                &out,
-                &dataset::format::FOLDER,
-                &[params.networks.as_path()],
-            )?;
-            let t = Instant::now();
-            let bar = marvin::progress::bar(
-                0,
-                "{msg:>16} [{bar:40}] {pos}/{len} graphs ({elapsed}, eta {eta})",
-            );
-            let ds = dataset::generate(&params, &bar)?;
-            bar.finish_and_clear();
-            for w in &ds.header.warnings {
-                eprintln!("warning: {w}");
-            }
-            let generated = t.elapsed();
-            let manifest = dataset::write(&out, &ds)?;
-            let bytes: usize = manifest.files.iter().map(|(_, f)| f.bytes).sum();
-            eprintln!(
-                "wrote {}: {} train, {} val, {} test graphs ({:.1} MiB) in {:.1} s ({:.1} s sampling \
-                 and all-pairs times)",
-                out.display(),
-                ds.header.counts.train,
-                ds.header.counts.val,
-                ds.header.counts.test,
-                bytes as f64 / (1024.0 * 1024.0),
-                t.elapsed().as_secs_f64(),
-                generated.as_secs_f64()
-            );
-            Ok(())
+            generate(&params, &out)
         }
         DatasetCmd::Stats { dir, json } => {
             let ds = dataset::read(&dir)?;
@@ -174,37 +145,14 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
             margin,
             whole_city,
             width,
-        } => {
-            let format = match ExportFormat::from_path(&out)? {
-                ExportFormat::Png => map::ImageFormat::Png,
-                ExportFormat::Svg => map::ImageFormat::Svg,
-                ExportFormat::Geojson => bail!("{}: show draws .png or .svg", out.display()),
-            };
-            if !whole_city && (margin.is_nan() || margin < 0.0) {
-                bail!("--margin must be at least 0 (got {margin})");
-            }
-            let ds = dataset::read(&dir)?;
-            let Some(g) = ds.get(id) else {
-                bail!(
-                    "{}: no graph {id} (ids run from 0 to {})",
-                    dir.display(),
-                    ds.graphs().count().saturating_sub(1)
-                );
-            };
-            let networks = networks.unwrap_or_else(|| ds.header.params.networks.clone());
-            let file = networks.join(format!("{}.osm.pbf", g.city));
-            let city = dataset::City::load(&file)
-                .with_context(|| format!("graph {id} comes from {}", g.city))?;
-            let spec = show::graph_map(g, &city.graph, (!whole_city).then_some(margin), width)?;
-            map::render(&spec, &out, format)?;
-            eprintln!(
-                "wrote {} (graph {id}: {}, {} segments)",
-                out.display(),
-                g.city,
-                g.len()
-            );
-            Ok(())
-        }
+        } => show_graph(
+            &dir,
+            id,
+            &out,
+            networks,
+            (!whole_city).then_some(margin),
+            width,
+        ),
         DatasetCmd::Export {
             dir,
             format,
@@ -225,4 +173,75 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `marvin dataset generate`: draws the dataset and writes its folder (checked first).
+fn generate(params: &GenerateParams, out: &std::path::Path) -> anyhow::Result<()> {
+    marvin::fsutil::check_output(out, &dataset::format::FOLDER, &[params.networks.as_path()])?;
+    let t = Instant::now();
+    let bar = marvin::progress::bar(
+        0,
+        "{msg:>16} [{bar:40}] {pos}/{len} graphs ({elapsed}, eta {eta})",
+    );
+    let ds = dataset::generate(params, &bar)?;
+    bar.finish_and_clear();
+    for w in &ds.header.warnings {
+        eprintln!("warning: {w}");
+    }
+    let generated = t.elapsed();
+    let manifest = dataset::write(out, &ds)?;
+    let bytes: usize = manifest.files.iter().map(|(_, f)| f.bytes).sum();
+    eprintln!(
+        "wrote {}: {} train, {} val, {} test graphs ({:.1} MiB) in {:.1} s ({:.1} s sampling \
+         and all-pairs times)",
+        out.display(),
+        ds.header.counts.train,
+        ds.header.counts.val,
+        ds.header.counts.test,
+        bytes as f64 / (1024.0 * 1024.0),
+        t.elapsed().as_secs_f64(),
+        generated.as_secs_f64()
+    );
+    Ok(())
+}
+
+/// `marvin dataset show`: one graph drawn on its city's map, `margin` metres around it (the
+/// whole city when `None`).
+fn show_graph(
+    dir: &std::path::Path,
+    id: u32,
+    out: &std::path::Path,
+    networks: Option<PathBuf>,
+    margin: Option<f64>,
+    width: u32,
+) -> anyhow::Result<()> {
+    let format = match ExportFormat::from_path(out)? {
+        ExportFormat::Png => map::ImageFormat::Png,
+        ExportFormat::Svg => map::ImageFormat::Svg,
+        ExportFormat::Geojson => bail!("{}: show draws .png or .svg", out.display()),
+    };
+    if let Some(m) = margin.filter(|m| m.is_nan() || *m < 0.0) {
+        bail!("--margin must be at least 0 (got {m})");
+    }
+    let ds = dataset::read(dir)?;
+    let Some(g) = ds.get(id) else {
+        bail!(
+            "{}: no graph {id} (ids run from 0 to {})",
+            dir.display(),
+            ds.graphs().count().saturating_sub(1)
+        );
+    };
+    let networks = networks.unwrap_or_else(|| ds.header.params.networks.clone());
+    let file = networks.join(format!("{}.osm.pbf", g.city));
+    let city =
+        dataset::City::load(&file).with_context(|| format!("graph {id} comes from {}", g.city))?;
+    let spec = show::graph_map(g, &city.graph, margin, width)?;
+    map::render(&spec, out, format)?;
+    eprintln!(
+        "wrote {} (graph {id}: {}, {} segments)",
+        out.display(),
+        g.city,
+        g.len()
+    );
+    Ok(())
 }
