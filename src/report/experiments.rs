@@ -241,20 +241,7 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
     let with_paper = objective == Objective::Paper;
     // Each objective's own weights where they exist (models/<objective>/).
     let own = &ctx.table1_pools[&objective];
-    let mut md = format!(
-        "Objective **{objective}**: {}. Cost is {}; every row also gives fleet-hours and \
-         makespan. Learned methods: {}.\n\n",
-        objective.describe(),
-        match objective {
-            Objective::Makespan => "the time until the last vehicle is home",
-            _ => "the fleet's total travel time",
-        },
-        super::TABLE1_LEARNED
-            .iter()
-            .map(|m| format!("{} {}", display_name(m), own.origin(m)))
-            .collect::<Vec<_>>()
-            .join("; ")
-    );
+    let mut md = table1_intro(objective, own);
     for (k, &(label, max_size, agents)) in SETTINGS.iter().enumerate() {
         let e = evaluate(
             ctx,
@@ -271,76 +258,116 @@ fn table1(ctx: &Ctx<'_>, objective: Objective) -> Result<Section> {
             },
             &bar,
         )?;
-        md.push_str(&format!("### {label}\n\n"));
-        md.push_str(&format!("{}\n\n", ctx.caption(&e.episodes())));
-        if let Some(why) = &e.skipped {
-            md.push_str(&format!("**Not run:** {why}\n\n"));
-        } else {
-            md.push_str(&format!("{}.\n\n", graphs_line(&e)));
-        }
-        md.push_str(
-            "| method | cost (h) | ± 95% CI | gap | fleet-hours | makespan (h) | Gini | runtime (ms) | episodes |",
-        );
-        if with_paper {
-            md.push_str(&format!(
-                " {0} cost | {0} gap | {0} runtime |",
-                paper::LABEL
-            ));
-        }
-        md.push('\n');
-        md.push_str("|---|---|---|---|---|---|---|---|---|");
-        md.push_str(if with_paper { "---|---|---|\n" } else { "\n" });
-        for m in TABLE1_METHODS {
-            let ours = match (e.row(m), e.missing.iter().find(|x| x.0 == m)) {
-                (Some(r), _) => format!(
-                    "{:.3} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.2} | {}",
-                    r.mean_cost_h,
-                    r.ci95_h,
-                    r.gap.map_or("–".into(), |g| format!("{:.1}%", g * 100.0)),
-                    r.mean_fleet_hours,
-                    r.mean_makespan_h,
-                    r.gini,
-                    r.runtime_ms,
-                    r.episodes
-                ),
-                (None, Some((_, why))) => format!("{why} | – | – | – | – | – | – | –"),
-                (None, None) => "not run | – | – | – | – | – | – | –".into(),
-            };
-            md.push_str(&format!("| {} | {ours} |", display_name(m)));
-            if with_paper {
-                let p = paper::table1(m).map(|t| t[k]);
-                let pcols = p.map_or("– | – | –".into(), |(c, g, r)| {
-                    format!("{c:.2} | {g:.1}% | {r}")
-                });
-                md.push_str(&format!(" {pcols} |"));
-            }
-            md.push('\n');
-        }
-        if let Some(r) = &e.report {
-            let parts: Vec<String> = r
-                .paired
-                .iter()
-                .filter_map(|p| {
-                    let base = e.row(&p.reference).map_or(0.0, |m| m.mean_cost_h);
-                    (base > 0.0 && p.name != "random").then(|| {
-                        format!(
-                            "{} {:+.1}% ± {:.1} against re-planning (paired)",
-                            display_name(&p.name),
-                            p.mean_diff_h / base * 100.0,
-                            p.ci95_h / base * 100.0
-                        )
-                    })
-                })
-                .collect();
-            if !parts.is_empty() {
-                md.push_str(&format!("\n{}", parts.join(" · ")));
-            }
-            md.push('\n');
-        }
-        md.push('\n');
+        md.push_str(&table1_setting(ctx, &e, label, k, with_paper));
         all.push(e);
     }
     Ok(section(md, Vec::new(), to_json(&all)))
+}
+
+/// The objective, what its cost measures, and where each learned network came from.
+fn table1_intro(objective: Objective, own: &super::Pool) -> String {
+    format!(
+        "Objective **{objective}**: {}. Cost is {}; every row also gives fleet-hours and \
+         makespan. Learned methods: {}.\n\n",
+        objective.describe(),
+        match objective {
+            Objective::Makespan => "the time until the last vehicle is home",
+            _ => "the fleet's total travel time",
+        },
+        super::TABLE1_LEARNED
+            .iter()
+            .map(|m| format!("{} {}", display_name(m), own.origin(m)))
+            .collect::<Vec<_>>()
+            .join("; ")
+    )
+}
+
+/// One setting (the `k`th of [`SETTINGS`]): its heading and caption, then the table with
+/// the paper's columns where the objective is the paper's, then the paired differences.
+fn table1_setting(ctx: &Ctx<'_>, e: &Evaluated, label: &str, k: usize, with_paper: bool) -> String {
+    let mut md = format!("### {label}\n\n");
+    md.push_str(&format!("{}\n\n", ctx.caption(&e.episodes())));
+    if let Some(why) = &e.skipped {
+        md.push_str(&format!("**Not run:** {why}\n\n"));
+    } else {
+        md.push_str(&format!("{}.\n\n", graphs_line(e)));
+    }
+    md.push_str(
+        "| method | cost (h) | ± 95% CI | gap | fleet-hours | makespan (h) | Gini | runtime (ms) | episodes |",
+    );
+    if with_paper {
+        md.push_str(&format!(
+            " {0} cost | {0} gap | {0} runtime |",
+            paper::LABEL
+        ));
+    }
+    md.push('\n');
+    md.push_str("|---|---|---|---|---|---|---|---|---|");
+    md.push_str(if with_paper { "---|---|---|\n" } else { "\n" });
+    for m in TABLE1_METHODS {
+        md.push_str(&table1_row(e, m, k, with_paper));
+    }
+    md.push_str(&table1_paired(e));
+    md.push('\n');
+    md
+}
+
+/// A method's row: our numbers (or why it has none), then the paper's for setting `k`.
+fn table1_row(e: &Evaluated, m: &str, k: usize, with_paper: bool) -> String {
+    let ours = match (e.row(m), e.missing.iter().find(|x| x.0 == m)) {
+        (Some(r), _) => format!(
+            "{:.3} | {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.2} | {}",
+            r.mean_cost_h,
+            r.ci95_h,
+            r.gap.map_or("–".into(), |g| format!("{:.1}%", g * 100.0)),
+            r.mean_fleet_hours,
+            r.mean_makespan_h,
+            r.gini,
+            r.runtime_ms,
+            r.episodes
+        ),
+        (None, Some((_, why))) => format!("{why} | – | – | – | – | – | – | –"),
+        (None, None) => "not run | – | – | – | – | – | – | –".into(),
+    };
+    let mut md = format!("| {} | {ours} |", display_name(m));
+    if with_paper {
+        let p = paper::table1(m).map(|t| t[k]);
+        let pcols = p.map_or("– | – | –".into(), |(c, g, r)| {
+            format!("{c:.2} | {g:.1}% | {r}")
+        });
+        md.push_str(&format!(" {pcols} |"));
+    }
+    md.push('\n');
+    md
+}
+
+/// The paired differences against re-planning, as shares of its mean cost, on one line
+/// under the table (random left out: its gap says enough); nothing where it did not run.
+fn table1_paired(e: &Evaluated) -> String {
+    let mut md = String::new();
+    let Some(r) = &e.report else {
+        return md;
+    };
+    let parts: Vec<String> = r
+        .paired
+        .iter()
+        .filter_map(|p| {
+            let base = e.row(&p.reference).map_or(0.0, |m| m.mean_cost_h);
+            (base > 0.0 && p.name != "random").then(|| {
+                format!(
+                    "{} {:+.1}% ± {:.1} against re-planning (paired)",
+                    display_name(&p.name),
+                    p.mean_diff_h / base * 100.0,
+                    p.ci95_h / base * 100.0
+                )
+            })
+        })
+        .collect();
+    if !parts.is_empty() {
+        md.push_str(&format!("\n{}", parts.join(" · ")));
+    }
+    md.push('\n');
+    md
 }
 
 fn table3(ctx: &Ctx<'_>) -> Result<Section> {
@@ -593,56 +620,18 @@ struct RuntimePoint {
     episodes: usize,
 }
 
+/// Runtime against graph size: re-planning and MARVIN on synthetic graphs of each size,
+/// timed per whole episode, then the chart and the table.
 fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
     let bar = ctx.bar("runtime");
-    // Runtime does not depend on the weights' values, so an untrained network is a fair
-    // stand-in when no trained one exists (and is labelled so).
-    let (mname, model, origin) = match ctx.pool.best_marvin() {
-        Some((name, net)) => (name.to_string(), net.model.clone(), ctx.pool.origin(name)),
-        None => (
-            "marvin (untrained)".to_string(),
-            Marvin::new(
-                ModelConfig::default(),
-                candle_core::DType::F32,
-                &candle_core::Device::Cpu,
-            )?,
-            "untrained weights (runtime does not depend on the weights' values)".to_string(),
-        ),
-    };
+    let (mname, model, origin) = runtime_model(ctx)?;
     let passes: crate::env::passes::PassDist = "uniform:3".parse()?;
     let traffic = TrafficKind::Macro.model()?;
     let sizes = &ctx.sizes.runtime_sizes;
     bar.set_length((sizes.len() * ctx.sizes.runtime_episodes) as u64);
     let mut points = Vec::new();
     for &n in sizes {
-        let mut acc = [(0.0, 0.0); 2];
-        for e in 0..ctx.sizes.runtime_episodes {
-            let seed = ctx.cfg.seed ^ ((n as u64) << 20) ^ e as u64;
-            let g = crate::env::graph::synthetic(n, seed);
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-            let setup = EpisodeSetup::draw(&g, 2, passes, traffic.as_ref(), &mut rng)?;
-            for (k, acc) in acc.iter_mut().enumerate() {
-                let mut p: Box<dyn crate::policy::Policy> = if k == 0 {
-                    crate::policy::baseline("replan", seed)?
-                } else {
-                    Box::new(crate::model::MarvinPolicy::new(
-                        model.clone(),
-                        crate::model::PolicyOptions {
-                            name: mname.clone(),
-                            seed,
-                            ..Default::default()
-                        },
-                    ))
-                };
-                let t = Instant::now();
-                let r = Env::new(&g, setup.clone())?
-                    .with_objective(ctx.cfg.objective)
-                    .run(p.as_mut(), Execution::Async)?;
-                acc.0 += t.elapsed().as_secs_f64() * 1e3;
-                acc.1 += r.cost_h;
-            }
-            bar.inc(1);
-        }
+        let acc = runtime_size(ctx, n, &model, &mname, passes, traffic.as_ref(), &bar)?;
         let m = ctx.sizes.runtime_episodes.max(1) as f64;
         for (k, name) in ["re-planning", mname.as_str()].iter().enumerate() {
             points.push(RuntimePoint {
@@ -656,7 +645,79 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
     }
     bar.finish_and_clear();
     let plot = "runtime.png";
-    let cs: Vec<Curve> = ["re-planning", mname.as_str()]
+    draw_runtime_chart(ctx, &points, &mname, plot)?;
+    let md = runtime_markdown(ctx, &points, &mname, &origin, plot);
+    Ok(section(md, vec![plot.into()], to_json(&points)))
+}
+
+/// The MARVIN network to time, its name and origin. Runtime does not depend on the weights'
+/// values, so an untrained network is a fair stand-in when no trained one exists (and is
+/// labelled so).
+fn runtime_model(ctx: &Ctx<'_>) -> Result<(String, Marvin, String)> {
+    Ok(match ctx.pool.best_marvin() {
+        Some((name, net)) => (name.to_string(), net.model.clone(), ctx.pool.origin(name)),
+        None => (
+            "marvin (untrained)".to_string(),
+            Marvin::new(
+                ModelConfig::default(),
+                candle_core::DType::F32,
+                &candle_core::Device::Cpu,
+            )?,
+            "untrained weights (runtime does not depend on the weights' values)".to_string(),
+        ),
+    })
+}
+
+/// Sums of (episode ms, cost h) over the episodes of size `n`, for re-planning (0) and
+/// MARVIN (1), both on the same graph and draw of each episode.
+fn runtime_size(
+    ctx: &Ctx<'_>,
+    n: usize,
+    model: &Marvin,
+    mname: &str,
+    passes: crate::env::passes::PassDist,
+    traffic: &dyn crate::traffic::TrafficModel,
+    bar: &ProgressBar,
+) -> Result<[(f64, f64); 2]> {
+    let mut acc = [(0.0, 0.0); 2];
+    for e in 0..ctx.sizes.runtime_episodes {
+        let seed = ctx.cfg.seed ^ ((n as u64) << 20) ^ e as u64;
+        let g = crate::env::graph::synthetic(n, seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+        let setup = EpisodeSetup::draw(&g, 2, passes, traffic, &mut rng)?;
+        for (k, acc) in acc.iter_mut().enumerate() {
+            let mut p: Box<dyn crate::policy::Policy> = if k == 0 {
+                crate::policy::baseline("replan", seed)?
+            } else {
+                Box::new(crate::model::MarvinPolicy::new(
+                    model.clone(),
+                    crate::model::PolicyOptions {
+                        name: mname.to_string(),
+                        seed,
+                        ..Default::default()
+                    },
+                ))
+            };
+            let t = Instant::now();
+            let r = Env::new(&g, setup.clone())?
+                .with_objective(ctx.cfg.objective)
+                .run(p.as_mut(), Execution::Async)?;
+            acc.0 += t.elapsed().as_secs_f64() * 1e3;
+            acc.1 += r.cost_h;
+        }
+        bar.inc(1);
+    }
+    Ok(acc)
+}
+
+/// Runtime per episode against segments, one curve per method, on a log scale.
+fn draw_runtime_chart(
+    ctx: &Ctx<'_>,
+    points: &[RuntimePoint],
+    mname: &str,
+    plot: &str,
+) -> Result<()> {
+    let cs: Vec<Curve> = ["re-planning", mname]
         .iter()
         .map(|name| {
             let pts = points
@@ -677,7 +738,17 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
             cs,
         )
     };
-    chart.write_png(&ctx.cfg.out.join(plot), CHART_SIZE)?;
+    chart.write_png(&ctx.cfg.out.join(plot), CHART_SIZE)
+}
+
+/// The setting and what is timed, the chart, and one row per size and method.
+fn runtime_markdown(
+    ctx: &Ctx<'_>,
+    points: &[RuntimePoint],
+    mname: &str,
+    origin: &str,
+    plot: &str,
+) -> String {
     let mut md = format!(
         "Synthetic ring-with-chords street graphs (not the test city), 2 agents, uniform:3 \
          passes, macro traffic · episodes: {} per size · seed {} · MARVIN: `{mname}`, {origin}. \
@@ -689,11 +760,11 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
         rayon::current_num_threads()
     );
     md.push_str("| segments | method | runtime (ms) | cost (h) |\n|---|---|---|---|\n");
-    for p in &points {
+    for p in points {
         md.push_str(&format!(
             "| {} | {} | {:.1} | {:.3} |\n",
             p.n, p.method, p.runtime_ms, p.cost_h
         ));
     }
-    Ok(section(md, vec![plot.into()], to_json(&points)))
+    md
 }

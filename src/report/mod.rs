@@ -359,6 +359,24 @@ pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
 /// experiment into `cfg.out`.
 pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
     let start = Instant::now();
+    check_only(cfg)?;
+    let ds = open(cfg)?;
+    let ctx = context(cfg, &ds, overall)?;
+    let mut tally = Tally::default();
+    let sections = run_sections(&ctx, overall, &mut tally)?;
+    let (markdown, html) = write_report(&ctx, &sections, start.elapsed().as_secs_f64())?;
+    Ok(Outcome {
+        ran: tally.ran,
+        resumed: tally.resumed,
+        rerun: tally.rerun,
+        markdown,
+        html,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Rejects an unknown `--only` id before anything is read or written.
+fn check_only(cfg: &ReportConfig) -> Result<()> {
     for id in &cfg.only {
         if !EXPERIMENTS.iter().any(|(e, _)| e == id) {
             return Err(Error::Invalid(format!(
@@ -367,6 +385,12 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
             )));
         }
     }
+    Ok(())
+}
+
+/// Makes sure the output folder may be written (it is a report folder, or new, and not one
+/// of the inputs), creates it, and reads the dataset, which must have test graphs.
+fn open(cfg: &ReportConfig) -> Result<Dataset> {
     crate::fsutil::check_output(
         &cfg.out,
         &FOLDER,
@@ -380,6 +404,12 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
             cfg.dataset.display()
         )));
     }
+    Ok(ds)
+}
+
+/// What every experiment reads: sizes, test cities, the Table 1 networks of each objective
+/// and the pool of learned methods (the variants prepared, trained if not shipped).
+fn context<'a>(cfg: &'a ReportConfig, ds: &'a Dataset, overall: &ProgressBar) -> Result<Ctx<'a>> {
     let mut sizes = Sizes::new(cfg.quick);
     if let Some(s) = cfg.city_segments {
         sizes.city_segments = s;
@@ -398,80 +428,105 @@ pub fn run(cfg: &ReportConfig, overall: &ProgressBar) -> Result<Outcome> {
     let mut pool = table1_pools[&cfg.objective].clone();
     // Variants for the ablation and accuracy experiments: shipped, else report-trained.
     variants::prepare(cfg, &mut pool, overall)?;
-    let ctx = Ctx {
+    Ok(Ctx {
         cfg,
         sizes,
-        ds: &ds,
+        ds,
         test_cities: cities.join(", "),
         pool,
         table1_pools,
-    };
+    })
+}
 
+/// Which experiments ran, resumed or ran again, for the [`Outcome`].
+#[derive(Default)]
+struct Tally {
+    ran: Vec<String>,
+    resumed: Vec<String>,
+    rerun: Vec<(String, String)>,
+}
+
+/// Every experiment in order, each run, resumed or marked not selected; an experiment sees
+/// the sections before it.
+fn run_sections(ctx: &Ctx<'_>, overall: &ProgressBar, tally: &mut Tally) -> Result<Vec<Section>> {
     let mut sections: Vec<Section> = Vec::new();
-    let (mut ran, mut resumed, mut rerun) = (Vec::new(), Vec::new(), Vec::new());
     overall.set_length(EXPERIMENTS.len() as u64);
     for (id, title) in EXPERIMENTS {
         overall.set_message(title.to_string());
-        let path = cfg.out.join(format!("{id}.json"));
-        let fingerprint = fingerprint(&ctx, id)?;
-        let stored: Option<Section> = std::fs::read(&path)
-            .ok()
-            .and_then(|b| serde_json::from_slice(&b).ok());
-        let selected = cfg.only.is_empty() || cfg.only.iter().any(|o| o == id);
-        if let Some(s) = stored
-            .as_ref()
-            .filter(|s| selected && s.fingerprint != fingerprint)
-        {
-            let what = changed(&s.fingerprint, &fingerprint);
-            overall.suspend(|| eprintln!("{id}: {what} changed since it ran; running it again"));
-            rerun.push((id.to_string(), what));
-        }
-        let section = match stored {
-            Some(s) if s.fingerprint == fingerprint => {
-                resumed.push(id.to_string());
-                s
-            }
-            _ if !selected => Section {
-                id: id.into(),
-                title: title.into(),
-                fingerprint: String::new(),
-                not_run: Some("not selected (--only)".into()),
-                markdown: String::new(),
-                images: Vec::new(),
-                data: serde_json::Value::Null,
-                seconds: 0.0,
-            },
-            _ => {
-                let t = Instant::now();
-                let mut s = experiments::run_one(&ctx, id, &sections)?;
-                s.id = id.into();
-                s.title = title.into();
-                s.fingerprint = fingerprint;
-                s.seconds = t.elapsed().as_secs_f64();
-                let bytes = serde_json::to_vec_pretty(&s).map_err(|e| json_err(&path, e))?;
-                write_atomic(&path, &bytes)?;
-                ran.push(id.to_string());
-                s
-            }
-        };
+        let section = run_section(ctx, id, title, &sections, overall, tally)?;
         sections.push(section);
         overall.inc(1);
     }
     overall.finish_and_clear();
-    let md = assemble(&ctx, &sections, start.elapsed().as_secs_f64());
+    Ok(sections)
+}
+
+/// One experiment: its stored JSON is reused while its fingerprint holds; otherwise, if
+/// selected, it runs (saying what changed, if it had run before) and its JSON is written
+/// at once, so that an interrupted report resumes from there.
+fn run_section(
+    ctx: &Ctx<'_>,
+    id: &str,
+    title: &str,
+    done: &[Section],
+    overall: &ProgressBar,
+    tally: &mut Tally,
+) -> Result<Section> {
+    let cfg = ctx.cfg;
+    let path = cfg.out.join(format!("{id}.json"));
+    let fingerprint = fingerprint(ctx, id)?;
+    let stored: Option<Section> = std::fs::read(&path)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    let selected = cfg.only.is_empty() || cfg.only.iter().any(|o| o == id);
+    if let Some(s) = stored
+        .as_ref()
+        .filter(|s| selected && s.fingerprint != fingerprint)
+    {
+        let what = changed(&s.fingerprint, &fingerprint);
+        overall.suspend(|| eprintln!("{id}: {what} changed since it ran; running it again"));
+        tally.rerun.push((id.to_string(), what));
+    }
+    Ok(match stored {
+        Some(s) if s.fingerprint == fingerprint => {
+            tally.resumed.push(id.to_string());
+            s
+        }
+        _ if !selected => Section {
+            id: id.into(),
+            title: title.into(),
+            fingerprint: String::new(),
+            not_run: Some("not selected (--only)".into()),
+            markdown: String::new(),
+            images: Vec::new(),
+            data: serde_json::Value::Null,
+            seconds: 0.0,
+        },
+        _ => {
+            let t = Instant::now();
+            let mut s = experiments::run_one(ctx, id, done)?;
+            s.id = id.into();
+            s.title = title.into();
+            s.fingerprint = fingerprint;
+            s.seconds = t.elapsed().as_secs_f64();
+            let bytes = serde_json::to_vec_pretty(&s).map_err(|e| json_err(&path, e))?;
+            write_atomic(&path, &bytes)?;
+            tally.ran.push(id.to_string());
+            s
+        }
+    })
+}
+
+/// Writes `report.md` and its HTML page; returns their paths.
+fn write_report(ctx: &Ctx<'_>, sections: &[Section], seconds: f64) -> Result<(PathBuf, PathBuf)> {
+    let cfg = ctx.cfg;
+    let md = assemble(ctx, sections, seconds);
     let md_path = cfg.out.join("report.md");
     write_atomic(&md_path, md.as_bytes())?;
     let html_path = cfg.out.join("report.html");
     let html = html::html_page("marvin evaluation report", &md, &cfg.out);
     write_atomic(&html_path, html.as_bytes())?;
-    Ok(Outcome {
-        ran,
-        resumed,
-        rerun,
-        markdown: md_path,
-        html: html_path,
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    Ok((md_path, html_path))
 }
 
 /// The Table 1 networks for an objective: `models/<objective>/<name>.safetensors` where it

@@ -5,7 +5,9 @@
 use super::experiments::{evaluate, not_run, section, EvalSpec, Evaluated, CHART_SIZE};
 use super::{Ctx, Section};
 use crate::error::Result;
+use crate::eval;
 use crate::viz::chart::{Chart, Curve};
+use indicatif::ProgressBar;
 
 /// Worlds of the W sweep; `rollout` alone is the default (8).
 const WORLDS: [usize; 5] = [1, 2, 4, 8, 16];
@@ -41,14 +43,45 @@ fn paired_pct(e: &Evaluated, method: &str) -> Option<(f64, f64)> {
     (base > 0.0).then(|| (p.mean_diff_h / base * 100.0, p.ci95_h / base * 100.0))
 }
 
-/// The section.
+/// The section: evaluate the effort sweep and the timing buckets, draw both charts, then
+/// write the Markdown tables.
 pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
     let bar = ctx.bar("rollout");
+    let effort = evaluate_effort(ctx, &bar)?;
+    let Some(report) = &effort.report else {
+        return Ok(not_run(
+            effort
+                .skipped
+                .clone()
+                .unwrap_or_else(|| "no evaluation".into()),
+        ));
+    };
+    let sizes = evaluate_sizes(ctx, &bar)?;
+    bar.finish_and_clear();
+
+    let quality = "rollout-worlds.png";
+    draw_worlds_chart(ctx, &effort, quality)?;
+    let speed = "rollout-time.png";
+    draw_time_chart(ctx, &sizes, speed)?;
+
+    let mut md = intro(ctx, &effort, quality);
+    md.push_str(&effort_table(&effort, report));
+    md.push_str(&sizes_table(&sizes, speed));
+    let data = serde_json::json!({ "effort": effort, "sizes": sizes });
+    Ok(section(md, vec![quality.into(), speed.into()], data))
+}
+
+/// The methods of the timing curve: the two re-planners and the default rollout.
+const TIMING_METHODS: [&str; 3] = ["replan", "replan-expected", "rollout"];
+
+/// The effort sweep: both re-planners, every world count and every effort variant, on the
+/// small setting, so that each is paired with re-planning on the same episodes.
+fn evaluate_effort(ctx: &Ctx<'_>, bar: &ProgressBar) -> Result<Evaluated> {
     let mut names: Vec<String> = vec!["replan".into(), "replan-expected".into()];
     names.extend(WORLDS.iter().map(|&w| worlds_method(w)));
     names.extend(VARIANTS.iter().map(|v| v.to_string()));
     let methods: Vec<&str> = names.iter().map(String::as_str).collect();
-    let effort = evaluate(
+    evaluate(
         ctx,
         &EvalSpec {
             label: "n ≤ 25, 2 agents".into(),
@@ -61,17 +94,12 @@ pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
             objective: ctx.cfg.objective,
             pool: None,
         },
-        &bar,
-    )?;
-    let Some(report) = &effort.report else {
-        return Ok(not_run(
-            effort
-                .skipped
-                .clone()
-                .unwrap_or_else(|| "no evaluation".into()),
-        ));
-    };
-    let timing_methods = ["replan", "replan-expected", "rollout"];
+        bar,
+    )
+}
+
+/// One evaluation per size bucket of [`SIZES`], for the time per decision against graph size.
+fn evaluate_sizes(ctx: &Ctx<'_>, bar: &ProgressBar) -> Result<Vec<Evaluated>> {
     let mut sizes = Vec::new();
     for (label, max_size, agents) in SIZES {
         sizes.push(evaluate(
@@ -80,25 +108,28 @@ pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
                 label: label.into(),
                 max_size,
                 agents,
-                methods: &timing_methods,
+                methods: &TIMING_METHODS,
                 passes: "uniform:3".into(),
                 episodes: Some(ctx.sizes.runtime_episodes),
                 iterations: None,
                 objective: ctx.cfg.objective,
                 pool: None,
             },
-            &bar,
+            bar,
         )?);
     }
-    bar.finish_and_clear();
+    Ok(sizes)
+}
 
-    let quality = "rollout-worlds.png";
+/// Cost against re-planning by worlds per decision, with expected-cost re-planning as a flat
+/// line for scale.
+fn draw_worlds_chart(ctx: &Ctx<'_>, effort: &Evaluated, file: &str) -> Result<()> {
     let pts: Vec<(f64, f64)> = WORLDS
         .iter()
-        .filter_map(|&w| paired_pct(&effort, &worlds_method(w)).map(|(d, _)| (w as f64, d)))
+        .filter_map(|&w| paired_pct(effort, &worlds_method(w)).map(|(d, _)| (w as f64, d)))
         .collect();
     let mut curves = vec![Curve::new("rollout (k = 3, 100 iterations)", pts)];
-    if let Some((d, _)) = paired_pct(&effort, "replan-expected") {
+    if let Some((d, _)) = paired_pct(effort, "replan-expected") {
         let flat = WORLDS.iter().map(|&w| (w as f64, d)).collect();
         curves.push(Curve::new("re-planning, expected costs", flat));
     }
@@ -111,10 +142,13 @@ pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
             curves,
         )
     }
-    .write_png(&ctx.cfg.out.join(quality), CHART_SIZE)?;
+    .write_png(&ctx.cfg.out.join(file), CHART_SIZE)
+}
 
-    let speed = "rollout-time.png";
-    let speed_curves: Vec<Curve> = timing_methods
+/// Time per decision against the mean segments of each size bucket, on a log scale (floored
+/// at a microsecond so that the log stays finite).
+fn draw_time_chart(ctx: &Ctx<'_>, sizes: &[Evaluated], file: &str) -> Result<()> {
+    let speed_curves: Vec<Curve> = TIMING_METHODS
         .iter()
         .map(|&m| {
             let pts = sizes
@@ -138,9 +172,12 @@ pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
             speed_curves,
         )
     }
-    .write_png(&ctx.cfg.out.join(speed), CHART_SIZE)?;
+    .write_png(&ctx.cfg.out.join(file), CHART_SIZE)
+}
 
-    let mut md = format!(
+/// What the rollout planner does and how it is measured, followed by the worlds chart.
+fn intro(ctx: &Ctx<'_>, effort: &Evaluated, quality: &str) -> String {
+    format!(
         "{} · n ≤ 25, 2 agents, uniform:3 passes, macro traffic, objective {}. The rollout \
          planner samples W worlds from the posterior of what the fleet has not seen, scores \
          its candidates (the worlds' own first moves, at most k, plus the nearest unmapped \
@@ -152,23 +189,39 @@ pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
         ctx.caption(&effort.episodes()),
         ctx.cfg.objective,
         rayon::current_num_threads()
+    )
+}
+
+/// The paired difference and its interval as a cell, or a dash where there is none.
+fn paired_cell(e: &Evaluated, method: &str) -> String {
+    match paired_pct(e, method) {
+        Some((d, ci)) => format!("{d:+.1}% ± {ci:.1}"),
+        None => "–".into(),
+    }
+}
+
+/// One row per method of the effort sweep: cost, paired difference, time per decision.
+fn effort_table(effort: &Evaluated, report: &eval::Report) -> String {
+    let mut md = String::from(
+        "| method | cost (h) | against re-planning | ms / decision |\n|---|---|---|---|\n",
     );
-    md.push_str("| method | cost (h) | against re-planning | ms / decision |\n|---|---|---|---|\n");
     for row in &report.methods {
-        let paired = match paired_pct(&effort, &row.name) {
-            Some((d, ci)) => format!("{d:+.1}% ± {ci:.1}"),
-            None => "–".into(),
-        };
+        let paired = paired_cell(effort, &row.name);
         md.push_str(&format!(
             "| `{}` | {:.3} ± {:.3} | {paired} | {:.2} |\n",
             row.name, row.mean_cost_h, row.ci95_h, row.ms_per_decision
         ));
     }
-    md.push_str(&format!(
+    md
+}
+
+/// The time chart and one row per size bucket and method; a bucket not run says why.
+fn sizes_table(sizes: &[Evaluated], speed: &str) -> String {
+    let mut md = format!(
         "\n![time per decision]({speed})\n\n| setting | segments | method | ms / decision | \
          against re-planning | episodes |\n|---|---|---|---|---|---|\n"
-    ));
-    for e in &sizes {
+    );
+    for e in sizes {
         let Some(r) = &e.report else {
             md.push_str(&format!(
                 "| {} | – | – | not run: {} | – | – |\n",
@@ -178,16 +231,12 @@ pub fn section_rollout(ctx: &Ctx<'_>) -> Result<Section> {
             continue;
         };
         for row in &r.methods {
-            let paired = match paired_pct(e, &row.name) {
-                Some((d, ci)) => format!("{d:+.1}% ± {ci:.1}"),
-                None => "–".into(),
-            };
+            let paired = paired_cell(e, &row.name);
             md.push_str(&format!(
                 "| {} | {:.1} | `{}` | {:.2} | {paired} | {} |\n",
                 e.label, r.mean_segments, row.name, row.ms_per_decision, row.episodes
             ));
         }
     }
-    let data = serde_json::json!({ "effort": effort, "sizes": sizes });
-    Ok(section(md, vec![quality.into(), speed.into()], data))
+    md
 }

@@ -208,7 +208,8 @@ struct Row {
     runtime_ms: f64,
 }
 
-/// Section 7 of the report.
+/// Section 7 of the report: run every method on each instance, average, and set the means
+/// beside the paper's table.
 pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
     let n_inst = ctx.sizes.tsp_instances;
     if n_inst == 0 {
@@ -217,6 +218,34 @@ pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
     let net = ctx.pool.best_marvin();
     let bar = ctx.bar("toy TSP");
     bar.set_length(n_inst as u64);
+    let names = method_names(ctx, net.is_some());
+    let mut sums = vec![(0.0f64, 0.0f64); names.len()];
+    for i in 0..n_inst {
+        run_instance(ctx, net.map(|(_, n)| &n.model), i, &mut sums)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let rows = mean_rows(&names, &sums, n_inst);
+    let mut md = intro(ctx, net.map(|(n, _)| n), n_inst);
+    md.push_str(&table(&rows));
+    if net.is_none() {
+        md.push_str(&format!(
+            "\nMARVIN rows not run: {}.\n",
+            ctx.pool
+                .why_missing("marvin-rl")
+                .unwrap_or_else(|| "no MARVIN weights".into())
+        ));
+    }
+    Ok(experiments::section(
+        md,
+        Vec::new(),
+        serde_json::to_value(&rows).unwrap_or_default(),
+    ))
+}
+
+/// The rows of the table, in the order [`run_instance`] fills them: the oracle, the three
+/// insertions, nearest neighbour, then the MARVIN variants where there are weights.
+fn method_names(ctx: &Ctx<'_>, with_marvin: bool) -> Vec<String> {
     let mut names: Vec<String> = [
         "Oracle solver (best of 10 restarts)",
         "Random insertion",
@@ -226,7 +255,7 @@ pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
     ]
     .map(String::from)
     .to_vec();
-    if net.is_some() {
+    if with_marvin {
         names.push("MARVIN".into());
         names.push("MARVIN (SS)".into());
         names.push(format!(
@@ -234,73 +263,88 @@ pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
             ctx.sizes.tsp_samples
         ));
     }
-    let mut sums = vec![(0.0f64, 0.0f64); names.len()];
-    for i in 0..n_inst {
-        let seed = crate::train::mix(ctx.cfg.seed, 0x75b, i as u64);
-        let p = points(POINTS, seed);
-        let d = distances(&p);
-        let mut add = |k: usize, t: Instant, len: f64| {
-            sums[k].0 += len;
-            sums[k].1 += t.elapsed().as_secs_f64() * 1e3;
-        };
+    names
+}
+
+/// Solves instance `i` with every method, adding each tour length and runtime (ms) to its
+/// row of `sums`.
+fn run_instance(
+    ctx: &Ctx<'_>,
+    model: Option<&Marvin>,
+    i: usize,
+    sums: &mut [(f64, f64)],
+) -> Result<()> {
+    let seed = crate::train::mix(ctx.cfg.seed, 0x75b, i as u64);
+    let p = points(POINTS, seed);
+    let d = distances(&p);
+    let mut add = |k: usize, t: Instant, len: f64| {
+        sums[k].0 += len;
+        sums[k].1 += t.elapsed().as_secs_f64() * 1e3;
+    };
+    let t = Instant::now();
+    let (_, opt) = optimum(&d, seed)?;
+    add(0, t, opt);
+    for (k, rule) in [Insertion::Random, Insertion::Nearest, Insertion::Farthest]
+        .into_iter()
+        .enumerate()
+    {
         let t = Instant::now();
-        let (_, opt) = optimum(&d, seed)?;
-        add(0, t, opt);
-        for (k, rule) in [Insertion::Random, Insertion::Nearest, Insertion::Farthest]
-            .into_iter()
-            .enumerate()
-        {
-            let t = Instant::now();
-            let tour = insertion(&d, rule, seed);
-            add(1 + k, t, tour_length(&d, &tour));
-        }
-        let t = Instant::now();
-        let nn = nearest_neighbour(&d, 0);
-        add(4, t, tour_length(&d, &nn));
-        if let Some((_, net)) = net {
-            let g = env_graph(&d);
-            let t = Instant::now();
-            let (_, greedy) = rollout(&net.model, &g, &d, 0, None)?;
-            add(5, t, greedy);
-            // Self-start: a closed tour does not depend on where it starts, so the agent may
-            // pick its start; we let it try every start greedily and keep the shortest tour.
-            let t_ss = Instant::now();
-            let mut best = f64::INFINITY;
-            for s in 0..POINTS {
-                best = best.min(rollout(&net.model, &g, &d, s, None)?.1);
-            }
-            add(6, t_ss, best);
-            // Sampling on top: sampled rollouts spread over the starts, best tour kept (its
-            // runtime includes the self-start rollouts it builds on).
-            let mut best_sp = best;
-            for k in 0..ctx.sizes.tsp_samples {
-                let s = rollout(
-                    &net.model,
-                    &g,
-                    &d,
-                    k % POINTS,
-                    Some(crate::train::mix(seed, k as u64, 0x5a)),
-                )?;
-                best_sp = best_sp.min(s.1);
-            }
-            add(7, t_ss, best_sp);
-        }
-        bar.inc(1);
+        let tour = insertion(&d, rule, seed);
+        add(1 + k, t, tour_length(&d, &tour));
     }
-    bar.finish_and_clear();
+    let t = Instant::now();
+    let nn = nearest_neighbour(&d, 0);
+    add(4, t, tour_length(&d, &nn));
+    if let Some(model) = model {
+        let g = env_graph(&d);
+        let t = Instant::now();
+        let (_, greedy) = rollout(model, &g, &d, 0, None)?;
+        add(5, t, greedy);
+        // Self-start: a closed tour does not depend on where it starts, so the agent may
+        // pick its start; we let it try every start greedily and keep the shortest tour.
+        let t_ss = Instant::now();
+        let mut best = f64::INFINITY;
+        for s in 0..POINTS {
+            best = best.min(rollout(model, &g, &d, s, None)?.1);
+        }
+        add(6, t_ss, best);
+        // Sampling on top: sampled rollouts spread over the starts, best tour kept (its
+        // runtime includes the self-start rollouts it builds on).
+        let mut best_sp = best;
+        for k in 0..ctx.sizes.tsp_samples {
+            let s = rollout(
+                model,
+                &g,
+                &d,
+                k % POINTS,
+                Some(crate::train::mix(seed, k as u64, 0x5a)),
+            )?;
+            best_sp = best_sp.min(s.1);
+        }
+        add(7, t_ss, best_sp);
+    }
+    Ok(())
+}
+
+/// Means over the instances; the gap is against the oracle's mean (the first row).
+fn mean_rows(names: &[String], sums: &[(f64, f64)], n_inst: usize) -> Vec<Row> {
     let m = n_inst as f64;
     let opt = sums[0].0 / m;
-    let rows: Vec<Row> = names
+    names
         .iter()
-        .zip(&sums)
+        .zip(sums)
         .map(|(name, s)| Row {
             method: name.clone(),
             cost: s.0 / m,
             gap: s.0 / m / opt - 1.0,
             runtime_ms: s.1 / m,
         })
-        .collect();
-    let mut md = format!(
+        .collect()
+}
+
+/// The setting, the network used (`net`, by name) and what each method means.
+fn intro(ctx: &Ctx<'_>, net: Option<&str>, n_inst: usize) -> String {
+    format!(
         "Synthetic instances (not the test city): {POINTS} uniform points in the unit square, \
          one agent, complete graph · instances: {n_inst} · seed {} · cost = tour length. \
          MARVIN: {}. The reference is the oracle solver's best of 10 restarts (a strong \
@@ -308,17 +352,22 @@ pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
          Self-start (SS) = greedy rollouts from every start, shortest kept; SS + SP adds the \
          best of the sampled rollouts.\n\n",
         ctx.cfg.seed,
-        net.map_or("no weights".into(), |(n, _)| format!(
+        net.map_or("no weights".into(), |n| format!(
             "`{n}`, {}",
             ctx.pool.origin(n)
         )),
         solver::EXACT_MAX_SITES
-    );
-    md.push_str(&format!(
+    )
+}
+
+/// Our rows beside the paper's: the paper names the oracle Concorde and drops the sample
+/// count, so each row is matched on its name up to those.
+fn table(rows: &[Row]) -> String {
+    let mut md = format!(
         "| method | cost | gap | runtime (ms) | {0} cost | {0} gap | {0} runtime (ms) |\n|---|---|---|---|---|---|---|\n",
         paper::LABEL
-    ));
-    for r in &rows {
+    );
+    for r in rows {
         let key = r.method.split(" (best").next().unwrap_or(&r.method);
         let key = if key.starts_with("MARVIN (SS + SP") {
             "MARVIN (SS + SP)"
@@ -341,19 +390,7 @@ pub fn section(ctx: &Ctx<'_>) -> Result<Section> {
             r.runtime_ms
         ));
     }
-    if net.is_none() {
-        md.push_str(&format!(
-            "\nMARVIN rows not run: {}.\n",
-            ctx.pool
-                .why_missing("marvin-rl")
-                .unwrap_or_else(|| "no MARVIN weights".into())
-        ));
-    }
-    Ok(experiments::section(
-        md,
-        Vec::new(),
-        serde_json::to_value(&rows).unwrap_or_default(),
-    ))
+    md
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 
 use super::experiments::{evaluate, not_run, section, EvalSpec, Evaluated};
 use super::{paper, Ctx, Pool, ReportConfig, Section};
-use crate::dataset::Split;
+use crate::dataset::{GraphRecord, Split};
 use crate::env::graph::EnvGraph;
 use crate::env::{Env, Execution};
 use crate::error::Result;
@@ -305,7 +305,24 @@ pub fn accuracy(ctx: &Ctx<'_>) -> Result<Section> {
                 .into(),
         ));
     }
-    // Validation graphs are unseen in training; tiny datasets may have none, then test ones.
+    let (split, graphs) = accuracy_graphs(ctx);
+    let solved = solve_oracle(ctx, &graphs)?;
+    let envs: Vec<EnvGraph> = graphs.iter().map(|g| EnvGraph::from_record(g)).collect();
+    let mut rows = Vec::new();
+    for (v, n) in &m {
+        rows.push(accuracy_row(ctx, v, n, &envs, &solved)?);
+    }
+    let md = accuracy_markdown(ctx, &rows, graphs.len(), split);
+    Ok(section(
+        md,
+        Vec::new(),
+        serde_json::to_value(&rows).unwrap_or_default(),
+    ))
+}
+
+/// The graphs to score on: validation graphs are unseen in training; tiny datasets may have
+/// none, then test ones. At most `accuracy_graphs` of them, of 2 to 25 segments.
+fn accuracy_graphs<'d>(ctx: &Ctx<'d>) -> (Split, Vec<&'d GraphRecord>) {
     let (split, graphs) = if ctx.ds.split(Split::Val).is_empty() {
         (Split::Test, ctx.ds.split(Split::Test))
     } else {
@@ -316,6 +333,12 @@ pub fn accuracy(ctx: &Ctx<'_>) -> Result<Section> {
         .filter(|g| g.len() <= 25 && g.len() >= 2)
         .take(ctx.sizes.accuracy_graphs)
         .collect();
+    (split, graphs)
+}
+
+/// The oracle's solution of each graph (2 agents, uniform:3 passes), whose tours the
+/// networks are held to.
+fn solve_oracle(ctx: &Ctx<'_>, graphs: &[&GraphRecord]) -> Result<Vec<cache::Solved>> {
     let passes = "uniform:3".parse()?;
     let bar = ctx.bar("accuracy");
     bar.set_length(graphs.len() as u64);
@@ -332,52 +355,64 @@ pub fn accuracy(ctx: &Ctx<'_>) -> Result<Section> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let envs: Vec<EnvGraph> = graphs.iter().map(|g| EnvGraph::from_record(g)).collect();
-    let mut rows = Vec::new();
-    for (v, n) in &m {
-        let Some(net) = ctx.pool.nets.get(n) else {
-            rows.push(AccuracyRow {
-                variant: v.clone(),
-                method: n.clone(),
-                accuracy: None,
-                decisions: 0,
-            });
-            continue;
-        };
-        let (mut hits, mut total) = (0, 0);
-        for (g, s) in envs.iter().zip(&solved) {
-            let mut p = Forced {
-                inner: MarvinPolicy::new(net.model.clone(), PolicyOptions::default()),
-                teacher: s.teacher().into_iter().map(VecDeque::from).collect(),
-                hits: 0,
-                total: 0,
-            };
-            Env::new(g, s.setup())?
-                .with_objective(ctx.cfg.objective)
-                .run(&mut p, Execution::Sync)?;
-            hits += p.hits;
-            total += p.total;
-        }
-        rows.push(AccuracyRow {
-            variant: v.clone(),
-            method: n.clone(),
-            accuracy: (total > 0).then(|| hits as f64 / total as f64),
-            decisions: total,
+    Ok(solved)
+}
+
+/// Variant `v`'s share of decisions that match the oracle over all graphs, the oracle's tours
+/// forced; no accuracy where method `n` has no weights.
+fn accuracy_row(
+    ctx: &Ctx<'_>,
+    v: &str,
+    n: &str,
+    envs: &[EnvGraph],
+    solved: &[cache::Solved],
+) -> Result<AccuracyRow> {
+    let Some(net) = ctx.pool.nets.get(n) else {
+        return Ok(AccuracyRow {
+            variant: v.to_string(),
+            method: n.to_string(),
+            accuracy: None,
+            decisions: 0,
         });
+    };
+    let (mut hits, mut total) = (0, 0);
+    for (g, s) in envs.iter().zip(solved) {
+        let mut p = Forced {
+            inner: MarvinPolicy::new(net.model.clone(), PolicyOptions::default()),
+            teacher: s.teacher().into_iter().map(VecDeque::from).collect(),
+            hits: 0,
+            total: 0,
+        };
+        Env::new(g, s.setup())?
+            .with_objective(ctx.cfg.objective)
+            .run(&mut p, Execution::Sync)?;
+        hits += p.hits;
+        total += p.total;
     }
+    Ok(AccuracyRow {
+        variant: v.to_string(),
+        method: n.to_string(),
+        accuracy: (total > 0).then(|| hits as f64 / total as f64),
+        decisions: total,
+    })
+}
+
+/// What is measured, then one row per variant with its parts, its weights' origin and the
+/// paper's figure.
+fn accuracy_markdown(ctx: &Ctx<'_>, rows: &[AccuracyRow], n_graphs: usize, split: Split) -> String {
     let mut md = format!(
         "{} · {} {:?} graphs of the dataset (n ≤ 25), 2 agents, uniform:3 passes: the share \
          of decisions where the network's argmax equals the oracle's next target, with the \
          oracle's tours forced (synchronous execution, as in imitation training).\n\n",
-        ctx.caption(&format!("{} graphs", graphs.len())),
-        graphs.len(),
+        ctx.caption(&format!("{n_graphs} graphs")),
+        n_graphs,
         split
     );
     md.push_str(&format!(
         "| variant | attention | dense adj. | LSTM | weights | accuracy | decisions | {} |\n|---|---|---|---|---|---|---|---|\n",
         paper::LABEL
     ));
-    for r in &rows {
+    for r in rows {
         let (a, d, l) = match r.variant.as_str() {
             "gvin" => ("", "", ""),
             "gat" => ("✓", "", ""),
@@ -394,9 +429,5 @@ pub fn accuracy(ctx: &Ctx<'_>) -> Result<Section> {
             paper::table6(&r.variant).map_or("–".into(), |x| format!("{x}%"))
         ));
     }
-    Ok(section(
-        md,
-        Vec::new(),
-        serde_json::to_value(&rows).unwrap_or_default(),
-    ))
+    md
 }
