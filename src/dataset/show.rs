@@ -3,10 +3,10 @@
 use super::GraphRecord;
 use crate::error::{Error, Result};
 use crate::graph::road::HighwayClass;
-use crate::graph::RoadGraph;
+use crate::graph::{RoadGraph, Segment};
 use crate::viz::map::{class_color, Line, MapSpec, Marker};
 use plotters::style::RGBColor;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 /// Grey of the surrounding city network.
 const CONTEXT: RGBColor = RGBColor(215, 215, 215);
@@ -24,7 +24,50 @@ pub fn graph_map(
     margin_m: Option<f64>,
     width: u32,
 ) -> Result<MapSpec> {
-    let by_id: HashMap<u32, &crate::graph::Segment> = city.segments().map(|s| (s.id, s)).collect();
+    let by_id: HashMap<u32, &Segment> = city.segments().map(|s| (s.id, s)).collect();
+    let segs = graph_segments(g, city, &by_id)?;
+    let sub_lines: Vec<Line> = segs
+        .iter()
+        .map(|s| Line {
+            points: project(city, s),
+            color: class_color(s.class),
+            width: 3,
+        })
+        .collect();
+    let (lo, hi) = bounds(&sub_lines);
+    let mut lines = context_lines(g, city, margin_m, lo, hi);
+    lines.extend(sub_lines);
+    // The two directions of a street share a midpoint: push each marker to the right of its
+    // driving direction (as traffic drives on the right) so that both dots and labels show.
+    let offset = 0.012 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0);
+    let markers = node_markers(g, city, &by_id, offset);
+    let bucket = g
+        .bucket
+        .map(|b| format!(", bucket <= {b}"))
+        .unwrap_or_default();
+    Ok(MapSpec {
+        title: format!("{} graph {} ({}{bucket})", g.city, g.id, g.split.as_str()),
+        subtitle: format!(
+            "{} segments, {} transitions, {:.2} km; grown from segment {}",
+            g.len(),
+            g.edges.len(),
+            g.lengths_m.iter().sum::<f64>() / 1000.0,
+            g.seed_segment
+        ),
+        lines,
+        markers,
+        legend: legend(&segs),
+        width,
+    })
+}
+
+/// The graph's segments in the city, in the graph's order. Each must still be the segment the
+/// dataset recorded (same id and key): otherwise the map would draw another street.
+fn graph_segments<'a>(
+    g: &GraphRecord,
+    city: &RoadGraph,
+    by_id: &HashMap<u32, &'a Segment>,
+) -> Result<Vec<&'a Segment>> {
     let mut segs = Vec::with_capacity(g.len());
     for (id, key) in g.segment_ids.iter().zip(&g.segment_keys) {
         match by_id.get(id) {
@@ -38,50 +81,67 @@ pub fn graph_map(
             }
         }
     }
-    let project = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
-        s.geometry
-            .iter()
-            .map(|&p| city.projection.project(p))
-            .collect()
-    };
-    let sub_lines: Vec<Line> = segs
+    Ok(segs)
+}
+
+/// A segment's geometry in the city's map projection.
+fn project(city: &RoadGraph, s: &Segment) -> Vec<[f64; 2]> {
+    s.geometry
         .iter()
-        .map(|s| Line {
-            points: project(s),
-            color: class_color(s.class),
-            width: 3,
-        })
-        .collect();
+        .map(|&p| city.projection.project(p))
+        .collect()
+}
+
+/// The bounding box (lower, upper corner) of the lines' points.
+fn bounds(lines: &[Line]) -> ([f64; 2], [f64; 2]) {
     let mut lo = [f64::INFINITY; 2];
     let mut hi = [f64::NEG_INFINITY; 2];
-    for p in sub_lines.iter().flat_map(|l| l.points.iter()) {
+    for p in lines.iter().flat_map(|l| l.points.iter()) {
         for k in 0..2 {
             lo[k] = lo[k].min(p[k]);
             hi[k] = hi[k].max(p[k]);
         }
     }
+    (lo, hi)
+}
+
+/// The rest of the city in grey: every segment not in the graph, with `margin_m` only those
+/// lying within that many metres of the box `lo`..`hi`.
+fn context_lines(
+    g: &GraphRecord,
+    city: &RoadGraph,
+    margin_m: Option<f64>,
+    lo: [f64; 2],
+    hi: [f64; 2],
+) -> Vec<Line> {
     let inside = |pts: &[[f64; 2]]| match margin_m {
         None => true,
         Some(m) => pts
             .iter()
             .all(|p| (0..2).all(|k| p[k] >= lo[k] - m && p[k] <= hi[k] + m)),
     };
-    let members: std::collections::HashSet<u32> = g.segment_ids.iter().copied().collect();
-    let mut lines: Vec<Line> = city
-        .segments()
+    let members: HashSet<u32> = g.segment_ids.iter().copied().collect();
+    city.segments()
         .filter(|s| !members.contains(&s.id))
         .map(|s| Line {
-            points: project(s),
+            points: project(city, s),
             color: CONTEXT,
             width: 1,
         })
         .filter(|l| inside(&l.points))
-        .collect();
-    lines.extend(sub_lines);
+        .collect()
+}
+
+/// A dot per node (labelled with its index on graphs of at most 30), the seed segment's in its
+/// own colour, plus a "seed" dot where the seed segment is not one of the graph's. A node whose
+/// street has a twin is pushed `offset` to the right of its driving direction.
+fn node_markers(
+    g: &GraphRecord,
+    city: &RoadGraph,
+    by_id: &HashMap<u32, &Segment>,
+    offset: f64,
+) -> Vec<Marker> {
     let label = g.len() <= 30;
-    // The two directions of a street share a midpoint: push each marker to the right of its
-    // driving direction (as traffic drives on the right) so that both dots and labels show.
-    let offset = 0.012 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0);
     let mut markers: Vec<Marker> = g
         .positions
         .iter()
@@ -100,20 +160,19 @@ pub fn graph_map(
                 }
                 _ => mid,
             };
-            (i, at)
-        })
-        .map(|(i, at)| Marker {
-            at,
-            color: if g.segment_ids[i] == g.seed_segment {
-                SEED
-            } else {
-                NODE
-            },
-            radius: 3,
-            label: label.then(|| i.to_string()),
+            Marker {
+                at,
+                color: if g.segment_ids[i] == g.seed_segment {
+                    SEED
+                } else {
+                    NODE
+                },
+                radius: 3,
+                label: label.then(|| i.to_string()),
+            }
         })
         .collect();
-    if !members.contains(&g.seed_segment) {
+    if !g.segment_ids.contains(&g.seed_segment) {
         if let Some(s) = by_id.get(&g.seed_segment) {
             markers.push(Marker {
                 at: s.midpoint,
@@ -123,33 +182,20 @@ pub fn graph_map(
             });
         }
     }
-    let bucket = g
-        .bucket
-        .map(|b| format!(", bucket <= {b}"))
-        .unwrap_or_default();
-    Ok(MapSpec {
-        title: format!("{} graph {} ({}{bucket})", g.city, g.id, g.split.as_str()),
-        subtitle: format!(
-            "{} segments, {} transitions, {:.2} km; grown from segment {}",
-            g.len(),
-            g.edges.len(),
-            g.lengths_m.iter().sum::<f64>() / 1000.0,
-            g.seed_segment
-        ),
-        lines,
-        markers,
-        legend: {
-            let mut legend: Vec<(String, RGBColor)> = Vec::new();
-            for c in HighwayClass::ALL {
-                let k = segs.iter().filter(|s| s.class == c).count();
-                if k > 0 {
-                    legend.push((format!("{} ({k})", c.as_str()), class_color(c)));
-                }
-            }
-            legend.push(("seed segment".into(), SEED));
-            legend.push(("rest of the city".into(), CONTEXT));
-            legend
-        },
-        width,
-    })
+    markers
+}
+
+/// The legend: each road class the graph has, with its segment count, then the seed and the
+/// city.
+fn legend(segs: &[&Segment]) -> Vec<(String, RGBColor)> {
+    let mut legend: Vec<(String, RGBColor)> = Vec::new();
+    for c in HighwayClass::ALL {
+        let k = segs.iter().filter(|s| s.class == c).count();
+        if k > 0 {
+            legend.push((format!("{} ({k})", c.as_str()), class_color(c)));
+        }
+    }
+    legend.push(("seed segment".into(), SEED));
+    legend.push(("rest of the city".into(), CONTEXT));
+    legend
 }

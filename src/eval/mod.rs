@@ -207,19 +207,7 @@ pub fn run_with(
 ) -> Result<Report> {
     let passes: PassDist = setting.passes.parse()?;
     let graphs = select_graphs(ds, setting.split, setting.max_size)?;
-    let smallest = graphs.iter().map(|g| g.len()).min().unwrap_or(0);
-    check_agents(smallest, setting.agents)?;
-    if setting.methods.is_empty() {
-        return Err(Error::Invalid("no methods given".into()));
-    }
-    let episodes = setting.episodes.unwrap_or(graphs.len());
-    if episodes == 0 {
-        return Err(Error::Invalid("--episodes must be at least 1".into()));
-    }
-    // Build every policy once up front so that a bad name fails before any work.
-    for m in &setting.methods {
-        factory(m, 0)?;
-    }
+    let episodes = check_run(setting, &graphs, factory)?;
     let traffic = setting.traffic.model()?;
     let prior = crate::env::Prior {
         passes,
@@ -230,66 +218,129 @@ pub fn run_with(
         .into_par_iter()
         .map(|e| {
             let record = graphs[episode_graph(e, episodes, graphs.len())];
-            let g = EnvGraph::from_record(record);
-            let mut rng = ChaCha8Rng::seed_from_u64(mix(setting.seed, e as u64, 0));
-            let setup = EpisodeSetup::draw(&g, setting.agents, passes, traffic.as_ref(), &mut rng)?;
-            let mut row = Vec::with_capacity(setting.methods.len());
-            for name in &setting.methods {
-                // Seeded by name, not by column: a method's numbers do not depend on which
-                // other methods run beside it.
-                let seed = mix(setting.seed, e as u64, crate::dataset::fnv1a(name.bytes()));
-                let mut policy = factory(name, seed)?;
-                let t = Instant::now();
-                let r = Env::new(&g, setup.clone())?
-                    .with_objective(setting.objective)
-                    .with_prior(prior)
-                    .run(policy.as_mut(), Execution::Async)?;
-                row.push(Outcome {
-                    cost_h: r.objective_cost_h(),
-                    fleet_hours: r.cost_h,
-                    makespan_h: r.makespan_h,
-                    runtime_ms: t.elapsed().as_secs_f64() * 1e3,
-                    decisions: r.decisions,
-                    gini: r.gini,
-                    idle: r.agent_times_s.iter().any(|&t| t <= 0.0),
-                });
-            }
+            let row = run_episode(record, e, setting, factory, prior, traffic.as_ref())?;
             progress.inc(1);
             Ok(row)
         })
         .collect::<Result<_>>()?;
     progress.finish_and_clear();
 
-    let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
-    let ci95 = |xs: &[f64]| {
-        if xs.len() < 2 {
-            return 0.0;
-        }
-        let mu = mean(xs);
-        let var = xs.iter().map(|c| (c - mu).powi(2)).sum::<f64>() / (xs.len() - 1) as f64;
-        1.96 * (var / xs.len() as f64).sqrt()
+    let paired = paired_rows(setting, &results);
+    let methods = method_rows(setting, &results);
+    Ok(Report {
+        setting: setting.clone(),
+        cities: cities(&graphs),
+        graphs: graphs.len(),
+        mean_segments: graphs.iter().map(|g| g.len() as f64).sum::<f64>() / graphs.len() as f64,
+        methods,
+        paired,
+    })
+}
+
+/// Refuses a setting that cannot run on the selected `graphs` before any episode starts
+/// (every policy is built once, so a bad name fails before any work). Returns the number of
+/// episodes.
+fn check_run(
+    setting: &Setting,
+    graphs: &[&GraphRecord],
+    factory: &PolicyFactory<'_>,
+) -> Result<usize> {
+    let smallest = graphs.iter().map(|g| g.len()).min().unwrap_or(0);
+    check_agents(smallest, setting.agents)?;
+    if setting.methods.is_empty() {
+        return Err(Error::Invalid("no methods given".into()));
+    }
+    let episodes = setting.episodes.unwrap_or(graphs.len());
+    if episodes == 0 {
+        return Err(Error::Invalid("--episodes must be at least 1".into()));
+    }
+    for m in &setting.methods {
+        factory(m, 0)?;
+    }
+    Ok(episodes)
+}
+
+/// Episode `e` on `record`: one draw of the hidden state, then every method on it, in the
+/// setting's order.
+fn run_episode(
+    record: &GraphRecord,
+    e: usize,
+    setting: &Setting,
+    factory: &PolicyFactory<'_>,
+    prior: crate::env::Prior,
+    traffic: &dyn crate::traffic::TrafficModel,
+) -> Result<Vec<Outcome>> {
+    let g = EnvGraph::from_record(record);
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(setting.seed, e as u64, 0));
+    let setup = EpisodeSetup::draw(&g, setting.agents, prior.passes, traffic, &mut rng)?;
+    let mut row = Vec::with_capacity(setting.methods.len());
+    for name in &setting.methods {
+        // Seeded by name, not by column: a method's numbers do not depend on which
+        // other methods run beside it.
+        let seed = mix(setting.seed, e as u64, crate::dataset::fnv1a(name.bytes()));
+        let mut policy = factory(name, seed)?;
+        let t = Instant::now();
+        let r = Env::new(&g, setup.clone())?
+            .with_objective(setting.objective)
+            .with_prior(prior)
+            .run(policy.as_mut(), Execution::Async)?;
+        row.push(Outcome {
+            cost_h: r.objective_cost_h(),
+            fleet_hours: r.cost_h,
+            makespan_h: r.makespan_h,
+            runtime_ms: t.elapsed().as_secs_f64() * 1e3,
+            decisions: r.decisions,
+            gini: r.gini,
+            idle: r.agent_times_s.iter().any(|&t| t <= 0.0),
+        });
+    }
+    Ok(row)
+}
+
+/// The mean of `xs`.
+fn mean(xs: &[f64]) -> f64 {
+    xs.iter().sum::<f64>() / xs.len() as f64
+}
+
+/// Half-width of the 95% confidence interval of the mean of `xs` (0 with fewer than two).
+fn ci95(xs: &[f64]) -> f64 {
+    if xs.len() < 2 {
+        return 0.0;
+    }
+    let mu = mean(xs);
+    let var = xs.iter().map(|c| (c - mu).powi(2)).sum::<f64>() / (xs.len() - 1) as f64;
+    1.96 * (var / xs.len() as f64).sqrt()
+}
+
+/// Every other method against [`PAIRED_REFERENCE`] on the same episodes; none when the
+/// reference did not run.
+fn paired_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<Paired> {
+    let Some(r) = setting.methods.iter().position(|m| m == PAIRED_REFERENCE) else {
+        return Vec::new();
     };
-    let paired = match setting.methods.iter().position(|m| m == PAIRED_REFERENCE) {
-        None => Vec::new(),
-        Some(r) => (0..setting.methods.len())
-            .filter(|&m| m != r)
-            .map(|m| {
-                let diff: Vec<f64> = results.iter().map(|e| e[m].cost_h - e[r].cost_h).collect();
-                let share = |f: &dyn Fn(f64) -> bool| {
-                    diff.iter().filter(|&&d| f(d)).count() as f64 / diff.len() as f64
-                };
-                let tie = 1e-3 / 3600.0;
-                Paired {
-                    name: setting.methods[m].clone(),
-                    reference: PAIRED_REFERENCE.into(),
-                    mean_diff_h: mean(&diff),
-                    ci95_h: ci95(&diff),
-                    cheaper: share(&|d| d < -tie),
-                    tied: share(&|d| d.abs() <= tie),
-                }
-            })
-            .collect(),
-    };
+    (0..setting.methods.len())
+        .filter(|&m| m != r)
+        .map(|m| {
+            let diff: Vec<f64> = results.iter().map(|e| e[m].cost_h - e[r].cost_h).collect();
+            let share = |f: &dyn Fn(f64) -> bool| {
+                diff.iter().filter(|&&d| f(d)).count() as f64 / diff.len() as f64
+            };
+            let tie = 1e-3 / 3600.0;
+            Paired {
+                name: setting.methods[m].clone(),
+                reference: PAIRED_REFERENCE.into(),
+                mean_diff_h: mean(&diff),
+                ci95_h: ci95(&diff),
+                cheaper: share(&|d| d < -tie),
+                tied: share(&|d| d.abs() <= tie),
+            }
+        })
+        .collect()
+}
+
+/// One row per method, in the setting's order, each with its gap to the oracle when the
+/// oracle ran.
+fn method_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<MethodRow> {
     let mut rows: Vec<MethodRow> = setting
         .methods
         .iter()
@@ -326,17 +377,15 @@ pub fn run_with(
             r.gap = Some(r.mean_cost_h / oracle - 1.0);
         }
     }
+    rows
+}
+
+/// The cities of `graphs`, sorted, each once.
+fn cities(graphs: &[&GraphRecord]) -> Vec<String> {
     let mut cities: Vec<String> = graphs.iter().map(|g| g.city.clone()).collect();
     cities.sort();
     cities.dedup();
-    Ok(Report {
-        setting: setting.clone(),
-        cities,
-        graphs: graphs.len(),
-        mean_segments: graphs.iter().map(|g| g.len() as f64).sum::<f64>() / graphs.len() as f64,
-        methods: rows,
-        paired,
-    })
+    cities
 }
 
 impl Report {

@@ -273,8 +273,21 @@ impl Default for TrainConfig {
 
 impl TrainConfig {
     /// Refuses settings no run can train with, each error naming the option and the range it
-    /// takes; [`train`] calls it before it reads or writes anything.
+    /// takes; [`train`] calls it before it reads or writes anything. The groups are checked in
+    /// this order, so with several bad settings the first group's error is the one reported.
     pub fn validate(&self) -> Result<()> {
+        self.check_counts()?;
+        self.check_optimiser()?;
+        self.check_network()?;
+        self.check_micro_batch()?;
+        self.check_fleets()?;
+        self.check_expert()?;
+        self.passes.parse::<PassDist>()?;
+        Ok(())
+    }
+
+    /// Counts of epochs, graphs, vehicles and intervals: each must be at least 1.
+    fn check_counts(&self) -> Result<()> {
         let at_least_one = [
             ("--epochs", self.epochs),
             ("--batch", self.batch),
@@ -299,6 +312,11 @@ impl TrainConfig {
                 "--fleet-mix: every size must be at least 1 vehicle".into(),
             ));
         }
+        Ok(())
+    }
+
+    /// The optimiser's rates and weights.
+    fn check_optimiser(&self) -> Result<()> {
         // Adam's step is lr times a ratio of moments: a negative rate climbs the loss, zero
         // trains nothing, and NaN or infinity turns every weight into NaN.
         if !(self.lr.is_finite() && self.lr > 0.0) {
@@ -325,6 +343,11 @@ impl TrainConfig {
                 self.entropy
             )));
         }
+        Ok(())
+    }
+
+    /// The network's shape: a width and an iteration count the model is built for.
+    fn check_network(&self) -> Result<()> {
         if !model::WIDTHS.contains(&self.model.hidden) {
             return Err(Error::Invalid(format!(
                 "--hidden {}: must be one of {}",
@@ -339,23 +362,36 @@ impl TrainConfig {
                 model::MAX_ITERATIONS
             )));
         }
-        if let Some(m) = self.micro_batch {
-            let samples = self.mode == Mode::Rl && self.baseline == Baseline::Samples;
-            if m == 0 || (samples && m % SAMPLE_GROUP != 0) {
-                return Err(Error::Invalid(format!(
-                    "--micro-batch {m}: it must be at least 1{}",
-                    if samples {
-                        format!(
-                            ", and with --baseline samples a multiple of {SAMPLE_GROUP} (an \
-                             instance's rollouts are each other's baseline, so they share a \
-                             micro-batch)"
-                        )
-                    } else {
-                        String::new()
-                    }
-                )));
-            }
+        Ok(())
+    }
+
+    /// The micro-batch: at least 1, and under the samples baseline whole groups of an
+    /// instance's rollouts.
+    fn check_micro_batch(&self) -> Result<()> {
+        let Some(m) = self.micro_batch else {
+            return Ok(());
+        };
+        let samples = self.mode == Mode::Rl && self.baseline == Baseline::Samples;
+        if m == 0 || (samples && m % SAMPLE_GROUP != 0) {
+            return Err(Error::Invalid(format!(
+                "--micro-batch {m}: it must be at least 1{}",
+                if samples {
+                    format!(
+                        ", and with --baseline samples a multiple of {SAMPLE_GROUP} (an \
+                         instance's rollouts are each other's baseline, so they share a \
+                         micro-batch)"
+                    )
+                } else {
+                    String::new()
+                }
+            )));
         }
+        Ok(())
+    }
+
+    /// The fleet mix: one dataset per size where datasets are named, and only where the mode
+    /// can train on fleets of other sizes.
+    fn check_fleets(&self) -> Result<()> {
         if !self.mix_datasets.is_empty() && self.mix_datasets.len() != self.fleet_mix.len() {
             return Err(Error::Invalid(format!(
                 "--mix-datasets names {} datasets for {} --fleet-mix sizes: give one per size",
@@ -370,6 +406,11 @@ impl TrainConfig {
                     .into(),
             ));
         }
+        Ok(())
+    }
+
+    /// The expert: one DAgger can run, and none for the other modes.
+    fn check_expert(&self) -> Result<()> {
         if self.mode == Mode::Dagger {
             expert_teacher(&self.expert, 0)?;
         } else if self.expert != default_expert() {
@@ -378,7 +419,6 @@ impl TrainConfig {
                 self.expert
             )));
         }
-        self.passes.parse::<PassDist>()?;
         Ok(())
     }
 }
@@ -610,152 +650,315 @@ pub fn batch_rollout(
     mode: Mode,
     entropy: bool,
 ) -> Result<BatchOut> {
-    let sample_actions = mode == Mode::Rl;
     let dev = model.device().clone();
     let dt = model.dtype();
     let gb = model.batch(inputs)?;
     let s1 = model.prepare(&gb)?;
     let (b, n) = (gb.b, gb.n);
     let agents = slots.first().map_or(1, |s| s.setup.starts.len());
+    let d = Dims {
+        b,
+        n,
+        f: model.config.features(),
+        // Logit columns: the padded nodes, then the retire action (column n) if the network has
+        // one.
+        w: model.choices(n),
+        agents,
+        retire: model.has_retire(),
+    };
     let mut msgs = Tensor::zeros((b, agents, n, CHANNELS), dt, &dev).map_err(model_err)?;
-    let mut acc = Tensor::zeros(b, dt, &dev).map_err(model_err)?;
-    let mut ent = entropy
-        .then(|| Tensor::zeros(b, dt, &dev))
-        .transpose()
-        .map_err(model_err)?;
+    let mut sums = Sums {
+        acc: Tensor::zeros(b, dt, &dev).map_err(model_err)?,
+        ent: entropy
+            .then(|| Tensor::zeros(b, dt, &dev))
+            .transpose()
+            .map_err(model_err)?,
+    };
     let mut decisions = 0usize;
-    let retire = model.has_retire();
-    // Logit columns: the padded nodes, then the retire action (column n) if the network has one.
-    let w = model.choices(n);
-    let f = model.config.features();
-    let results = rollout(slots, retire, f, |asks: &[Ask]| {
-        decisions += match mode {
-            Mode::Dagger => asks.iter().filter(|a| a.target.is_some()).count(),
-            Mode::Il | Mode::Rl => asks.len(),
-        };
-        let mut x = vec![0.0f32; b * n * f];
-        let mut valid = vec![false; b * w];
-        let mut hot = vec![0.0f32; b * agents];
-        let mut live = vec![0.0f32; b];
-        for a in asks {
-            let m = inputs[a.idx].n;
-            x[a.idx * n * f..a.idx * n * f + m * f].copy_from_slice(&a.obs);
-            valid[a.idx * w..a.idx * w + m].copy_from_slice(&a.valid[..m]);
-            if retire {
-                valid[a.idx * w + n] = a.valid[m];
-            }
-            hot[a.idx * agents + a.agent] = 1.0;
-            // An unlabelled DAgger decision drives but teaches nothing.
-            live[a.idx] = if mode == Mode::Dagger && a.target.is_none() {
-                0.0
-            } else {
-                1.0
-            };
-        }
-        let t = |v: Vec<f32>, shape: &[usize]| {
-            Tensor::from_vec(v, shape, &dev)
-                .and_then(|t| t.to_dtype(dt))
-                .map_err(model_err)
-        };
-        let xt = t(x, &[b, n, f])?;
-        let own = t(hot.clone(), &[b, agents])?;
+    let results = rollout(slots, d.retire, d.f, |asks: &[Ask]| {
+        decisions += counted_decisions(asks, mode);
+        let p = pack_asks(asks, inputs, d, mode);
+        let xt = f32_tensor(p.x, &[b, n, d.f], dt, &dev)?;
+        let own = f32_tensor(p.hot.clone(), &[b, agents], dt, &dev)?;
         let u = model.receive(&msgs, &own).map_err(model_err)?;
-        let bias = choice_bias(&valid, b, w, dt, &dev)?;
+        let bias = choice_bias(&p.valid, b, d.w, dt, &dev)?;
         let out = model.forward(&gb, s1.as_ref(), &xt, &u, &bias, None)?;
-        let action = |col: usize| if col == n { RETIRE } else { col };
-        let column = |t: usize| if t == RETIRE { n } else { t };
         let logp = log_softmax_last(&out.logits).map_err(model_err)?;
-        let mut chosen = vec![0u32; b];
-        let mut actions = Vec::with_capacity(asks.len());
-        if sample_actions {
-            let probs: Vec<Vec<f32>> = softmax_last(&out.logits)
-                .and_then(|p| p.to_dtype(DType::F32))
-                .and_then(|p| p.to_vec2())
-                .map_err(model_err)?;
-            for a in asks {
-                let row = &probs[a.idx];
-                let total: f64 = (0..w)
-                    .filter(|&v| valid[a.idx * w + v])
-                    .map(|v| f64::from(row[v]))
-                    .sum();
-                let mut r = rng.random::<f64>() * total;
-                let mut pick = None;
-                for v in (0..w).filter(|&v| valid[a.idx * w + v]) {
-                    pick = Some(v);
-                    r -= f64::from(row[v]);
-                    if r < 0.0 {
-                        break;
-                    }
-                }
-                let v = pick.ok_or_else(|| Error::Model {
-                    message: "no selectable segment".into(),
-                })?;
-                chosen[a.idx] = v as u32;
-                actions.push(action(v));
-            }
-        } else if mode == Mode::Dagger {
-            let scores: Vec<Vec<f32>> = out
-                .logits
-                .to_dtype(DType::F32)
-                .and_then(|l| l.to_vec2())
-                .map_err(model_err)?;
-            for a in asks {
-                let best = model::argmax_valid(&scores[a.idx], |v| valid[a.idx * w + v])
-                    .ok_or_else(|| Error::Model {
-                        message: "no selectable segment".into(),
-                    })?;
-                chosen[a.idx] = a.target.map_or(0, column) as u32;
-                actions.push(action(best));
-            }
+        let (chosen, actions) = choose_actions(&out.logits, asks, &p.valid, d, mode, rng)?;
+        sums.add_round(&logp, chosen, p.live, mode == Mode::Rl, dt, &dev)?;
+        msgs = broadcast_messages(model, &msgs, &out.enc, p.hot, d, &dev)?;
+        Ok(actions)
+    })?;
+    Ok(BatchOut {
+        acc: sums.acc,
+        entropy: sums.ent,
+        results,
+        decisions,
+    })
+}
+
+/// The shapes of one [`batch_rollout`], the same in every decision round.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    /// Slots.
+    b: usize,
+    /// Padded nodes.
+    n: usize,
+    /// Observation columns the network reads.
+    f: usize,
+    /// Logit columns: the padded nodes, then the retire action if the network has one.
+    w: usize,
+    /// Agents per slot.
+    agents: usize,
+    /// The network has a retire action (column `n`).
+    retire: bool,
+}
+
+/// The decisions of a round that count: DAgger learns only from the labelled ones.
+fn counted_decisions(asks: &[Ask], mode: Mode) -> usize {
+    match mode {
+        Mode::Dagger => asks.iter().filter(|a| a.target.is_some()).count(),
+        Mode::Il | Mode::Rl => asks.len(),
+    }
+}
+
+/// One round's requests laid out as the network's batch: slot `a.idx` fills row `a.idx`, and
+/// slots without a request this round stay padding.
+struct Packed {
+    /// Observations, (b, n, f).
+    x: Vec<f32>,
+    /// Selectable columns, (b, w).
+    valid: Vec<bool>,
+    /// One-hot of the deciding agent, (b, agents).
+    hot: Vec<f32>,
+    /// 1 where the slot's decision teaches, (b,).
+    live: Vec<f32>,
+}
+
+/// Packs a round's requests into the batch's padded rows (see [`Packed`]).
+fn pack_asks(asks: &[Ask], inputs: &[&GraphInput], d: Dims, mode: Mode) -> Packed {
+    let Dims { b, n, f, w, .. } = d;
+    let mut p = Packed {
+        x: vec![0.0f32; b * n * f],
+        valid: vec![false; b * w],
+        hot: vec![0.0f32; b * d.agents],
+        live: vec![0.0f32; b],
+    };
+    for a in asks {
+        let m = inputs[a.idx].n;
+        p.x[a.idx * n * f..a.idx * n * f + m * f].copy_from_slice(&a.obs);
+        p.valid[a.idx * w..a.idx * w + m].copy_from_slice(&a.valid[..m]);
+        if d.retire {
+            p.valid[a.idx * w + n] = a.valid[m];
+        }
+        p.hot[a.idx * d.agents + a.agent] = 1.0;
+        // An unlabelled DAgger decision drives but teaches nothing.
+        p.live[a.idx] = if mode == Mode::Dagger && a.target.is_none() {
+            0.0
         } else {
-            for a in asks {
-                let v = a.target.ok_or_else(|| Error::Model {
-                    message: "teacher forcing without a teacher target".into(),
-                })?;
-                chosen[a.idx] = column(v) as u32;
-                actions.push(v);
+            1.0
+        };
+    }
+    p
+}
+
+/// An f32 buffer as a tensor of the network's dtype.
+fn f32_tensor(v: Vec<f32>, shape: &[usize], dt: DType, dev: &Device) -> Result<Tensor> {
+    Tensor::from_vec(v, shape, dev)
+        .and_then(|t| t.to_dtype(dt))
+        .map_err(model_err)
+}
+
+/// Each request's answer and the logit column whose log-probability it learns from: RL
+/// samples, DAgger drives greedily and learns the expert's label, IL follows the teacher.
+/// Returns the column per slot (b,) and the action per request.
+fn choose_actions(
+    logits: &Tensor,
+    asks: &[Ask],
+    valid: &[bool],
+    d: Dims,
+    mode: Mode,
+    rng: &mut ChaCha8Rng,
+) -> Result<(Vec<u32>, Vec<usize>)> {
+    let mut chosen = vec![0u32; d.b];
+    let mut actions = Vec::with_capacity(asks.len());
+    match mode {
+        Mode::Rl => sample_choices(logits, asks, valid, d, rng, &mut chosen, &mut actions)?,
+        Mode::Dagger => greedy_choices(logits, asks, valid, d, &mut chosen, &mut actions)?,
+        Mode::Il => teacher_choices(asks, d, &mut chosen, &mut actions)?,
+    }
+    Ok((chosen, actions))
+}
+
+/// The action of logit column `col`.
+fn column_action(col: usize, d: Dims) -> usize {
+    if col == d.n {
+        RETIRE
+    } else {
+        col
+    }
+}
+
+/// The logit column of action `t`.
+fn action_column(t: usize, d: Dims) -> usize {
+    if t == RETIRE {
+        d.n
+    } else {
+        t
+    }
+}
+
+/// RL: samples each request's column from the policy over its selectable columns (one uniform
+/// draw per request, in slot order, so the run stays reproducible).
+fn sample_choices(
+    logits: &Tensor,
+    asks: &[Ask],
+    valid: &[bool],
+    d: Dims,
+    rng: &mut ChaCha8Rng,
+    chosen: &mut [u32],
+    actions: &mut Vec<usize>,
+) -> Result<()> {
+    let w = d.w;
+    let probs: Vec<Vec<f32>> = softmax_last(logits)
+        .and_then(|p| p.to_dtype(DType::F32))
+        .and_then(|p| p.to_vec2())
+        .map_err(model_err)?;
+    for a in asks {
+        let row = &probs[a.idx];
+        let total: f64 = (0..w)
+            .filter(|&v| valid[a.idx * w + v])
+            .map(|v| f64::from(row[v]))
+            .sum();
+        let mut r = rng.random::<f64>() * total;
+        let mut pick = None;
+        for v in (0..w).filter(|&v| valid[a.idx * w + v]) {
+            pick = Some(v);
+            r -= f64::from(row[v]);
+            if r < 0.0 {
+                break;
             }
         }
-        let idx = Tensor::from_vec(chosen, (b, 1), &dev).map_err(model_err)?;
+        let v = pick.ok_or_else(|| Error::Model {
+            message: "no selectable segment".into(),
+        })?;
+        chosen[a.idx] = v as u32;
+        actions.push(column_action(v, d));
+    }
+    Ok(())
+}
+
+/// DAgger: the network drives its best selectable column and learns the expert's label
+/// (column 0, masked out by `live`, where there is none).
+fn greedy_choices(
+    logits: &Tensor,
+    asks: &[Ask],
+    valid: &[bool],
+    d: Dims,
+    chosen: &mut [u32],
+    actions: &mut Vec<usize>,
+) -> Result<()> {
+    let w = d.w;
+    let scores: Vec<Vec<f32>> = logits
+        .to_dtype(DType::F32)
+        .and_then(|l| l.to_vec2())
+        .map_err(model_err)?;
+    for a in asks {
+        let best =
+            model::argmax_valid(&scores[a.idx], |v| valid[a.idx * w + v]).ok_or_else(|| {
+                Error::Model {
+                    message: "no selectable segment".into(),
+                }
+            })?;
+        chosen[a.idx] = a.target.map_or(0, |t| action_column(t, d)) as u32;
+        actions.push(column_action(best, d));
+    }
+    Ok(())
+}
+
+/// IL (teacher forcing): every request follows, and learns, the teacher's target.
+fn teacher_choices(
+    asks: &[Ask],
+    d: Dims,
+    chosen: &mut [u32],
+    actions: &mut Vec<usize>,
+) -> Result<()> {
+    for a in asks {
+        let v = a.target.ok_or_else(|| Error::Model {
+            message: "teacher forcing without a teacher target".into(),
+        })?;
+        chosen[a.idx] = action_column(v, d) as u32;
+        actions.push(v);
+    }
+    Ok(())
+}
+
+/// The per-slot sums a batch builds up over its rounds.
+struct Sums {
+    /// IL and DAgger: cross-entropy; RL: log-probability (b,).
+    acc: Tensor,
+    /// The policy's entropy, when asked for (b,).
+    ent: Option<Tensor>,
+}
+
+impl Sums {
+    /// Adds a round: the log-probability of each slot's `chosen` column (RL, `sample`) or its
+    /// negative (the cross-entropy), and the entropy of its policy, both only where `live`.
+    fn add_round(
+        &mut self,
+        logp: &Tensor,
+        chosen: Vec<u32>,
+        live: Vec<f32>,
+        sample: bool,
+        dt: DType,
+        dev: &Device,
+    ) -> Result<()> {
+        let b = chosen.len();
+        let idx = Tensor::from_vec(chosen, (b, 1), dev).map_err(model_err)?;
         let picked = logp
             .gather(&idx, 1)
             .and_then(|p| p.squeeze(1))
             .map_err(model_err)?;
-        let livet = t(live, &[b])?;
-        if let Some(e) = ent.as_mut() {
+        let livet = f32_tensor(live, &[b], dt, dev)?;
+        if let Some(e) = self.ent.as_mut() {
             // −Σ p log p over each row; forbidden choices have p = 0 exactly and a finite
             // log p, so they add nothing. Slots without a decision this round have rows of
             // padding, which `livet` leaves out.
             let h = (|| -> candle_core::Result<Tensor> {
                 let p = logp.exp()?;
-                (p * &logp)?.sum(1)?.neg()?.mul(&livet)
+                (p * logp)?.sum(1)?.neg()?.mul(&livet)
             })()
             .map_err(model_err)?;
             *e = (&*e + h).map_err(model_err)?;
         }
         let term = (picked * &livet).map_err(model_err)?;
-        acc = if sample_actions {
-            (&acc + term).map_err(model_err)?
+        self.acc = if sample {
+            (&self.acc + term).map_err(model_err)?
         } else {
-            (&acc - term).map_err(model_err)?
+            (&self.acc - term).map_err(model_err)?
         };
-        // The acting agents broadcast their new messages.
-        let c = model.message(&out.enc).map_err(model_err)?;
-        let hot4 = t(hot, &[b, agents, 1, 1])?;
-        msgs = (|| -> candle_core::Result<Tensor> {
-            let keep = (hot4.ones_like()? - &hot4)?;
-            msgs.broadcast_mul(&keep)?
-                .add(&c.unsqueeze(1)?.broadcast_mul(&hot4)?)
-        })()
-        .map_err(model_err)?;
-        Ok(actions)
-    })?;
-    Ok(BatchOut {
-        acc,
-        entropy: ent,
-        results,
-        decisions,
-    })
+        Ok(())
+    }
+}
+
+/// The acting agents (`hot`) broadcast their new messages from the round's encoding `enc`;
+/// every other agent's last message stays.
+fn broadcast_messages(
+    model: &Marvin,
+    msgs: &Tensor,
+    enc: &Tensor,
+    hot: Vec<f32>,
+    d: Dims,
+    dev: &Device,
+) -> Result<Tensor> {
+    let c = model.message(enc).map_err(model_err)?;
+    let hot4 = f32_tensor(hot, &[d.b, d.agents, 1, 1], model.dtype(), dev)?;
+    (|| -> candle_core::Result<Tensor> {
+        let keep = (hot4.ones_like()? - &hot4)?;
+        msgs.broadcast_mul(&keep)?
+            .add(&c.unsqueeze(1)?.broadcast_mul(&hot4)?)
+    })()
+    .map_err(model_err)
 }
 
 /// One optimisation step on one batch: its micro-batches ([`TrainConfig::micro_batch`]) are

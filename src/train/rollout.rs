@@ -180,7 +180,7 @@ pub fn rollout(
     slots: &[Slot<'_>],
     retire: bool,
     features: usize,
-    mut decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
+    decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
 ) -> Result<Vec<EpisodeResult>> {
     std::thread::scope(|s| {
         let (tx, rx) = channel::<Event>();
@@ -189,96 +189,149 @@ pub fn rollout(
             let (rtx, rrx) = channel::<usize>();
             replies.push(rtx);
             let tx = tx.clone();
-            let mut remote = Remote {
-                idx,
-                tx: tx.clone(),
-                rx: rrx,
-                guide: match &slot.teacher {
-                    Teacher::None => Guide::None,
-                    Teacher::Tours(t) => {
-                        Guide::Tours(t.iter().map(|q| q.iter().copied().collect()).collect())
-                    }
-                    Teacher::Replan { .. } => Guide::Replan,
-                    Teacher::Rollout { opts, seed } => {
-                        Guide::Rollout(Box::new(Rollout::new("expert", opts.clone(), *seed)))
-                    }
-                },
-                retire,
-                features,
-                // Seeded as the teacher's solver where there is one: under the re-planner the
-                // plan is the expert's, the one the re-planning solver with that seed keeps.
-                plan: (features == PLAN_FEATURES || matches!(slot.teacher, Teacher::Replan { .. }))
-                    .then(|| {
-                        PlanHint::new(match &slot.teacher {
-                            Teacher::Replan { seed } | Teacher::Rollout { seed, .. } => *seed,
-                            Teacher::None | Teacher::Tours(_) => idx as u64,
-                        })
-                    }),
-            };
+            let mut remote = Remote::new(idx, slot, tx.clone(), rrx, retire, features);
             let g = slot.graph;
             let setup = slot.setup.clone();
             let objective = slot.objective;
             s.spawn(move || {
-                // A panic in the episode (a bad index in its draws or tours) is reported as its
-                // result: otherwise the trainer would wait for ever for its next request.
-                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    Env::new(g, setup).and_then(|env| {
-                        env.with_objective(objective)
-                            .run(&mut remote, Execution::Sync)
-                    })
-                }))
-                .unwrap_or_else(|p| {
-                    Err(Error::Model {
-                        message: format!(
-                            "episode {idx} of the batch failed: {}",
-                            crate::error::panic_text(p.as_ref())
-                        ),
-                    })
-                });
+                let r = run_episode(g, setup, objective, &mut remote, idx);
                 // The trainer may have stopped on an error; nothing is left to tell then.
                 let _ = tx.send(Event::Done(idx, r));
             });
         }
         drop(tx);
-        let mut results: Vec<Option<EpisodeResult>> = vec![None; slots.len()];
-        let mut live = slots.len();
-        while live > 0 {
-            let mut asks = Vec::with_capacity(live);
-            let expected = live;
-            for _ in 0..expected {
-                match rx.recv() {
-                    Ok(Event::Ask(a)) => asks.push(a),
-                    Ok(Event::Done(i, r)) => {
-                        results[i] = Some(r?);
-                        live -= 1;
-                    }
-                    Err(_) => {
-                        return Err(Error::Model {
-                            message: "an episode thread ended without reporting".into(),
-                        })
-                    }
-                }
+        serve(&rx, &replies, decide)
+    })
+}
+
+impl Remote {
+    /// The policy of slot `idx`, asking the trainer through `tx` and hearing back on `rx`.
+    fn new(
+        idx: usize,
+        slot: &Slot<'_>,
+        tx: Sender<Event>,
+        rx: Receiver<usize>,
+        retire: bool,
+        features: usize,
+    ) -> Self {
+        Remote {
+            idx,
+            tx,
+            rx,
+            guide: Guide::of(&slot.teacher),
+            retire,
+            features,
+            // Seeded as the teacher's solver where there is one: under the re-planner the
+            // plan is the expert's, the one the re-planning solver with that seed keeps.
+            plan: (features == PLAN_FEATURES || matches!(slot.teacher, Teacher::Replan { .. }))
+                .then(|| {
+                    PlanHint::new(match &slot.teacher {
+                        Teacher::Replan { seed } | Teacher::Rollout { seed, .. } => *seed,
+                        Teacher::None | Teacher::Tours(_) => idx as u64,
+                    })
+                }),
+        }
+    }
+}
+
+impl Guide {
+    /// A teacher at the start of its episode.
+    fn of(teacher: &Teacher) -> Self {
+        match teacher {
+            Teacher::None => Guide::None,
+            Teacher::Tours(t) => {
+                Guide::Tours(t.iter().map(|q| q.iter().copied().collect()).collect())
             }
-            if asks.is_empty() {
-                continue;
-            }
-            asks.sort_by_key(|a| a.idx);
-            let actions = decide(&asks)?;
-            for (a, &t) in asks.iter().zip(&actions) {
-                replies[a.idx].send(t).map_err(|_| Error::Model {
-                    message: format!("episode {} stopped waiting", a.idx),
-                })?;
+            Teacher::Replan { .. } => Guide::Replan,
+            Teacher::Rollout { opts, seed } => {
+                Guide::Rollout(Box::new(Rollout::new("expert", opts.clone(), *seed)))
             }
         }
-        results
-            .into_iter()
-            .map(|r| {
-                r.ok_or_else(|| Error::Model {
-                    message: "an episode has no result".into(),
-                })
-            })
-            .collect()
+    }
+}
+
+/// Runs episode `idx` with `remote` driving. A panic in the episode (a bad index in its draws
+/// or tours) is reported as its result: otherwise the trainer would wait for ever for its next
+/// request.
+fn run_episode(
+    g: &EnvGraph,
+    setup: EpisodeSetup,
+    objective: Objective,
+    remote: &mut Remote,
+    idx: usize,
+) -> Result<EpisodeResult> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        Env::new(g, setup)
+            .and_then(|env| env.with_objective(objective).run(remote, Execution::Sync))
+    }))
+    .unwrap_or_else(|p| {
+        Err(Error::Model {
+            message: format!(
+                "episode {idx} of the batch failed: {}",
+                crate::error::panic_text(p.as_ref())
+            ),
+        })
     })
+}
+
+/// The trainer's side of a rollout: round after round, gathers the live episodes' requests,
+/// has `decide` answer them and sends each answer back on its slot's `replies` channel, until
+/// every episode has ended; then their results, in slot order.
+fn serve(
+    rx: &Receiver<Event>,
+    replies: &[Sender<usize>],
+    mut decide: impl FnMut(&[Ask]) -> Result<Vec<usize>>,
+) -> Result<Vec<EpisodeResult>> {
+    let mut results: Vec<Option<EpisodeResult>> = vec![None; replies.len()];
+    let mut live = replies.len();
+    while live > 0 {
+        let asks = next_round(rx, &mut results, &mut live)?;
+        if asks.is_empty() {
+            continue;
+        }
+        let actions = decide(&asks)?;
+        for (a, &t) in asks.iter().zip(&actions) {
+            replies[a.idx].send(t).map_err(|_| Error::Model {
+                message: format!("episode {} stopped waiting", a.idx),
+            })?;
+        }
+    }
+    results
+        .into_iter()
+        .map(|r| {
+            r.ok_or_else(|| Error::Model {
+                message: "an episode has no result".into(),
+            })
+        })
+        .collect()
+}
+
+/// One round: a message from each of the `live` episodes, either its next request or its end
+/// (its result goes into `results`, and `live` counts it off). Returns the requests sorted by
+/// slot.
+fn next_round(
+    rx: &Receiver<Event>,
+    results: &mut [Option<EpisodeResult>],
+    live: &mut usize,
+) -> Result<Vec<Ask>> {
+    let expected = *live;
+    let mut asks = Vec::with_capacity(expected);
+    for _ in 0..expected {
+        match rx.recv() {
+            Ok(Event::Ask(a)) => asks.push(a),
+            Ok(Event::Done(i, r)) => {
+                results[i] = Some(r?);
+                *live -= 1;
+            }
+            Err(_) => {
+                return Err(Error::Model {
+                    message: "an episode thread ended without reporting".into(),
+                })
+            }
+        }
+    }
+    asks.sort_by_key(|a| a.idx);
+    Ok(asks)
 }
 
 #[cfg(test)]
