@@ -55,11 +55,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-/// What kind of non-regular file this is, for error messages.
+/// What kind of file this is, with an article, for error messages.
 fn kind_of(m: &std::fs::Metadata) -> &'static str {
     use std::os::unix::fs::FileTypeExt;
     let t = m.file_type();
-    if t.is_dir() {
+    if t.is_file() {
+        "a file"
+    } else if t.is_dir() {
         "a folder"
     } else if t.is_fifo() {
         "a FIFO"
@@ -384,7 +386,7 @@ pub fn check_output(out: &Path, kind: &FolderKind, inputs: &[&Path]) -> Result<E
     if !meta.is_dir() {
         return Err(refuse(
             out,
-            &format!("is {}, not a folder", describe(&meta)),
+            &format!("is {}, not a folder", kind_of(&meta)),
             "choose a new folder as the output",
         ));
     }
@@ -528,13 +530,4 @@ fn refuse(out: &Path, why: &str, way_out: &str) -> Error {
         "refusing to write into {}: it {why}{sep}{way_out}",
         out.display()
     ))
-}
-
-/// What kind of entry this is, with an article, for messages.
-fn describe(m: &std::fs::Metadata) -> &'static str {
-    if m.is_file() {
-        "a file"
-    } else {
-        kind_of(m)
-    }
 }

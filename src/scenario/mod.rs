@@ -67,6 +67,10 @@ pub struct Scenario {
     /// The file itself; not part of the file.
     #[serde(skip)]
     pub file: PathBuf,
+    /// The file's text as parsed, so that errors found later (once the region is known) name
+    /// their key's line in what was read; not part of the file.
+    #[serde(skip)]
+    text: String,
     /// Folder of the default weights given on the command line (`marvin run --models`); not
     /// part of the file. Without it [`crate::project::models`] finds one.
     #[serde(skip)]
@@ -613,6 +617,7 @@ impl Scenario {
     pub fn parse(text: &str, path: &Path) -> Result<Scenario> {
         let mut s: Scenario = parse_toml(text, path)?;
         s.file = path.to_path_buf();
+        s.text = text.to_string();
         s.base = path
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
@@ -978,11 +983,10 @@ impl Scenario {
         }
     }
 
-    /// An error at `key`'s line of the scenario file (line 0 where the file cannot be read
-    /// again or does not hold the key).
+    /// An error at `key`'s line of the scenario file (line 0 where the file does not hold the
+    /// key).
     fn key_err(&self, key: &str, message: String) -> Error {
-        let text = crate::fsutil::read_input_text(&self.file).unwrap_or_default();
-        key_error(&text, &self.file, key, message)
+        key_error(&self.text, &self.file, key, message)
     }
 }
 

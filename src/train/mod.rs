@@ -224,16 +224,19 @@ pub const RUN_FILES: [&str; 7] = [
 pub const FOLDER: crate::fsutil::FolderKind = crate::fsutil::FolderKind {
     what: "a training run",
     markers: &["train.json", "checkpoint.safetensors"],
-    entries: &[
-        "checkpoint.safetensors",
-        "best.safetensors",
-        "last.safetensors",
-        "metrics.csv",
-        "loss.png",
-        "validation.png",
-        "train.json",
-        VALIDATED_DIR,
-    ],
+    entries: &FOLDER_ENTRIES,
+};
+
+/// [`RUN_FILES`] and [`VALIDATED_DIR`]: what a run folder may hold, derived so the two lists
+/// cannot drift apart.
+const FOLDER_ENTRIES: [&str; RUN_FILES.len() + 1] = {
+    let mut out = [VALIDATED_DIR; RUN_FILES.len() + 1];
+    let mut i = 0;
+    while i < RUN_FILES.len() {
+        out[i] = RUN_FILES[i];
+        i += 1;
+    }
+    out
 };
 
 impl Default for TrainConfig {
