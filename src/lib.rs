@@ -1,33 +1,21 @@
 //! marvin: routing a fleet of mapping vehicles across real cities.
 //!
-//! The data flows OSM extract ([`osm`]) -> directed segment graph ([`graph`]) -> datasets of
-//! small city graphs ([`dataset`]) -> fleet episodes ([`env`](mod@env), with [`traffic`], the
-//! baseline [`policy`]s and the tour [`solver`]) -> the learned network ([`model`], [`train`])
-//! -> evaluation, scenario runs and the paper's report ([`eval`], [`scenario`], [`sumo`],
-//! [`report`]); [`viz`] draws and exports along the way. See ARCHITECTURE.md for the whole map.
+//! This crate is the top of the workspace: the command line's library parts (the paper's
+//! [`report`], [`sweep`]s, and [`viz`], the plotters painter of every picture) over the layers,
+//! which it re-exports under their module names so that one path names each thing:
+//! `marvin-base` (error, fsutil, names, seed, project, process, progress), `marvin-graph`
+//! ([`osm`], [`graph`], [`dataset`], [`picture`]), `marvin-core` ([`env`](mod@env),
+//! [`traffic`], [`objective`], [`solver`], [`policy`], [`eval`]), `marvin-model` ([`model`],
+//! [`train`]) and `marvin-sim` ([`scenario`], [`sumo`]). See ARCHITECTURE.md for the map.
 
-pub mod dataset;
-pub mod env;
-pub mod error;
-pub mod eval;
-pub mod fsutil;
-pub mod graph;
-pub mod model;
-pub mod names;
-pub mod objective;
-pub mod osm;
-pub mod policy;
-pub mod process;
-pub mod progress;
-pub mod project;
 pub mod report;
-pub mod scenario;
-pub mod seed;
-pub mod solver;
-pub mod sumo;
 pub mod sweep;
-pub mod traffic;
-pub mod train;
 pub mod viz;
+
+pub use marvin_base::{error, fsutil, names, process, progress, project, seed};
+pub use marvin_core::{env, eval, objective, policy, solver, traffic};
+pub use marvin_graph::{dataset, graph, osm, picture};
+pub use marvin_model::{model, train};
+pub use marvin_sim::{scenario, sumo};
 
 pub use error::{Error, Result};

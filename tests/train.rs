@@ -86,7 +86,13 @@ fn params(m: &Marvin) -> Vec<f32> {
 fn imitation_lowers_the_loss() {
     let run = tempfile::tempdir().unwrap();
     let cfg = config(Mode::Il, run.path().to_path_buf(), 24);
-    let s = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let s = train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     assert!(last < first * 0.9, "loss per decision {first} -> {last}");
@@ -121,7 +127,13 @@ fn reinforcement_moves(baseline: train::Baseline) {
         &candle_core::Device::Cpu,
     )
     .unwrap();
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let (after, _) = model::load(&run.path().join("last.safetensors")).unwrap();
     let (a, b) = (params(&init), params(&after));
     let moved = a.iter().zip(&b).filter(|(x, y)| x != y).count();
@@ -140,6 +152,7 @@ fn resume_is_identical_to_an_uninterrupted_run() {
             &config(mode, straight.path().to_path_buf(), 4),
             train::Launch::Start,
             &ProgressBar::hidden(),
+            &marvin::viz::Plotters,
         )
         .unwrap();
         let split = tempfile::tempdir().unwrap();
@@ -147,12 +160,14 @@ fn resume_is_identical_to_an_uninterrupted_run() {
             &config(mode, split.path().to_path_buf(), 2),
             train::Launch::Start,
             &ProgressBar::hidden(),
+            &marvin::viz::Plotters,
         )
         .unwrap();
         let s = train::train(
             &config(mode, split.path().to_path_buf(), 4),
             train::Launch::Resume,
             &ProgressBar::hidden(),
+            &marvin::viz::Plotters,
         )
         .unwrap();
         assert_eq!(s.epochs, 4);
@@ -221,7 +236,13 @@ fn retire_head_fine_tunes_from_weights_without_it() {
             cfg.model.retire = true;
             cfg.objective = objective;
             cfg.agents = agents;
-            train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+            train::train(
+                &cfg,
+                train::Launch::Start,
+                &ProgressBar::hidden(),
+                &marvin::viz::Plotters,
+            )
+            .expect("trains");
             let (after, _) = model::load(&cfg.out.join("last.safetensors")).unwrap();
             let (a, b) = (head(&start), head(&after));
             let moved = a.iter().zip(&b).any(|(x, y)| x != y);
@@ -275,8 +296,13 @@ fn paper_input_weights_fine_tune_into_a_home_network() {
     let mut back = config(Mode::Il, dir.path().join("paper-again"), 1);
     back.init = Some(dir.path().join("home.safetensors"));
     back.model.inputs = model::Inputs::Paper;
-    let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("a home network cannot lose its column");
+    let e = train::train(
+        &back,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("a home network cannot lose its column");
     assert!(
         e.to_string().contains("the home inputs (11 columns)"),
         "{e}"
@@ -447,18 +473,28 @@ fn an_expert_is_named_only_for_dagger_and_must_be_one() {
     let run = tempfile::tempdir().unwrap();
     let mut cfg = config(Mode::Dagger, run.path().join("a"), 1);
     cfg.expert = "oracle".into();
-    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("the oracle knows the hidden state")
-        .to_string();
+    let e = train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("the oracle knows the hidden state")
+    .to_string();
     assert!(
         e.contains("--expert oracle") && e.contains("rollout"),
         "{e}"
     );
     let mut rl = config(Mode::Rl, run.path().join("b"), 1);
     rl.expert = "rollout".into();
-    let e = train::train(&rl, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("RL has no expert")
-        .to_string();
+    let e = train::train(
+        &rl,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("RL has no expert")
+    .to_string();
     assert!(e.contains("only --mode dagger"), "{e}");
     assert!(!run.path().join("a").exists() && !run.path().join("b").exists());
 }
@@ -472,7 +508,13 @@ fn dagger_lowers_the_loss_on_the_experts_labels() {
     // protocol the loss on the balanced expert's labels does not fall in these 24 epochs, 1.62
     // -> 1.64 nats: each re-plan splits the remaining work between the vehicles afresh.)
     cfg.objective = marvin::objective::Objective::FleetHours;
-    let s = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let s = train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let first: f64 = s.metrics[..4].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     let last: f64 = s.metrics[20..].iter().map(|m| m.per_decision).sum::<f64>() / 4.0;
     assert!(last < first * 0.9, "loss per decision {first} -> {last}");
@@ -486,11 +528,17 @@ fn dagger_lowers_the_loss_on_the_experts_labels() {
 fn run_folders_are_never_replaced_unasked() {
     let run = tempfile::tempdir().unwrap();
     let cfg = config(Mode::Il, run.path().to_path_buf(), 4);
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let metrics = || std::fs::read_to_string(run.path().join("metrics.csv")).unwrap();
     let before = metrics();
     let err = |launch, cfg: &TrainConfig| {
-        train::train(cfg, launch, &ProgressBar::hidden())
+        train::train(cfg, launch, &ProgressBar::hidden(), &marvin::viz::Plotters)
             .expect_err("refused")
             .to_string()
     };
@@ -509,7 +557,13 @@ fn run_folders_are_never_replaced_unasked() {
     // --resume with another dataset (same sizes, other graphs) is refused by its identity.
     let run2 = tempfile::tempdir().unwrap();
     let cfg2 = config(Mode::Il, run2.path().to_path_buf(), 2);
-    train::train(&cfg2, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg2,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let other = tempfile::tempdir().unwrap();
     copy_regenerated(other.path(), 9);
     let moved = TrainConfig {
@@ -521,7 +575,13 @@ fn run_folders_are_never_replaced_unasked() {
     assert!(e.contains("another dataset"), "{e}");
 
     // --overwrite starts over, as asked.
-    let s = train::train(&cfg, train::Launch::Overwrite, &ProgressBar::hidden()).expect("trains");
+    let s = train::train(
+        &cfg,
+        train::Launch::Overwrite,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     assert_eq!(s.epochs, 4);
     assert_eq!(metrics().lines().count(), 5);
 }
@@ -544,7 +604,13 @@ fn a_stale_imitation_cache_is_not_reused() {
         dataset: data.path().to_path_buf(),
         ..config(Mode::Il, run.path().to_path_buf(), 1)
     };
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let cache = train::cache::cache_path(data.path(), cfg.seed, cfg.objective);
     let old_cache = std::fs::read(&cache).expect("the cache was written");
     // Regenerate in place with another seed (same sizes, so the same graph ids), then put the
@@ -583,16 +649,27 @@ fn a_stale_imitation_cache_is_not_reused() {
 fn a_damaged_checkpoint_is_not_resumed() {
     let run = tempfile::tempdir().unwrap();
     let cfg = config(Mode::Il, run.path().to_path_buf(), 2);
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let ckpt = run.path().join("checkpoint.safetensors");
     let mut bytes = std::fs::read(&ckpt).unwrap();
     let last = bytes.len() - 5;
     bytes[last] ^= 0x01;
     std::fs::write(&ckpt, bytes).unwrap();
     let more = TrainConfig { epochs: 4, ..cfg };
-    let e = train::train(&more, train::Launch::Resume, &ProgressBar::hidden())
-        .expect_err("refused")
-        .to_string();
+    let e = train::train(
+        &more,
+        train::Launch::Resume,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("refused")
+    .to_string();
     assert!(
         e.contains("checkpoint.safetensors") && e.contains("checksum"),
         "{e}"
@@ -610,9 +687,14 @@ fn a_diverging_run_stops_with_an_error() {
         clip: 0.0,
         ..config(Mode::Il, run.path().to_path_buf(), 20)
     };
-    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("diverges")
-        .to_string();
+    let e = train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("diverges")
+    .to_string();
     assert!(
         e.contains("training diverged") && e.contains("--lr 3e0") && e.contains("epoch "),
         "{e}"
@@ -683,8 +765,13 @@ fn a_narrow_network_fine_tunes_into_a_wider_one() {
     assert_eq!(drive(&narrow), drive(&wide));
     let mut back = config(Mode::Il, dir.path().join("narrow-again"), 1);
     back.init = Some(dir.path().join("wide.safetensors"));
-    let e = train::train(&back, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("a wide network cannot be narrowed");
+    let e = train::train(
+        &back,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("a wide network cannot be narrowed");
     assert!(e.to_string().contains("wider than --hidden"), "{e}");
 }
 
@@ -698,6 +785,7 @@ fn a_checkpoint_reads_as_its_network() {
         &config(Mode::Rl, run.path().to_path_buf(), 2),
         train::Launch::Start,
         &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
     )
     .unwrap();
     let (last, _) = model::load(&run.path().join("last.safetensors")).unwrap();
@@ -726,7 +814,13 @@ fn an_init_file_trains_at_the_requested_iterations() {
     cfg.model.iterations = 10;
     let ten = train::initial_network(&cfg).expect("the network a run starts from");
     assert_eq!(ten.config.iterations, 10);
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("one epoch");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("one epoch");
     let (trained, _) = model::load(&dir.path().join("k10/last.safetensors")).unwrap();
     assert_eq!(trained.config.iterations, 10);
     // The same function as the file run at K = 10: same decisions on an episode.
@@ -737,8 +831,13 @@ fn an_init_file_trains_at_the_requested_iterations() {
     let mut huge = config(Mode::Il, dir.path().join("huge"), 1);
     huge.init = Some(init);
     huge.model.iterations = 1_000_000;
-    let e = train::train(&huge, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("a K beyond the bound is refused");
+    let e = train::train(
+        &huge,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("a K beyond the bound is refused");
     assert!(e.to_string().contains("from 1 to 100"), "{e}");
 }
 
@@ -767,7 +866,13 @@ fn the_entropy_bonus_flattens_the_policy() {
             entropy,
             ..config(Mode::Rl, dir.path().join(name), 8)
         };
-        train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+        train::train(
+            &cfg,
+            train::Launch::Start,
+            &ProgressBar::hidden(),
+            &marvin::viz::Plotters,
+        )
+        .expect("trains");
         model::load(&dir.path().join(name).join("last.safetensors"))
             .unwrap()
             .0
@@ -800,7 +905,13 @@ fn a_fleet_mix_trains_other_fleet_sizes_and_is_refused_where_it_cannot_apply() {
         ..config(Mode::Rl, mixed_dir.path().to_path_buf(), 3)
     };
     for cfg in [&plain, &mixed] {
-        train::train(cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+        train::train(
+            cfg,
+            train::Launch::Start,
+            &ProgressBar::hidden(),
+            &marvin::viz::Plotters,
+        )
+        .expect("trains");
     }
     let weights = |d: &Path| params(&model::load(&d.join("last.safetensors")).unwrap().0);
     // The same seed and graphs, other fleets: other episodes, so other gradients.
@@ -812,13 +923,25 @@ fn a_fleet_mix_trains_other_fleet_sizes_and_is_refused_where_it_cannot_apply() {
         fleet_mix: vec![1, 2],
         ..config(Mode::Il, refused.path().join("il"), 1)
     };
-    let e = train::train(&il, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    let e = train::train(
+        &il,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("--fleet-mix"), "{e}");
     let huge = TrainConfig {
         fleet_mix: vec![2, 1000],
         ..config(Mode::Rl, refused.path().join("rl"), 1)
     };
-    let e = train::train(&huge, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    let e = train::train(
+        &huge,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("1000 agents cannot start"), "{e}");
 }
 
@@ -839,7 +962,13 @@ fn each_fleet_of_a_mix_trains_on_its_own_dataset() {
     // Three vehicles on the other graphs: other episodes, other gradients.
     let split = mixed("split", vec![dataset_dir().into(), other.path().into()]);
     for cfg in [&plain, &same, &split] {
-        train::train(cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+        train::train(
+            cfg,
+            train::Launch::Start,
+            &ProgressBar::hidden(),
+            &marvin::viz::Plotters,
+        )
+        .expect("trains");
     }
     let weights =
         |c: &TrainConfig| params(&model::load(&c.out.join("last.safetensors")).unwrap().0);
@@ -848,7 +977,13 @@ fn each_fleet_of_a_mix_trains_on_its_own_dataset() {
     assert!(runs.path().join("split/train.json").exists());
 
     let short = mixed("short", vec![other.path().into()]);
-    let e = train::train(&short, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    let e = train::train(
+        &short,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("one per size"), "{e}");
 }
 
@@ -860,7 +995,13 @@ fn kept_validation_networks_are_the_ones_validated() {
         keep_validated: true,
         ..config(Mode::Il, run.path().to_path_buf(), 4)
     };
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let kept = run.path().join(train::VALIDATED_DIR);
     let mut names: Vec<String> = std::fs::read_dir(&kept)
         .unwrap()
@@ -881,7 +1022,13 @@ fn kept_validation_networks_are_the_ones_validated() {
         keep_validated: false,
         ..cfg
     };
-    train::train(&again, train::Launch::Overwrite, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &again,
+        train::Launch::Overwrite,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     assert!(!kept.exists());
 }
 
@@ -894,8 +1041,20 @@ fn micro_batches_add_up_to_the_batchs_step() {
         micro_batch: Some(2),
         ..config(Mode::Il, micro_dir.path().to_path_buf(), 2)
     };
-    let a = train::train(&whole, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
-    let b = train::train(&micro, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let a = train::train(
+        &whole,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
+    let b = train::train(
+        &micro,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     // Imitation is teacher-forced, so three micro-batches of 2 see what one batch of 6 sees:
     // the same loss and the same gradient (its norm is logged before clipping, so a share
     // divided by the wrong batch size shows here even though Adam's step would hide it).
@@ -927,7 +1086,13 @@ fn micro_batches_add_up_to_the_batchs_step() {
         keep_validated: true,
         ..whole.clone()
     };
-    let s = train::train(&resumed, train::Launch::Resume, &ProgressBar::hidden()).expect("resumes");
+    let s = train::train(
+        &resumed,
+        train::Launch::Resume,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("resumes");
     assert_eq!(s.epochs, 3);
 
     // RL with sampled baselines: an instance's five rollouts share a micro-batch.
@@ -937,7 +1102,13 @@ fn micro_batches_add_up_to_the_batchs_step() {
         micro_batch: Some(5),
         ..config(Mode::Rl, rl_dir.path().to_path_buf(), 2)
     };
-    let s = train::train(&rl, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    let s = train::train(
+        &rl,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     assert!(s
         .metrics
         .iter()
@@ -946,7 +1117,13 @@ fn micro_batches_add_up_to_the_batchs_step() {
         micro_batch: Some(3),
         ..rl.clone()
     };
-    let e = train::train(&split, train::Launch::Overwrite, &ProgressBar::hidden()).unwrap_err();
+    let e = train::train(
+        &split,
+        train::Launch::Overwrite,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("multiple of 5"), "{e}");
 }
 
@@ -1078,7 +1255,13 @@ fn nonsense_learning_settings_are_refused_before_anything_is_written() {
         lr: -0.01,
         ..config(Mode::Il, dir.path().join("lib"), 1)
     };
-    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).unwrap_err();
+    let e = train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("--lr -0.01"), "{e}");
     assert!(!dir.path().join("lib").exists());
 
@@ -1170,7 +1353,13 @@ fn a_checkpoint_used_as_weights_says_how_it_was_trained() {
         objective: Objective::Makespan,
         ..config(Mode::Il, run.path().to_path_buf(), 2)
     };
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let ckpt = run.path().join("checkpoint.safetensors");
     let marvin = |args: &[&std::ffi::OsStr]| {
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_marvin"))
@@ -1239,7 +1428,13 @@ fn a_checkpoint_used_as_weights_says_how_it_was_trained() {
 fn a_resume_with_other_settings_names_what_differs() {
     let run = tempfile::tempdir().unwrap();
     let cfg = config(Mode::Il, run.path().to_path_buf(), 2);
-    train::train(&cfg, train::Launch::Start, &ProgressBar::hidden()).expect("trains");
+    train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect("trains");
     let mut other = TrainConfig {
         epochs: 4,
         lr: 1e-3,
@@ -1248,9 +1443,14 @@ fn a_resume_with_other_settings_names_what_differs() {
     };
     other.model.hidden = 32;
     other.model.seed = 3;
-    let e = train::train(&other, train::Launch::Resume, &ProgressBar::hidden())
-        .expect_err("refused")
-        .to_string();
+    let e = train::train(
+        &other,
+        train::Launch::Resume,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("refused")
+    .to_string();
     assert!(
         e.contains("--lr: was 0.003, now 0.001")
             && e.contains("--hidden: was 16, now 32")
@@ -1272,9 +1472,14 @@ fn divergence_from_the_entropy_weight_names_it() {
         entropy: 1e30,
         ..config(Mode::Rl, run.path().to_path_buf(), 4)
     };
-    let e = train::train(&cfg, train::Launch::Start, &ProgressBar::hidden())
-        .expect_err("diverges")
-        .to_string();
+    let e = train::train(
+        &cfg,
+        train::Launch::Start,
+        &ProgressBar::hidden(),
+        &marvin::viz::Plotters,
+    )
+    .expect_err("diverges")
+    .to_string();
     assert!(
         e.contains("training diverged") && e.contains("--entropy 1e30") && !e.contains("--lr"),
         "{e}"

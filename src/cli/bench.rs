@@ -314,7 +314,7 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
     });
     bar.finish_and_clear();
     let t = table(cells, failed);
-    t.write(&a.out)?;
+    t.write(&a.out, &marvin::viz::Plotters)?;
     print!("{}", t.markdown());
     marvin::progress::note(format!("results in {}", a.out.join("results.md").display()));
     if !t.failed.is_empty() {

@@ -95,7 +95,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
     let run = |dir: &std::path::Path| match kind {
         TrafficKind::Macro | TrafficKind::None => {
-            marvin::scenario::run_macro(&sc, kind, policy.as_mut(), dir)
+            marvin::scenario::run_macro(&sc, kind, policy.as_mut(), dir, &marvin::viz::Plotters)
         }
         TrafficKind::Sumo if !sumo::AVAILABLE => Err(sumo::without_feature()),
         TrafficKind::Sumo => {
@@ -116,7 +116,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             };
             opts.time_to_teleport_s = a.time_to_teleport;
             opts.progress = !marvin::progress::quiet();
-            sumo::cosim::run(&sc, policy.as_mut(), &opts)
+            sumo::cosim::run(&sc, policy.as_mut(), &opts, &marvin::viz::Plotters)
         }
     };
     // A failed run that still wrote its summary (status `aborted`; the summary is written

@@ -185,7 +185,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         (false, true) => train::Launch::Overwrite,
         (false, false) => train::Launch::Start,
     };
-    let s = train::train(&cfg, launch, &bar)?;
+    let s = train::train(&cfg, launch, &bar, &marvin::viz::Plotters)?;
     bar.finish();
     println!(
         "trained {} epochs in {:.0} s; {}; weights in {}",

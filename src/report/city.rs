@@ -12,8 +12,7 @@ use crate::model::{MarvinPolicy, PolicyOptions};
 use crate::policy::Policy;
 use crate::scenario::{Region, RegionSpec};
 use crate::traffic::{MacroModel, TrafficModel};
-use crate::viz::map::{render, ImageFormat, Line, MapSpec, Marker};
-use plotters::style::RGBColor;
+use crate::viz::map::{render, ImageFormat, Line, MapSpec, Marker, Rgb};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -67,16 +66,16 @@ impl Policy for Snapping {
 }
 
 /// Distinct colours for `k` vehicles.
-fn vehicle_colors(k: usize) -> Vec<RGBColor> {
+fn vehicle_colors(k: usize) -> Vec<Rgb> {
     (0..k)
         .map(|i| crate::viz::map::distinct_color(i, k))
         .collect()
 }
 
 /// Blue (low) to red (high).
-fn heat(x: f64) -> RGBColor {
+fn heat(x: f64) -> Rgb {
     let x = x.clamp(0.0, 1.0);
-    RGBColor(
+    Rgb(
         (40.0 + 215.0 * x) as u8,
         (60.0 + 80.0 * (1.0 - (2.0 * x - 1.0).abs())) as u8,
         (220.0 * (1.0 - x)) as u8,
@@ -234,7 +233,7 @@ fn draw_routes(ctx: &Ctx<'_>, city: &CityRegion, mname: &str, r: &EpisodeResult)
     let mut lines: Vec<Line> = (0..n)
         .map(|i| Line {
             points: city.geom(i),
-            color: RGBColor(215, 215, 215),
+            color: Rgb(215, 215, 215),
             width: 1,
         })
         .collect();
@@ -295,7 +294,7 @@ fn draw_value_map(ctx: &Ctx<'_>, city: &CityRegion, k: usize, s: &Snapshot) -> R
     let mut lines = Vec::with_capacity(n);
     for v in 0..n {
         let (color, width) = if s.mapped[v] {
-            (RGBColor(225, 225, 225), 1)
+            (Rgb(225, 225, 225), 1)
         } else {
             (heat(f64::from(s.scores[v] - lo) / span), 2)
         };
@@ -319,14 +318,14 @@ fn draw_value_map(ctx: &Ctx<'_>, city: &CityRegion, k: usize, s: &Snapshot) -> R
             lines,
             markers: vec![Marker {
                 at: middle(&city.geom(s.position)),
-                color: RGBColor(0, 0, 0),
+                color: Rgb(0, 0, 0),
                 radius: 7,
                 label: Some("agent 0".into()),
             }],
             legend: vec![
                 ("high value".into(), heat(1.0)),
                 ("low value".into(), heat(0.0)),
-                ("mapped".into(), RGBColor(225, 225, 225)),
+                ("mapped".into(), Rgb(225, 225, 225)),
             ],
             width: 1000,
         },

@@ -8,7 +8,7 @@ use crate::error::{Error, Result};
 use crate::eval::{self, MethodRow, Setting, TrafficKind};
 use crate::model::{Marvin, ModelConfig};
 use crate::objective::Objective;
-use crate::viz::chart::{Chart, Curve};
+use crate::viz::chart::{Chart, Curve, Draw};
 use indicatif::ProgressBar;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -6,7 +6,7 @@ use super::experiments::{evaluate, not_run, section, EvalSpec, Evaluated, CHART_
 use super::{Ctx, Section};
 use crate::error::Result;
 use crate::eval;
-use crate::viz::chart::{Chart, Curve};
+use crate::viz::chart::{Chart, Curve, Draw};
 use indicatif::ProgressBar;
 
 /// Worlds of the W sweep; `rollout` alone is the default (8).

@@ -142,7 +142,12 @@ pub fn prepare(cfg: &ReportConfig, pool: &mut Pool, bar: &ProgressBar) -> Result
                 ..TrainConfig::default()
             };
             // A checkpoint left by an interrupted report is continued, not restarted.
-            train::train(&tc, train::Launch::ResumeOrStart, &ProgressBar::hidden())?;
+            train::train(
+                &tc,
+                train::Launch::ResumeOrStart,
+                &ProgressBar::hidden(),
+                &crate::viz::Plotters,
+            )?;
         }
         pool.add(&format!("trained-{}", s.name), &best, true)?;
     }

@@ -40,7 +40,7 @@
 
 use crate::error::{Error, Result};
 use crate::fsutil::{file_checksum, write_atomic, FolderLock};
-use crate::viz::chart::{Chart, Curve};
+use crate::viz::chart::{Chart, Curve, Draw};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};

@@ -1,16 +1,18 @@
 //! Drawn maps: polylines in projected metres rendered to PNG or SVG with a legend and scale bar.
 //!
-//! Every picture in marvin (networks, dataset graphs, routes) is a [`MapSpec`] handed to
-//! [`render`], so they all share one look.
+//! Every picture in marvin (networks, dataset graphs, routes) is a [`MapSpec`]
+//! ([`marvin_graph::picture`]) handed to [`render`], so they all share one look.
 
 use crate::error::{Error, Result};
 use crate::fsutil::write_atomic;
-use crate::graph::road::HighwayClass;
-use crate::graph::RoadGraph;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::Once;
+
+pub use marvin_graph::picture::{
+    class_color, distinct_color, network_map, ImageFormat, Line, MapSpec, Marker, Rgb, DROPPED,
+};
 
 /// The font bundled into the binary (DejaVu Sans, free licence in `assets/`).
 static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
@@ -24,164 +26,9 @@ pub(crate) fn ensure_font() {
     });
 }
 
-/// Colour `i` of `k` that should be told apart (vehicles, curves): a ten-colour qualitative
-/// palette up to ten (cycling), hues evenly around the wheel for more.
-pub fn distinct_color(i: usize, k: usize) -> RGBColor {
-    const P: [RGBColor; 10] = [
-        RGBColor(228, 26, 28),
-        RGBColor(55, 126, 184),
-        RGBColor(77, 175, 74),
-        RGBColor(152, 78, 163),
-        RGBColor(255, 127, 0),
-        RGBColor(166, 86, 40),
-        RGBColor(247, 129, 191),
-        RGBColor(0, 160, 160),
-        RGBColor(200, 200, 0),
-        RGBColor(20, 20, 20),
-    ];
-    if k <= P.len() {
-        return P[i % P.len()];
-    }
-    let h = (i % k) as f64 / k as f64 * 6.0;
-    let x = 1.0 - (h % 2.0 - 1.0).abs();
-    let (r, g, b) = match h as usize {
-        0 => (1.0, x, 0.0),
-        1 => (x, 1.0, 0.0),
-        2 => (0.0, 1.0, x),
-        3 => (0.0, x, 1.0),
-        4 => (x, 0.0, 1.0),
-        _ => (1.0, 0.0, x),
-    };
-    // Darkened a little so that yellow and cyan stay visible on white.
-    RGBColor((r * 210.0) as u8, (g * 190.0) as u8, (b * 210.0) as u8)
-}
-
-/// One polyline to draw.
-#[derive(Debug, Clone)]
-pub struct Line {
-    /// Points in projected metres.
-    pub points: Vec<[f64; 2]>,
-    /// Colour.
-    pub color: RGBColor,
-    /// Stroke width in pixels.
-    pub width: u32,
-}
-
-/// One dot to draw, optionally labelled.
-#[derive(Debug, Clone)]
-pub struct Marker {
-    /// Position in projected metres.
-    pub at: [f64; 2],
-    /// Colour.
-    pub color: RGBColor,
-    /// Radius in pixels.
-    pub radius: u32,
-    /// Text next to the dot.
-    pub label: Option<String>,
-}
-
-/// Everything one map picture shows.
-#[derive(Debug, Clone, Default)]
-pub struct MapSpec {
-    /// Bold first line at the top.
-    pub title: String,
-    /// Second line at the top.
-    pub subtitle: String,
-    /// Polylines, drawn in order (later on top).
-    pub lines: Vec<Line>,
-    /// Dots, drawn above the lines.
-    pub markers: Vec<Marker>,
-    /// Legend entries.
-    pub legend: Vec<(String, RGBColor)>,
-    /// Picture width in pixels (height follows the map's aspect ratio).
-    pub width: u32,
-}
-
-/// Raster or vector output.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ImageFormat {
-    /// PNG raster.
-    Png,
-    /// SVG vector.
-    Svg,
-}
-
-/// Colour of a highway class on every map.
-pub fn class_color(c: HighwayClass) -> RGBColor {
-    match c {
-        HighwayClass::Motorway | HighwayClass::MotorwayLink => RGBColor(200, 30, 60),
-        HighwayClass::Trunk | HighwayClass::TrunkLink => RGBColor(230, 90, 30),
-        HighwayClass::Primary | HighwayClass::PrimaryLink => RGBColor(235, 160, 20),
-        HighwayClass::Secondary | HighwayClass::SecondaryLink => RGBColor(160, 170, 20),
-        HighwayClass::Tertiary | HighwayClass::TertiaryLink => RGBColor(40, 150, 80),
-        HighwayClass::Unclassified => RGBColor(40, 130, 160),
-        HighwayClass::Residential => RGBColor(50, 90, 190),
-        HighwayClass::LivingStreet => RGBColor(140, 80, 190),
-        HighwayClass::Service => RGBColor(120, 120, 150),
-    }
-}
-
-fn class_width(c: HighwayClass) -> u32 {
-    match c {
-        HighwayClass::Motorway | HighwayClass::Trunk | HighwayClass::Primary => 3,
-        HighwayClass::Secondary | HighwayClass::Tertiary => 2,
-        _ => 1,
-    }
-}
-
-/// Grey used for everything outside the routable component.
-pub const DROPPED: RGBColor = RGBColor(185, 185, 185);
-
-/// The map of a road network: SCC coloured by class, the dropped parts in grey.
-pub fn network_map(g: &RoadGraph, width: u32) -> MapSpec {
-    let project = |s: &crate::graph::Segment| -> Vec<[f64; 2]> {
-        s.geometry
-            .iter()
-            .map(|&p| g.projection.project(p))
-            .collect()
-    };
-    let mut lines: Vec<Line> = g
-        .dropped
-        .iter()
-        .map(|s| Line {
-            points: project(s),
-            color: DROPPED,
-            width: 1,
-        })
-        .collect();
-    let mut scc: Vec<_> = g.segments().collect();
-    // Minor roads first so that major roads are drawn on top.
-    scc.sort_by_key(|s| std::cmp::Reverse(s.class));
-    lines.extend(scc.into_iter().map(|s| Line {
-        points: project(s),
-        color: class_color(s.class),
-        width: class_width(s.class),
-    }));
-    let mut legend: Vec<(String, RGBColor)> = Vec::new();
-    for c in HighwayClass::ALL {
-        let n = g.segments().filter(|s| s.class == c).count();
-        if n > 0 {
-            legend.push((format!("{} ({n})", c.as_str()), class_color(c)));
-        }
-    }
-    if !g.dropped.is_empty() {
-        legend.push((format!("outside SCC ({})", g.dropped.len()), DROPPED));
-    }
-    let name = Path::new(&g.stats.file)
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    MapSpec {
-        title: name,
-        subtitle: format!(
-            "{} segments, {} transitions, {:.1} km in the largest SCC",
-            g.stats.scc_segments, g.stats.scc_transitions, g.stats.length_km
-        ),
-        lines,
-        markers: Vec::new(),
-        legend,
-        width,
-    }
+/// The plotters colour of a picture colour.
+pub fn rgb(c: Rgb) -> RGBColor {
+    RGBColor(c.0, c.1, c.2)
 }
 
 /// Renders a map to a file atomically.
@@ -257,11 +104,11 @@ fn draw<DB: DrawingBackend>(
     };
     for l in &spec.lines {
         let pts: Vec<(i32, i32)> = l.points.iter().map(px).collect();
-        root.draw(&PathElement::new(pts, l.color.stroke_width(l.width)))?;
+        root.draw(&PathElement::new(pts, rgb(l.color).stroke_width(l.width)))?;
     }
     for m in &spec.markers {
         let c = px(&m.at);
-        root.draw(&Circle::new(c, m.radius as i32, m.color.filled()))?;
+        root.draw(&Circle::new(c, m.radius as i32, rgb(m.color).filled()))?;
         root.draw(&Circle::new(c, m.radius as i32, BLACK.stroke_width(1)))?;
         if let Some(label) = &m.label {
             root.draw(&Text::new(
@@ -298,7 +145,7 @@ fn draw<DB: DrawingBackend>(
             let y = y0 + row * i as i32;
             root.draw(&Rectangle::new(
                 [(x0, y + 4), (x0 + 18, y + 10)],
-                color.filled(),
+                rgb(*color).filled(),
             ))?;
             root.draw(&Text::new(
                 label.clone(),

@@ -20,7 +20,7 @@ pub enum ExportFormat {
     Png,
 }
 
-crate::names::from_str_by_name!(ExportFormat);
+marvin_base::from_str_by_name!(ExportFormat);
 
 impl ExportFormat {
     /// Guesses the format from a file extension.
@@ -39,5 +39,31 @@ impl ExportFormat {
                 path.display()
             ))),
         }
+    }
+}
+
+/// The painter of every picture marvin writes: maps and charts drawn with plotters.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Plotters;
+
+impl marvin_graph::picture::Painter for Plotters {
+    fn map(&self, spec: &map::MapSpec, path: &Path, format: map::ImageFormat) -> Result<()> {
+        map::render(spec, path, format)
+    }
+
+    fn charts(
+        &self,
+        path: &Path,
+        (width, height): (u32, u32),
+        charts: &[&chart::Chart],
+    ) -> Result<()> {
+        use chart::Draw;
+        let parts = charts.len().max(1) as u32;
+        png::write(path, (width, height), |root| {
+            for (c, area) in charts.iter().zip(root.split_evenly((parts as usize, 1))) {
+                c.draw(&area)?;
+            }
+            Ok(())
+        })
     }
 }

@@ -1,0 +1,42 @@
+//! What the fleet knows about the hidden state before it looks: the pass distribution and the
+//! traffic model an episode was drawn from. Methods that reason about what they have not seen
+//! (the rollout planner, the expected-cost re-planner) read it from [`crate::env::Env::prior`];
+//! it is public knowledge, like the objective.
+
+use super::graph::EnvGraph;
+use super::passes::PassDist;
+use crate::traffic::{MacroModel, TrafficKind, TrafficModel};
+use marvin_base::error::Result;
+use rand_chacha::ChaCha8Rng;
+
+/// The distributions of an episode's hidden state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prior {
+    /// Distribution of each segment's pass count.
+    pub passes: PassDist,
+    /// Where the congestion comes from.
+    pub traffic: TrafficKind,
+}
+
+impl Default for Prior {
+    /// The training setting: uniform 1–3 passes, the macroscopic model.
+    fn default() -> Self {
+        Prior {
+            passes: PassDist::default(),
+            traffic: TrafficKind::Macro,
+        }
+    }
+}
+
+impl Prior {
+    /// Draws one congestion field of `g` from the traffic prior. SUMO's own congestion cannot
+    /// be drawn offline, so under SUMO the macroscopic model stands in for it (the fleet
+    /// believes what it measures in SUMO the moment it drives a segment).
+    pub fn draw_congestion(&self, g: &EnvGraph, rng: &mut ChaCha8Rng) -> Result<Vec<f64>> {
+        let rho = match self.traffic {
+            TrafficKind::Sumo => MacroModel::default().congestion(g, rng)?.rho,
+            kind => kind.model()?.congestion(g, rng)?.rho,
+        };
+        Ok(rho)
+    }
+}

@@ -1,0 +1,334 @@
+//! The reference methods of docs/design.md §7: Random, Greedy, the full-information oracle and the
+//! re-planning solver (the paper's "LKH3" row).
+
+use super::Policy;
+use crate::env::Env;
+use crate::solver::{self, Instance, SolverOptions};
+use marvin_base::error::Result;
+use marvin_graph::dataset::{apsp, Edge};
+use nalgebra::DMatrix;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+
+/// Visits not-yet-mapped segments in random order.
+#[derive(Debug, Clone)]
+pub struct RandomPolicy {
+    rng: ChaCha8Rng,
+}
+
+impl RandomPolicy {
+    /// A seeded random policy.
+    pub fn new(seed: u64) -> Self {
+        RandomPolicy {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl Policy for RandomPolicy {
+    fn name(&self) -> &str {
+        "random"
+    }
+    fn act(&mut self, env: &Env<'_>, _agent: usize) -> Result<Option<usize>> {
+        let k = self.rng.random_range(0..env.unmapped_count());
+        Ok(env.unmapped().nth(k))
+    }
+}
+
+/// Drives to the nearest segment not yet mapped (by the believed times; the fleet shares what is
+/// mapped and what congestion was seen).
+#[derive(Debug, Clone, Default)]
+pub struct Greedy {
+    dist: Vec<f64>,
+}
+
+impl Policy for Greedy {
+    fn name(&self) -> &str {
+        "greedy"
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        env.believed_distances(agent, &mut self.dist);
+        Ok(env
+            .unmapped()
+            .min_by(|&a, &b| self.dist[a].total_cmp(&self.dist[b]).then(a.cmp(&b))))
+    }
+}
+
+/// All-pairs times of the graph with entering v costing `time(v)`, and the shortest cycles.
+pub(crate) fn tour_costs(
+    env: &Env<'_>,
+    time: impl Fn(usize) -> f64,
+) -> Result<(DMatrix<f64>, Vec<f64>)> {
+    let g = env.graph();
+    let mut edges = Vec::with_capacity(g.edge_count());
+    let mut out = vec![Vec::new(); g.n];
+    for (u, succ) in g.out_edges.iter().enumerate() {
+        for &(v, _) in succ {
+            let w = time(v);
+            edges.push(Edge {
+                from: u as u32,
+                to: v as u32,
+                weight_s: w,
+            });
+            out[u].push((v, w));
+        }
+    }
+    let cost = apsp::all_pairs(g.n, &edges, apsp::Method::Auto).dist;
+    let cycle = solver::shortest_cycles(&cost, &out)?;
+    Ok((cost, cycle))
+}
+
+/// The oracle's closed-tour problem for an episode: every segment repeated as often as it still
+/// needs passes, true congestion-adjusted times, from the agents' current positions back to
+/// their starts, under the episode's objective.
+pub fn oracle_instance(env: &Env<'_>) -> Result<Instance> {
+    let (cost, cycle) = tour_costs(env, |v| env.true_time(v))?;
+    let sites: Vec<usize> = (0..env.graph().n)
+        .flat_map(|v| std::iter::repeat_n(v, env.remaining_passes(v) as usize))
+        .collect();
+    let agents: Vec<usize> = (0..env.agents()).collect();
+    fleet_instance(env, cost, cycle, &agents, sites)
+}
+
+/// The problem of the `agents` from where they are (with the time they have spent) back to their
+/// starts, under the episode's objective.
+pub(crate) fn fleet_instance(
+    env: &Env<'_>,
+    cost: DMatrix<f64>,
+    cycle: Vec<f64>,
+    agents: &[usize],
+    sites: Vec<usize>,
+) -> Result<Instance> {
+    let starts = agents.iter().map(|&a| env.position(a)).collect();
+    let homes = agents.iter().map(|&a| env.start(a)).collect();
+    let spent = agents.iter().map(|&a| env.clock(a)).collect();
+    Instance::new(cost, cycle, starts, sites)?
+        .with_objective(env.objective())
+        .with_ends(homes)?
+        .with_offsets(spent)
+}
+
+/// Plans the `agents`' tours over `sites` (the fleet problem of [`fleet_instance`], solved at
+/// the instance's default effort with `seed`) and gives each of them its queue of targets:
+/// one plan of the re-planners.
+pub(crate) fn plan_into(
+    env: &Env<'_>,
+    (cost, cycle): (DMatrix<f64>, Vec<f64>),
+    agents: &[usize],
+    sites: Vec<usize>,
+    seed: u64,
+    tours: &mut [VecDeque<usize>],
+) -> Result<()> {
+    let inst = fleet_instance(env, cost, cycle, agents, sites)?;
+    let opts = SolverOptions::for_instance(&inst).with_seed(seed);
+    let solved = solver::solve(&inst, &opts)?;
+    for (k, q) in queues(&inst, &solved).into_iter().enumerate() {
+        tours[agents[k]] = q;
+    }
+    Ok(())
+}
+
+/// Turns solved tours into one queue of target locations per vehicle.
+fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
+    tours
+        .routes
+        .iter()
+        .map(|r| r.iter().map(|&s| inst.sites[s]).collect())
+        .collect()
+}
+
+/// Pops the next target of a queue that is not yet mapped.
+pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
+    let next = front_unmapped(env, q);
+    if next.is_some() {
+        q.pop_front();
+    }
+    next
+}
+
+/// Drops the mapped targets at the front of a queue and gives the next one, left in place.
+fn front_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
+    while let Some(&v) = q.front() {
+        if !env.is_mapped(v) {
+            return Some(v);
+        }
+        q.pop_front();
+    }
+    None
+}
+
+/// An agent's first target in a plan just made; an agent the plan gave nothing stops working
+/// (`active` false: the others cover what is left).
+pub(crate) fn first_of_new_plan(
+    env: &Env<'_>,
+    queue: &mut VecDeque<usize>,
+    active: &mut bool,
+) -> Option<usize> {
+    let next = next_unmapped(env, queue);
+    if next.is_none() {
+        *active = false;
+    }
+    next
+}
+
+/// Full information: every pass count and congestion. Expands each segment into as many sites
+/// as it needs passes, solves the closed-tour problem on the true times once under the
+/// episode's objective (balanced tours under `paper`, min-max under `makespan`), and drives
+/// it, skipping targets that were already mapped on the way.
+#[derive(Debug, Clone)]
+pub struct Oracle {
+    seed: u64,
+    tours: Vec<VecDeque<usize>>,
+    /// Planned tour cost, seconds (what the solver found; the driven cost can only be lower).
+    pub planned_s: f64,
+}
+
+impl Oracle {
+    /// A seeded oracle.
+    pub fn new(seed: u64) -> Self {
+        Oracle {
+            seed,
+            tours: Vec::new(),
+            planned_s: 0.0,
+        }
+    }
+}
+
+impl Policy for Oracle {
+    fn name(&self) -> &str {
+        "oracle"
+    }
+    fn full_information(&self) -> bool {
+        true
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        let inst = oracle_instance(env)?;
+        let opts = SolverOptions::for_instance(&inst).with_seed(self.seed);
+        let tours = solver::solve(&inst, &opts)?;
+        self.planned_s = tours.cost;
+        self.tours = queues(&inst, &tours);
+        Ok(())
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        Ok(self
+            .tours
+            .get_mut(agent)
+            .and_then(|q| next_unmapped(env, q)))
+    }
+}
+
+/// The re-planning solver: free-flow times, no knowledge of pass counts. Plans tours that cover
+/// every segment not yet mapped once, drives them, and when an agent runs out of targets plans
+/// again over what is still unmapped, from where the active agents are back to their starts,
+/// under the episode's objective: balanced over the active agents under `paper`, and under
+/// `makespan` minimising the largest (time spent so far + remaining tour).
+#[derive(Debug, Clone)]
+pub struct Replan {
+    seed: u64,
+    plans: usize,
+    cost: Option<(DMatrix<f64>, Vec<f64>)>,
+    tours: Vec<VecDeque<usize>>,
+    active: Vec<bool>,
+}
+
+impl Replan {
+    /// A seeded re-planning solver.
+    pub fn new(seed: u64) -> Self {
+        Replan {
+            seed,
+            plans: 0,
+            cost: None,
+            tours: Vec::new(),
+            active: Vec::new(),
+        }
+    }
+
+    /// Number of plans made so far in the episode.
+    pub fn plans(&self) -> usize {
+        self.plans
+    }
+
+    /// Drops the current plan, so that the next decision plans afresh from the current state
+    /// over the agents still working (when someone else drove the fleet off the plan).
+    pub fn forget(&mut self, env: &Env<'_>) {
+        for q in &mut self.tours {
+            q.clear();
+        }
+        self.active = (0..env.agents()).map(|a| !env.is_retired(a)).collect();
+    }
+
+    /// The target [`Policy::act`] would give `agent` now, left in its queue (a plan is made
+    /// first where the agent has nothing left, as `act` does): what [`super::PlanHint`] shows a
+    /// network. Asking twice without a move between gives the same answer.
+    pub(crate) fn peek(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        if !self.active[agent] {
+            return Ok(None);
+        }
+        if let Some(v) = front_unmapped(env, &mut self.tours[agent]) {
+            return Ok(Some(v));
+        }
+        self.plan(env)?;
+        let next = front_unmapped(env, &mut self.tours[agent]);
+        if next.is_none() {
+            self.active[agent] = false;
+        }
+        Ok(next)
+    }
+
+    /// The agent's remaining plan, next target first (after [`Self::peek`]; it may still hold
+    /// segments others mapped since).
+    pub(crate) fn queue(&self, agent: usize) -> &VecDeque<usize> {
+        &self.tours[agent]
+    }
+
+    /// The agent took its planned target (the one [`Self::peek`] gave): the plan goes on.
+    pub(crate) fn take(&mut self, agent: usize) {
+        self.tours[agent].pop_front();
+    }
+
+    fn plan(&mut self, env: &Env<'_>) -> Result<()> {
+        let (cost, cycle) = match &self.cost {
+            Some(c) => c.clone(),
+            None => {
+                let g = env.graph();
+                let c = (
+                    g.dist_s.clone(),
+                    solver::shortest_cycles(&g.dist_s, &g.out_edges)?,
+                );
+                self.cost = Some(c.clone());
+                c
+            }
+        };
+        let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
+        let sites: Vec<usize> = env.unmapped().collect();
+        let seed = self.seed.wrapping_add(self.plans as u64);
+        plan_into(env, (cost, cycle), &agents, sites, seed, &mut self.tours)?;
+        self.plans += 1;
+        Ok(())
+    }
+}
+
+impl Policy for Replan {
+    fn name(&self) -> &str {
+        "replan"
+    }
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        self.plans = 0;
+        self.cost = None;
+        self.tours = vec![VecDeque::new(); env.agents()];
+        self.active = vec![true; env.agents()];
+        self.plan(env)
+    }
+    fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        if let Some(v) = next_unmapped(env, &mut self.tours[agent]) {
+            return Ok(Some(v));
+        }
+        self.plan(env)?;
+        Ok(first_of_new_plan(
+            env,
+            &mut self.tours[agent],
+            &mut self.active[agent],
+        ))
+    }
+}

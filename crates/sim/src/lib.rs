@@ -1,0 +1,9 @@
+//! Whole-city scenarios ([`scenario`]): scenario files, the fleet's draw, the run in the built-in
+//! macroscopic model, result folders, route files and comparisons; and the SUMO co-simulation
+//! through `marvin-bridge` ([`sumo`]): the region's network, background demand, and the loop
+//! that hands SUMO's travel times to the fleet policy.
+
+pub mod scenario;
+pub mod sumo;
+
+pub use marvin_base::error::{Error, Result};

@@ -1,0 +1,259 @@
+//! A scenario under the built-in macroscopic traffic model: the same region and the same draw
+//! (starts and pass counts by segment key, [`Scenario::fleet_draw`]) as the SUMO run of the same
+//! seed, so the two summaries are comparable.
+
+use super::result::{self, AgentSummary, CoveragePoint, Summary};
+use super::Scenario;
+use marvin_base::error::Result;
+use marvin_core::env::{Env, EpisodeSetup, Execution};
+use marvin_core::policy::Policy;
+use marvin_core::traffic::TrafficKind;
+use marvin_graph::picture::Painter;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+use std::time::Instant;
+
+/// Runs a scenario in the built-in episode simulation, its congestion from `traffic` (`macro`,
+/// or `none` for free flow), and writes the same result folder as a SUMO run.
+pub fn run_macro(
+    scenario: &Scenario,
+    traffic: TrafficKind,
+    policy: &mut dyn Policy,
+    out: &Path,
+    painter: &dyn Painter,
+) -> Result<Summary> {
+    let wall = Instant::now();
+    let region = scenario.region()?;
+    let g = region.env_graph();
+    // The macro model holds the whole region: the draw places on it as drawn.
+    let placed = scenario.fleet_draw(&region)?.onto(&region, &region)?;
+    let starts = placed.starts.clone();
+    let passes = placed.passes.clone();
+    let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
+    let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
+    let congestion = traffic.model()?.congestion(&g, &mut trng)?;
+    let setup = EpisodeSetup {
+        starts: starts.clone(),
+        passes,
+        congestion,
+    };
+    let env = Env::new(&g, setup)?
+        .with_objective(scenario.fleet.objective)
+        .with_prior(scenario.prior(traffic)?)
+        .with_time_limit(scenario.traffic.max_time_s);
+    let t0 = Instant::now();
+    // A policy that fails part-way still leaves a result folder with what was mapped.
+    let (res, failure) = env.clone().run_partial(policy, Execution::Async);
+    let policy_s = t0.elapsed().as_secs_f64();
+    let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
+    let agents: Vec<AgentSummary> = res
+        .routes
+        .iter()
+        .enumerate()
+        .map(|(a, r)| AgentSummary {
+            agent: a,
+            start: keys[starts[a]].clone(),
+            status: if res.stopped[a] {
+                "out at the time limit"
+            } else if failure.is_some() {
+                "out when the run aborted"
+            } else {
+                "home"
+            }
+            .into(),
+            time_s: res.agent_times_s[a],
+            distance_m: r[1..].iter().map(|&v| region.segments[v].length_m).sum(),
+            passes: r.len(),
+            teleports: 0,
+            reinserts: 0,
+            route: r.iter().map(|&v| keys[v].clone()).collect(),
+            route_times_s: res.route_times_s[a].clone(),
+        })
+        .collect();
+    let coverage = coverage_curve(&res, &env.hidden().passes, g.n);
+    let mut env_done = env;
+    for (a, r) in res.routes.iter().enumerate() {
+        for &v in &r[1..] {
+            env_done.record_pass(a, v, 0.0);
+        }
+    }
+    // The fleet works in parallel, so the simulated span is the longest agent's time.
+    let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
+    let wall_s = wall.elapsed().as_secs_f64();
+    let unmapped = env_done.unmapped_count();
+    let (status, statement) = if let Some(e) = &failure {
+        (
+            "aborted",
+            format!(
+                "macro run aborted with {unmapped} of {} segments unmapped: {e}",
+                g.n
+            ),
+        )
+    } else if unmapped == 0 {
+        (
+            "complete",
+            format!(
+                "all {} segments mapped; every vehicle back at its start",
+                g.n
+            ),
+        )
+    } else {
+        (
+            "incomplete",
+            format!(
+                "{} of {} segments left unmapped: the run hit max_time_s ({} s)",
+                unmapped, g.n, scenario.traffic.max_time_s
+            ),
+        )
+    };
+    let mut summary = Summary::of_run(
+        scenario,
+        traffic.name(),
+        policy.name(),
+        &env_done,
+        &keys,
+        &placed,
+        agents,
+    )?;
+    summary.status = status.into();
+    summary.statement = statement;
+    summary.passes_needed = passes_needed;
+    summary.passes_made = (res.segments_driven + starts.len()) as u64;
+    summary.sim_time_s = span_s;
+    summary.warmup_s = 0.0;
+    summary.wall_s = wall_s;
+    summary.sim_wall_s = wall_s;
+    summary.real_time_factor = span_s / wall_s.max(1e-9);
+    summary.policy_s = policy_s;
+    summary.observed_over_free_flow = observed_over_free_flow(&res, &env_done);
+    std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
+    result::write_all(
+        out, &summary, &coverage, &region, &env_done, scenario, painter,
+    )?;
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
+}
+
+/// The coverage curve of a finished episode: every pass in time order (the starts at 0), a
+/// point each time a segment becomes mapped, as the SUMO run records it live.
+fn coverage_curve(
+    res: &marvin_core::env::EpisodeResult,
+    passes: &[u32],
+    n: usize,
+) -> Vec<CoveragePoint> {
+    let mut events: Vec<(f64, usize)> = res
+        .routes
+        .iter()
+        .zip(&res.route_times_s)
+        .flat_map(|(r, t)| t.iter().copied().zip(r.iter().copied()))
+        .collect();
+    events.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut left = passes.to_vec();
+    let mut mapped = 0usize;
+    let mut out = vec![CoveragePoint {
+        time_s: 0.0,
+        mapped: 0,
+        coverage: 0.0,
+        passes: 0,
+    }];
+    for (k, (t, v)) in events.into_iter().enumerate() {
+        if left[v] == 0 {
+            continue;
+        }
+        left[v] -= 1;
+        if left[v] == 0 {
+            mapped += 1;
+            out.push(CoveragePoint {
+                time_s: t,
+                mapped,
+                coverage: mapped as f64 / n.max(1) as f64,
+                passes: k as u64 + 1,
+            });
+        }
+    }
+    out
+}
+
+/// The fleet's traversal time over its free-flow time along the routes driven.
+fn observed_over_free_flow(res: &marvin_core::env::EpisodeResult, env: &Env<'_>) -> f64 {
+    let f = env.hidden().congestion.factors();
+    let ff = &env.graph().free_flow_s;
+    let (mut observed, mut free) = (0.0, 0.0);
+    for r in &res.routes {
+        for &v in &r[1..] {
+            observed += ff[v] * f[v];
+            free += ff[v];
+        }
+    }
+    if free > 0.0 {
+        observed / free
+    } else {
+        1.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use marvin_base::error::Error;
+    use marvin_core::env::Env;
+
+    /// Greedy for `left` decisions, then an error, as a policy that breaks mid-run.
+    struct Breaks {
+        inner: Box<dyn Policy>,
+        left: usize,
+    }
+
+    impl Policy for Breaks {
+        fn name(&self) -> &str {
+            "breaks"
+        }
+        fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+            self.inner.reset(env)
+        }
+        fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+            if self.left == 0 {
+                return Err(Error::Model {
+                    message: "the network failed".into(),
+                });
+            }
+            self.left -= 1;
+            self.inner.act(env, agent)
+        }
+    }
+
+    /// A policy that fails mid-run leaves a result folder that says `aborted`, with the passes
+    /// made so far in its routes and coverage, not nothing.
+    #[test]
+    fn a_policy_failing_mid_run_leaves_an_aborted_folder_with_what_was_mapped() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/bautzen.toml");
+        let sc = Scenario::load(&path).expect("bautzen scenario");
+        let mut policy = Breaks {
+            inner: marvin_core::policy::baseline("greedy", 0).expect("greedy"),
+            left: 15,
+        };
+        let dir = tempfile::tempdir().expect("tempdir");
+        let e = run_macro(
+            &sc,
+            TrafficKind::Macro,
+            &mut policy,
+            dir.path(),
+            &marvin_graph::picture::NoPictures,
+        )
+        .expect_err("the policy fails");
+        assert!(e.to_string().contains("the network failed"), "{e}");
+        let text = std::fs::read_to_string(dir.path().join("summary.json")).expect("summary");
+        let s: serde_json::Value = serde_json::from_str(&text).expect("json");
+        assert_eq!(s["status"], "aborted");
+        assert!(s["statement"]
+            .as_str()
+            .is_some_and(|t| t.contains("the network failed")));
+        let coverage = s["coverage"].as_f64().expect("coverage");
+        assert!(coverage > 0.0 && coverage < 1.0, "{coverage}");
+        let routes = std::fs::read_to_string(dir.path().join("routes.csv")).expect("routes");
+        assert!(routes.lines().count() > 15, "{routes}");
+    }
+}
