@@ -11,7 +11,7 @@ use marvin::env::{
 use marvin::error::Result;
 use marvin::eval::{self, Setting, TrafficKind};
 use marvin::objective::Objective;
-use marvin::policy::{self, Greedy, PlanHint, Policy, Replan};
+use marvin::policy::{Greedy, Method, Network, NoNetworks, PlanHint, Policy, Replan};
 use marvin::traffic::{slowdown, Congestion, MacroModel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -425,7 +425,7 @@ fn bad_fleets_are_refused() {
     let e = EpisodeSetup::draw(&g, 5, PassDist::default(), &m, &mut rng)
         .expect_err("5 agents on 4 segments");
     assert!(e.to_string().contains("5 agents"), "{e}");
-    assert!(policy::baseline("lkh9", 0).is_err());
+    assert!("lkh9".parse::<Method>().is_err());
     assert!("gamma:2".parse::<PassDist>().is_err());
 }
 
@@ -464,8 +464,10 @@ fn every_baseline_covers_every_episode_and_the_oracle_is_best() {
         let mut rng = ChaCha8Rng::seed_from_u64(e as u64);
         let s = EpisodeSetup::draw(&g, 2, PassDist::Uniform(3), &model, &mut rng).expect("draw");
         assert!(s.congestion.rho.iter().any(|&r| r > 0.0));
-        for name in policy::BASELINES {
-            let mut p = policy::baseline(name, 7).expect("known");
+        for method in Method::baselines() {
+            let name = method.to_string();
+            let name = name.as_str();
+            let mut p = method.build(7, &NoNetworks).expect("known");
             let r = Env::new(&g, s.clone())
                 .expect("valid")
                 .run(p.as_mut(), Execution::Async)
@@ -508,7 +510,7 @@ fn eval_reports_every_method_on_the_same_draws() {
         split: Split::Test,
         max_size: 25,
         agents: 2,
-        methods: policy::BASELINES.iter().map(|s| s.to_string()).collect(),
+        methods: Method::baselines(),
         passes: "uniform:3".into(),
         traffic: TrafficKind::Macro,
         episodes: Some(4),
@@ -518,7 +520,7 @@ fn eval_reports_every_method_on_the_same_draws() {
     let bar = indicatif::ProgressBar::hidden();
     let a = eval::run(&ds, &setting, &bar).expect("runs");
     let b = eval::run(&ds, &setting, &bar).expect("runs");
-    assert_eq!(a.methods.len(), policy::BASELINES.len());
+    assert_eq!(a.methods.len(), Method::baselines().len());
     for (x, y) in a.methods.iter().zip(&b.methods) {
         assert_eq!(
             x.mean_cost_h, y.mean_cost_h,
@@ -549,7 +551,7 @@ fn eval_reports_every_method_on_the_same_draws() {
         .iter()
         .find(|m| m.name == eval::PAIRED_REFERENCE)
         .expect("replan row");
-    assert_eq!(a.paired.len(), policy::BASELINES.len() - 1);
+    assert_eq!(a.paired.len(), Method::baselines().len() - 1);
     for p in &a.paired {
         let row = a.methods.iter().find(|m| m.name == p.name).expect("row");
         assert_eq!(p.reference, "replan");
@@ -591,7 +593,7 @@ fn eval_reports_every_method_on_the_same_draws() {
     let cycle: Vec<usize> = (0..7).map(|e| eval::episode_graph(e, 7, 3)).collect();
     assert_eq!(cycle, [0, 1, 2, 0, 1, 2, 0]);
     let mut unpaired = setting.clone();
-    unpaired.methods = vec!["oracle".into(), "greedy".into()];
+    unpaired.methods = vec![Method::Oracle, Method::Greedy];
     let u = eval::run(&ds, &unpaired, &bar).expect("runs");
     assert!(u.paired.is_empty() && !u.markdown().contains("Against"));
     // A method's numbers do not depend on the other methods beside it.
@@ -606,8 +608,11 @@ fn eval_reports_every_method_on_the_same_draws() {
     bad.max_size = 40;
     assert!(eval::run(&ds, &bad, &bar).is_err(), "no bucket of 40");
     bad = setting.clone();
-    bad.methods = vec!["oracle".into(), "telepathy".into()];
-    assert!(eval::run(&ds, &bad, &bar).is_err());
+    bad.methods = vec![Method::Oracle, Method::Learned(Network::Gat)];
+    assert!(
+        eval::run(&ds, &bad, &bar).is_err(),
+        "gat without its weights"
+    );
     bad = setting;
     bad.agents = 0;
     assert!(eval::run(&ds, &bad, &bar).is_err());
@@ -624,15 +629,12 @@ fn every_objective_is_won_by_its_oracle() {
     let bar = indicatif::ProgressBar::hidden();
     let models =
         marvin::project::models(Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models")));
-    let mut methods: Vec<String> = policy::BASELINES.iter().map(|s| s.to_string()).collect();
-    methods.push("marvin-rl".into());
+    let mut methods = Method::baselines();
+    methods.push(Method::Learned(Network::MarvinRl));
     let learned =
         marvin::model::Learned::load(&methods, None, (&models, Objective::FleetHours), None, 0)
             .expect("the shipped weights load");
-    let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
-        Some(p) => Ok(p),
-        None => policy::baseline(name, seed),
-    };
+    let factory = |method: &Method, seed: u64| method.build(seed, &learned);
     for objective in Objective::ALL {
         for (traffic, max_size) in [(TrafficKind::Macro, 25), (TrafficKind::None, 50)] {
             let setting = Setting {

@@ -932,7 +932,9 @@ fn absurd_iteration_and_sample_counts_are_refused() {
     assert!(e.contains("iterations") && e.contains("1000000000"), "{e}");
 
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
-    let methods = vec!["marvin-rl".to_string()];
+    let methods = vec![marvin::policy::Method::Learned(
+        marvin::policy::Network::MarvinRl,
+    )];
     let objective = marvin::objective::Objective::FleetHours;
     let load = |iterations, samples| {
         {
@@ -1178,7 +1180,9 @@ fn a_method_without_weights_names_where_it_looked() {
     use marvin::model::learned::Learned;
     use marvin::objective::Objective;
     let dir = tempfile::tempdir().expect("tempdir");
-    let methods = ["marvin-plan".to_string()];
+    let methods = [marvin::policy::Method::Learned(
+        marvin::policy::Network::MarvinPlan,
+    )];
     let models = marvin::project::models(Some(dir.path()));
     let Err(e) = Learned::load(&methods, None, (&models, Objective::Paper), None, 1) else {
         panic!("loaded weights from an empty folder");

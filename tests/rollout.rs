@@ -10,11 +10,16 @@ use marvin::env::passes::PassDist;
 use marvin::env::{Env, EpisodeSetup, Execution, Prior};
 use marvin::error::Result;
 use marvin::objective::Objective;
-use marvin::policy::{self, oracle_instance, Policy};
+use marvin::policy::{oracle_instance, Method, NoNetworks, Policy};
 use marvin::solver::{self, solve_exact};
 use marvin::traffic::{MacroModel, NoTraffic, TrafficKind};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// The policy of a method that needs no weights, by name.
+fn baseline(name: &str, seed: u64) -> Result<Box<dyn Policy>> {
+    name.parse::<Method>()?.build(seed, &NoNetworks)
+}
 
 /// The graphs of a tiny dataset (at most 14 segments).
 fn tiny_graphs() -> Vec<EnvGraph> {
@@ -61,7 +66,7 @@ fn first_decision(
     name: &str,
     objective: Objective,
 ) -> Option<usize> {
-    let mut p = policy::baseline(name, 7).expect("method");
+    let mut p = baseline(name, 7).expect("method");
     let mut rec = Recorder {
         inner: p.as_mut(),
         chosen: Vec::new(),
@@ -164,7 +169,7 @@ fn with_worlds_equal_to_the_truth_the_first_move_is_optimal() {
                 objective.cost(&times)
             };
             let best = optimum(&env);
-            let mut p = policy::baseline("rollout", 3).expect("rollout");
+            let mut p = baseline("rollout", 3).expect("rollout");
             p.reset(&env).expect("reset");
             let agent = env.next_agent().expect("an agent");
             let first = p.act(&env, agent).expect("acts");
@@ -193,7 +198,7 @@ fn the_whole_episode_matches_the_oracle_when_worlds_are_the_truth() {
     for g in graphs.iter().take(4) {
         let setup = EpisodeSetup::draw(g, 2, prior.passes, &NoTraffic, &mut rng).expect("draw");
         let run = |name: &str| {
-            let mut p = policy::baseline(name, 1).expect("method");
+            let mut p = baseline(name, 1).expect("method");
             Env::new(g, setup.clone())
                 .expect("valid")
                 .with_objective(Objective::FleetHours)
@@ -213,8 +218,10 @@ fn the_whole_episode_matches_the_oracle_when_worlds_are_the_truth() {
 
 #[test]
 fn method_names_set_the_effort_and_bad_ones_say_what_is_wrong() {
-    policy::check_methods(&["rollout:w=4:k=2:near=0:it=10".into()]).expect("valid spec");
-    let p = policy::baseline("rollout:w=2:close=makespan", 0).expect("valid");
+    "rollout:w=4:k=2:near=0:it=10"
+        .parse::<Method>()
+        .expect("valid spec");
+    let p = baseline("rollout:w=2:close=makespan", 0).expect("valid");
     assert_eq!(p.name(), "rollout:w=2:close=makespan");
     for (bad, says) in [
         ("rollout:w=0", "from 1 to 1024"),
@@ -223,10 +230,7 @@ fn method_names_set_the_effort_and_bad_ones_say_what_is_wrong() {
         ("rollout:close=min-max", "unknown objective"),
         ("rolloutx", "unknown method"),
     ] {
-        let e = policy::check_methods(&[bad.into()])
-            .and_then(|_| policy::baseline(bad, 0).map(|_| ()))
-            .expect_err(bad)
-            .to_string();
+        let e = baseline(bad, 0).map(|_| ()).expect_err(bad).to_string();
         assert!(e.contains(says), "{bad}: {e}");
     }
 }

@@ -472,7 +472,7 @@ fn dagger_rollout_expert_followed_drives_the_rollout_planners_episode() {
 fn an_expert_is_named_only_for_dagger_and_must_be_one() {
     let run = tempfile::tempdir().unwrap();
     let mut cfg = config(Mode::Dagger, run.path().join("a"), 1);
-    cfg.expert = "oracle".into();
+    cfg.expert = marvin::policy::Method::Oracle;
     let e = train::train(
         &cfg,
         train::Launch::Start,
@@ -486,7 +486,7 @@ fn an_expert_is_named_only_for_dagger_and_must_be_one() {
         "{e}"
     );
     let mut rl = config(Mode::Rl, run.path().join("b"), 1);
-    rl.expert = "rollout".into();
+    rl.expert = "rollout".parse().expect("a method");
     let e = train::train(
         &rl,
         train::Launch::Start,

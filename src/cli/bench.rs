@@ -3,6 +3,7 @@
 use anyhow::{bail, Context};
 use clap::Subcommand;
 use marvin::graph::{self, road::RoadOptions};
+use marvin::policy::Method;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -226,7 +227,7 @@ pub struct ScenariosArgs {
     scenarios: Vec<String>,
     /// Policies (as `marvin run --policy`).
     #[arg(long, value_delimiter = ',', default_value = "greedy,replan,marvin-rl")]
-    policies: Vec<String>,
+    policies: Vec<Method>,
     /// Traffic models: sumo, macro or both.
     #[arg(long, default_value = "both")]
     traffic: String,

@@ -6,6 +6,7 @@ use marvin::dataset::{self, Split};
 use marvin::env::passes::PassDist;
 use marvin::eval::{self, Setting, TrafficKind};
 use marvin::fsutil::write_atomic;
+use marvin::policy::{Method, Network};
 use std::path::PathBuf;
 
 #[derive(Debug, Args)]
@@ -32,7 +33,7 @@ pub struct EvalArgs {
         value_delimiter = ',',
         default_value = "oracle,random,greedy,replan"
     )]
-    methods: Vec<String>,
+    methods: Vec<Method>,
     /// Pass distribution: uniform:K, tgauss[:MEAN:SD:MAX], 2or4, only:K, exp:MEAN.
     #[arg(long, default_value = "uniform:3")]
     passes: String,
@@ -73,12 +74,12 @@ pub struct EvalArgs {
 }
 
 pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
-    if a.weights.is_some() && !a.methods.iter().any(|m| m == "marvin") {
-        a.methods.push("marvin".into());
+    let given = Method::Learned(Network::Marvin);
+    if a.weights.is_some() && !a.methods.contains(&given) {
+        a.methods.push(given);
     }
     // Cheap checks first: a typo should not cost a dataset load.
     a.passes.parse::<PassDist>()?;
-    marvin::policy::check_methods(&a.methods)?;
     if a.agents == 0 {
         anyhow::bail!("--agents must be at least 1");
     }
@@ -116,10 +117,7 @@ pub fn run(mut a: EvalArgs) -> anyhow::Result<()> {
         objective: a.objective,
     };
     let bar = marvin::progress::bar(0, "{bar:40} {pos}/{len} episodes, {elapsed} (eta {eta})");
-    let factory = |name: &str, seed: u64| match learned.policy(name, seed) {
-        Some(p) => Ok(p),
-        None => marvin::policy::baseline(name, seed),
-    };
+    let factory = |method: &Method, seed: u64| method.build(seed, &learned);
     let report = eval::run_with(&ds, &setting, &factory, &bar)?;
     bar.finish_and_clear();
     let md = report.markdown();

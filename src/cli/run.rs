@@ -4,6 +4,7 @@
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+use marvin::policy::Method;
 use marvin::scenario::{Scenario, TrafficKind};
 use marvin::sumo::{self, cosim::RunOptions, ReadMode};
 use std::path::PathBuf;
@@ -51,7 +52,7 @@ pub struct RunArgs {
     /// Override the scenario's policy (`[policy] name`): a baseline or a learned method, so
     /// that one scenario file runs every method.
     #[arg(long)]
-    policy: Option<String>,
+    policy: Option<Method>,
     /// Weights file for a learned --policy (relative to the current folder); without it the
     /// method's file for the objective in the models folder (--models).
     #[arg(long)]
@@ -77,7 +78,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(o) = a.objective {
         sc.fleet.objective = o;
     }
-    sc.override_policy(a.policy.as_deref(), a.weights.as_deref())?;
+    sc.override_policy(a.policy.as_ref(), a.weights.as_deref())?;
     sc.models.clone_from(&a.models);
     if let Some(t) = a.time_to_teleport {
         marvin::scenario::check_time_to_teleport(t)?;
@@ -284,7 +285,7 @@ fn child_command(exe: &std::path::Path, a: &RunArgs, scenario: &PathBuf) -> Comm
         cmd.arg("--objective").arg(o.name());
     }
     if let Some(p) = &a.policy {
-        cmd.arg("--policy").arg(p);
+        cmd.arg("--policy").arg(p.to_string());
     }
     if let Some(w) = &a.weights {
         cmd.arg("--weights").arg(w);

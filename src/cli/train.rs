@@ -3,6 +3,7 @@
 use clap::Args;
 use marvin::eval::TrafficKind;
 use marvin::model::{Comm, Inputs, ModelConfig, Variant};
+use marvin::policy::Method;
 use marvin::train::{self, bench, Mode, TrainConfig};
 use std::path::PathBuf;
 
@@ -15,7 +16,7 @@ pub struct TrainArgs {
     /// DAgger's expert: replan (the re-planning solver) or the rollout planner with its
     /// effort (rollout, rollout:w=4:k=3:near=1:it=50; see `marvin eval --methods`).
     #[arg(long, default_value = "replan")]
-    expert: String,
+    expert: Method,
     /// Dataset folder (from `marvin dataset generate`); the IL cache is written there.
     #[arg(long)]
     dataset: PathBuf,

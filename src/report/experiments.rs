@@ -8,6 +8,7 @@ use crate::error::{Error, Result};
 use crate::eval::{self, MethodRow, Setting, TrafficKind};
 use crate::model::{Marvin, ModelConfig};
 use crate::objective::Objective;
+use crate::policy::{Method, NoNetworks};
 use crate::viz::chart::{Chart, Curve, Draw};
 use indicatif::ProgressBar;
 use rand::SeedableRng;
@@ -100,8 +101,9 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
     let mut missing = Vec::new();
     let mut methods = Vec::new();
     for &m in spec.methods {
-        if crate::policy::is_baseline(m) || pool.nets.contains_key(m) {
-            methods.push(m.to_string());
+        let method: Method = m.parse()?;
+        if !method.is_learned() || pool.nets.contains_key(m) {
+            methods.push(method);
         } else {
             let why = pool
                 .why_missing(m)
@@ -147,7 +149,7 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
         seed: ctx.cfg.seed,
         objective: spec.objective,
     };
-    let factory = |name: &str, seed: u64| pool.policy(name, seed, spec.iterations);
+    let factory = |method: &Method, seed: u64| pool.policy(method, seed, spec.iterations);
     bar.set_message(spec.label.clone());
     out.report = Some(eval::run_with(ctx.ds, &setting, &factory, bar)?);
     Ok(out)
@@ -687,7 +689,7 @@ fn runtime_size(
         let setup = EpisodeSetup::draw(&g, 2, passes, traffic, &mut rng)?;
         for (k, acc) in acc.iter_mut().enumerate() {
             let mut p: Box<dyn crate::policy::Policy> = if k == 0 {
-                crate::policy::baseline("replan", seed)?
+                Method::Replan.build(seed, &NoNetworks)?
             } else {
                 Box::new(crate::model::MarvinPolicy::new(
                     model.clone(),

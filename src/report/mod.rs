@@ -26,7 +26,7 @@ use crate::error::{Error, Result};
 use crate::fsutil::write_atomic;
 use crate::model::{self, Marvin, MarvinPolicy, PolicyOptions};
 use crate::objective::Objective;
-use crate::policy::{self, Policy};
+use crate::policy::{Method, NoNetworks, Policy};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -233,11 +233,12 @@ impl Pool {
     /// The policy of a method (baseline or loaded network) for one episode.
     pub fn policy(
         &self,
-        name: &str,
+        method: &Method,
         seed: u64,
         iterations: Option<usize>,
     ) -> Result<Box<dyn Policy>> {
-        match self.nets.get(name) {
+        let name = method.to_string();
+        match self.nets.get(&name) {
             Some(n) => Ok(Box::new(MarvinPolicy::new(
                 n.model.clone(),
                 PolicyOptions {
@@ -247,7 +248,7 @@ impl Pool {
                     ..PolicyOptions::default()
                 },
             ))),
-            None => policy::baseline(name, seed),
+            None => method.build(seed, &NoNetworks),
         }
     }
 

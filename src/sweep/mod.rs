@@ -532,10 +532,12 @@ pub fn cell_inputs(cell: &Cell) -> Result<BTreeMap<String, String>> {
         if cell.kind == Kind::Run && k == "scenario" {
             let mut sc = crate::scenario::Scenario::load(&at(v))?;
             let weights = cell.options.get("weights").map(|w| at(w));
-            sc.override_policy(
-                cell.options.get("policy").map(String::as_str),
-                weights.as_deref(),
-            )?;
+            let policy = cell
+                .options
+                .get("policy")
+                .map(|p| p.parse::<crate::policy::Method>())
+                .transpose()?;
+            sc.override_policy(policy.as_ref(), weights.as_deref())?;
             sc.models = cell.options.get("models").map(|m| at(m));
             for (what, sum) in sc.inputs(&cell.cwd)? {
                 inputs.insert(format!("scenario {v}: {what}"), sum);
@@ -565,7 +567,13 @@ pub fn cell_inputs(cell: &Cell) -> Result<BTreeMap<String, String>> {
             .get("methods")
             .map_or("", String::as_str)
             .split(',');
-        for m in methods.filter(|m| *m != "marvin" && crate::policy::LEARNED.contains(m)) {
+        let shipped = |m: &&str| {
+            m.parse::<crate::policy::Method>()
+                .ok()
+                .and_then(|m| m.network())
+                .is_some_and(crate::policy::Network::shipped)
+        };
+        for m in methods.filter(shipped) {
             let w = crate::model::learned::weights_for(&models, m, objective);
             if w.is_file() {
                 inputs.insert(format!("weights of {m}"), file_checksum(&w)?);

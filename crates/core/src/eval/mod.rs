@@ -8,7 +8,7 @@
 use crate::env::passes::PassDist;
 use crate::env::{check_agents, Env, EpisodeSetup, Execution};
 use crate::objective::Objective;
-use crate::policy::{self, Policy};
+use crate::policy::{Method, NoNetworks, Policy};
 pub use crate::traffic::TrafficKind;
 use indicatif::ProgressBar;
 use marvin_base::error::{Error, Result};
@@ -32,7 +32,7 @@ pub struct Setting {
     /// Fleet size.
     pub agents: usize,
     /// Methods, in report order.
-    pub methods: Vec<String>,
+    pub methods: Vec<Method>,
     /// Pass distribution (`uniform:3`, ...).
     pub passes: String,
     /// Traffic model.
@@ -187,15 +187,14 @@ struct Outcome {
 }
 
 /// Builds a method's policy for one episode.
-pub type PolicyFactory<'a> = dyn Fn(&str, u64) -> Result<Box<dyn Policy>> + Sync + 'a;
+pub type PolicyFactory<'a> = dyn Fn(&Method, u64) -> Result<Box<dyn Policy>> + Sync + 'a;
 
 /// Runs an evaluation with the baselines.
 pub fn run(ds: &Dataset, setting: &Setting, progress: &ProgressBar) -> Result<Report> {
-    policy::check_methods(&setting.methods)?;
     run_with(
         ds,
         setting,
-        &|name, seed| policy::baseline(name, seed),
+        &|method, seed| method.build(seed, &NoNetworks),
         progress,
     )
 }
@@ -276,7 +275,8 @@ fn run_episode(
     let mut rng = ChaCha8Rng::seed_from_u64(mix(setting.seed, e as u64, 0));
     let setup = EpisodeSetup::draw(&g, setting.agents, prior.passes, traffic, &mut rng)?;
     let mut row = Vec::with_capacity(setting.methods.len());
-    for name in &setting.methods {
+    for method in &setting.methods {
+        let name = method.to_string();
         // Seeded by name, not by column: a method's numbers do not depend on which
         // other methods run beside it.
         let seed = mix(
@@ -284,7 +284,7 @@ fn run_episode(
             e as u64,
             marvin_graph::dataset::fnv1a(name.bytes()),
         );
-        let mut policy = factory(name, seed)?;
+        let mut policy = factory(method, seed)?;
         let t = Instant::now();
         let r = Env::new(&g, setup.clone())?
             .with_objective(setting.objective)
@@ -321,7 +321,7 @@ fn ci95(xs: &[f64]) -> f64 {
 /// Every other method against [`PAIRED_REFERENCE`] on the same episodes; none when the
 /// reference did not run.
 fn paired_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<Paired> {
-    let Some(r) = setting.methods.iter().position(|m| m == PAIRED_REFERENCE) else {
+    let Some(r) = setting.methods.iter().position(|m| *m == Method::Replan) else {
         return Vec::new();
     };
     (0..setting.methods.len())
@@ -333,7 +333,7 @@ fn paired_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<Paired> {
             };
             let tie = 1e-3 / 3600.0;
             Paired {
-                name: setting.methods[m].clone(),
+                name: setting.methods[m].to_string(),
                 reference: PAIRED_REFERENCE.into(),
                 mean_diff_h: mean(&diff),
                 ci95_h: ci95(&diff),
@@ -358,7 +358,7 @@ fn method_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<MethodRow> {
                 mean(&results.iter().map(|r| f(&r[m])).collect::<Vec<_>>())
             };
             MethodRow {
-                name: name.clone(),
+                name: name.to_string(),
                 mean_cost_h: mean(&costs),
                 mean_fleet_hours: of(|o| o.fleet_hours),
                 mean_makespan_h: of(|o| o.makespan_h),

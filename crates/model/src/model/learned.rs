@@ -5,7 +5,7 @@ use super::{MarvinPolicy, PolicyOptions};
 use marvin_base::error::{Error, Result};
 use marvin_core::env::{Env, Execution};
 use marvin_core::objective::Objective;
-use marvin_core::policy::Policy;
+use marvin_core::policy::{Method, Network, Networks, Policy};
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 
@@ -102,9 +102,9 @@ pub fn trained_objective(meta: &HashMap<String, String>) -> Objective {
 /// Networks loaded once for an evaluation, with how to run them.
 #[derive(Debug, Clone)]
 pub struct Learned {
-    models: HashMap<String, super::Marvin>,
+    models: HashMap<Network, super::Marvin>,
     /// The objective each network was trained for.
-    pub trained: HashMap<String, Objective>,
+    pub trained: HashMap<Network, Objective>,
     /// Value iterations override.
     pub iterations: Option<usize>,
     /// Best of this many sampled rollouts instead of greedy decoding (0 or 1: greedy).
@@ -115,7 +115,7 @@ impl Learned {
     /// Loads the weights of every learned method in `methods`: `weights` for `marvin`, the
     /// file for `objective` in `models_dir` for the others ([`weights_for`]).
     pub fn load(
-        methods: &[String],
+        methods: &[Method],
         weights: Option<&Path>,
         (models_dir, objective): (&marvin_base::project::Located, Objective),
         iterations: Option<usize>,
@@ -123,16 +123,15 @@ impl Learned {
     ) -> Result<Self> {
         let mut models = HashMap::new();
         let mut trained = HashMap::new();
-        for m in methods {
-            if !marvin_core::policy::LEARNED.contains(&m.as_str()) {
-                continue;
-            }
-            let path = match (m.as_str(), weights) {
-                ("marvin", Some(p)) => p.to_path_buf(),
-                ("marvin", None) => {
+        for net in methods.iter().filter_map(Method::network) {
+            let m = net.name();
+            let path = match (net, weights) {
+                (Network::Marvin, Some(p)) => p.to_path_buf(),
+                (Network::Marvin, None) => {
                     return Err(Error::Invalid("method marvin needs --weights FILE".into()))
                 }
-                (name, _) => {
+                (_, _) => {
+                    let name = m;
                     let path = weights_for(&models_dir.path, name, objective);
                     if !path.is_file() {
                         return Err(missing_weights(name, objective, models_dir));
@@ -142,8 +141,8 @@ impl Learned {
             };
             let (model, meta) = super::load(&path)?;
             check_variant(m, &model, &path)?;
-            models.insert(m.clone(), model);
-            trained.insert(m.clone(), trained_objective(&meta));
+            models.insert(net, model);
+            trained.insert(net, trained_objective(&meta));
         }
         if let Some(k) = iterations.filter(|k| !(1..=super::MAX_ITERATIONS).contains(k)) {
             return Err(Error::Invalid(format!(
@@ -164,11 +163,11 @@ impl Learned {
         })
     }
 
-    /// The policy of a learned method for one episode, or `None` if `name` is not one.
-    pub fn policy(&self, name: &str, seed: u64) -> Option<Box<dyn Policy>> {
-        let model = self.models.get(name)?;
+    /// The policy of a loaded network for one episode, or `None` if it was not loaded.
+    pub fn policy(&self, network: Network, seed: u64) -> Option<Box<dyn Policy>> {
+        let model = self.models.get(&network)?;
         let opts = PolicyOptions {
-            name: name.to_string(),
+            name: network.name().to_string(),
             iterations: self.iterations,
             sample: false,
             seed,
@@ -188,6 +187,12 @@ impl Learned {
         } else {
             Some(Box::new(MarvinPolicy::new(model.clone(), opts)))
         }
+    }
+}
+
+impl Networks for Learned {
+    fn policy(&self, method: &Method, seed: u64) -> Option<Box<dyn Policy>> {
+        Learned::policy(self, method.network()?, seed)
     }
 }
 

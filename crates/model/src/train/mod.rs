@@ -34,7 +34,7 @@ use marvin_core::env::passes::PassDist;
 use marvin_core::env::EpisodeSetup;
 use marvin_core::eval::{self, Setting, TrafficKind};
 use marvin_core::objective::Objective;
-use marvin_core::policy::{Policy, RolloutOptions};
+use marvin_core::policy::{Method, Network, Policy};
 use marvin_graph::dataset::{self, Dataset, GraphRecord, Split};
 use marvin_graph::picture::Painter;
 use rand::seq::index::sample;
@@ -169,21 +169,22 @@ pub struct TrainConfig {
     /// DAgger: who labels the network's states, as a method name: `replan` (runs made before
     /// it existed) or the rollout planner with its effort (`rollout`, `rollout:w=4:it=50`).
     #[serde(default = "default_expert")]
-    pub expert: String,
+    pub expert: Method,
 }
 
-fn default_expert() -> String {
-    "replan".into()
+fn default_expert() -> Method {
+    Method::Replan
 }
 
 /// The DAgger expert of one episode, from [`TrainConfig::expert`].
-fn expert_teacher(expert: &str, seed: u64) -> Result<Teacher> {
-    if expert == "replan" {
-        return Ok(Teacher::Replan { seed });
-    }
-    match RolloutOptions::from_method(expert)? {
-        Some(opts) => Ok(Teacher::Rollout { opts, seed }),
-        None => Err(Error::Invalid(format!(
+fn expert_teacher(expert: &Method, seed: u64) -> Result<Teacher> {
+    match expert {
+        Method::Replan => Ok(Teacher::Replan { seed }),
+        Method::Rollout { options, .. } => Ok(Teacher::Rollout {
+            opts: options.clone(),
+            seed,
+        }),
+        _ => Err(Error::Invalid(format!(
             "--expert {expert}: DAgger's expert is replan or a rollout planner (rollout, \
              rollout:w=4:k=3:near=1:it=50)"
         ))),
@@ -1255,13 +1256,13 @@ fn epoch_part(cfg: &TrainConfig, epoch: usize) -> Option<usize> {
 }
 
 /// Validation setting: greedy decoding, asynchronous, on the validation split.
-fn val_setting(cfg: &TrainConfig, max_size: usize, method: &str) -> Setting {
+fn val_setting(cfg: &TrainConfig, max_size: usize, method: Method) -> Setting {
     Setting {
         dataset: cfg.dataset.display().to_string(),
         split: Split::Val,
         max_size,
         agents: cfg.agents,
-        methods: vec![method.into()],
+        methods: vec![method],
         passes: cfg.passes.clone(),
         traffic: cfg.traffic,
         episodes: Some(cfg.val_episodes),
@@ -1273,8 +1274,8 @@ fn val_setting(cfg: &TrainConfig, max_size: usize, method: &str) -> Setting {
 /// Mean validation cost of a network, hours.
 pub fn validate(cfg: &TrainConfig, ds: &Dataset, model: &Marvin) -> Result<f64> {
     let max_size = ds.val.iter().map(GraphRecord::len).max().unwrap_or(0);
-    let setting = val_setting(cfg, max_size, "model");
-    let factory = |_: &str, seed: u64| -> Result<Box<dyn Policy>> {
+    let setting = val_setting(cfg, max_size, Method::Learned(Network::Marvin));
+    let factory = |_: &Method, seed: u64| -> Result<Box<dyn Policy>> {
         Ok(Box::new(MarvinPolicy::new(
             model.clone(),
             PolicyOptions {
@@ -1672,7 +1673,7 @@ fn oracle_validation(cfg: &TrainConfig, ds: &Dataset) -> Result<Option<f64>> {
         return Ok(None);
     }
     let val_max = ds.val.iter().map(GraphRecord::len).max().unwrap_or(0);
-    let setting = val_setting(cfg, val_max, "oracle");
+    let setting = val_setting(cfg, val_max, Method::Oracle);
     Ok(Some(
         eval::run(ds, &setting, &ProgressBar::hidden())?.methods[0].mean_cost_h,
     ))

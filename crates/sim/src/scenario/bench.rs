@@ -12,6 +12,7 @@ use super::{Scenario, TrafficKind};
 use marvin_base::error::{Error, Result};
 use marvin_base::fsutil::write_atomic;
 use marvin_core::objective::Objective;
+use marvin_core::policy::Method;
 use marvin_graph::picture::{Chart, Curve, Painter};
 use serde::Serialize;
 use serde_json::Value;
@@ -37,8 +38,8 @@ pub const FOLDER: marvin_base::fsutil::FolderKind = marvin_base::fsutil::FolderK
 pub struct Grid {
     /// Scenario files.
     pub scenarios: Vec<PathBuf>,
-    /// Policy names (as `marvin run --policy`).
-    pub policies: Vec<String>,
+    /// Policies (as `marvin run --policy`).
+    pub policies: Vec<Method>,
     /// Traffic models.
     pub traffic: Vec<TrafficKind>,
     /// Seeds (each overrides the scenario's seed: pass counts, starts, background traffic).
@@ -70,7 +71,9 @@ pub struct Cell {
 impl Grid {
     /// Every cell, in scenario, policy, traffic, seed order; folders under `out/cells/`.
     pub fn cells(&self, out: &Path) -> Result<Vec<Cell>> {
-        marvin_core::policy::check_methods(&self.policies)?;
+        if self.policies.is_empty() {
+            return Err(Error::Invalid("no policies given".into()));
+        }
         let mut cells = Vec::new();
         for file in &self.scenarios {
             let sc = Scenario::load(file)?;
@@ -88,7 +91,7 @@ impl Grid {
                             scenario: sc.name.clone(),
                             file: file.clone(),
                             objective: sc.fleet.objective,
-                            policy: policy.clone(),
+                            policy: policy.to_string(),
                             traffic,
                             seed,
                             dir,
@@ -332,7 +335,7 @@ fn group(key: &GroupKey, runs: &[Run<'_>]) -> Group {
 
 /// Whether `p` names a learned policy (whose weights decide how it does).
 fn learned(p: &str) -> bool {
-    marvin_core::policy::LEARNED.contains(&p)
+    p.parse::<Method>().is_ok_and(|m| m.is_learned())
 }
 
 impl Table {

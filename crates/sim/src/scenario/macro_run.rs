@@ -232,7 +232,9 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/bautzen.toml");
         let sc = Scenario::load(&path).expect("bautzen scenario");
         let mut policy = Breaks {
-            inner: marvin_core::policy::baseline("greedy", 0).expect("greedy"),
+            inner: marvin_core::policy::Method::Greedy
+                .build(0, &marvin_core::policy::NoNetworks)
+                .expect("greedy"),
             left: 15,
         };
         let dir = tempfile::tempdir().expect("tempdir");

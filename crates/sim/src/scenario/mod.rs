@@ -18,6 +18,7 @@ use marvin_base::error::{Error, Result};
 use marvin_core::env::graph::EnvGraph;
 use marvin_core::env::passes::PassDist;
 use marvin_core::objective::Objective;
+use marvin_core::policy::{Method, Network, NoNetworks};
 pub use marvin_core::traffic::TrafficKind;
 use marvin_graph::dataset::sampler::{self, Buffers, CityIndex};
 use marvin_graph::dataset::Edge;
@@ -435,9 +436,12 @@ impl Default for TrafficSpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicySpec {
-    /// `greedy` (or another baseline name).
+    /// `greedy` (or another method's name), as written; [`PolicySpec::method`] is what it names.
     #[serde(default = "default_policy")]
     pub name: String,
+    /// The method `name` names, parsed with the rest of the file.
+    #[serde(skip, default = "default_method")]
+    pub method: Method,
     /// Trained weights (for learned policies), relative to the scenario file.
     pub weights: Option<PathBuf>,
     /// Whether a learned policy may keep vehicles home (default true: the fleet-hours
@@ -449,12 +453,12 @@ pub struct PolicySpec {
 impl PolicySpec {
     /// Weights are only for learned policies: the message when a baseline is given some.
     fn check_weights(&self) -> std::result::Result<(), String> {
-        if self.weights.is_some() && !marvin_core::policy::LEARNED.contains(&self.name.as_str()) {
+        if self.weights.is_some() && !self.method.is_learned() {
             return Err(format!(
                 "policy {:?} is a baseline and takes no weights; name a learned policy ({}) or \
                  remove the weights",
                 self.name,
-                marvin_core::policy::LEARNED.join(", ")
+                Method::learned_names().join(", ")
             ));
         }
         Ok(())
@@ -466,13 +470,18 @@ fn default_retire() -> bool {
 }
 
 fn default_policy() -> String {
-    "greedy".into()
+    default_method().to_string()
+}
+
+fn default_method() -> Method {
+    Method::Greedy
 }
 
 impl Default for PolicySpec {
     fn default() -> Self {
         PolicySpec {
             name: default_policy(),
+            method: default_method(),
             weights: None,
             retire: true,
         }
@@ -755,8 +764,11 @@ impl Scenario {
                 ));
             }
         }
-        marvin_core::policy::check_methods(std::slice::from_ref(&s.policy.name))
-            .map_err(|e| bad("policy.name", e.to_string()))?;
+        s.policy.method = s
+            .policy
+            .name
+            .parse()
+            .map_err(|e: Error| bad("policy.name", e.to_string()))?;
         s.policy
             .check_weights()
             .map_err(|m| bad("policy.weights", m))?;
@@ -766,17 +778,21 @@ impl Scenario {
     /// Runs another policy than the file names (`marvin run --policy NAME [--weights FILE]`):
     /// the same checks as the file's `[policy]`. Weights are taken as given (relative to the
     /// current folder), not relative to the scenario file.
-    pub fn override_policy(&mut self, name: Option<&str>, weights: Option<&Path>) -> Result<()> {
-        if let Some(n) = name {
-            marvin_core::policy::check_methods(&[n.to_string()])?;
-            if n == "marvin" && weights.is_none() {
+    pub fn override_policy(
+        &mut self,
+        method: Option<&Method>,
+        weights: Option<&Path>,
+    ) -> Result<()> {
+        if let Some(m) = method {
+            if *m == Method::Learned(Network::Marvin) && weights.is_none() {
                 return Err(Error::Invalid(
                     "--policy marvin needs --weights FILE (marvin-il, marvin-rl and marvin-plan \
                      run with the shipped weights)"
                         .into(),
                 ));
             }
-            self.policy.name = n.to_string();
+            self.policy.name = m.to_string();
+            self.policy.method = m.clone();
             self.policy.weights = None;
         }
         if let Some(w) = weights {
@@ -797,7 +813,7 @@ impl Scenario {
     pub fn policy(&self) -> Result<Box<dyn marvin_core::policy::Policy>> {
         let name = self.policy.name.as_str();
         let Some(path) = self.weights_path()? else {
-            return marvin_core::policy::baseline(name, self.seed);
+            return self.policy.method.build(self.seed, &NoNetworks);
         };
         let (model, meta) = marvin_model::model::load(&path)?;
         marvin_model::model::learned::check_variant(name, &model, &path)?;
@@ -828,12 +844,12 @@ impl Scenario {
     /// it looked where that folder has none.
     pub fn weights_path(&self) -> Result<Option<PathBuf>> {
         let name = self.policy.name.as_str();
-        if !marvin_core::policy::LEARNED.contains(&name) {
+        let Some(network) = self.policy.method.network() else {
             return Ok(None);
-        }
-        Ok(Some(match (&self.policy.weights, name) {
+        };
+        Ok(Some(match (&self.policy.weights, network) {
             (Some(w), _) => self.base.join(w),
-            (None, "marvin") => {
+            (None, Network::Marvin) => {
                 return Err(self.key_err(
                     "policy.name",
                     "policy \"marvin\" needs `weights = \"FILE\"` in [policy] (or run it \

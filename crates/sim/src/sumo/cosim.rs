@@ -1196,7 +1196,9 @@ mod tests {
             demand: DemandReport::default(),
         };
         let fake = FakeSumo::new(edges, sc.traffic.step_s, 12.0, script);
-        let mut policy = marvin_core::policy::baseline("greedy", 0).expect("greedy");
+        let mut policy = marvin_core::policy::Method::Greedy
+            .build(0, &marvin_core::policy::NoNetworks)
+            .expect("greedy");
         let res = co_simulate(
             fake,
             prepared,

@@ -1,0 +1,288 @@
+//! [`Method`]: the one typed name of a fleet method, parsed once where a name enters marvin (the
+//! command line, a scenario file, a sweep file, a weights file's provenance) and built into a
+//! [`Policy`] by [`Method::build`]. Every list of methods (`--help`, error messages, checks)
+//! derives from it.
+//!
+//! The learned methods need networks, which live above this crate (`marvin-model`): a caller
+//! that has loaded them passes them as [`Networks`]; [`NoNetworks`] builds the rest.
+
+use super::{
+    ExpectedReplan, Greedy, Oracle, Policy, RandomPolicy, Replan, Rollout, RolloutOptions,
+};
+use marvin_base::error::{Error, Result};
+use std::fmt;
+use std::str::FromStr;
+
+/// A learned method: a network's weights, shipped (`models/<name>.safetensors`) or given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Network {
+    /// MARVIN trained by imitation.
+    MarvinIl,
+    /// MARVIN trained by reinforcement.
+    MarvinRl,
+    /// MARVIN reading the re-planner's plan (the `plan` inputs).
+    MarvinPlan,
+    /// The GVIN variant.
+    Gvin,
+    /// The GAT variant.
+    Gat,
+    /// Any weights file, given with `--weights` (no shipped file).
+    Marvin,
+}
+
+impl Network {
+    /// Every learned method, in the order lists show them.
+    pub const ALL: [Network; 6] = [
+        Network::MarvinIl,
+        Network::MarvinRl,
+        Network::MarvinPlan,
+        Network::Gvin,
+        Network::Gat,
+        Network::Marvin,
+    ];
+
+    /// The method's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Network::MarvinIl => "marvin-il",
+            Network::MarvinRl => "marvin-rl",
+            Network::MarvinPlan => "marvin-plan",
+            Network::Gvin => "gvin",
+            Network::Gat => "gat",
+            Network::Marvin => "marvin",
+        }
+    }
+
+    /// Whether the method has a shipped weights file (all but `marvin`, which takes a file).
+    pub fn shipped(self) -> bool {
+        self != Network::Marvin
+    }
+}
+
+impl fmt::Display for Network {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A fleet method: what picks each vehicle's next target.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Method {
+    /// Full information: the tour solver on the hidden pass counts and congestion.
+    Oracle,
+    /// A random unmapped target.
+    Random,
+    /// The nearest unmapped target.
+    Greedy,
+    /// The tour solver on what the fleet knows, re-planned as it learns.
+    Replan,
+    /// Re-planning on the expected remaining passes.
+    ReplanExpected,
+    /// The rollout planner; `name` is as written (`rollout`, `rollout:w=16:k=4`).
+    Rollout {
+        /// The name with its effort, as given.
+        name: String,
+        /// The effort it asks for.
+        options: RolloutOptions,
+    },
+    /// A learned network.
+    Learned(Network),
+    /// A network trained by `marvin report` for its own tables, under its label
+    /// (`trained-<variant>`); built only by the [`Networks`] that trained it.
+    Trained(String),
+}
+
+/// The methods that need no trained weights, by name (the rollout planner also with its effort
+/// in the name).
+const BASELINES: [(&str, Method); 5] = [
+    ("oracle", Method::Oracle),
+    ("random", Method::Random),
+    ("greedy", Method::Greedy),
+    ("replan", Method::Replan),
+    ("replan-expected", Method::ReplanExpected),
+];
+
+/// The prefix of the labels of [`Method::Trained`] networks.
+pub const TRAINED_PREFIX: &str = "trained-";
+
+impl Method {
+    /// Every method name there is, baselines first (`rollout` with its default effort).
+    pub fn names() -> Vec<&'static str> {
+        BASELINES
+            .iter()
+            .map(|(n, _)| *n)
+            .chain(["rollout"])
+            .chain(Network::ALL.iter().map(|n| n.name()))
+            .collect()
+    }
+
+    /// The methods that need no weights, the rollout planner at its default effort.
+    pub fn baselines() -> Vec<Method> {
+        BASELINES
+            .iter()
+            .map(|(_, m)| m.clone())
+            .chain([Method::Rollout {
+                name: "rollout".into(),
+                options: RolloutOptions::default(),
+            }])
+            .collect()
+    }
+
+    /// The names of the methods that need no weights.
+    pub fn baseline_names() -> Vec<&'static str> {
+        BASELINES
+            .iter()
+            .map(|(n, _)| *n)
+            .chain(["rollout"])
+            .collect()
+    }
+
+    /// The names of the learned methods.
+    pub fn learned_names() -> Vec<&'static str> {
+        Network::ALL.iter().map(|n| n.name()).collect()
+    }
+
+    /// The network of a learned method.
+    pub fn network(&self) -> Option<Network> {
+        match self {
+            Method::Learned(n) => Some(*n),
+            _ => None,
+        }
+    }
+
+    /// Whether the method needs trained weights.
+    pub fn is_learned(&self) -> bool {
+        matches!(self, Method::Learned(_) | Method::Trained(_))
+    }
+
+    /// The policy of this method for one episode, seeded by `seed`; a learned method takes its
+    /// network from `networks`.
+    pub fn build(&self, seed: u64, networks: &dyn Networks) -> Result<Box<dyn Policy>> {
+        Ok(match self {
+            Method::Oracle => Box::new(Oracle::new(seed)),
+            Method::Random => Box::new(RandomPolicy::new(seed)),
+            Method::Greedy => Box::new(Greedy::default()),
+            Method::Replan => Box::new(Replan::new(seed)),
+            Method::ReplanExpected => Box::new(ExpectedReplan::new(seed)),
+            Method::Rollout { name, options } => {
+                Box::new(Rollout::new(name, options.clone(), seed))
+            }
+            Method::Learned(_) | Method::Trained(_) => {
+                networks.policy(self, seed).ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "method {self} needs its network's weights, and none were loaded for it"
+                    ))
+                })?
+            }
+        })
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let name = match self {
+            Method::Rollout { name, .. } => name.as_str(),
+            Method::Learned(n) => n.name(),
+            Method::Trained(label) => label.as_str(),
+            other => BASELINES
+                .iter()
+                .find(|(_, m)| m == other)
+                .map_or("?", |(n, _)| *n),
+        };
+        f.write_str(name)
+    }
+}
+
+impl FromStr for Method {
+    type Err = Error;
+
+    /// A method by its name; the error lists the names there are.
+    fn from_str(s: &str) -> Result<Self> {
+        if let Some((_, m)) = BASELINES.iter().find(|(n, _)| *n == s) {
+            return Ok(m.clone());
+        }
+        if let Some(n) = Network::ALL.iter().find(|n| n.name() == s) {
+            return Ok(Method::Learned(*n));
+        }
+        if s.starts_with(TRAINED_PREFIX) && s.len() > TRAINED_PREFIX.len() {
+            return Ok(Method::Trained(s.to_string()));
+        }
+        if let Some(options) = RolloutOptions::from_method(s)? {
+            return Ok(Method::Rollout {
+                name: s.to_string(),
+                options,
+            });
+        }
+        Err(Error::Invalid(format!(
+            "unknown method {s:?}; known: {} (rollout:w=W:k=K:near=N:it=I sets the rollout's \
+             effort)",
+            Method::names().join(", ")
+        )))
+    }
+}
+
+impl serde::Serialize for Method {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Method {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// Where the learned methods' networks come from: a caller that loaded them (`marvin-model`'s
+/// `Learned`, the report's pool) builds a learned method's policy for one episode, or says it
+/// has none.
+pub trait Networks: Sync {
+    /// The policy of the learned `method` for one episode, if its weights were loaded.
+    fn policy(&self, method: &Method, seed: u64) -> Option<Box<dyn Policy>>;
+}
+
+/// No networks: the methods that need no weights build, a learned one is an error.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoNetworks;
+
+impl Networks for NoNetworks {
+    fn policy(&self, _: &Method, _: u64) -> Option<Box<dyn Policy>> {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_name_parses_back_to_itself() {
+        for name in Method::names() {
+            let m: Method = name.parse().expect("a known name");
+            assert_eq!(m.to_string(), name);
+        }
+        let r: Method = "rollout:w=4:k=3".parse().expect("rollout with effort");
+        assert_eq!(r.to_string(), "rollout:w=4:k=3");
+        assert!(matches!(r, Method::Rollout { options, .. } if options.worlds == 4));
+        let e = "lkh".parse::<Method>().expect_err("unknown").to_string();
+        assert!(
+            e.contains("\"lkh\"") && e.contains("replan") && e.contains("marvin-rl"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_learned_method_without_its_network_says_so() {
+        let e = Method::Learned(Network::Gat)
+            .build(0, &NoNetworks)
+            .err()
+            .expect("no network")
+            .to_string();
+        assert!(e.contains("gat"), "{e}");
+        assert_eq!(
+            Method::Greedy.build(0, &NoNetworks).expect("builds").name(),
+            "greedy"
+        );
+    }
+}
