@@ -6,7 +6,7 @@
 //! `marvin-base` (error, fsutil, names, seed, project, process, progress), `marvin-graph`
 //! ([`osm`], [`graph`], [`dataset`], [`picture`]), `marvin-core` ([`env`](mod@env),
 //! [`traffic`], [`objective`], [`solver`], [`policy`], [`eval`]), `marvin-model` ([`model`],
-//! [`train`]) and `marvin-sim` ([`scenario`], [`sumo`]). See ARCHITECTURE.md for the map.
+//! [`train`]) and `marvin-sim` ([`scenario`], [`sumo`], [`run`](mod@run)). See ARCHITECTURE.md for the map.
 
 pub mod report;
 pub mod sweep;
@@ -16,6 +16,6 @@ pub use marvin_base::{error, fsutil, names, process, progress, project, seed};
 pub use marvin_core::{env, eval, objective, policy, solver, traffic};
 pub use marvin_graph::{dataset, graph, osm, picture};
 pub use marvin_model::{model, train};
-pub use marvin_sim::{scenario, sumo};
+pub use marvin_sim::{run, scenario, sumo};
 
 pub use error::{Error, Result};

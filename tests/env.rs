@@ -9,7 +9,7 @@ use marvin::env::{
     NODE_FEATURES, PLAN_FEATURES, ROUTE_FEATURES,
 };
 use marvin::error::Result;
-use marvin::eval::{self, Setting, TrafficKind};
+use marvin::eval::{self, EpisodeTraffic, Setting};
 use marvin::objective::Objective;
 use marvin::policy::{Greedy, Method, Network, NoNetworks, PlanHint, Policy, Replan};
 use marvin::traffic::{slowdown, Congestion, MacroModel};
@@ -512,7 +512,7 @@ fn eval_reports_every_method_on_the_same_draws() {
         agents: 2,
         methods: Method::baselines(),
         passes: "uniform:3".into(),
-        traffic: TrafficKind::Macro,
+        traffic: EpisodeTraffic::Macro,
         episodes: Some(4),
         seed: 11,
         objective: Objective::FleetHours,
@@ -636,7 +636,7 @@ fn every_objective_is_won_by_its_oracle() {
             .expect("the shipped weights load");
     let factory = |method: &Method, seed: u64| method.build(seed, &learned);
     for objective in Objective::ALL {
-        for (traffic, max_size) in [(TrafficKind::Macro, 25), (TrafficKind::None, 50)] {
+        for (traffic, max_size) in [(EpisodeTraffic::Macro, 25), (EpisodeTraffic::None, 50)] {
             let setting = Setting {
                 dataset: "small".into(),
                 split: Split::Test,

@@ -12,7 +12,7 @@ use marvin::error::Result;
 use marvin::objective::Objective;
 use marvin::policy::{oracle_instance, Method, NoNetworks, Policy};
 use marvin::solver::{self, solve_exact};
-use marvin::traffic::{MacroModel, NoTraffic, TrafficKind};
+use marvin::traffic::{EpisodeTraffic, MacroModel, NoTraffic};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -152,7 +152,7 @@ fn with_worlds_equal_to_the_truth_the_first_move_is_optimal() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let prior = Prior {
         passes: PassDist::Only(1),
-        traffic: TrafficKind::None,
+        traffic: EpisodeTraffic::None,
     };
     let mut checked = 0;
     for g in graphs.iter().filter(|g| g.n <= 13).take(8) {
@@ -193,7 +193,7 @@ fn the_whole_episode_matches_the_oracle_when_worlds_are_the_truth() {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let prior = Prior {
         passes: PassDist::Only(2),
-        traffic: TrafficKind::None,
+        traffic: EpisodeTraffic::None,
     };
     for g in graphs.iter().take(4) {
         let setup = EpisodeSetup::draw(g, 2, prior.passes, &NoTraffic, &mut rng).expect("draw");

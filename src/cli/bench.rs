@@ -247,10 +247,10 @@ pub struct ScenariosArgs {
 fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
     super::check_jobs(a.jobs)?;
     use marvin::scenario::bench::{table, Grid};
-    use marvin::scenario::TrafficKind;
+    use marvin::scenario::Backend;
     let traffic = match a.traffic.as_str() {
-        "both" => vec![TrafficKind::Macro, TrafficKind::Sumo],
-        t => vec![t.parse::<TrafficKind>()?],
+        "both" => vec![Backend::MACRO, Backend::Sumo],
+        t => vec![t.parse::<Backend>()?],
     };
     let grid = Grid {
         scenarios: expand(&a.scenarios)?,

@@ -4,7 +4,7 @@ use anyhow::Context;
 use clap::Args;
 use marvin::dataset::{self, Split};
 use marvin::env::passes::PassDist;
-use marvin::eval::{self, Setting, TrafficKind};
+use marvin::eval::{self, EpisodeTraffic, Setting};
 use marvin::fsutil::write_atomic;
 use marvin::policy::{Method, Network};
 use std::path::PathBuf;
@@ -39,7 +39,7 @@ pub struct EvalArgs {
     passes: String,
     /// Traffic model for the hidden congestion: macro or none.
     #[arg(long, default_value = "macro")]
-    traffic: TrafficKind,
+    traffic: EpisodeTraffic,
     /// Episodes (default: one per graph of the bucket); fewer are spread evenly over the graphs.
     #[arg(long)]
     episodes: Option<usize>,

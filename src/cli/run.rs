@@ -5,8 +5,9 @@
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use marvin::policy::Method;
-use marvin::scenario::{Scenario, TrafficKind};
-use marvin::sumo::{self, cosim::RunOptions, ReadMode};
+use marvin::run::{RunOptions, RunResult};
+use marvin::scenario::{Backend, Scenario};
+use marvin::sumo::ReadMode;
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -25,7 +26,7 @@ pub struct RunArgs {
     scenarios: Vec<PathBuf>,
     /// Traffic model: sumo, macro or none (default: the scenario's).
     #[arg(long)]
-    traffic: Option<TrafficKind>,
+    traffic: Option<Backend>,
     /// Result folder (default: the scenario's `output.dir`, else `runs/<name>`); with several
     /// scenarios, one sub-folder per scenario.
     #[arg(long)]
@@ -83,69 +84,33 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     if let Some(t) = a.time_to_teleport {
         marvin::scenario::check_time_to_teleport(t)?;
     }
-    let kind = a.traffic.unwrap_or(sc.traffic.model);
+    let backend = a.traffic.unwrap_or(sc.traffic.model);
     let out = sc.output_dir(a.out.as_deref());
-    // Before any work: a run replaces only a result folder marvin wrote.
-    marvin::fsutil::check_output(
-        &out,
-        &marvin::scenario::result::FOLDER,
-        &[path.as_path(), sc.network_path().as_path()],
-    )?;
-    let mut policy = sc.policy()?;
-    // The run fills a hidden sibling of `out` that replaces it whole at the end, under a lock:
-    // a kill or a second writer never leaves a mixed folder or spoils an earlier result.
-    let run = |dir: &std::path::Path| match kind {
-        TrafficKind::Macro | TrafficKind::None => {
-            marvin::scenario::run_macro(&sc, kind, policy.as_mut(), dir, &marvin::viz::Plotters)
-        }
-        TrafficKind::Sumo if !sumo::AVAILABLE => Err(sumo::without_feature()),
-        TrafficKind::Sumo => {
-            let venv = marvin::project::venv().path;
-            if !sumo::venv_ready(&venv) {
-                eprintln!(
-                    "SUMO is not set up yet ({} is missing): running `marvin sumo setup` first",
-                    venv.display()
-                );
-                sumo::setup(&venv, "python3")
-                    .map_err(|e| marvin::Error::Invalid(format!("setting up SUMO: {e:#}")))?;
+    let opts = RunOptions {
+        read: match a.read {
+            Read::Poll => ReadMode::Poll,
+            Read::Subscribe => ReadMode::Subscribe,
+        },
+        time_to_teleport_s: a.time_to_teleport,
+        progress: !marvin::progress::quiet(),
+        ..RunOptions::new(&out, &marvin::viz::Plotters)
+    };
+    let summary = match marvin::run::run(&sc, backend, &opts)
+        .with_context(|| format!("running {}", path.display()))?
+    {
+        RunResult::Ended(summary) => summary,
+        RunResult::Aborted(e) => {
+            return Err(crate::cli::Unfinished {
+                code: marvin::process::EXIT_ABORTED,
+                message: format!(
+                    "{}: the run aborted: {e}; what was mapped is in {}",
+                    path.display(),
+                    out.display()
+                ),
             }
-            let mut opts = RunOptions::new(dir);
-            opts.venv = venv;
-            opts.read = match a.read {
-                Read::Poll => ReadMode::Poll,
-                Read::Subscribe => ReadMode::Subscribe,
-            };
-            opts.time_to_teleport_s = a.time_to_teleport;
-            opts.progress = !marvin::progress::quiet();
-            sumo::cosim::run(&sc, policy.as_mut(), &opts, &marvin::viz::Plotters)
+            .into())
         }
     };
-    // A failed run that still wrote its summary (status `aborted`; the summary is written
-    // last) replaces the folder too: it holds what was mapped. A failure to write is not an
-    // aborted run, and the previous result stays.
-    let kept = std::cell::Cell::new(false);
-    let aborted = |dir: &std::path::Path| {
-        kept.set(dir.join("summary.json").is_file());
-        kept.get()
-    };
-    let summary =
-        match marvin::fsutil::write_folder(&out, &marvin::scenario::result::FOLDER, run, aborted) {
-            Ok(s) => s,
-            Err(e) if kept.get() => {
-                return Err(crate::cli::Unfinished {
-                    code: marvin::process::EXIT_ABORTED,
-                    message: format!(
-                        "{}: the run aborted: {e}; what was mapped is in {}",
-                        path.display(),
-                        out.display()
-                    ),
-                }
-                .into())
-            }
-            Err(e) => {
-                return Err(anyhow::Error::new(e).context(format!("running {}", path.display())))
-            }
-        };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -1,7 +1,7 @@
 //! `marvin train`: imitation or reinforcement training of the MARVIN network (docs/design.md §9).
 
 use clap::Args;
-use marvin::eval::TrafficKind;
+use marvin::eval::EpisodeTraffic;
 use marvin::model::{Comm, Inputs, ModelConfig, Variant};
 use marvin::policy::Method;
 use marvin::train::{self, bench, Mode, TrainConfig};
@@ -124,7 +124,7 @@ pub struct TrainArgs {
     passes: String,
     /// Traffic model of the draws: macro or none.
     #[arg(long, default_value = "macro")]
-    traffic: TrafficKind,
+    traffic: EpisodeTraffic,
     /// Start from these weights (e.g. RL fine-tuning of IL weights).
     #[arg(long)]
     init: Option<PathBuf>,

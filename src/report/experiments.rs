@@ -5,7 +5,7 @@ use super::{paper, Ctx, Section};
 use crate::dataset::Split;
 use crate::env::{Env, EpisodeSetup, Execution};
 use crate::error::{Error, Result};
-use crate::eval::{self, MethodRow, Setting, TrafficKind};
+use crate::eval::{self, EpisodeTraffic, MethodRow, Setting};
 use crate::model::{Marvin, ModelConfig};
 use crate::objective::Objective;
 use crate::policy::{Method, NoNetworks};
@@ -144,7 +144,7 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
         agents: spec.agents,
         methods,
         passes: spec.passes.clone(),
-        traffic: TrafficKind::Macro,
+        traffic: EpisodeTraffic::Macro,
         episodes: spec.episodes,
         seed: ctx.cfg.seed,
         objective: spec.objective,
@@ -628,7 +628,7 @@ fn runtime(ctx: &Ctx<'_>) -> Result<Section> {
     let bar = ctx.bar("runtime");
     let (mname, model, origin) = runtime_model(ctx)?;
     let passes: crate::env::passes::PassDist = "uniform:3".parse()?;
-    let traffic = TrafficKind::Macro.model()?;
+    let traffic = EpisodeTraffic::Macro.model();
     let sizes = &ctx.sizes.runtime_sizes;
     bar.set_length((sizes.len() * ctx.sizes.runtime_episodes) as u64);
     let mut points = Vec::new();

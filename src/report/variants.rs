@@ -11,7 +11,7 @@ use crate::dataset::{GraphRecord, Split};
 use crate::env::graph::EnvGraph;
 use crate::env::{Env, Execution};
 use crate::error::Result;
-use crate::eval::TrafficKind;
+use crate::eval::EpisodeTraffic;
 use crate::model::{Comm, MarvinPolicy, ModelConfig, PolicyOptions, Variant};
 use crate::policy::Policy;
 use crate::train::{self, cache, Mode, TrainConfig};
@@ -353,7 +353,7 @@ fn solve_oracle(ctx: &Ctx<'_>, graphs: &[&GraphRecord]) -> Result<Vec<cache::Sol
             g,
             2,
             passes,
-            (TrafficKind::Macro, ctx.cfg.objective),
+            (EpisodeTraffic::Macro, ctx.cfg.objective),
             train::mix(ctx.cfg.seed, 0xacc, 0),
             i,
         )?);

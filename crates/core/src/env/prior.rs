@@ -5,7 +5,7 @@
 
 use super::graph::EnvGraph;
 use super::passes::PassDist;
-use crate::traffic::{MacroModel, TrafficKind, TrafficModel};
+use crate::traffic::EpisodeTraffic;
 use marvin_base::error::Result;
 use rand_chacha::ChaCha8Rng;
 
@@ -14,8 +14,10 @@ use rand_chacha::ChaCha8Rng;
 pub struct Prior {
     /// Distribution of each segment's pass count.
     pub passes: PassDist,
-    /// Where the congestion comes from.
-    pub traffic: TrafficKind,
+    /// Where the congestion comes from (under SUMO, whose congestion cannot be drawn offline,
+    /// the macroscopic model stands in: the fleet believes what it measures in SUMO the moment
+    /// it drives a segment).
+    pub traffic: EpisodeTraffic,
 }
 
 impl Default for Prior {
@@ -23,20 +25,14 @@ impl Default for Prior {
     fn default() -> Self {
         Prior {
             passes: PassDist::default(),
-            traffic: TrafficKind::Macro,
+            traffic: EpisodeTraffic::Macro,
         }
     }
 }
 
 impl Prior {
-    /// Draws one congestion field of `g` from the traffic prior. SUMO's own congestion cannot
-    /// be drawn offline, so under SUMO the macroscopic model stands in for it (the fleet
-    /// believes what it measures in SUMO the moment it drives a segment).
+    /// Draws one congestion field of `g` from the traffic prior.
     pub fn draw_congestion(&self, g: &EnvGraph, rng: &mut ChaCha8Rng) -> Result<Vec<f64>> {
-        let rho = match self.traffic {
-            TrafficKind::Sumo => MacroModel::default().congestion(g, rng)?.rho,
-            kind => kind.model()?.congestion(g, rng)?.rho,
-        };
-        Ok(rho)
+        Ok(self.traffic.model().congestion(g, rng)?.rho)
     }
 }

@@ -9,7 +9,7 @@ use crate::env::passes::PassDist;
 use crate::env::{check_agents, Env, EpisodeSetup, Execution};
 use crate::objective::Objective;
 use crate::policy::{Method, NoNetworks, Policy};
-pub use crate::traffic::TrafficKind;
+pub use crate::traffic::EpisodeTraffic;
 use indicatif::ProgressBar;
 use marvin_base::error::{Error, Result};
 use marvin_graph::dataset::env_graph::EnvGraph;
@@ -36,7 +36,7 @@ pub struct Setting {
     /// Pass distribution (`uniform:3`, ...).
     pub passes: String,
     /// Traffic model.
-    pub traffic: TrafficKind,
+    pub traffic: EpisodeTraffic,
     /// Episodes; `None` = one per selected graph.
     pub episodes: Option<usize>,
     /// Master seed.
@@ -209,7 +209,7 @@ pub fn run_with(
     let passes: PassDist = setting.passes.parse()?;
     let graphs = select_graphs(ds, setting.split, setting.max_size)?;
     let episodes = check_run(setting, &graphs, factory)?;
-    let traffic = setting.traffic.model()?;
+    let traffic = setting.traffic.model();
     let prior = crate::env::Prior {
         passes,
         traffic: setting.traffic,

@@ -48,60 +48,56 @@ impl Congestion {
     }
 }
 
-/// Where congestion comes from, wherever a run or an evaluation names it: none (free flow), the
-/// built-in macroscopic model, or SUMO's microscopic simulation (whole scenarios only, through
-/// the co-simulation).
+/// The model that draws an episode's hidden congestion, wherever an evaluation, a training run
+/// or a macro run names it: none (free flow) or the built-in macroscopic model. SUMO is not one:
+/// its congestion is the co-simulation itself, a run backend of whole scenarios
+/// (`marvin_sim::scenario::Backend`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum TrafficKind {
+pub enum EpisodeTraffic {
     /// No congestion: free flow everywhere.
     None,
     /// The built-in macroscopic node flow model.
     Macro,
-    /// SUMO microscopic co-simulation.
-    Sumo,
 }
 
-impl TrafficKind {
+impl EpisodeTraffic {
     /// The name in files and on the command line.
     pub fn name(self) -> &'static str {
         match self {
-            TrafficKind::None => "none",
-            TrafficKind::Macro => "macro",
-            TrafficKind::Sumo => "sumo",
+            EpisodeTraffic::None => "none",
+            EpisodeTraffic::Macro => "macro",
         }
     }
 
-    /// The model that draws an episode's hidden congestion. SUMO is not one: its congestion
-    /// is the co-simulation itself, which runs whole scenarios (`marvin run`).
-    pub fn model(self) -> Result<Box<dyn TrafficModel>> {
+    /// The model that draws an episode's hidden congestion.
+    pub fn model(self) -> Box<dyn TrafficModel> {
         match self {
-            TrafficKind::None => Ok(Box::new(NoTraffic)),
-            TrafficKind::Macro => Ok(Box::new(MacroModel::default())),
-            TrafficKind::Sumo => Err(Error::Invalid(
-                "SUMO traffic runs whole scenarios (`marvin run`); dataset episodes take \
-                 `none` or `macro`"
-                    .into(),
-            )),
+            EpisodeTraffic::None => Box::new(NoTraffic),
+            EpisodeTraffic::Macro => Box::new(MacroModel::default()),
         }
     }
 }
 
-impl std::fmt::Display for TrafficKind {
+impl std::fmt::Display for EpisodeTraffic {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
     }
 }
 
-impl std::str::FromStr for TrafficKind {
+impl std::str::FromStr for EpisodeTraffic {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
         match s {
-            "none" => Ok(TrafficKind::None),
-            "macro" => Ok(TrafficKind::Macro),
-            "sumo" => Ok(TrafficKind::Sumo),
+            "none" => Ok(EpisodeTraffic::None),
+            "macro" => Ok(EpisodeTraffic::Macro),
+            "sumo" => Err(Error::Invalid(
+                "SUMO traffic runs whole scenarios (`marvin run`); dataset episodes take \
+                 `none` or `macro`"
+                    .into(),
+            )),
             o => Err(Error::Invalid(format!(
-                "unknown traffic model {o:?}; known: none, macro, sumo"
+                "unknown traffic model {o:?}; known: none, macro"
             ))),
         }
     }

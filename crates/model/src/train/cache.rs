@@ -15,7 +15,7 @@ use marvin_base::fsutil::write_atomic;
 use marvin_core::env::graph::EnvGraph;
 use marvin_core::env::passes::PassDist;
 use marvin_core::env::{Env, EpisodeSetup};
-use marvin_core::eval::TrafficKind;
+use marvin_core::eval::EpisodeTraffic;
 use marvin_core::objective::Objective;
 use marvin_core::solver::{self, SolverOptions};
 use marvin_core::traffic::Congestion;
@@ -83,7 +83,7 @@ pub struct CacheKey {
     /// Pass distribution.
     pub passes: String,
     /// Traffic model.
-    pub traffic: TrafficKind,
+    pub traffic: EpisodeTraffic,
     /// The objective the oracle solved for.
     pub objective: Objective,
     /// Identity of the dataset (its files' checksums): a regenerated dataset is another one.
@@ -114,13 +114,13 @@ pub fn solve_instance(
     record: &GraphRecord,
     agents: usize,
     passes: PassDist,
-    (traffic, objective): (TrafficKind, Objective),
+    (traffic, objective): (EpisodeTraffic, Objective),
     seed: u64,
     i: usize,
 ) -> Result<Solved> {
     let g = EnvGraph::from_record(record);
     let mut rng = ChaCha8Rng::seed_from_u64(instance_seed(seed, i));
-    let model = traffic.model()?;
+    let model = traffic.model();
     let setup = EpisodeSetup::draw(&g, agents, passes, model.as_ref(), &mut rng)?;
     let env = Env::new(&g, setup.clone())?.with_objective(objective);
     let inst = marvin_core::policy::oracle_instance(&env)?;

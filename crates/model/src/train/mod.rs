@@ -32,7 +32,7 @@ use marvin_base::fsutil::write_atomic;
 use marvin_core::env::graph::EnvGraph;
 use marvin_core::env::passes::PassDist;
 use marvin_core::env::EpisodeSetup;
-use marvin_core::eval::{self, Setting, TrafficKind};
+use marvin_core::eval::{self, EpisodeTraffic, Setting};
 use marvin_core::objective::Objective;
 use marvin_core::policy::{Method, Network, Policy};
 use marvin_graph::dataset::{self, Dataset, GraphRecord, Split};
@@ -135,7 +135,7 @@ pub struct TrainConfig {
     /// Pass distribution of the training and validation draws.
     pub passes: String,
     /// Traffic model of the draws.
-    pub traffic: TrafficKind,
+    pub traffic: EpisodeTraffic,
     /// Start from these weights instead of a fresh initialisation.
     pub init: Option<PathBuf>,
     /// RL baseline.
@@ -263,7 +263,7 @@ impl Default for TrainConfig {
             checkpoint_every: 50,
             train_graphs: None,
             passes: "uniform:3".into(),
-            traffic: TrafficKind::Macro,
+            traffic: EpisodeTraffic::Macro,
             init: None,
             entropy: 0.0,
             keep_validated: false,
@@ -1204,7 +1204,7 @@ fn epoch_slots<'p>(
         .into_iter()
         .flat_map(|i| std::iter::repeat_n(i, group))
         .collect();
-    let traffic = cfg.traffic.model()?;
+    let traffic = cfg.traffic.model();
     let agents = epoch_fleet(cfg, epoch);
     let mut slots = Vec::with_capacity(picks.len());
     for (slot, &i) in picks.iter().enumerate() {

@@ -8,7 +8,7 @@
 //! on the scenario's objective, and per policy the two traffic models (how much a policy judged
 //! in the macroscopic model loses in microscopic traffic).
 
-use super::{Scenario, TrafficKind};
+use super::{Backend, Scenario};
 use marvin_base::error::{Error, Result};
 use marvin_base::fsutil::write_atomic;
 use marvin_core::objective::Objective;
@@ -41,7 +41,7 @@ pub struct Grid {
     /// Policies (as `marvin run --policy`).
     pub policies: Vec<Method>,
     /// Traffic models.
-    pub traffic: Vec<TrafficKind>,
+    pub traffic: Vec<Backend>,
     /// Seeds (each overrides the scenario's seed: pass counts, starts, background traffic).
     pub seeds: Vec<u64>,
 }
@@ -58,7 +58,7 @@ pub struct Cell {
     /// Policy.
     pub policy: String,
     /// Traffic model.
-    pub traffic: TrafficKind,
+    pub traffic: Backend,
     /// Seed.
     pub seed: u64,
     /// Result folder of the run.
@@ -219,7 +219,7 @@ pub struct Group {
     /// Policy.
     pub policy: String,
     /// Traffic model.
-    pub traffic: TrafficKind,
+    pub traffic: Backend,
     /// Seeds of the grid.
     pub seeds: usize,
     /// Seeds whose run finished.
@@ -264,7 +264,7 @@ fn num(v: &Value, key: &str) -> Option<f64> {
 }
 
 /// (scenario, policy, traffic): the seeds of one group.
-type GroupKey = (String, String, TrafficKind);
+type GroupKey = (String, String, Backend);
 /// A cell and its summary, if it finished.
 type Run<'a> = (&'a Cell, Option<Value>);
 
@@ -339,7 +339,7 @@ fn learned(p: &str) -> bool {
 }
 
 impl Table {
-    fn find(&self, scenario: &str, policy: &str, traffic: TrafficKind) -> Option<&Group> {
+    fn find(&self, scenario: &str, policy: &str, traffic: Backend) -> Option<&Group> {
         self.groups
             .iter()
             .find(|g| g.scenario == scenario && g.policy == policy && g.traffic == traffic)
@@ -404,12 +404,8 @@ impl Table {
     /// Per scenario and policy: SUMO's cost over the macroscopic model's, minus one.
     pub fn macro_vs_sumo(&self) -> Vec<(String, String, f64)> {
         let mut out = Vec::new();
-        for g in self
-            .groups
-            .iter()
-            .filter(|g| g.traffic == TrafficKind::Sumo)
-        {
-            if let Some(m) = self.find(&g.scenario, &g.policy, TrafficKind::Macro) {
+        for g in self.groups.iter().filter(|g| g.traffic == Backend::Sumo) {
+            if let Some(m) = self.find(&g.scenario, &g.policy, Backend::MACRO) {
                 out.push((
                     g.scenario.clone(),
                     g.policy.clone(),
@@ -473,7 +469,7 @@ impl Table {
                 );
             }
         }
-        let judged: Vec<(&str, TrafficKind)> = verdicts
+        let judged: Vec<(&str, Backend)> = verdicts
             .iter()
             .map(|v| (v.scenario.as_str(), v.traffic))
             .collect();
@@ -557,7 +553,7 @@ impl Table {
             .map(|g| g.policy.clone())
             .unwrap_or_default();
         let mut curves = Vec::new();
-        let mut keys: Vec<(String, TrafficKind)> = Vec::new();
+        let mut keys: Vec<(String, Backend)> = Vec::new();
         for g in &self.groups {
             if !keys.contains(&(g.policy.clone(), g.traffic)) {
                 keys.push((g.policy.clone(), g.traffic));
@@ -615,7 +611,7 @@ pub struct Verdict {
     /// Scenario.
     pub scenario: String,
     /// Traffic model.
-    pub traffic: TrafficKind,
+    pub traffic: Backend,
     /// The learned policy.
     pub policy: String,
     /// The cheapest baseline on the objective (mean over seeds).
@@ -643,7 +639,7 @@ mod tests {
             objective: Objective::FleetHours,
             segments: 403,
             policy: policy.into(),
-            traffic: TrafficKind::Sumo,
+            traffic: Backend::Sumo,
             seeds: 3,
             finished: 3,
             complete,

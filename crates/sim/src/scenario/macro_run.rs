@@ -4,10 +4,11 @@
 
 use super::result::{self, AgentSummary, CoveragePoint, Summary};
 use super::Scenario;
+use crate::scenario::Backend;
 use marvin_base::error::Result;
 use marvin_core::env::{Env, EpisodeSetup, Execution};
 use marvin_core::policy::Policy;
-use marvin_core::traffic::TrafficKind;
+use marvin_core::traffic::EpisodeTraffic;
 use marvin_graph::picture::Painter;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -18,7 +19,7 @@ use std::time::Instant;
 /// or `none` for free flow), and writes the same result folder as a SUMO run.
 pub fn run_macro(
     scenario: &Scenario,
-    traffic: TrafficKind,
+    traffic: EpisodeTraffic,
     policy: &mut dyn Policy,
     out: &Path,
     painter: &dyn Painter,
@@ -32,7 +33,7 @@ pub fn run_macro(
     let passes = placed.passes.clone();
     let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
-    let congestion = traffic.model()?.congestion(&g, &mut trng)?;
+    let congestion = traffic.model().congestion(&g, &mut trng)?;
     let setup = EpisodeSetup {
         starts: starts.clone(),
         passes,
@@ -40,7 +41,7 @@ pub fn run_macro(
     };
     let env = Env::new(&g, setup)?
         .with_objective(scenario.fleet.objective)
-        .with_prior(scenario.prior(traffic)?)
+        .with_prior(scenario.prior(Backend::Episode(traffic))?)
         .with_time_limit(scenario.traffic.max_time_s);
     let t0 = Instant::now();
     // A policy that fails part-way still leaves a result folder with what was mapped.
@@ -240,7 +241,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let e = run_macro(
             &sc,
-            TrafficKind::Macro,
+            EpisodeTraffic::Macro,
             &mut policy,
             dir.path(),
             &marvin_graph::picture::NoPictures,

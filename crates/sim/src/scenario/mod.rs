@@ -5,6 +5,7 @@
 //! network can be moved together. Every table rejects unknown keys; errors name the file, the key
 //! and its line.
 
+mod backend;
 pub mod bench;
 pub mod compare;
 mod macro_run;
@@ -14,12 +15,12 @@ pub mod routes;
 
 pub use macro_run::run_macro;
 
+pub use backend::Backend;
 use marvin_base::error::{Error, Result};
 use marvin_core::env::graph::EnvGraph;
 use marvin_core::env::passes::PassDist;
 use marvin_core::objective::Objective;
 use marvin_core::policy::{Method, Network, NoNetworks};
-pub use marvin_core::traffic::TrafficKind;
 use marvin_graph::dataset::sampler::{self, Buffers, CityIndex};
 use marvin_graph::dataset::Edge;
 use marvin_graph::graph::geo::Projection;
@@ -78,8 +79,8 @@ pub struct Scenario {
     pub models: Option<PathBuf>,
 }
 
-fn default_model() -> TrafficKind {
-    TrafficKind::Sumo
+fn default_model() -> Backend {
+    Backend::Sumo
 }
 fn default_seed() -> u64 {
     1
@@ -377,7 +378,7 @@ impl Demand {
 pub struct TrafficSpec {
     /// `sumo` (the default), `macro` or `none`.
     #[serde(default = "default_model")]
-    pub model: TrafficKind,
+    pub model: Backend,
     /// Background demand.
     #[serde(default)]
     pub demand: Demand,
@@ -420,7 +421,7 @@ fn default_max_time() -> f64 {
 impl Default for TrafficSpec {
     fn default() -> Self {
         TrafficSpec {
-            model: TrafficKind::Sumo,
+            model: Backend::Sumo,
             demand: Demand::default(),
             seed: 1,
             warmup_s: default_warmup(),
@@ -907,13 +908,10 @@ impl Scenario {
 
     /// What the fleet knows of its hidden state before it looks, under `traffic`: the
     /// scenario's pass distribution and traffic model.
-    pub fn prior(
-        &self,
-        traffic: marvin_core::traffic::TrafficKind,
-    ) -> Result<marvin_core::env::Prior> {
+    pub fn prior(&self, traffic: Backend) -> Result<marvin_core::env::Prior> {
         Ok(marvin_core::env::Prior {
             passes: self.pass_dist()?,
-            traffic,
+            traffic: traffic.prior_traffic(),
         })
     }
 
@@ -1601,7 +1599,7 @@ size = 2
     fn minimal_file_parses_with_defaults() {
         let s = Scenario::parse(OK, Path::new("scenarios/x.toml")).expect("parses");
         assert_eq!(s.name, "x");
-        assert_eq!(s.traffic.model, TrafficKind::Sumo);
+        assert_eq!(s.traffic.model, Backend::Sumo);
         assert_eq!(s.policy.name, "greedy");
         assert_eq!(
             s.network_path(),

@@ -401,7 +401,7 @@ pub fn co_simulate<S: Simulation>(
     };
     let mut env = Env::new(&g, setup)?
         .with_objective(scenario.fleet.objective)
-        .with_prior(scenario.prior(marvin_core::traffic::TrafficKind::Sumo)?);
+        .with_prior(scenario.prior(crate::scenario::Backend::Sumo)?);
     sim.add_type("fleet", [230, 30, 30, 255])
         .map_err(bridge_err)?;
     let mut lp = Loop {

@@ -1,0 +1,125 @@
+//! One scenario run, whatever it runs on: [`run`] checks the result folder, builds the
+//! scenario's policy, runs it on its [`Backend`] (the built-in episode simulation, or SUMO,
+//! setting up SUMO's venv first where asked) and puts the result folder in place whole. What
+//! `marvin run` does for one scenario; the command line only parses, prints and picks the exit
+//! code from the [`RunResult`].
+
+use crate::scenario::result::{Summary, FOLDER};
+use crate::scenario::{Backend, Scenario};
+use crate::sumo::{self, cosim, ReadMode};
+use marvin_base::error::{Error, Result};
+use marvin_graph::picture::Painter;
+use std::cell::Cell;
+use std::path::{Path, PathBuf};
+
+/// How a run goes beyond what its scenario file says.
+pub struct RunOptions<'a> {
+    /// The result folder.
+    pub out: PathBuf,
+    /// SUMO's virtual environment (default: the project's, [`marvin_base::project::venv`]).
+    pub venv: Option<PathBuf>,
+    /// Create the venv with the pinned SUMO where it is missing (`marvin sumo setup`), with
+    /// this Python; `None` makes a missing venv an error.
+    pub setup_with: Option<String>,
+    /// How fleet vehicles are read from SUMO each step.
+    pub read: ReadMode,
+    /// Override of the scenario's `time_to_teleport_s`.
+    pub time_to_teleport_s: Option<f64>,
+    /// Progress lines on stderr during a SUMO run.
+    pub progress: bool,
+    /// Draws the result folder's pictures.
+    pub painter: &'a dyn Painter,
+}
+
+impl<'a> RunOptions<'a> {
+    /// A run into `out` with the project's venv (set up with `python3` where missing), polled
+    /// reads and no progress.
+    pub fn new(out: &Path, painter: &'a dyn Painter) -> Self {
+        RunOptions {
+            out: out.to_path_buf(),
+            venv: None,
+            setup_with: Some("python3".into()),
+            read: ReadMode::Poll,
+            time_to_teleport_s: None,
+            progress: false,
+            painter,
+        }
+    }
+}
+
+/// How a run ended. Its result folder is in place in both cases.
+#[derive(Debug)]
+pub enum RunResult {
+    /// The run ran to its end: `summary.status` says whether everything was mapped and the
+    /// fleet home (`complete`) or the time limit came first.
+    Ended(Box<Summary>),
+    /// The run aborted part-way; its folder says `aborted` and holds what was mapped.
+    Aborted(Error),
+}
+
+/// Runs `scenario` (its policy, as `Scenario::override_policy` left it) on `backend` into
+/// `opts.out`. The folder is checked before any work (a run replaces only a result folder
+/// marvin wrote) and filled as a hidden sibling that replaces it whole at the end, under a
+/// lock, so a kill or a second writer never leaves a mixed folder. An error means nothing
+/// replaced the previous result.
+pub fn run(scenario: &Scenario, backend: Backend, opts: &RunOptions<'_>) -> Result<RunResult> {
+    let network = scenario.network_path();
+    let inputs = [scenario.file.as_path(), network.as_path()];
+    marvin_base::fsutil::check_output(&opts.out, &FOLDER, &inputs)?;
+    let mut policy = scenario.policy()?;
+    let into = |dir: &Path| match backend {
+        Backend::Episode(traffic) => {
+            crate::scenario::run_macro(scenario, traffic, policy.as_mut(), dir, opts.painter)
+        }
+        Backend::Sumo => {
+            let run = sumo_options(dir, opts)?;
+            cosim::run(scenario, policy.as_mut(), &run, opts.painter)
+        }
+    };
+    // A failed run that still wrote its summary (status `aborted`; the summary is written
+    // last) replaces the folder too: it holds what was mapped. A failure to write is not an
+    // aborted run, and the previous result stays.
+    let kept = Cell::new(false);
+    let aborted = |dir: &Path| {
+        kept.set(dir.join("summary.json").is_file());
+        kept.get()
+    };
+    match marvin_base::fsutil::write_folder(&opts.out, &FOLDER, into, aborted) {
+        Ok(summary) => Ok(RunResult::Ended(Box::new(summary))),
+        Err(e) if kept.get() => Ok(RunResult::Aborted(e)),
+        Err(e) => Err(e),
+    }
+}
+
+/// The co-simulation's options for a run into `dir`, the venv set up first where it is missing
+/// and the options allow it.
+fn sumo_options(dir: &Path, opts: &RunOptions<'_>) -> Result<cosim::RunOptions> {
+    if !sumo::AVAILABLE {
+        return Err(sumo::without_feature());
+    }
+    let venv = opts
+        .venv
+        .clone()
+        .unwrap_or_else(|| marvin_base::project::venv().path);
+    if !sumo::venv_ready(&venv) {
+        let Some(python) = &opts.setup_with else {
+            return Err(Error::Sumo {
+                message: format!(
+                    "SUMO is not set up: {} is missing; run `marvin sumo setup`",
+                    venv.display()
+                ),
+            });
+        };
+        marvin_base::progress::note(format!(
+            "SUMO is not set up yet ({} is missing): running `marvin sumo setup` first",
+            venv.display()
+        ));
+        sumo::setup(&venv, python).map_err(|e| Error::Invalid(format!("setting up SUMO: {e}")))?;
+    }
+    let mut run = cosim::RunOptions::new(dir);
+    run.venv = venv;
+    run.read = opts.read;
+    run.time_to_teleport_s = opts.time_to_teleport_s;
+    run.progress = opts.progress;
+    Ok(run)
+}
