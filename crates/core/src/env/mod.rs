@@ -622,6 +622,18 @@ impl<'g> Env<'g> {
         }
     }
 
+    /// Ends an episode driven decision by decision ([`Env::advance`], as a Python agent does):
+    /// every agent drives home by the believed times and the outcome is what [`Env::run`] would
+    /// have returned for the same decisions.
+    pub fn finish(mut self) -> EpisodeResult {
+        let agents = self.agents();
+        for a in 0..agents {
+            let home = self.setup.starts[a];
+            self.drive(a, home, false, false);
+        }
+        self.result(vec![false; agents])
+    }
+
     /// Decisions until every segment is mapped (or the time limit stops every working agent).
     fn explore(
         &mut self,
@@ -739,6 +751,11 @@ impl<'g> Env<'g> {
     /// Externally driven episodes: takes `agent` out of the fleet (it will make no more passes).
     pub fn retire(&mut self, agent: usize) {
         self.retired[agent] = true;
+    }
+
+    /// Decisions taken so far (retirements included).
+    pub fn decisions(&self) -> usize {
+        self.decisions
     }
 
     /// Whether `agent` was retired.

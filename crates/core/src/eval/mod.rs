@@ -172,6 +172,27 @@ fn mix(seed: u64, episode: u64, salt: u64) -> u64 {
     )
 }
 
+/// The hidden draws of episode `e` on `g` (starts, pass counts, congestion), from the episode's
+/// own generator: what every method of `marvin eval` runs on, and what the Python environment
+/// draws for the same `(seed, e)`.
+pub fn episode_setup(
+    g: &EnvGraph,
+    agents: usize,
+    passes: PassDist,
+    traffic: &dyn crate::traffic::TrafficModel,
+    seed: u64,
+    e: usize,
+) -> Result<EpisodeSetup> {
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, e as u64, 0));
+    EpisodeSetup::draw(g, agents, passes, traffic, &mut rng)
+}
+
+/// The seed of method `name` in episode `e`: by name, not by column, so that a method's numbers
+/// do not depend on which other methods run beside it.
+pub fn method_seed(seed: u64, e: usize, name: &str) -> u64 {
+    mix(seed, e as u64, marvin_graph::dataset::fnv1a(name.bytes()))
+}
+
 /// Per-episode outcome of one method.
 #[derive(Debug, Clone, Copy)]
 struct Outcome {
@@ -273,18 +294,10 @@ fn run_episode(
     traffic: &dyn crate::traffic::TrafficModel,
 ) -> Result<Vec<Outcome>> {
     let g = EnvGraph::from_record(record);
-    let mut rng = ChaCha8Rng::seed_from_u64(mix(setting.seed, e as u64, 0));
-    let setup = EpisodeSetup::draw(&g, setting.agents, prior.passes, traffic, &mut rng)?;
+    let setup = episode_setup(&g, setting.agents, prior.passes, traffic, setting.seed, e)?;
     let mut row = Vec::with_capacity(setting.methods.len());
     for name in &setting.methods {
-        // Seeded by name, not by column: a method's numbers do not depend on which
-        // other methods run beside it.
-        let seed = mix(
-            setting.seed,
-            e as u64,
-            marvin_graph::dataset::fnv1a(name.bytes()),
-        );
-        let mut policy = factory(name, seed)?;
+        let mut policy = factory(name, method_seed(setting.seed, e, name))?;
         let t = Instant::now();
         let r = Env::new(&g, setup.clone())?
             .with_objective(setting.objective)
