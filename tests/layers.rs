@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Each workspace crate's layer: a crate may depend on crates of lower layers only.
-const LAYERS: [(&str, u32); 7] = [
+const LAYERS: [(&str, u32); 8] = [
     ("marvin-base", 0),
     ("marvin-bridge", 0),
     ("marvin-graph", 1),
@@ -17,6 +17,8 @@ const LAYERS: [(&str, u32); 7] = [
     ("marvin-model", 3),
     ("marvin-sim", 4),
     ("marvin", 5),
+    // The Python package stands on the library crates beside the CLI, never on it.
+    ("marvin-python", 5),
 ];
 
 /// Crates a workspace crate must not have in its dependency tree, and why.
