@@ -117,10 +117,8 @@ class _Core:
     def _new_episode(self, seed, options):
         if seed is not None:
             self.setting["seed"] = int(seed)
-        if options:
-            unknown = sorted(set(options) - {"episode"})
-            if unknown:
-                raise TypeError(f"unknown reset option(s) {', '.join(unknown)}; known: episode")
+        # The one option is "episode"; others are ignored, as PettingZoo environments do.
+        if options and "episode" in options:
             self.setting["episode"] = int(options["episode"])
         ep = _episode(self.setting)
         if ep.n != self.n:

@@ -68,7 +68,7 @@ class VecEnv:
             "position": np.asarray(position, np.int64),
             "n": np.asarray(n, np.int64),
             "reward": np.asarray(reward, np.float64),
-            "done": np.asarray(done, bool),
+            "done": np.frombuffer(done, np.uint8).astype(bool),
             "cost_h": np.asarray(cost, np.float64),
         }
 
