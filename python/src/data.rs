@@ -45,7 +45,7 @@ fn dataset(dir: &Path) -> Result<(PathBuf, &'static Dataset)> {
 /// The environment graph of `record` of the dataset at `key`, built on first use.
 fn graph(key: &Path, record: &GraphRecord) -> &'static EnvGraph {
     let mut cache = GRAPHS.lock().unwrap_or_else(|p| p.into_inner());
-    *cache
+    cache
         .entry((key.to_path_buf(), record.id))
         .or_insert_with(|| Box::leak(Box::new(EnvGraph::from_record(record))))
 }
