@@ -606,6 +606,133 @@ fn key_line(text: &str, path: &[&str]) -> usize {
     0
 }
 
+/// How `Scenario::parse` reports a bad key: its dotted path and the message.
+type Bad<'a> = dyn Fn(&str, String) -> Error + 'a;
+
+/// `[fleet]`'s own checks, before its places are resolved: a size in range, depot or starts
+/// (not both), one start per vehicle, a readable start time.
+fn check_fleet(fleet: &FleetSpec, bad: &Bad<'_>) -> Result<()> {
+    if fleet.size == 0 || fleet.size > MAX_FLEET {
+        return Err(bad(
+            "fleet.size",
+            format!(
+                "the fleet needs 1 to {MAX_FLEET} vehicles, not {}",
+                fleet.size
+            ),
+        ));
+    }
+    if fleet.depot.is_some() && !fleet.starts.is_empty() {
+        return Err(bad(
+            "fleet.depot",
+            "give either depot (every vehicle starts there) or starts (one per vehicle), \
+             not both"
+                .into(),
+        ));
+    }
+    if !fleet.starts.is_empty() && fleet.starts.len() != fleet.size {
+        return Err(bad(
+            "fleet.starts",
+            format!(
+                "{} starts for a fleet of {}",
+                fleet.starts.len(),
+                fleet.size
+            ),
+        ));
+    }
+    if let Some(st) = &fleet.start_time {
+        parse_start_time(st).map_err(|m| bad("fleet.start_time", m))?;
+    }
+    Ok(())
+}
+
+/// `[region]`: exactly one way of giving it (bbox, polygon, or segments with centre or seed),
+/// and that one well formed.
+fn check_region(r: &RegionSpec, bad: &Bad<'_>) -> Result<()> {
+    if r.bbox.is_some() && (r.segments.is_some() || r.polygon.is_some() || r.centre.is_some()) {
+        return Err(bad(
+            "region.bbox",
+            "give one of bbox, polygon or segments (with centre or seed), not several".into(),
+        ));
+    }
+    if let Some(p) = &r.polygon {
+        if r.segments.is_some() || r.centre.is_some() {
+            return Err(bad(
+                "region.polygon",
+                "give either polygon or segments (with centre or seed), not both".into(),
+            ));
+        }
+        p.check().map_err(|m| bad("region.polygon", m))?;
+    }
+    if let Some(c) = r.centre {
+        if !valid_lon_lat(c) {
+            return Err(bad(
+                "region.centre",
+                format!("{c:?} is not a [lon, lat] point (lon -180..180, lat -90..90)"),
+            ));
+        }
+        if r.segments.is_none() {
+            return Err(bad(
+                "region.centre",
+                "needs region.segments: how many segments nearest the centre the region \
+                 holds"
+                    .into(),
+            ));
+        }
+        if r.seed.is_some() {
+            return Err(bad(
+                "region.seed",
+                "a region around a centre is not drawn at random: remove the seed (or the \
+                 centre)"
+                    .into(),
+            ));
+        }
+    }
+    if let Some(b) = r.bbox {
+        if !(b[0] < b[2] && b[1] < b[3]) {
+            return Err(bad(
+                "region.bbox",
+                "must be [lon_min, lat_min, lon_max, lat_max]".into(),
+            ));
+        }
+    }
+    if r.segments == Some(0) {
+        return Err(bad("region.segments", "must be at least 1".into()));
+    }
+    Ok(())
+}
+
+/// `[traffic]`: a demand that reads, SUMO's step bounds, and every time limit in its range.
+fn check_traffic(t: &TrafficSpec, bad: &Bad<'_>) -> Result<()> {
+    t.demand
+        .per_hour(1.0)
+        .map_err(|e| bad("traffic.demand", e.to_string()))?;
+    // SUMO's own bounds: steps below a millisecond are refused by SUMO itself.
+    if !(t.step_s >= 0.001 && t.step_s <= 10.0) {
+        return Err(bad(
+            "traffic.step_s",
+            format!("must be in [0.001, 10] seconds, got {}", t.step_s),
+        ));
+    }
+    let values = [
+        t.warmup_s,
+        t.max_time_s,
+        t.stuck_limit_s,
+        t.time_to_teleport_s,
+    ];
+    for ((key, lo, hi), v) in TIME_LIMITS.into_iter().zip(values) {
+        // NaN fails both comparisons; warm-up alone may be 0.
+        let above = if key == "warmup_s" { v >= lo } else { v > lo };
+        if !(above && v <= hi) {
+            let open = if key == "warmup_s" { "[" } else { "(" };
+            return Err(bad(
+                &format!("traffic.{key}"),
+                format!("must be in {open}{lo}, {hi}] seconds, got {v}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl Scenario {
     /// Reads and checks a scenario file.
     pub fn load(path: &Path) -> Result<Scenario> {
@@ -614,22 +741,11 @@ impl Scenario {
     }
 
     /// Parses scenario text; `path` names the file in errors and anchors relative paths.
+    /// The checks run in the file's order: name, passes, `[fleet]`, `[region]`, `[traffic]`,
+    /// `[policy]`; the first that fails is the error.
     pub fn parse(text: &str, path: &Path) -> Result<Scenario> {
         let mut s: Scenario = parse_toml(text, path)?;
-        s.file = path.to_path_buf();
-        s.text = text.to_string();
-        s.base = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."))
-            .to_path_buf();
-        let named = !s.name.is_empty();
-        if !named {
-            s.name = path
-                .file_stem()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "scenario".into());
-        }
+        let named = s.anchor(text, path);
         // `key` is the dotted path of the offending key (`policy.name`): the error names it and
         // points at its line.
         let bad = |key: &str, message: String| key_error(text, path, key, message);
@@ -644,123 +760,37 @@ impl Scenario {
             ));
         }
         s.pass_dist().map_err(|e| bad("passes", e.to_string()))?;
-        if s.fleet.size == 0 || s.fleet.size > MAX_FLEET {
-            return Err(bad(
-                "fleet.size",
-                format!(
-                    "the fleet needs 1 to {MAX_FLEET} vehicles, not {}",
-                    s.fleet.size
-                ),
-            ));
-        }
-        if s.fleet.depot.is_some() && !s.fleet.starts.is_empty() {
-            return Err(bad(
-                "fleet.depot",
-                "give either depot (every vehicle starts there) or starts (one per vehicle), \
-                 not both"
-                    .into(),
-            ));
-        }
-        if !s.fleet.starts.is_empty() && s.fleet.starts.len() != s.fleet.size {
-            return Err(bad(
-                "fleet.starts",
-                format!(
-                    "{} starts for a fleet of {}",
-                    s.fleet.starts.len(),
-                    s.fleet.size
-                ),
-            ));
-        }
-        if let Some(st) = &s.fleet.start_time {
-            parse_start_time(st).map_err(|m| bad("fleet.start_time", m))?;
-        }
+        check_fleet(&s.fleet, &bad)?;
         check_places(&mut s.fleet, text, path)?;
-        let r = &s.region;
-        if r.bbox.is_some() && (r.segments.is_some() || r.polygon.is_some() || r.centre.is_some()) {
-            return Err(bad(
-                "region.bbox",
-                "give one of bbox, polygon or segments (with centre or seed), not several".into(),
-            ));
-        }
-        if let Some(p) = &r.polygon {
-            if r.segments.is_some() || r.centre.is_some() {
-                return Err(bad(
-                    "region.polygon",
-                    "give either polygon or segments (with centre or seed), not both".into(),
-                ));
-            }
-            p.check().map_err(|m| bad("region.polygon", m))?;
-        }
-        if let Some(c) = r.centre {
-            if !valid_lon_lat(c) {
-                return Err(bad(
-                    "region.centre",
-                    format!("{c:?} is not a [lon, lat] point (lon -180..180, lat -90..90)"),
-                ));
-            }
-            if r.segments.is_none() {
-                return Err(bad(
-                    "region.centre",
-                    "needs region.segments: how many segments nearest the centre the region \
-                     holds"
-                        .into(),
-                ));
-            }
-            if r.seed.is_some() {
-                return Err(bad(
-                    "region.seed",
-                    "a region around a centre is not drawn at random: remove the seed (or the \
-                     centre)"
-                        .into(),
-                ));
-            }
-        }
-        if let Some(b) = s.region.bbox {
-            if !(b[0] < b[2] && b[1] < b[3]) {
-                return Err(bad(
-                    "region.bbox",
-                    "must be [lon_min, lat_min, lon_max, lat_max]".into(),
-                ));
-            }
-        }
-        if s.region.segments == Some(0) {
-            return Err(bad("region.segments", "must be at least 1".into()));
-        }
-        s.traffic
-            .demand
-            .per_hour(1.0)
-            .map_err(|e| bad("traffic.demand", e.to_string()))?;
-        let t = &s.traffic;
-        // SUMO's own bounds: steps below a millisecond are refused by SUMO itself.
-        if !(t.step_s >= 0.001 && t.step_s <= 10.0) {
-            return Err(bad(
-                "traffic.step_s",
-                format!("must be in [0.001, 10] seconds, got {}", t.step_s),
-            ));
-        }
-        let values = [
-            t.warmup_s,
-            t.max_time_s,
-            t.stuck_limit_s,
-            t.time_to_teleport_s,
-        ];
-        for ((key, lo, hi), v) in TIME_LIMITS.into_iter().zip(values) {
-            // NaN fails both comparisons; warm-up alone may be 0.
-            let above = if key == "warmup_s" { v >= lo } else { v > lo };
-            if !(above && v <= hi) {
-                let open = if key == "warmup_s" { "[" } else { "(" };
-                return Err(bad(
-                    &format!("traffic.{key}"),
-                    format!("must be in {open}{lo}, {hi}] seconds, got {v}"),
-                ));
-            }
-        }
+        check_region(&s.region, &bad)?;
+        check_traffic(&s.traffic, &bad)?;
         marvin_core::policy::check_methods(std::slice::from_ref(&s.policy.name))
             .map_err(|e| bad("policy.name", e.to_string()))?;
         s.policy
             .check_weights()
             .map_err(|m| bad("policy.weights", m))?;
         Ok(s)
+    }
+
+    /// Ties a freshly parsed scenario to its file: the path, the text (so late errors can name
+    /// their line) and the folder relative paths start from; a scenario without a name takes
+    /// the file's stem. Returns whether the file named it (only a given name is checked).
+    fn anchor(&mut self, text: &str, path: &Path) -> bool {
+        self.file = path.to_path_buf();
+        self.text = text.to_string();
+        self.base = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
+        let named = !self.name.is_empty();
+        if !named {
+            self.name = path
+                .file_stem()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "scenario".into());
+        }
+        named
     }
 
     /// Runs another policy than the file names (`marvin run --policy NAME [--weights FILE]`):

@@ -227,6 +227,8 @@ fn polygon_value(poly: &Polygon) -> String {
     }
 }
 
+/// The scenario file's text: the top-level keys, then one phase per table. Every key comes
+/// with a comment saying what it means, so the file reads without the docs.
 fn render(
     draft: &Draft,
     name: &str,
@@ -242,8 +244,18 @@ fn render(
     })?;
     let n = region.len();
     let mut t = String::new();
-    let w = &mut t;
-    // Writing to a String cannot fail.
+    render_top(&mut t, draft, name, net, n);
+    render_region(&mut t, &draft.region, n);
+    render_fleet(&mut t, draft, depot);
+    render_traffic(&mut t);
+    render_policy_and_output(&mut t, name);
+    Ok(t)
+}
+
+// The phases below write to a String, which cannot fail: their `writeln!` results are ignored.
+
+/// The header comment and the top-level keys: name, network, seed, passes.
+fn render_top(w: &mut String, draft: &Draft, name: &str, net: &str, n: usize) {
     let _ = writeln!(
         w,
         "# Scenario {name}, written by `marvin scenario new`: a fleet of {} mapping vehicles\n# \
@@ -280,9 +292,12 @@ fn render(
          \"only:1\"\n# is every street once; \"uniform:3\" draws 1 to 3 for each street."
     );
     let _ = writeln!(w, "passes = {}\n", quoted(&draft.passes));
+}
 
+/// The `[region]` table: the one way `draft` gave the region (bbox, polygon, centre with
+/// segments, or none for the whole extract), with the region's segment count `n`.
+fn render_region(w: &mut String, r: &RegionSpec, n: usize) {
     let _ = writeln!(w, "[region]");
-    let r = &draft.region;
     if let Some(b) = r.bbox {
         let _ = writeln!(
             w,
@@ -320,7 +335,11 @@ fn render(
         );
     }
     let _ = writeln!(w);
+}
 
+/// The `[fleet]` table: size, the depot (with the segment it snapped to) or a note on random
+/// starts, and the objective.
+fn render_fleet(w: &mut String, draft: &Draft, depot: Option<&(String, f64)>) {
     let _ = writeln!(w, "[fleet]");
     let _ = writeln!(w, "# Number of vehicles.");
     let _ = writeln!(w, "size = {}", draft.fleet);
@@ -352,7 +371,10 @@ fn render(
         Objective::Makespan.describe()
     );
     let _ = writeln!(w, "objective = {}\n", quoted(draft.objective.name()));
+}
 
+/// The `[traffic]` table, with the defaults `marvin run` uses.
+fn render_traffic(w: &mut String) {
     let _ = writeln!(w, "[traffic]");
     let _ = writeln!(
         w,
@@ -380,7 +402,10 @@ fn render(
         "# Simulated seconds after which the run stops, whatever is left unmapped."
     );
     let _ = writeln!(w, "max_time_s = 21600\n");
+}
 
+/// The `[policy]` table and the `[output]` table (its `dir` left commented out).
+fn render_policy_and_output(w: &mut String, name: &str) {
     let _ = writeln!(w, "[policy]");
     let _ = writeln!(
         w,
@@ -397,7 +422,6 @@ fn render(
          replaces\n# only a folder it wrote itself."
     );
     let _ = writeln!(w, "# dir = {}", quoted(&format!("runs/{name}")));
-    Ok(t)
 }
 
 /// The outline in a GeoJSON file: a Polygon or MultiPolygon geometry, a Feature holding one,
