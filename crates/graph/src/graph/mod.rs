@@ -151,7 +151,9 @@ struct Pieces {
     junctions: usize,
 }
 
-/// Builds the segment graph from parsed OSM data.
+/// Builds the segment graph from parsed OSM data: pieces cut at junctions, the transitions
+/// between them that turn restrictions allow, and the largest strongly connected component of
+/// those (a region a vehicle can drive all of and get back from).
 pub fn build(path: &Path, data: &OsmData, format: Format, opts: RoadOptions) -> Result<RoadGraph> {
     let pieces = cut_pieces(data, opts);
     if pieces.segments.is_empty() {
@@ -166,19 +168,62 @@ pub fn build(path: &Path, data: &OsmData, format: Format, opts: RoadOptions) -> 
         });
     }
     let segments = pieces.segments;
-    let mut starts: HashMap<i64, Vec<u32>> = HashMap::new();
-    for s in &segments {
-        starts.entry(s.from_node).or_default().push(s.id);
-    }
     let rules = restrictions::collect(data, &segments);
+    let (edges, forbidden_count) = transitions(&segments, &rules);
+    let scc = largest_scc(&segments, &edges);
+    let projection = Projection::centred_on(segments.iter().flat_map(|s| s.geometry.iter()));
+    let (graph, dropped, scc_nodes) = keep_scc(segments, &edges, &scc, &projection);
+    let mut by_class = BTreeMap::new();
+    for s in graph.node_weights() {
+        *by_class.entry(s.class.as_str().to_string()).or_insert(0) += 1;
+    }
+    let stats = ImportStats {
+        file: path.display().to_string(),
+        format: format!("{format:?}").to_lowercase(),
+        nodes: data.nodes.len(),
+        ways: data.way_count,
+        drivable_ways: pieces.drivable_ways,
+        junctions: pieces.junctions,
+        segments: scc.all_segments,
+        transitions: scc.all_transitions,
+        scc_segments: graph.node_count(),
+        scc_transitions: graph.edge_count(),
+        components: scc.components,
+        length_km: graph.node_weights().map(|s| s.length_m).sum::<f64>() / 1000.0,
+        missing_node_refs: pieces.missing_refs,
+        clipped_ways: pieces.clipped_ways,
+        turn_restrictions_applied: rules.applied,
+        turn_restrictions_skipped: rules.skipped.values().sum(),
+        turn_restrictions_skipped_by_reason: rules.skipped.clone(),
+        transitions_forbidden: forbidden_count,
+        scc_segments_by_class: by_class,
+    };
+    let signal_nodes = data
+        .signals
+        .iter()
+        .copied()
+        .filter(|n| scc_nodes.contains(n))
+        .collect();
+    Ok(RoadGraph {
+        graph,
+        dropped,
+        projection,
+        signal_nodes,
+        stats,
+    })
+}
 
-    let mut full: DiGraph<(), f64> = DiGraph::with_capacity(segments.len(), segments.len() * 3);
-    for _ in &segments {
-        full.add_node(());
+/// Every transition `(a, b)`: segment `b` starts where `a` ends. A U-turn onto `a`'s twin is
+/// left out unless it is the only way on (a dead end), and so is any turn `rules` forbid;
+/// returns the transitions in segment order and how many the rules forbade.
+fn transitions(segments: &[Segment], rules: &restrictions::Rules) -> (Vec<(u32, u32)>, usize) {
+    let mut starts: HashMap<i64, Vec<u32>> = HashMap::new();
+    for s in segments {
+        starts.entry(s.from_node).or_default().push(s.id);
     }
     let mut forbidden_count = 0usize;
     let mut edges = Vec::new();
-    for a in &segments {
+    for a in segments {
         let Some(next) = starts.get(&a.to_node) else {
             continue;
         };
@@ -194,7 +239,30 @@ pub fn build(path: &Path, data: &OsmData, format: Format, opts: RoadOptions) -> 
             edges.push((a.id, b));
         }
     }
-    for &(a, b) in &edges {
+    (edges, forbidden_count)
+}
+
+/// The largest strongly connected component of the full segment graph, and that graph's size.
+struct Scc {
+    /// Each segment's index in the component's graph; `None` outside it.
+    in_scc: Vec<Option<NodeIndex>>,
+    /// Segments in the component.
+    len: usize,
+    /// Strongly connected components of the full graph.
+    components: usize,
+    /// Segments of the full graph.
+    all_segments: usize,
+    /// Transitions of the full graph.
+    all_transitions: usize,
+}
+
+/// Finds the largest strongly connected component of all `segments` joined by `edges`.
+fn largest_scc(segments: &[Segment], edges: &[(u32, u32)]) -> Scc {
+    let mut full: DiGraph<(), f64> = DiGraph::with_capacity(segments.len(), segments.len() * 3);
+    for _ in segments {
+        full.add_node(());
+    }
+    for &(a, b) in edges {
         full.add_edge(
             NodeIndex::new(a as usize),
             NodeIndex::new(b as usize),
@@ -218,9 +286,25 @@ pub fn build(path: &Path, data: &OsmData, format: Format, opts: RoadOptions) -> 
     for (new, old) in best.iter().enumerate() {
         in_scc[old.index()] = Some(NodeIndex::new(new));
     }
+    Scc {
+        in_scc,
+        len: best.len(),
+        components: n_components,
+        all_segments: full.node_count(),
+        all_transitions: full.edge_count(),
+    }
+}
 
-    let projection = Projection::centred_on(segments.iter().flat_map(|s| s.geometry.iter()));
-    let mut graph = DiGraph::with_capacity(best.len(), edges.len());
+/// Moves the component's segments (midpoints projected) and its transitions into the routing
+/// graph, the rest into the dropped list; also returns the OSM nodes the component touches.
+fn keep_scc(
+    segments: Vec<Segment>,
+    edges: &[(u32, u32)],
+    scc: &Scc,
+    projection: &Projection,
+) -> (DiGraph<Segment, f64>, Vec<Segment>, HashSet<i64>) {
+    let in_scc = &scc.in_scc;
+    let mut graph = DiGraph::with_capacity(scc.len, edges.len());
     let mut dropped = Vec::new();
     let mut scc_nodes = HashSet::new();
     for mut s in segments {
@@ -233,50 +317,13 @@ pub fn build(path: &Path, data: &OsmData, format: Format, opts: RoadOptions) -> 
             dropped.push(s);
         }
     }
-    for &(a, b) in &edges {
+    for &(a, b) in edges {
         if let (Some(na), Some(nb)) = (in_scc[a as usize], in_scc[b as usize]) {
             let w = graph[nb].free_flow_s();
             graph.add_edge(na, nb, w);
         }
     }
-    let mut by_class = BTreeMap::new();
-    for s in graph.node_weights() {
-        *by_class.entry(s.class.as_str().to_string()).or_insert(0) += 1;
-    }
-    let stats = ImportStats {
-        file: path.display().to_string(),
-        format: format!("{format:?}").to_lowercase(),
-        nodes: data.nodes.len(),
-        ways: data.way_count,
-        drivable_ways: pieces.drivable_ways,
-        junctions: pieces.junctions,
-        segments: full.node_count(),
-        transitions: full.edge_count(),
-        scc_segments: graph.node_count(),
-        scc_transitions: graph.edge_count(),
-        components: n_components,
-        length_km: graph.node_weights().map(|s| s.length_m).sum::<f64>() / 1000.0,
-        missing_node_refs: pieces.missing_refs,
-        clipped_ways: pieces.clipped_ways,
-        turn_restrictions_applied: rules.applied,
-        turn_restrictions_skipped: rules.skipped.values().sum(),
-        turn_restrictions_skipped_by_reason: rules.skipped.clone(),
-        transitions_forbidden: forbidden_count,
-        scc_segments_by_class: by_class,
-    };
-    let signal_nodes = data
-        .signals
-        .iter()
-        .copied()
-        .filter(|n| scc_nodes.contains(n))
-        .collect();
-    Ok(RoadGraph {
-        graph,
-        dropped,
-        projection,
-        signal_nodes,
-        stats,
-    })
+    (graph, dropped, scc_nodes)
 }
 
 /// Cuts drivable ways into pieces at junctions and at missing nodes; makes the directed segments.
