@@ -320,7 +320,10 @@ impl FastModel {
         }
     }
 
-    /// One decision with node width `H` and LSTM gate width `G` = 4 `H`.
+    /// One decision with node width `H` and LSTM gate width `G` = 4 `H`: encode the inputs,
+    /// run the message-passing iterations (attention, then the LSTM for Marvin, each added to
+    /// the encodings), then read the logits out. The phases are `#[inline(always)]` so that
+    /// they compile inside [`Self::forward_fma`]'s AVX2 + FMA context, as one body did.
     #[inline(always)]
     fn forward_body<const H: usize, const G: usize>(
         &self,
@@ -332,14 +335,7 @@ impl FastModel {
     ) -> (Vec<f32>, Vec<f32>) {
         let n = g.n;
         let h_ = H;
-        let f = self.features;
-        let mut inp = vec![0.0f32; n * (f + CHANNELS)];
-        for v in 0..n {
-            let row = &mut inp[v * (f + CHANNELS)..(v + 1) * (f + CHANNELS)];
-            row[..f].copy_from_slice(&x[v * f..(v + 1) * f]);
-            row[f..].copy_from_slice(&u[v * CHANNELS..(v + 1) * CHANNELS]);
-        }
-        let mut h = self.enc.rows(&inp, n);
+        let mut h = self.encode(x, u, n);
         let mut st = [
             (vec![0.0f32; n * h_], vec![0.0f32; n * h_]),
             (vec![0.0f32; n * h_], vec![0.0f32; n * h_]),
@@ -347,67 +343,9 @@ impl FastModel {
         let attention = self.variant != Variant::Gvin;
         let scale = 1.0 / (h_ as f32).sqrt();
         for _ in 0..iterations.unwrap_or(self.iterations).max(1) {
-            let q = self.q.rows(&h, n);
-            let k = self.k.rows(&h, n);
-            let v = self.v.rows(&h, n);
-            let mut agg = vec![0.0f32; n * h_];
-            let mut kt = vec![0.0f32; h_ * n];
-            for j in 0..n {
-                for c in 0..h_ {
-                    kt[c * n + j] = k[j * h_ + c];
-                }
-            }
-            let row = |i: usize, orow: &mut [f32], buf: &mut RowBuf| {
-                let r = pairs::Row {
-                    q: &q[i * h_..(i + 1) * h_],
-                    kt: attention.then_some(&kt[..]),
-                    v: &v,
-                    w: &g.weight[i * n..(i + 1) * n],
-                    a: &g.adj[i * n..(i + 1) * n],
-                    cols: g.nbrs.as_ref().map(|nb| &nb[i][..]),
-                    scale,
-                };
-                pairs::attend_row(&self.pair, &r, buf, orow);
-            };
-            if n < PARALLEL_FROM {
-                let mut buf = RowBuf::default();
-                for (i, orow) in agg.chunks_mut(h_).enumerate() {
-                    row(i, orow, &mut buf);
-                }
-            } else {
-                let block = (16384 / n).clamp(1, 64);
-                agg.par_chunks_mut(h_ * block).enumerate().for_each_init(
-                    RowBuf::default,
-                    |buf, (bi, out)| {
-                        for (r, orow) in out.chunks_mut(h_).enumerate() {
-                            row(bi * block + r, orow, buf);
-                        }
-                    },
-                );
-            }
+            let agg = self.aggregate::<H>(g, &h, attention, scale);
             if self.variant == Variant::Marvin {
-                let mut inp = agg;
-                for (layer, (hs, cs)) in self.lstm.iter().zip(st.iter_mut()) {
-                    for node in 0..n {
-                        // Gates = b + x W_ih + h W_hh in one register-resident accumulator.
-                        let mut z = [0.0f32; G];
-                        z.copy_from_slice(&layer.0.b);
-                        layer.0.row_acc(&inp[node * h_..(node + 1) * h_], &mut z);
-                        layer.1.row_acc(&hs[node * h_..(node + 1) * h_], &mut z);
-                        let cs = &mut cs[node * h_..(node + 1) * h_];
-                        let hs = &mut hs[node * h_..(node + 1) * h_];
-                        for c in 0..H {
-                            let ig = fast_sigmoid(z[c]);
-                            let fg = fast_sigmoid(z[H + c]);
-                            let gg = fast_tanh(z[2 * H + c]);
-                            let og = fast_sigmoid(z[3 * H + c]);
-                            let cc = fg * cs[c] + ig * gg;
-                            cs[c] = cc;
-                            hs[c] = og * fast_tanh(cc);
-                        }
-                    }
-                    inp = hs.clone();
-                }
+                let inp = self.lstm_step::<H, G>(agg, &mut st, n);
                 for (a, b) in h.iter_mut().zip(&inp) {
                     *a += b;
                 }
@@ -417,34 +355,155 @@ impl FastModel {
                 }
             }
         }
-        let mut logits = self.dec.rows(&h, n);
+        let logits = self.read_out::<H>(&h, x, valid, n);
+        (logits, h)
+    }
+
+    /// The first encodings X^(0): each node's features `x` and channels `u` side by side,
+    /// through the encoder layer.
+    #[inline(always)]
+    fn encode(&self, x: &[f32], u: &[f32], n: usize) -> Vec<f32> {
+        let f = self.features;
+        let mut inp = vec![0.0f32; n * (f + CHANNELS)];
+        for v in 0..n {
+            let row = &mut inp[v * (f + CHANNELS)..(v + 1) * (f + CHANNELS)];
+            row[..f].copy_from_slice(&x[v * f..(v + 1) * f]);
+            row[f..].copy_from_slice(&u[v * CHANNELS..(v + 1) * CHANNELS]);
+        }
+        self.enc.rows(&inp, n)
+    }
+
+    /// One iteration's aggregated messages, n × `H`: every node attends over its neighbours'
+    /// values (weighted by the pair scores; dot-product attention unless `attention` is off, as
+    /// for GVIN). Rows run in parallel blocks from [`PARALLEL_FROM`] nodes on.
+    #[inline(always)]
+    fn aggregate<const H: usize>(
+        &self,
+        g: &FastGraph,
+        h: &[f32],
+        attention: bool,
+        scale: f32,
+    ) -> Vec<f32> {
+        let n = g.n;
+        let h_ = H;
+        let q = self.q.rows(h, n);
+        let k = self.k.rows(h, n);
+        let v = self.v.rows(h, n);
+        let mut agg = vec![0.0f32; n * h_];
+        let mut kt = vec![0.0f32; h_ * n];
+        for j in 0..n {
+            for c in 0..h_ {
+                kt[c * n + j] = k[j * h_ + c];
+            }
+        }
+        let row = |i: usize, orow: &mut [f32], buf: &mut RowBuf| {
+            let r = pairs::Row {
+                q: &q[i * h_..(i + 1) * h_],
+                kt: attention.then_some(&kt[..]),
+                v: &v,
+                w: &g.weight[i * n..(i + 1) * n],
+                a: &g.adj[i * n..(i + 1) * n],
+                cols: g.nbrs.as_ref().map(|nb| &nb[i][..]),
+                scale,
+            };
+            pairs::attend_row(&self.pair, &r, buf, orow);
+        };
+        if n < PARALLEL_FROM {
+            let mut buf = RowBuf::default();
+            for (i, orow) in agg.chunks_mut(h_).enumerate() {
+                row(i, orow, &mut buf);
+            }
+        } else {
+            let block = (16384 / n).clamp(1, 64);
+            agg.par_chunks_mut(h_ * block).enumerate().for_each_init(
+                RowBuf::default,
+                |buf, (bi, out)| {
+                    for (r, orow) in out.chunks_mut(h_).enumerate() {
+                        row(bi * block + r, orow, buf);
+                    }
+                },
+            );
+        }
+        agg
+    }
+
+    /// Marvin's two stacked LSTM layers over the aggregated messages `agg`, updating the
+    /// hidden and cell states `st` in place; returns the top layer's hidden state.
+    #[inline(always)]
+    fn lstm_step<const H: usize, const G: usize>(
+        &self,
+        agg: Vec<f32>,
+        st: &mut [(Vec<f32>, Vec<f32>); 2],
+        n: usize,
+    ) -> Vec<f32> {
+        let h_ = H;
+        let mut inp = agg;
+        for (layer, (hs, cs)) in self.lstm.iter().zip(st.iter_mut()) {
+            for node in 0..n {
+                // Gates = b + x W_ih + h W_hh in one register-resident accumulator.
+                let mut z = [0.0f32; G];
+                z.copy_from_slice(&layer.0.b);
+                layer.0.row_acc(&inp[node * h_..(node + 1) * h_], &mut z);
+                layer.1.row_acc(&hs[node * h_..(node + 1) * h_], &mut z);
+                let cs = &mut cs[node * h_..(node + 1) * h_];
+                let hs = &mut hs[node * h_..(node + 1) * h_];
+                for c in 0..H {
+                    let ig = fast_sigmoid(z[c]);
+                    let fg = fast_sigmoid(z[H + c]);
+                    let gg = fast_tanh(z[2 * H + c]);
+                    let og = fast_sigmoid(z[3 * H + c]);
+                    let cc = fg * cs[c] + ig * gg;
+                    cs[c] = cc;
+                    hs[c] = og * fast_tanh(cc);
+                }
+            }
+            inp = hs.clone();
+        }
+        inp
+    }
+
+    /// The masked logits from the final encodings `h`: the decoder, the plan hint, the retire
+    /// action (last) where the network has one, and −1e9 wherever `valid` is false.
+    #[inline(always)]
+    fn read_out<const H: usize>(&self, h: &[f32], x: &[f32], valid: &[bool], n: usize) -> Vec<f32> {
+        let f = self.features;
+        let mut logits = self.dec.rows(h, n);
         if let Some(w) = self.hint {
             for (l, row) in logits.iter_mut().zip(x.chunks_exact(f)) {
                 *l += w[0] * row[PLAN_NEXT] + w[1] * row[PLAN_NEXT + 1];
             }
         }
         if let Some(ret) = &self.ret {
-            let mut mean = [0.0f32; H];
-            for row in h.chunks_exact(h_) {
-                for (m, &x) in mean.iter_mut().zip(row) {
-                    *m += x;
-                }
-            }
-            mean.iter_mut().for_each(|m| *m /= n.max(1) as f32);
-            let mut r = [0.0f32];
-            ret.row(&mean, &mut r);
-            if let Some(w) = self.hint {
-                let planned: f32 = x.chunks_exact(f).map(|row| row[PLAN_NEXT]).sum();
-                r[0] += w[0] * (1.0 - planned);
-            }
-            logits.push(r[0]);
+            logits.push(self.retire_logit::<H>(ret, h, x, n));
         }
         for (l, &ok) in logits.iter_mut().zip(valid) {
             if !ok {
                 *l = -1e9;
             }
         }
-        (logits, h)
+        logits
+    }
+
+    /// The retire action's logit: the retire head on the mean encoding, plus the hint's share
+    /// for the plan sending no vehicle anywhere.
+    #[inline(always)]
+    fn retire_logit<const H: usize>(&self, ret: &FLin, h: &[f32], x: &[f32], n: usize) -> f32 {
+        let f = self.features;
+        let h_ = H;
+        let mut mean = [0.0f32; H];
+        for row in h.chunks_exact(h_) {
+            for (m, &x) in mean.iter_mut().zip(row) {
+                *m += x;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n.max(1) as f32);
+        let mut r = [0.0f32];
+        ret.row(&mean, &mut r);
+        if let Some(w) = self.hint {
+            let planned: f32 = x.chunks_exact(f).map(|row| row[PLAN_NEXT]).sum();
+            r[0] += w[0] * (1.0 - planned);
+        }
+        r[0]
     }
 
     /// The broadcast message tanh(X W_c + b), n × C.
