@@ -85,66 +85,17 @@ pub fn cell(a: SweepCellArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `marvin sweep`: checks the sweep and its output folder, readies the cells, runs them on
+/// the chosen engine, then writes and prints the results (and copies the best weights).
 pub fn run(a: SweepArgs) -> anyhow::Result<()> {
     super::check_jobs(a.jobs)?;
     let sw = SweepFile::load(&a.file)?;
-    let name = a
-        .file
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "sweep".into());
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("runs/sweeps").join(&name));
-    let cwd = std::env::current_dir().context("the current folder")?;
-    let out = if out.is_absolute() {
-        out
-    } else {
-        cwd.join(out)
-    };
+    let (cwd, out) = output_folder(&a)?;
     marvin::fsutil::check_output(&out, &sweep::FOLDER, &[a.file.as_path()])?;
-    if let Some(dest) = &a.copy_best {
-        if std::fs::symlink_metadata(dest).is_ok() {
-            bail!(
-                "--copy-best {}: the file exists; remove it first or name another file (a \
-                 weights file is never overwritten)",
-                dest.display()
-            );
-        }
-    }
+    check_copy_best(a.copy_best.as_deref())?;
     let cells = sw.cells(&cwd);
     check_options(&sw, &cells, &out)?;
-    let finished = cells
-        .iter()
-        .filter(|c| sweep::done(&c.dir(&out)).is_some())
-        .count();
-    if finished > 0 && !a.resume {
-        bail!(
-            "{}: {finished} of its {} cells already finished; --resume continues the sweep \
-             (finished cells are never run again), or choose another --out",
-            out.display(),
-            cells.len()
-        );
-    }
-    // A finished cell answers for its options only on the inputs it read.
-    for c in &cells {
-        if let Some(d) = sweep::done(&c.dir(&out)) {
-            if let Some(why) = sweep::changed_inputs(c, &d) {
-                eprintln!("cell {}: {why}; running it again", c.id);
-                sweep::reset_cell(c, &out)?;
-            }
-        }
-    }
-    let finished = cells
-        .iter()
-        .filter(|c| sweep::done(&c.dir(&out)).is_some())
-        .count();
-    for c in &cells {
-        sweep::prepare_cell(c, &out)?;
-        // A retry after an earlier sweep gave up starts afresh.
-        let _ = std::fs::remove_file(c.dir(&out).join("failed.json"));
-    }
+    let finished = prepare_cells(&cells, &out, a.resume)?;
     marvin::progress::note(format!(
         "{}: {} cells ({finished} finished) with the {:?} engine; results in {}",
         a.file.display(),
@@ -174,6 +125,92 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64(),
         out.join("results.md").display()
     ));
+    report_best(&results, &out, a.copy_best.as_deref())?;
+    if !results.failed.is_empty() {
+        bail!("{} cell(s) failed (see results.md)", results.failed.len());
+    }
+    Ok(())
+}
+
+/// The current folder and the sweep's output folder made absolute: `--out`, or
+/// runs/sweeps/<the sweep file's stem>.
+fn output_folder(a: &SweepArgs) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let name = a
+        .file
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "sweep".into());
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/sweeps").join(&name));
+    let cwd = std::env::current_dir().context("the current folder")?;
+    let out = if out.is_absolute() {
+        out
+    } else {
+        cwd.join(out)
+    };
+    Ok((cwd, out))
+}
+
+/// `--copy-best` must name a file that does not exist yet: weights are never overwritten, and
+/// finding that out after the sweep ran would waste it.
+fn check_copy_best(copy_best: Option<&Path>) -> anyhow::Result<()> {
+    if let Some(dest) = copy_best {
+        if std::fs::symlink_metadata(dest).is_ok() {
+            bail!(
+                "--copy-best {}: the file exists; remove it first or name another file (a \
+             weights file is never overwritten)",
+                dest.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Readies every cell's folder: refuses finished cells without `resume`, runs again a finished
+/// cell whose inputs changed, and clears the failure mark of an earlier sweep that gave up.
+/// Returns how many cells are finished (and will not run).
+fn prepare_cells(cells: &[Cell], out: &Path, resume: bool) -> anyhow::Result<usize> {
+    let finished = cells
+        .iter()
+        .filter(|c| sweep::done(&c.dir(out)).is_some())
+        .count();
+    if finished > 0 && !resume {
+        bail!(
+            "{}: {finished} of its {} cells already finished; --resume continues the sweep \
+             (finished cells are never run again), or choose another --out",
+            out.display(),
+            cells.len()
+        );
+    }
+    // A finished cell answers for its options only on the inputs it read.
+    for c in cells {
+        if let Some(d) = sweep::done(&c.dir(out)) {
+            if let Some(why) = sweep::changed_inputs(c, &d) {
+                eprintln!("cell {}: {why}; running it again", c.id);
+                sweep::reset_cell(c, out)?;
+            }
+        }
+    }
+    let finished = cells
+        .iter()
+        .filter(|c| sweep::done(&c.dir(out)).is_some())
+        .count();
+    for c in cells {
+        sweep::prepare_cell(c, out)?;
+        // A retry after an earlier sweep gave up starts afresh.
+        let _ = std::fs::remove_file(c.dir(out).join("failed.json"));
+    }
+    Ok(finished)
+}
+
+/// Names the best cell and copies its weights to `--copy-best`'s file.
+fn report_best(
+    results: &sweep::Results,
+    out: &Path,
+    copy_best: Option<&Path>,
+) -> anyhow::Result<()> {
     if let Some(best) = results.best() {
         eprintln!(
             "best: cell {} ({}{}) {} = {}",
@@ -190,7 +227,7 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
             results.metric,
             best.value
         );
-        if let Some(dest) = &a.copy_best {
+        if let Some(dest) = copy_best {
             let src = out
                 .join("cells")
                 .join(&best.cell)
@@ -199,9 +236,6 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("copying {} to {}", src.display(), dest.display()))?;
             eprintln!("copied {} to {}", src.display(), dest.display());
         }
-    }
-    if !results.failed.is_empty() {
-        bail!("{} cell(s) failed (see results.md)", results.failed.len());
     }
     Ok(())
 }
