@@ -148,28 +148,23 @@ fn dropped_of(v: &Value) -> std::collections::BTreeMap<String, String> {
         .unwrap_or_default()
 }
 
-/// Compares the draws of two summaries; `names` are how the lines name the runs.
+/// A summary's hidden pass counts by segment key (`None`: a segment it drew no count for).
+type Passes = std::collections::BTreeMap<String, Option<u64>>;
+/// A summary's left-out segments by key, with the reason.
+type Dropped = std::collections::BTreeMap<String, String>;
+
+/// Compares the draws of two summaries; `names` are how the lines name the runs. The lines
+/// come in a fixed order: same draw, starts, pass counts, missing pass counts, left out.
 fn check_draw(va: &Value, vb: &Value, names: [&str; 2]) -> DrawCheck {
     let mut c = DrawCheck::default();
     let [na, nb] = names;
     let (sa, sb) = (starts_of(va), starts_of(vb));
     if let (Some(x), Some(y)) = (&sa, &sb) {
-        for i in 0..x.len().max(y.len()) {
-            let get = |l: &[String]| l.get(i).cloned().unwrap_or_else(|| "-".into());
-            let (p, q) = (get(x), get(y));
-            if p != q {
-                c.starts_differ.push((i, p, q));
-            }
-        }
+        c.starts_differ = starts_differ(x, y);
     }
     let (pa, pb) = (passes_of(va), passes_of(vb));
     if let (Some(x), Some(y)) = (&pa, &pb) {
-        let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
-        c.passes_differ = keys
-            .into_iter()
-            .filter(|k| x.get(*k) != y.get(*k))
-            .cloned()
-            .collect();
+        c.passes_differ = passes_differ(x, y);
     }
     if sa.is_some() && sb.is_some() && pa.is_some() && pb.is_some() {
         c.same = Some(c.starts_differ.is_empty() && c.passes_differ.is_empty());
@@ -182,45 +177,12 @@ fn check_draw(va: &Value, vb: &Value, names: [&str; 2]) -> DrawCheck {
     }
     let (da, db) = (dropped_of(va), dropped_of(vb));
     if !c.starts_differ.is_empty() {
-        let items: Vec<String> = c
-            .starts_differ
-            .iter()
-            .map(|(i, p, q)| {
-                // A start on a segment the other run left out was moved there, not redrawn.
-                let moved = if db.contains_key(p) {
-                    format!(" ({nb} left {p} out and moved the start)")
-                } else if da.contains_key(q) {
-                    format!(" ({na} left {q} out and moved the start)")
-                } else {
-                    String::new()
-                };
-                format!("vehicle {i} {p} vs {q}{moved}")
-            })
-            .collect();
-        c.lines.push(format!(
-            "starts differ for {} vehicle(s): {}",
-            items.len(),
-            listed(&items)
-        ));
+        c.lines
+            .push(starts_line(&c.starts_differ, [&da, &db], names));
     }
     if let (Some(x), Some(y)) = (&pa, &pb) {
         if !c.passes_differ.is_empty() {
-            let count = |m: &std::collections::BTreeMap<String, Option<u64>>, k: &String| {
-                m.get(k)
-                    .copied()
-                    .flatten()
-                    .map_or("-".to_string(), |n| n.to_string())
-            };
-            let items: Vec<String> = c
-                .passes_differ
-                .iter()
-                .map(|k| format!("{k} {} vs {}", count(x, k), count(y, k)))
-                .collect();
-            c.lines.push(format!(
-                "pass counts differ on {} segment(s): {}",
-                items.len(),
-                listed(&items)
-            ));
+            c.lines.push(passes_line(&c.passes_differ, x, y));
         }
     }
     for (name, have) in [(na, &pa), (nb, &pb)] {
@@ -231,6 +193,86 @@ fn check_draw(va: &Value, vb: &Value, names: [&str; 2]) -> DrawCheck {
             ));
         }
     }
+    left_out(&mut c, &da, &db, names);
+    c
+}
+
+/// Vehicles whose starts differ, in vehicle order: vehicle, start in A, start in B (`-` for a
+/// vehicle one run does not have).
+fn starts_differ(x: &[String], y: &[String]) -> Vec<(usize, String, String)> {
+    let mut differ = Vec::new();
+    for i in 0..x.len().max(y.len()) {
+        let get = |l: &[String]| l.get(i).cloned().unwrap_or_else(|| "-".into());
+        let (p, q) = (get(x), get(y));
+        if p != q {
+            differ.push((i, p, q));
+        }
+    }
+    differ
+}
+
+/// Segments (of either run) whose pass counts differ, in key order.
+fn passes_differ(x: &Passes, y: &Passes) -> Vec<String> {
+    let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+    keys.into_iter()
+        .filter(|k| x.get(*k) != y.get(*k))
+        .cloned()
+        .collect()
+}
+
+/// The line listing the differing starts, each noting where the other run left the start's
+/// segment out (the start was moved there, not redrawn).
+fn starts_line(
+    starts_differ: &[(usize, String, String)],
+    dropped: [&Dropped; 2],
+    names: [&str; 2],
+) -> String {
+    let [da, db] = dropped;
+    let [na, nb] = names;
+    let items: Vec<String> = starts_differ
+        .iter()
+        .map(|(i, p, q)| {
+            // A start on a segment the other run left out was moved there, not redrawn.
+            let moved = if db.contains_key(p) {
+                format!(" ({nb} left {p} out and moved the start)")
+            } else if da.contains_key(q) {
+                format!(" ({na} left {q} out and moved the start)")
+            } else {
+                String::new()
+            };
+            format!("vehicle {i} {p} vs {q}{moved}")
+        })
+        .collect();
+    format!(
+        "starts differ for {} vehicle(s): {}",
+        items.len(),
+        listed(&items)
+    )
+}
+
+/// The line listing the differing pass counts, A's against B's (`-` where a run drew none).
+fn passes_line(passes_differ: &[String], x: &Passes, y: &Passes) -> String {
+    let count = |m: &Passes, k: &String| {
+        m.get(k)
+            .copied()
+            .flatten()
+            .map_or("-".to_string(), |n| n.to_string())
+    };
+    let items: Vec<String> = passes_differ
+        .iter()
+        .map(|k| format!("{k} {} vs {}", count(x, k), count(y, k)))
+        .collect();
+    format!(
+        "pass counts differ on {} segment(s): {}",
+        items.len(),
+        listed(&items)
+    )
+}
+
+/// The segments only one run left out, and a line for each run that did, with the reasons:
+/// its coverage and passes needed count without them.
+fn left_out(c: &mut DrawCheck, da: &Dropped, db: &Dropped, names: [&str; 2]) {
+    let [na, nb] = names;
     c.dropped_in_a_only = da
         .keys()
         .filter(|k| !db.contains_key(*k))
@@ -242,8 +284,8 @@ fn check_draw(va: &Value, vb: &Value, names: [&str; 2]) -> DrawCheck {
         .cloned()
         .collect();
     for (name, other, only, reasons) in [
-        (na, nb, &c.dropped_in_a_only, &da),
-        (nb, na, &c.dropped_in_b_only, &db),
+        (na, nb, &c.dropped_in_a_only, da),
+        (nb, na, &c.dropped_in_b_only, db),
     ] {
         if only.is_empty() {
             continue;
@@ -259,7 +301,6 @@ fn check_draw(va: &Value, vb: &Value, names: [&str; 2]) -> DrawCheck {
             listed(&items)
         ));
     }
-    c
 }
 
 /// Reads `summary.json` from a result folder (or the file itself).
