@@ -2,8 +2,11 @@
 # Creates <repo>/.venv (or $MARVIN_VENV) with the SUMO packages pinned in bridge/requirements.txt
 # (and PyVRP, which the solver tests compare against, and Ray, the engine of `marvin sweep
 # --engine ray`, with Tune).
-# Then installs the Python package of python/ (`pip install ./python`, a release build of the
-# library crates: minutes on a small machine) with its pinned dependencies and pytest.
+# Then installs the Python package of python/ (`pip install ./python`) with its pinned
+# dependencies and pytest, built with the workspace's dev profile (dependencies optimised, as the
+# tests build them), so that it shares the test build's artifacts; set MATURIN_PEP517_ARGS to
+# build it otherwise (`MATURIN_PEP517_ARGS="--release"`; a plain `pip install ./python` builds
+# release).
 # Idempotent: does nothing when the venv already holds exactly the pinned versions and a package
 # built from the current sources.
 set -euo pipefail
@@ -41,7 +44,8 @@ fi
 echo "setup-sumo: building and installing the marvin Python package (./python)"
 start=$SECONDS
 "$VENV/bin/python" -m pip install --disable-pip-version-check -r "$REQ"
-"$VENV/bin/python" -m pip install --disable-pip-version-check --force-reinstall --no-deps ./python
+MATURIN_PEP517_ARGS="${MATURIN_PEP517_ARGS:---profile dev}" \
+  "$VENV/bin/python" -m pip install --disable-pip-version-check --force-reinstall --no-deps ./python
 "$VENV/bin/python" -c 'import marvin; print("setup-sumo: marvin", marvin.__file__)'
 echo "$sources" > "$stamp"
 echo "setup-sumo: marvin Python package built in $((SECONDS - start)) s"

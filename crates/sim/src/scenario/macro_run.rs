@@ -3,10 +3,11 @@
 //! seed, so the two summaries are comparable.
 
 use super::result::{self, AgentSummary, CoveragePoint, Summary};
-use super::Scenario;
+use super::{PlacedDraw, Region, Scenario};
 use crate::scenario::Backend;
 use marvin_base::error::Result;
-use marvin_core::env::{Env, EpisodeSetup, Execution};
+use marvin_core::env::graph::EnvGraph;
+use marvin_core::env::{Env, EpisodeResult, EpisodeSetup, Execution};
 use marvin_core::policy::Policy;
 use marvin_core::traffic::EpisodeTraffic;
 use marvin_graph::picture::Painter;
@@ -29,49 +30,13 @@ pub fn run_macro(
     let g = region.env_graph();
     // The macro model holds the whole region: the draw places on it as drawn.
     let placed = scenario.fleet_draw(&region)?.onto(&region, &region)?;
-    let starts = placed.starts.clone();
-    let passes = placed.passes.clone();
-    let passes_needed: u64 = passes.iter().map(|&p| u64::from(p)).sum();
-    let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
-    let congestion = traffic.model().congestion(&g, &mut trng)?;
-    let setup = EpisodeSetup {
-        starts: starts.clone(),
-        passes,
-        congestion,
-    };
-    let env = Env::new(&g, setup)?
-        .with_objective(scenario.fleet.objective)
-        .with_prior(scenario.prior(Backend::Episode(traffic))?)
-        .with_time_limit(scenario.traffic.max_time_s);
+    let env = episode(scenario, traffic, &g, &placed)?;
     let t0 = Instant::now();
     // A policy that fails part-way still leaves a result folder with what was mapped.
     let (res, failure) = env.clone().run_partial(policy, Execution::Async);
     let policy_s = t0.elapsed().as_secs_f64();
     let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
-    let agents: Vec<AgentSummary> = res
-        .routes
-        .iter()
-        .enumerate()
-        .map(|(a, r)| AgentSummary {
-            agent: a,
-            start: keys[starts[a]].clone(),
-            status: if res.stopped[a] {
-                "out at the time limit"
-            } else if failure.is_some() {
-                "out when the run aborted"
-            } else {
-                "home"
-            }
-            .into(),
-            time_s: res.agent_times_s[a],
-            distance_m: r[1..].iter().map(|&v| region.segments[v].length_m).sum(),
-            passes: r.len(),
-            teleports: 0,
-            reinserts: 0,
-            route: r.iter().map(|&v| keys[v].clone()).collect(),
-            route_times_s: res.route_times_s[a].clone(),
-        })
-        .collect();
+    let agents = agent_summaries(&res, &region, &keys, &placed.starts, failure.is_some());
     let coverage = coverage_curve(&res, &env.hidden().passes, g.n);
     let mut env_done = env;
     for (a, r) in res.routes.iter().enumerate() {
@@ -82,32 +47,7 @@ pub fn run_macro(
     // The fleet works in parallel, so the simulated span is the longest agent's time.
     let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
     let wall_s = wall.elapsed().as_secs_f64();
-    let unmapped = env_done.unmapped_count();
-    let (status, statement) = if let Some(e) = &failure {
-        (
-            "aborted",
-            format!(
-                "macro run aborted with {unmapped} of {} segments unmapped: {e}",
-                g.n
-            ),
-        )
-    } else if unmapped == 0 {
-        (
-            "complete",
-            format!(
-                "all {} segments mapped; every vehicle back at its start",
-                g.n
-            ),
-        )
-    } else {
-        (
-            "incomplete",
-            format!(
-                "{} of {} segments left unmapped: the run hit max_time_s ({} s)",
-                unmapped, g.n, scenario.traffic.max_time_s
-            ),
-        )
-    };
+    let (status, statement) = status_line(&env_done, failure.as_ref(), scenario.traffic.max_time_s);
     let mut summary = Summary::of_run(
         scenario,
         traffic.name(),
@@ -119,8 +59,8 @@ pub fn run_macro(
     )?;
     summary.status = status.into();
     summary.statement = statement;
-    summary.passes_needed = passes_needed;
-    summary.passes_made = (res.segments_driven + starts.len()) as u64;
+    summary.passes_needed = placed.passes.iter().map(|&p| u64::from(p)).sum();
+    summary.passes_made = (res.segments_driven + placed.starts.len()) as u64;
     summary.sim_time_s = span_s;
     summary.warmup_s = 0.0;
     summary.wall_s = wall_s;
@@ -135,6 +75,88 @@ pub fn run_macro(
     match failure {
         Some(e) => Err(e),
         None => Ok(summary),
+    }
+}
+
+/// The episode of a macro run: the placed draw's starts and pass counts, congestion drawn from
+/// `traffic` with the scenario's traffic seed, under the scenario's objective and time limit.
+fn episode<'g>(
+    scenario: &Scenario,
+    traffic: EpisodeTraffic,
+    g: &'g EnvGraph,
+    placed: &PlacedDraw,
+) -> Result<Env<'g>> {
+    let mut trng = ChaCha8Rng::seed_from_u64(scenario.traffic.seed);
+    let setup = EpisodeSetup {
+        starts: placed.starts.clone(),
+        passes: placed.passes.clone(),
+        congestion: traffic.model().congestion(g, &mut trng)?,
+    };
+    Ok(Env::new(g, setup)?
+        .with_objective(scenario.fleet.objective)
+        .with_prior(scenario.prior(Backend::Episode(traffic))?)
+        .with_time_limit(scenario.traffic.max_time_s))
+}
+
+/// Each vehicle's part of the summary: where it started, how it ended, what it drove.
+fn agent_summaries(
+    res: &EpisodeResult,
+    region: &Region,
+    keys: &[String],
+    starts: &[usize],
+    aborted: bool,
+) -> Vec<AgentSummary> {
+    res.routes
+        .iter()
+        .enumerate()
+        .map(|(a, r)| AgentSummary {
+            agent: a,
+            start: keys[starts[a]].clone(),
+            status: if res.stopped[a] {
+                "out at the time limit"
+            } else if aborted {
+                "out when the run aborted"
+            } else {
+                "home"
+            }
+            .into(),
+            time_s: res.agent_times_s[a],
+            distance_m: r[1..].iter().map(|&v| region.segments[v].length_m).sum(),
+            passes: r.len(),
+            teleports: 0,
+            reinserts: 0,
+            route: r.iter().map(|&v| keys[v].clone()).collect(),
+            route_times_s: res.route_times_s[a].clone(),
+        })
+        .collect()
+}
+
+/// The run's status and the sentence that says it: aborted, complete, or stopped by the time
+/// limit with segments unmapped.
+fn status_line(
+    env_done: &Env<'_>,
+    failure: Option<&crate::Error>,
+    max_time_s: f64,
+) -> (&'static str, String) {
+    let n = env_done.graph().n;
+    let unmapped = env_done.unmapped_count();
+    if let Some(e) = failure {
+        (
+            "aborted",
+            format!("macro run aborted with {unmapped} of {n} segments unmapped: {e}"),
+        )
+    } else if unmapped == 0 {
+        (
+            "complete",
+            format!("all {n} segments mapped; every vehicle back at its start"),
+        )
+    } else {
+        (
+            "incomplete",
+            format!(
+                "{unmapped} of {n} segments left unmapped: the run hit max_time_s ({max_time_s} s)"
+            ),
+        )
     }
 }
 

@@ -1,14 +1,14 @@
 //! Every shipped extract imports into a strongly connected graph that agrees with other tools.
 
-use marvin::graph::road::RoadOptions;
-use marvin::graph::{import, RoadGraph};
+use marvin_graph::graph::road::RoadOptions;
+use marvin_graph::graph::{import, RoadGraph};
 use petgraph::visit::EdgeRef;
 use petgraph::Direction;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 fn networks() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("networks")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../networks")
 }
 
 fn extracts() -> Vec<PathBuf> {

@@ -1,13 +1,13 @@
 //! The road model and segment rules on small hand-written OSM XML fixtures.
 
-use marvin::graph::road::RoadOptions;
-use marvin::graph::{import, RoadGraph, Segment};
+use marvin_graph::graph::road::RoadOptions;
+use marvin_graph::graph::{import, RoadGraph, Segment};
 use petgraph::graph::NodeIndex;
 use std::path::Path;
 
 fn load(name: &str, opts: RoadOptions) -> RoadGraph {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures")
+        .join("../../tests/fixtures")
         .join(name);
     import(&path, opts).unwrap_or_else(|e| panic!("{name}: {e}"))
 }
