@@ -3,9 +3,9 @@
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
+use marvin::sweep::engine::{self, Event};
 use marvin::sweep::{self, Cell, SweepFile};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Engine {
@@ -112,10 +112,16 @@ pub fn run(a: SweepArgs) -> anyhow::Result<()> {
         );
     }
     let t0 = std::time::Instant::now();
+    let mut printer = Printer::default();
+    let mut on = |e| printer.event(e);
     match a.engine {
-        Engine::Local => local(&sw, &cells, &out, &exe, a.jobs)?,
-        Engine::Ray => ray(&sw, &cells, &out, &exe, a.address.as_deref(), a.ray_cpus)?,
+        Engine::Local => engine::local(&sw, &cells, &out, &exe, a.jobs, &mut on)?,
+        Engine::Ray => {
+            let at = (a.address.as_deref(), a.ray_cpus);
+            engine::ray(&sw, &cells, &out, &exe, at, &mut on)?
+        }
     }
+    printer.finish();
     let results = sweep::collect(&sw, &cells, &out);
     results.write(&out)?;
     print!("{}", results.markdown());
@@ -299,200 +305,43 @@ fn check_options(sw: &SweepFile, cells: &[Cell], out: &Path) -> anyhow::Result<(
     Ok(())
 }
 
-/// The local engine: `marvin sweep-cell` processes, `jobs` at a time, each failed cell retried
-/// up to the sweep's limit (a cell whose command refused its arguments is not: it would fail
-/// the same way again); the results are rewritten as cells finish. The cells' processes die
-/// with this one, so a killed sweep leaves nothing running in their folders.
-fn local(
-    sw: &SweepFile,
-    cells: &[Cell],
-    out: &Path,
-    exe: &Path,
-    jobs: usize,
-) -> anyhow::Result<()> {
-    // Runs of each cell in this sweep; the attempt numbers are those of the cell's folder,
-    // counted over every sweep that ran it (what the cell's own messages say).
-    let mut runs = vec![0u32; cells.len()];
-    let mut collector = sweep::Collector::new(cells.len());
-    for i in 0..cells.len() {
-        collector.refresh(sw, cells, out, i);
-    }
-    let mut todo: Vec<usize> = (0..cells.len())
-        .filter(|&i| !collector.is_done(i))
-        .collect();
-    let bar = cells_bar(cells.len(), cells.len() - todo.len());
-    for &i in &todo {
-        if let Some(pid) = sweep::busy(&cells[i].dir(out)) {
-            eprintln!(
-                "cell {}: another process (pid {pid}) is running it; its runner waits for it",
-                cells[i].id
-            );
-        }
-    }
-    while !todo.is_empty() {
-        let commands = todo
-            .iter()
-            .map(|&i| {
-                let mut c = Command::new(exe);
-                c.arg("sweep-cell").arg(cells[i].dir(out));
-                // Spawned from this thread, which outlives every cell of the pool.
-                marvin::process::die_with_parent(&mut c);
-                c
-            })
-            .collect();
-        let mut again = Vec::new();
-        marvin::process::pool(commands, jobs, |k, res| {
-            let i = todo[k];
-            runs[i] += 1;
-            let (why, usage) = match res {
-                Ok(o) if o.status.success() => (None, false),
-                Ok(o) => (
-                    Some(marvin::process::stderr_tail(&o, 3)),
-                    o.status.code() == Some(sweep::EXIT_USAGE),
-                ),
-                Err(e) => (Some(format!("cannot start: {e}")), false),
-            };
-            let id = &cells[i].id;
-            let attempt = sweep::attempts_made(&cells[i].dir(out)).max(1);
-            match why {
-                None => {
-                    collector.refresh(sw, cells, out, i);
-                    let _ = collector.results(sw).write(out);
-                    bar.inc(1);
-                    bar.set_message(format!("cell {id} done"));
-                }
-                Some(w) if !usage && runs[i] <= sw.resources.retries => {
-                    eprintln!(
-                        "cell {id} attempt {attempt} failed ({w}); retrying ({} of {} retries)",
-                        runs[i], sw.resources.retries
-                    );
-                    again.push(i);
-                }
-                Some(w) => {
-                    if usage {
-                        eprintln!(
-                            "cell {id} failed at attempt {attempt}, not retried (its command \
-                             refused its arguments): {w}"
-                        );
-                    } else {
-                        eprintln!("cell {id} failed after {attempt} attempts: {w}");
-                    }
-                    let _ = sweep::record_failure(&cells[i], out, attempt, &w);
-                    collector.refresh(sw, cells, out, i);
-                    bar.inc(1);
-                    bar.set_message(format!("cell {id} failed"));
-                }
-            }
-        });
-        todo = again;
-    }
-    bar.finish_and_clear();
-    Ok(())
+/// Prints a sweep's events: a bar of its cells, and a line for each busy, retried or failed
+/// cell.
+#[derive(Default)]
+struct Printer {
+    bar: Option<marvin::progress::Bar>,
 }
 
-/// The bar of a sweep's cells, `done` of `len` already finished.
-fn cells_bar(len: usize, done: usize) -> marvin::progress::Bar {
-    let bar = marvin::progress::bar(len as u64, "{bar:40} {pos}/{len} cells {elapsed} {msg}");
-    bar.set_position(done as u64);
-    bar
-}
+impl Printer {
+    fn event(&mut self, e: Event) {
+        match &e {
+            Event::Started { total, done } => {
+                let bar = marvin::progress::bar(
+                    *total as u64,
+                    "{bar:40} {pos}/{len} cells {elapsed} {msg}",
+                );
+                bar.set_position(*done as u64);
+                self.bar = Some(bar);
+            }
+            Event::Busy { .. } | Event::Retry { .. } => eprintln!("{e}"),
+            Event::Failed { cell, .. } => {
+                eprintln!("{e}");
+                self.advance(format!("cell {cell} failed"));
+            }
+            Event::Done { .. } | Event::Ended { .. } => self.advance(e.to_string()),
+        }
+    }
 
-/// The Ray engine: writes the plan and runs the project's driver in the venv's Python.
-fn ray(
-    sw: &SweepFile,
-    cells: &[Cell],
-    out: &Path,
-    exe: &Path,
-    address: Option<&str>,
-    cpus: Option<usize>,
-) -> anyhow::Result<()> {
-    let venv = marvin::project::venv();
-    let python = venv.path.join("bin/python");
-    let driver = marvin::project::script("ray_sweep.py");
-    if !python.is_file() {
-        bail!(
-            "{} is missing (the venv {venv}): run scripts/setup-sumo.sh (it installs Ray into \
-             the venv), or name another venv with ${}",
-            python.display(),
-            marvin::project::VENV_VAR
-        );
-    }
-    if !driver.path.is_file() {
-        bail!(
-            "the Ray driver {} is missing ({}); set ${} to a marvin checkout",
-            driver.path.display(),
-            driver.source,
-            marvin::project::HOME_VAR
-        );
-    }
-    let driver = driver.path;
-    let scheduler = sw.scheduler.as_ref().map(|s| {
-        serde_json::json!({
-            "kind": s.kind,
-            "grace_period": s.grace_period,
-            "reduction_factor": s.reduction_factor,
-            "max_t": sw.max_t(),
-        })
-    });
-    let plan = serde_json::json!({
-        "exe": exe,
-        "out": out,
-        "metric": sw.metric,
-        "mode": if sw.maximize { "max" } else { "min" },
-        "scheduler": scheduler,
-        "num_cpus": sw.resources.num_cpus,
-        "num_gpus": sw.resources.num_gpus,
-        "retries": sw.resources.retries,
-        "local_cpus": cpus,
-        "cells": cells.iter().map(|c| serde_json::json!({
-            "id": c.id,
-            "dir": c.dir(out),
-        })).collect::<Vec<_>>(),
-    });
-    let plan_path = out.join("plan.json");
-    marvin::fsutil::write_atomic(&plan_path, serde_json::to_string_pretty(&plan)?.as_bytes())?;
-    let mut cmd = Command::new(&python);
-    cmd.arg(&driver).arg(&plan_path);
-    if let Some(a) = address {
-        cmd.arg("--address").arg(a);
-    }
-    let mut child = cmd
-        .spawn()
-        .with_context(|| format!("running {}", driver.display()))?;
-    // The results are rewritten as cells finish, as under the local engine: the driver's
-    // cells write their complete markers into the shared folder, which is watched here.
-    let mut collector = sweep::Collector::new(cells.len());
-    let mut open: Vec<usize> = (0..cells.len()).collect();
-    let bar = cells_bar(cells.len(), 0);
-    let status = loop {
-        let exited = child
-            .try_wait()
-            .with_context(|| format!("waiting for {}", driver.display()))?;
-        let before = open.len();
-        open.retain(|&i| {
-            let dir = cells[i].dir(out);
-            if dir.join("done.json").is_file() || dir.join("failed.json").is_file() {
-                collector.refresh(sw, cells, out, i);
-                bar.inc(1);
-                bar.set_message(format!("cell {} ended", cells[i].id));
-                false
-            } else {
-                true
-            }
-        });
-        if open.len() < before {
-            let _ = collector.results(sw).write(out);
+    fn advance(&self, message: String) {
+        if let Some(bar) = &self.bar {
+            bar.inc(1);
+            bar.set_message(message);
         }
-        match exited {
-            Some(status) => {
-                bar.finish_and_clear();
-                break status;
-            }
-            None => std::thread::sleep(std::time::Duration::from_millis(500)),
-        }
-    };
-    if !status.success() {
-        bail!("the Ray driver {} failed ({status})", driver.display());
     }
-    Ok(())
+
+    fn finish(self) {
+        if let Some(bar) = self.bar {
+            bar.finish_and_clear();
+        }
+    }
 }

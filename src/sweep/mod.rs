@@ -38,6 +38,8 @@
 //! when they changed. One runner at a time works in a cell's folder (a [`FolderLock`] on it);
 //! another waits for it instead of failing.
 
+pub mod engine;
+
 use crate::error::{Error, Result};
 use crate::fsutil::{file_checksum, write_atomic, FolderLock};
 use crate::viz::chart::{Chart, Curve, Draw};
