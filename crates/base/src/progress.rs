@@ -44,6 +44,13 @@ pub fn note(message: impl std::fmt::Display) {
     }
 }
 
+/// A warning on stderr (weights trained for another objective, a cache solved again): printed
+/// even when [`quiet`], since it says something about the result. The library's one place that
+/// writes a warning.
+pub fn warn(message: impl std::fmt::Display) {
+    eprintln!("{message}");
+}
+
 /// A bar of `len` steps drawn with `template` (indicatif's syntax) on a terminal, logged as
 /// lines elsewhere, hidden when [`quiet`].
 pub fn bar(len: u64, template: &str) -> Bar {

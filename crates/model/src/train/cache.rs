@@ -290,7 +290,9 @@ pub fn load_or_build(
         }
         Ok(_) => Vec::new(),
         Err(e) => {
-            progress.suspend(|| eprintln!("note: {e}; solving its instances again"));
+            progress.suspend(|| {
+                marvin_base::progress::warn(format!("note: {e}; solving its instances again"))
+            });
             Vec::new()
         }
     };

@@ -850,13 +850,13 @@ impl Scenario {
         marvin_model::model::learned::check_variant(name, &model, &path)?;
         let trained = marvin_model::model::learned::trained_objective(&meta);
         if trained != self.fleet.objective {
-            eprintln!(
+            marvin_base::progress::warn(format!(
                 "note: {}: the weights {} were trained for the {trained} objective; the scenario \
                  is judged by {}",
                 self.file.display(),
                 path.display(),
                 self.fleet.objective
-            );
+            ));
         }
         Ok(Box::new(marvin_model::model::MarvinPolicy::new(
             model,

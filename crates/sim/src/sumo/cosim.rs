@@ -210,7 +210,7 @@ pub struct Prepared {
 
 fn say(opts: &RunOptions, m: &str) {
     if opts.progress {
-        eprintln!("{m}");
+        marvin_base::progress::note(m);
     }
 }
 

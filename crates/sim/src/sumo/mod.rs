@@ -129,17 +129,17 @@ pub fn setup(venv: &Path, python: &str) -> Result<()> {
         }
     };
     if !venv.join("bin").join("python").exists() {
-        eprintln!("creating {} with {python}", venv.display());
+        marvin_base::progress::note(format!("creating {} with {python}", venv.display()));
         run(
             Command::new(python).arg("-m").arg("venv").arg(venv),
             &format!("{python} -m venv {}", venv.display()),
         )?;
     }
     marvin_base::fsutil::write_atomic(&req, marvin_bridge::REQUIREMENTS.as_bytes())?;
-    eprintln!(
+    marvin_base::progress::note(format!(
         "installing eclipse-sumo and libsumo {SUMO_VERSION} into {}",
         venv.display()
-    );
+    ));
     run(
         Command::new(venv.join("bin").join("python"))
             .args([
