@@ -10,6 +10,7 @@
 //! Every failure a user can cause comes back as a Python exception ([`error`]); nothing here
 //! unwraps on user input.
 
+mod buf;
 mod data;
 mod episode;
 mod error;
