@@ -54,13 +54,28 @@ class Observation(dict):
 
 
 def _setting(dataset, kwargs):
+    kwargs = dict(kwargs)
+    scenario = kwargs.pop("scenario", None)
+    if scenario is not None:
+        if dataset is not None:
+            raise TypeError("give dataset= or scenario=, not both")
+        extra = sorted(set(kwargs) - {"traffic"})
+        if extra:
+            raise TypeError(
+                f"a scenario environment takes traffic= only (the scenario file fixes the "
+                f"region, the fleet, the objective and the seeds), not {', '.join(extra)}"
+            )
+        return {"scenario": str(scenario), "traffic": kwargs.get("traffic", "macro")}
     unknown = sorted(set(kwargs) - set(DEFAULTS))
     if unknown:
         raise TypeError(
             f"unknown argument(s) {', '.join(unknown)}; known: dataset, {', '.join(DEFAULTS)}"
         )
     if dataset is None:
-        raise TypeError("dataset= is required: a folder from `marvin dataset generate`")
+        raise TypeError(
+            "dataset= (a folder from `marvin dataset generate`) or scenario= (a scenario file) "
+            "is required"
+        )
     s = dict(DEFAULTS)
     s.update(kwargs)
     s["dataset"] = str(dataset)
@@ -68,6 +83,8 @@ def _setting(dataset, kwargs):
 
 
 def _episode(s):
+    if "scenario" in s:
+        return _marvin.Episode.scenario(s["scenario"], s["traffic"])
     return _marvin.Episode(
         s["dataset"],
         s["split"],
@@ -115,10 +132,11 @@ class _Core:
         self._adjacency = np.frombuffer(self.episode.adjacency(), np.int8).reshape(n, n)
 
     def _new_episode(self, seed, options):
-        if seed is not None:
+        # A scenario's episode is fixed by its file (its seeds): `seed` changes nothing there.
+        if seed is not None and "seed" in self.setting:
             self.setting["seed"] = int(seed)
         # The one option is "episode"; others are ignored, as PettingZoo environments do.
-        if options and "episode" in options:
+        if options and "episode" in options and "episode" in self.setting:
             self.setting["episode"] = int(options["episode"])
         ep = _episode(self.setting)
         if ep.n != self.n:
@@ -279,7 +297,9 @@ class MarvinParallel(_Core, ParallelEnv):
 
 
 def env(dataset=None, **kwargs) -> MarvinAEC:
-    """Episode ``episode`` of a ``marvin eval`` setting as a PettingZoo ``AECEnv``.
+    """Episode ``episode`` of a ``marvin eval`` setting as a PettingZoo ``AECEnv``; or, with
+    ``scenario=FILE`` (and ``traffic="macro"`` or ``"none"``), the episode ``marvin run FILE
+    --traffic macro|none`` runs: the scenario's whole region, fleet draw and objective.
 
     Arguments (keywords, as ``marvin eval``'s options): ``dataset`` (a folder from ``marvin
     dataset generate``), ``split="test"``, ``max_size=25`` (the test bucket), ``agents=2``,

@@ -58,6 +58,8 @@ class VecEnv:
 
     def __init__(self, n_envs, dataset=None, observe=None, threads=None, **kwargs):
         s = _setting(dataset, kwargs)
+        if "scenario" in s:
+            raise TypeError("VecEnv plays the episodes of a dataset; a scenario is one episode")
         self.setting = s
         if observe is None:
             observe = PARTS

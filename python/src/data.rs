@@ -148,3 +148,52 @@ pub fn episode_count(dataset: PathBuf, split: &str, max_size: usize) -> PyResult
         .map_err(crate::error::Error::from)?
         .len())
 }
+
+type Scenarios = Mutex<HashMap<(PathBuf, &'static str), &'static ScenarioEpisode>>;
+
+static SCENARIOS: std::sync::LazyLock<Scenarios> = std::sync::LazyLock::new(Default::default);
+
+/// The episode of a scenario file under the built-in traffic model, as `marvin run --traffic
+/// macro|none` runs it: the whole-city region, the fleet's draw placed on it, the scenario's
+/// objective, prior and time limit (`marvin_sim::scenario::macro_episode`).
+pub struct ScenarioEpisode {
+    /// Its initial state.
+    pub env: Env<'static>,
+    /// The scenario's master seed (the policies' seeds derive from it).
+    pub seed: u64,
+}
+
+/// The episode of scenario file `path` under `traffic`, built on first use and kept.
+pub fn scenario(path: &Path, traffic: &str) -> Result<&'static ScenarioEpisode> {
+    use marvin_sim::scenario::{macro_episode, Scenario};
+    if traffic == "sumo" {
+        return Err(invalid(
+            "traffic=\"sumo\" co-simulates with SUMO, which runs whole scenarios through the CLI: \
+             `marvin run SCENARIO --traffic sumo`; a Python environment takes traffic=\"macro\" \
+             or \"none\"",
+        ));
+    }
+    let model: EpisodeTraffic = traffic.parse()?;
+    let key = path
+        .canonicalize()
+        .map_err(|source| marvin_base::error::Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    let mut cache = SCENARIOS.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(&s) = cache.get(&(key.clone(), model.name())) {
+        return Ok(s);
+    }
+    let scenario = Scenario::load(&key)?;
+    let region = scenario.region()?;
+    let g: &'static EnvGraph = Box::leak(Box::new(region.env_graph()));
+    // The macro model holds the whole region: the draw places on it as drawn.
+    let placed = scenario.fleet_draw(&region)?.onto(&region, &region)?;
+    let env = macro_episode(&scenario, model, g, &placed)?;
+    let s: &'static ScenarioEpisode = Box::leak(Box::new(ScenarioEpisode {
+        env,
+        seed: scenario.seed,
+    }));
+    cache.insert((key, model.name()), s);
+    Ok(s)
+}

@@ -168,6 +168,24 @@ impl Episode {
         })
     }
 
+    /// The episode of scenario file `path` under `traffic` (`macro` or `none`), as `marvin run
+    /// --traffic macro|none` runs it.
+    #[staticmethod]
+    fn scenario(path: PathBuf, traffic: &str) -> Result<Self> {
+        let s = crate::data::scenario(&path, traffic)?;
+        let env = s.env.clone();
+        Ok(Episode {
+            g: env.graph(),
+            objective: env.objective(),
+            env,
+            result: None,
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            episode: 0,
+            seed: s.seed,
+            watchers: Vec::new(),
+        })
+    }
+
     /// Segments of the graph.
     #[getter]
     fn n(&self) -> usize {

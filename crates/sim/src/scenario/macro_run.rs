@@ -80,7 +80,7 @@ pub fn run_macro(
 
 /// The episode of a macro run: the placed draw's starts and pass counts, congestion drawn from
 /// `traffic` with the scenario's traffic seed, under the scenario's objective and time limit.
-fn episode<'g>(
+pub fn episode<'g>(
     scenario: &Scenario,
     traffic: EpisodeTraffic,
     g: &'g EnvGraph,

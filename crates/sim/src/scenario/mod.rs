@@ -13,7 +13,7 @@ pub mod new;
 pub mod result;
 pub mod routes;
 
-pub use macro_run::run_macro;
+pub use macro_run::{episode as macro_episode, run_macro};
 
 pub use backend::Backend;
 use marvin_base::error::{Error, Result};
