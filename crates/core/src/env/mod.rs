@@ -232,7 +232,16 @@ pub struct Env<'g> {
     objective: Objective,
     time_limit: Option<f64>,
     prior: Prior,
+    /// Per segment, the time (the externally driven simulation's clock) until which it is
+    /// reported blocked; `None` when it is not.
+    blocked_until: Vec<Option<f64>>,
+    /// Segments not yet mapped and not blocked.
+    open: usize,
 }
+
+/// What the fleet adds to the believed time of entering a blocked segment, seconds: routes go
+/// around it wherever the graph allows, and still exist where it is the only way.
+pub const BLOCKED_PENALTY_S: f64 = 1.0e6;
 
 impl<'g> Env<'g> {
     /// Starts an episode: every agent on its start segment, which counts as one pass. The
@@ -277,6 +286,8 @@ impl<'g> Env<'g> {
             objective: Objective::FleetHours,
             time_limit: None,
             prior: Prior::default(),
+            blocked_until: vec![None; g.n],
+            open: g.n,
         };
         for a in 0..agents {
             let s = env.pos[a];
@@ -436,13 +447,76 @@ impl<'g> Env<'g> {
         self.observed[v].then(|| self.setup.congestion.rho[v])
     }
 
-    /// The time the fleet believes entering `v` takes: free flow until observed.
+    /// The time the fleet believes entering `v` takes: free flow until observed, plus
+    /// [`BLOCKED_PENALTY_S`] while it is reported blocked.
     pub fn believed_time(&self, v: usize) -> f64 {
-        if self.observed[v] {
+        let t = if self.observed[v] {
             self.g.free_flow_s[v] * self.factor[v]
         } else {
             self.g.free_flow_s[v]
+        };
+        if self.blocked_until[v].is_some() {
+            t + BLOCKED_PENALTY_S
+        } else {
+            t
         }
+    }
+
+    /// Externally driven episodes: `v` is reported blocked (vehicles cannot enter it or make
+    /// no progress on it) until `until_s` on the simulation's clock; a later report extends
+    /// it. Public knowledge: while blocked, routes go around it ([`Env::believed_time`]) and
+    /// the policies leave it out of their targets ([`Env::candidates`]) unless nothing else is
+    /// left to map. Nothing is ever blocked in the macroscopic model.
+    pub fn block(&mut self, v: usize, until_s: f64) {
+        match &mut self.blocked_until[v] {
+            Some(t) => *t = t.max(until_s),
+            slot @ None => {
+                *slot = Some(until_s);
+                if !self.mapped[v] {
+                    self.open -= 1;
+                }
+            }
+        }
+    }
+
+    /// Externally driven episodes: lifts every block whose time has come at `now_s`; returns
+    /// the segments released, in index order.
+    pub fn release_blocks(&mut self, now_s: f64) -> Vec<usize> {
+        let mut freed = Vec::new();
+        for v in 0..self.g.n {
+            if self.blocked_until[v].is_some_and(|t| t <= now_s) {
+                self.blocked_until[v] = None;
+                if !self.mapped[v] {
+                    self.open += 1;
+                }
+                freed.push(v);
+            }
+        }
+        freed
+    }
+
+    /// Until when `v` is reported blocked, if it is.
+    pub fn blocked_until(&self, v: usize) -> Option<f64> {
+        self.blocked_until[v]
+    }
+
+    /// Whether `v` is reported blocked.
+    pub fn is_blocked(&self, v: usize) -> bool {
+        self.blocked_until[v].is_some()
+    }
+
+    /// Whether a policy should not choose `v` now: it is blocked and some unmapped segment is
+    /// not (when every unmapped segment is blocked nothing is avoided, so the episode cannot
+    /// run out of targets; the driver then waits for a block to end).
+    pub fn avoids(&self, v: usize) -> bool {
+        self.blocked_until[v].is_some() && self.open > 0
+    }
+
+    /// The targets a policy may choose: the unmapped segments it does not
+    /// [avoid](Env::avoids), in index order. The same as [`Env::unmapped`] while nothing is
+    /// blocked.
+    pub fn candidates(&self) -> impl Iterator<Item = usize> + '_ {
+        self.unmapped().filter(|&v| !self.avoids(v))
     }
 
     /// The hidden state. Only full-information methods (the oracle) may read it.
@@ -496,6 +570,9 @@ impl<'g> Env<'g> {
             if self.remaining[v] == 0 {
                 self.mapped[v] = true;
                 self.unmapped -= 1;
+                if self.blocked_until[v].is_none() {
+                    self.open -= 1;
+                }
             }
         }
     }

@@ -31,8 +31,8 @@ impl Policy for RandomPolicy {
         "random"
     }
     fn act(&mut self, env: &Env<'_>, _agent: usize) -> Result<Option<usize>> {
-        let k = self.rng.random_range(0..env.unmapped_count());
-        Ok(env.unmapped().nth(k))
+        let k = self.rng.random_range(0..env.candidates().count());
+        Ok(env.candidates().nth(k))
     }
 }
 
@@ -50,7 +50,7 @@ impl Policy for Greedy {
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
         env.believed_distances(agent, &mut self.dist);
         Ok(env
-            .unmapped()
+            .candidates()
             .min_by(|&a, &b| self.dist[a].total_cmp(&self.dist[b]).then(a.cmp(&b))))
     }
 }
@@ -148,10 +148,21 @@ pub fn next_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
 }
 
 /// Drops the mapped targets at the front of a queue and gives the next one, left in place.
+/// A target the fleet [avoids](Env::avoids) (reported blocked) stays in the queue behind the
+/// first one it does not: that one is moved to the front. A queue of avoided targets only
+/// gives nothing, so that the next plan is made over what can be reached.
 fn front_unmapped(env: &Env<'_>, q: &mut VecDeque<usize>) -> Option<usize> {
     while let Some(&v) = q.front() {
         if !env.is_mapped(v) {
-            return Some(v);
+            if !env.avoids(v) {
+                return Some(v);
+            }
+            let k = q
+                .iter()
+                .position(|&u| !env.is_mapped(u) && !env.avoids(u))?;
+            let u = q.remove(k)?;
+            q.push_front(u);
+            return Some(u);
         }
         q.pop_front();
     }
@@ -301,7 +312,7 @@ impl Replan {
             }
         };
         let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
-        let sites: Vec<usize> = env.unmapped().collect();
+        let sites: Vec<usize> = env.candidates().collect();
         let seed = self.seed.wrapping_add(self.plans as u64);
         plan_into(env, (cost, cycle), &agents, sites, seed, &mut self.tours)?;
         self.plans += 1;
@@ -330,5 +341,110 @@ impl Policy for Replan {
             &mut self.tours[agent],
             &mut self.active[agent],
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::{graph::EnvGraph, EpisodeSetup, BLOCKED_PENALTY_S};
+    use crate::traffic::Congestion;
+
+    /// A one-way ring of `n` segments of 10 s each: 0 -> 1 -> ... -> n-1 -> 0.
+    fn ring(n: usize) -> EnvGraph {
+        let edges: Vec<Edge> = (0..n)
+            .map(|v| Edge {
+                from: v as u32,
+                to: ((v + 1) % n) as u32,
+                weight_s: 10.0,
+            })
+            .collect();
+        EnvGraph::from_parts(
+            n,
+            &edges,
+            vec![10.0; n],
+            vec![100.0; n],
+            vec![10.0; n],
+            vec![1; n],
+            None,
+        )
+    }
+
+    fn setup(n: usize) -> EpisodeSetup {
+        EpisodeSetup {
+            starts: vec![0],
+            passes: vec![1; n],
+            congestion: Congestion::free_flow(n),
+        }
+    }
+
+    #[test]
+    fn blocked_segments_are_left_out_until_nothing_else_is_left() {
+        let g = ring(6);
+        let mut env = Env::new(&g, setup(6)).expect("env");
+        let mut greedy = Greedy::default();
+        assert_eq!(greedy.act(&env, 0).expect("act"), Some(1));
+        env.block(1, 100.0);
+        assert!(env.is_blocked(1) && env.avoids(1));
+        assert_eq!(env.believed_time(1), 10.0 + BLOCKED_PENALTY_S);
+        assert_eq!(env.candidates().collect::<Vec<_>>(), vec![2, 3, 4, 5]);
+        assert_eq!(greedy.act(&env, 0).expect("act"), Some(2));
+        // A later report extends the block; an earlier one does not shorten it.
+        env.block(1, 50.0);
+        assert_eq!(env.blocked_until(1), Some(100.0));
+        // Every unmapped segment blocked: none is avoided, so the targets never run out.
+        for v in 2..6 {
+            env.block(v, 60.0);
+        }
+        assert!(!env.avoids(1));
+        assert_eq!(env.candidates().count(), env.unmapped_count());
+        assert_eq!(env.release_blocks(59.0), Vec::<usize>::new());
+        assert_eq!(env.release_blocks(60.0), vec![2, 3, 4, 5]);
+        assert!(env.avoids(1));
+        assert_eq!(env.candidates().collect::<Vec<_>>(), vec![2, 3, 4, 5]);
+        assert_eq!(env.release_blocks(100.0), vec![1]);
+        assert_eq!(env.candidates().collect::<Vec<_>>(), vec![1, 2, 3, 4, 5]);
+        assert_eq!(env.believed_time(1), 10.0);
+    }
+
+    #[test]
+    fn a_blocked_segment_mapped_meanwhile_does_not_hide_the_others() {
+        let g = ring(4);
+        let mut env = Env::new(&g, setup(4)).expect("env");
+        env.block(1, 100.0);
+        // A vehicle maps it all the same (it was inside when it was reported).
+        env.record_pass(0, 1, 10.0);
+        assert!(env.is_mapped(1));
+        env.block(2, 100.0);
+        env.block(3, 100.0);
+        // Only blocked segments are left: nothing is avoided.
+        assert_eq!(env.candidates().collect::<Vec<_>>(), vec![2, 3]);
+        env.release_blocks(100.0);
+        assert_eq!(env.candidates().collect::<Vec<_>>(), vec![2, 3]);
+        env.block(2, 200.0);
+        assert_eq!(env.candidates().collect::<Vec<_>>(), vec![3]);
+    }
+
+    #[test]
+    fn a_plan_skips_a_blocked_target_and_keeps_it_for_later() {
+        let g = ring(6);
+        let mut env = Env::new(&g, setup(6)).expect("env");
+        let mut q: VecDeque<usize> = [2, 3, 4].into_iter().collect();
+        env.block(2, 100.0);
+        assert_eq!(next_unmapped(&env, &mut q), Some(3));
+        assert_eq!(q.iter().copied().collect::<Vec<_>>(), vec![2, 4]);
+        env.release_blocks(100.0);
+        assert_eq!(next_unmapped(&env, &mut q), Some(2));
+        // A queue of blocked targets only gives nothing while others are open elsewhere.
+        let mut q: VecDeque<usize> = [4].into_iter().collect();
+        env.block(4, 200.0);
+        assert_eq!(next_unmapped(&env, &mut q), None);
+        assert_eq!(q.len(), 1);
+        // Re-planning leaves blocked segments out of the sites.
+        let mut replan = Replan::new(1);
+        replan.reset(&env).expect("plan");
+        let planned: Vec<usize> = replan.tours[0].iter().copied().collect();
+        assert!(!planned.contains(&4), "{planned:?}");
+        assert!(planned.contains(&5), "{planned:?}");
     }
 }

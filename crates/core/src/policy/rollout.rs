@@ -248,11 +248,12 @@ fn cheapest(
         .unwrap_or(0))
 }
 
-/// Unmapped segments by believed distance from `agent`, nearest first (ties by index).
+/// Unmapped segments the fleet does not avoid ([`Env::candidates`]) by believed distance from
+/// `agent`, nearest first (ties by index).
 fn nearest_unmapped(env: &Env<'_>, agent: usize) -> Vec<usize> {
     let mut dist = Vec::new();
     env.believed_distances(agent, &mut dist);
-    let mut near: Vec<usize> = env.unmapped().collect();
+    let mut near: Vec<usize> = env.candidates().collect();
     near.sort_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)));
     near
 }
@@ -527,6 +528,10 @@ impl Rollout {
             if v.is_none() && !may_retire {
                 continue;
             }
+            // A world's plan may start with a segment reported blocked: not while it is.
+            if v.is_some_and(|v| env.avoids(v)) {
+                continue;
+            }
             match tally.iter_mut().find(|(c, _)| *c == v) {
                 Some((_, n)) => *n += 1,
                 None => tally.push((v, 1)),
@@ -599,7 +604,7 @@ impl ExpectedReplan {
         let (cost, cycle) = tour_costs(env, time)?;
         let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
         let sites: Vec<usize> = env
-            .unmapped()
+            .candidates()
             .flat_map(|v| {
                 let r = posterior
                     .expected_remaining(env.passes_made(v))
@@ -622,7 +627,7 @@ impl ExpectedReplan {
                 planned[v] = true;
             }
         }
-        env.unmapped().any(|v| !planned[v])
+        env.candidates().any(|v| !planned[v])
     }
 }
 

@@ -99,11 +99,19 @@ pub struct Incident {
     pub time_s: f64,
     /// Agent concerned, if any.
     pub agent: Option<usize>,
-    /// `teleport`, `collision`, `removed`, `stuck`, `insertion`, `lost`, `time_limit`,
-    /// `start_moved`.
+    /// `teleport`, `collision`, `removed`, `stuck`, `insertion`, `blocked`, `unblocked`,
+    /// `reroute`, `reinsert`, `hold`, `lost`, `time_limit`, `start_moved`.
     pub kind: String,
     /// What happened and what was done.
     pub detail: String,
+    /// The edges concerned (segment keys): those reported blocked, or the route or insertion
+    /// edge a vehicle was given; empty where none is.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub edges: Vec<String>,
+    /// What the co-simulation did about it (`reported`, `released`, `rerouted`, `reinserted`,
+    /// `held`, `given_up`); empty for events it only records.
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub action: String,
 }
 
 /// Coverage at one moment.
@@ -275,6 +283,8 @@ impl Summary {
                 .moved
                 .iter()
                 .map(|m| Incident {
+                    edges: Vec::new(),
+                    action: String::new(),
                     time_s: 0.0,
                     agent: Some(m.agent),
                     kind: "start_moved".into(),

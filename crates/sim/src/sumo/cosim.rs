@@ -7,6 +7,30 @@
 //! the policy knows (the inverse of [`slowdown`](marvin_core::traffic::slowdown)). Routes always run a
 //! little past the target, so that a vehicle reaching its target is still in the network when it
 //! gets its next route in the same step. Travel time is SUMO's clock.
+//!
+//! # Vehicles that cannot go on
+//!
+//! A fleet vehicle SUMO has not inserted after [`INSERT_PATIENCE_S`], or that made no progress
+//! for the scenario's `stuck_limit_s`, is at a blocked place: its insertion edge, or the edge it
+//! is on and the one it waits to enter. Those edges are reported to the fleet's knowledge as
+//! blocked for [`BLOCKED_FOR_S`] ([`Env::block`]; a new report extends it): routes go around
+//! them ([`Env::believed_time`] adds a large penalty), the policies leave them out of their
+//! targets ([`Env::candidates`]), and every other vehicle whose route ahead enters one gets a
+//! new route. A vehicle whose target is blocked or lies behind a block (every target left is,
+//! or its policy ignores the blocks) is not sent in: it holds, driving on a little where most of
+//! the region stays reachable, and chooses again. When the cooldown ends the edges are targets
+//! and ways again, so an episode whose last unmapped segments are blocked waits rather than
+//! deadlocks.
+//!
+//! The stuck vehicle itself is first re-routed where it stands, around the blocked edges (when
+//! its edge has another way on); if that fails or it is stuck again, it is taken out and added
+//! again on the nearest edge (by hops) that is not blocked, that it has not been put on since it
+//! last drove, and from which most of the region can be reached without entering a blocked
+//! edge; each further attempt tries another such edge, further out. After [`MAX_REINSERTS`]
+//! attempts in a row without driving onto an edge it is given up (`lost`) and the fleet goes on
+//! without it. Every step is an incident in `summary.json` (`insertion`, `stuck`, `blocked`,
+//! `reroute`, `reinsert`, `hold`, `unblocked`, `lost`) with the vehicle, the edges and the
+//! action taken.
 
 use super::demand::{self, shortest_path, DemandReport};
 use super::net::{self, NetReport};
@@ -96,8 +120,14 @@ struct Agent {
     passes: usize,
     teleports: usize,
     reinserts: usize,
-    /// Re-insertions since the agent last entered an edge by driving.
+    /// Recovery attempts (re-routes and re-insertions) since the agent last entered an edge by
+    /// driving.
     failures: usize,
+    /// Edges it was re-inserted on since then: the next attempt tries another.
+    tried: Vec<usize>,
+    /// Waiting out a block: every target left is blocked, so it drives on a little and asks
+    /// again.
+    holding: bool,
     driven: Vec<(f64, usize)>,
 }
 
@@ -123,6 +153,8 @@ impl Agent {
             teleports: 0,
             reinserts: 0,
             failures: 0,
+            tried: Vec::new(),
+            holding: false,
             driven: vec![(now, start)],
         }
     }
@@ -139,9 +171,12 @@ struct StepEvents {
 
 /// Simulated seconds between rewrites of `coverage.csv` (and progress lines).
 const COVERAGE_FLUSH_S: f64 = 300.0;
-/// Re-insertions in a row (without driving onto an edge in between) after which an agent is
-/// given up.
+/// Recovery attempts in a row (re-routes and re-insertions, without driving onto an edge in
+/// between) after which an agent is given up.
 const MAX_REINSERTS: usize = 10;
+/// How long a segment reported blocked stays blocked in the fleet's knowledge, seconds; a new
+/// report extends it.
+const BLOCKED_FOR_S: f64 = 900.0;
 /// An added fleet vehicle SUMO has not inserted after this long is added again.
 const INSERT_PATIENCE_S: f64 = 200.0;
 /// Metres a route runs past its target, so the vehicle cannot arrive before it is re-routed.
@@ -448,12 +483,50 @@ pub fn co_simulate<S: Simulation>(
 
 impl<S: Simulation> Loop<'_, S> {
     fn now_incident(&mut self, time: f64, agent: Option<usize>, kind: &str, detail: String) {
+        self.event(time, agent, kind, detail, &[], "");
+    }
+
+    /// An incident with the edges it concerns and what was done.
+    fn event(
+        &mut self,
+        time: f64,
+        agent: Option<usize>,
+        kind: &str,
+        detail: String,
+        edges: &[usize],
+        action: &str,
+    ) {
+        let edges = self.edges(edges);
         self.incidents.push(Incident {
             time_s: time,
             agent,
             kind: kind.into(),
             detail,
+            edges,
+            action: action.into(),
         });
+    }
+
+    /// Extends `route` from its last edge by a little over [`RUN_ON_M`], along the successors
+    /// believed quickest (a blocked one is avoided wherever another exists).
+    fn run_on(&self, env: &Env<'_>, route: &mut Vec<usize>) {
+        let Some(&from) = route.last() else { return };
+        let mut v = from;
+        let mut len = 0.0;
+        let end = route.len() + 20;
+        while len < RUN_ON_M && route.len() < end {
+            // The region is strongly connected: every segment has a successor.
+            let Some(&u) = self.out[v].iter().min_by(|&&a, &&b| {
+                env.believed_time(a)
+                    .total_cmp(&env.believed_time(b))
+                    .then(a.cmp(&b))
+            }) else {
+                break;
+            };
+            route.push(u);
+            len += self.region.segments[u].length_m;
+            v = u;
+        }
     }
 
     /// A route that reaches `target` from the vehicle's committed prefix, then runs on a little.
@@ -475,24 +548,7 @@ impl<S: Simulation> Loop<'_, S> {
         }
         let target_idx = route.len() - 1;
         if run_on {
-            let mut v = target;
-            let mut len = 0.0;
-            while len < RUN_ON_M {
-                // The region is strongly connected: every segment has a successor.
-                let Some(&u) = self.out[v].iter().min_by(|&&a, &&b| {
-                    env.believed_time(a)
-                        .total_cmp(&env.believed_time(b))
-                        .then(a.cmp(&b))
-                }) else {
-                    break;
-                };
-                route.push(u);
-                len += self.region.segments[u].length_m;
-                v = u;
-                if route.len() > target_idx + 20 {
-                    break;
-                }
-            }
+            self.run_on(env, &mut route);
         }
         (route, target_idx)
     }
@@ -522,23 +578,50 @@ impl<S: Simulation> Loop<'_, S> {
             env.retire(a);
         }
         let ag = &self.agents[a];
+        let mut hold = None;
         let (route, target_idx, state) = match choice {
             Some(target) if !env.is_mapped(target) => {
                 let (r, i) = self.plan(env, &prefix, target, true);
-                (r, i, State::Driving)
+                // The run-on counts: it avoids blocked edges wherever it can, so one on it means
+                // the target is in a pocket that can only be left through the block.
+                let on_the_way = r.get(prefix.len()..).unwrap_or(&[]);
+                match on_the_way.iter().find(|&&v| env.is_blocked(v)) {
+                    Some(&b) => {
+                        // The target is blocked or lies behind a block (every target left
+                        // does, or the policy ignored the blocks): the vehicle is not sent
+                        // in; it drives on a little, around the blocks, and asks again.
+                        hold = Some((target, b));
+                        let mut r = self.hold_route(env, &prefix);
+                        let i = r.len() - 1;
+                        // It chooses again at the end of the hold, still in the network.
+                        self.run_on(env, &mut r);
+                        (r, i, State::Driving)
+                    }
+                    None => (r, i, State::Driving),
+                }
             }
             _ => {
                 let (r, i) = self.plan(env, &prefix, ag.start, false);
                 (r, i, State::Homing)
             }
         };
+        if let Some((target, b)) = hold.filter(|_| !self.agents[a].holding) {
+            let vid = self.name(a);
+            let until = env.blocked_until(b).unwrap_or(now);
+            let detail = format!(
+                "{vid}'s target {} can only be reached through {}, blocked until t={until:.0}s: \
+                 it drives on and chooses again",
+                self.keys[target], self.keys[b]
+            );
+            self.event(now, Some(a), "hold", detail, &[target, b], "held");
+        }
         let ag = &mut self.agents[a];
+        ag.holding = hold.is_some();
         ag.target_idx = target_idx;
         ag.heading_home = state == State::Homing;
         if ag.state != State::Pending {
             ag.state = state;
         }
-        let _ = now;
         Ok(route)
     }
 
@@ -612,6 +695,7 @@ impl<S: Simulation> Loop<'_, S> {
                 .collect();
             let rep = self.sim.step(&ids).map_err(bridge_err)?;
             now = rep.time;
+            self.release(env, now);
             let events = self.events(&rep, &watched);
             self.apply(env, policy, &rep, &watched, events, now)?;
             self.watchdogs(env, policy, now, t.stuck_limit_s)?;
@@ -752,9 +836,8 @@ impl<S: Simulation> Loop<'_, S> {
         Ok(())
     }
 
-    /// Insertion that never happens and vehicles that stop moving: each is taken out and put
-    /// back one edge on. The edge is full (a jam): retrying there would fail the same way, so the
-    /// vehicle moves on along its route, as a SUMO teleport would.
+    /// Insertion that never happens and vehicles that stop moving (see the module doc,
+    /// [`Self::unplaced`] and [`Self::unstick`]).
     fn watchdogs(
         &mut self,
         env: &mut Env<'_>,
@@ -764,24 +847,310 @@ impl<S: Simulation> Loop<'_, S> {
     ) -> Result<()> {
         for a in 0..self.agents.len() {
             let ag = &self.agents[a];
-            let vid = ag.vid.clone();
             let waited = now - ag.since;
             let still = now - ag.last_progress;
-            let (kind, detail) = if ag.state == State::Pending && waited > INSERT_PATIENCE_S {
-                let d = format!("{vid} not inserted after {waited:.0}s; added again one edge on");
-                ("insertion", d)
+            if ag.state == State::Pending && waited > INSERT_PATIENCE_S {
+                self.unplaced(env, policy, a, now, waited)?;
             } else if matches!(ag.state, State::Driving | State::Homing) && still > stuck_limit_s {
-                let d = format!("{vid} made no progress for {still:.0}s; re-inserted one edge on");
-                ("stuck", d)
-            } else {
-                continue;
-            };
-            // The vehicle may already be gone; either way it is added again below.
-            let _ = self.sim.remove_vehicle(&vid);
-            self.now_incident(now, Some(a), kind, detail);
-            self.reinsert(env, policy, a, now, 1)?;
+                self.unstick(env, policy, a, now, still)?;
+            }
         }
         Ok(())
+    }
+
+    /// The agent's id in incidents (before its first insertion too).
+    fn name(&self, a: usize) -> String {
+        match self.agents[a].vid.as_str() {
+            "" => format!("fleet{a}"),
+            v => v.to_string(),
+        }
+    }
+
+    /// A vehicle SUMO has not inserted for [`INSERT_PATIENCE_S`]: its insertion edge is full or
+    /// closed. The edge is reported blocked, and the vehicle is added again on the nearest edge
+    /// it has not tried that is not blocked.
+    fn unplaced(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        a: usize,
+        now: f64,
+        waited: f64,
+    ) -> Result<()> {
+        let ag = &self.agents[a];
+        let vid = ag.vid.clone();
+        let edge = ag.route[ag.idx.min(ag.route.len() - 1)];
+        // The vehicle may already be gone; either way it is added again below.
+        let _ = self.sim.remove_vehicle(&vid);
+        let detail = format!(
+            "{vid} not inserted on {} after {waited:.0}s",
+            self.keys[edge]
+        );
+        self.event(now, Some(a), "insertion", detail, &[edge], "");
+        self.report_blocked(env, policy, a, &[edge], now, "insertion onto it failed")?;
+        let to = self.alternative(env, a, edge);
+        self.reinsert_at(env, policy, a, now, to, edge)
+    }
+
+    /// A vehicle that made no progress for `stuck_limit_s`: the edge it is on and the one it
+    /// waits to enter are reported blocked. The first attempt re-routes it where it stands,
+    /// around them (a new target if its target is one of them); if it is still stuck, or no
+    /// route leaves another way, it is taken out and added again on the nearest edge it has not
+    /// tried that is not blocked; each further attempt tries another, and after
+    /// [`MAX_REINSERTS`] attempts in a row it is given up.
+    fn unstick(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        a: usize,
+        now: f64,
+        still: f64,
+    ) -> Result<()> {
+        let ag = &self.agents[a];
+        let vid = ag.vid.clone();
+        let on = ag.route[ag.idx];
+        let next = ag.route.get(ag.idx + 1).copied().filter(|&n| n != on);
+        let mut place = vec![on];
+        place.extend(next);
+        let waits = next.map_or(String::new(), |n| {
+            format!(", waiting to enter {}", self.keys[n])
+        });
+        let detail = format!(
+            "{vid} made no progress for {still:.0}s on {}{waits}",
+            self.keys[on]
+        );
+        self.event(now, Some(a), "stuck", detail, &place, "");
+        self.report_blocked(env, policy, a, &place, now, "a vehicle made no progress")?;
+        if self.agents[a].failures == 0 && self.reroute_in_place(env, policy, a, &place, now)? {
+            return Ok(());
+        }
+        let _ = self.sim.remove_vehicle(&vid);
+        let to = self.alternative(env, a, on);
+        self.reinsert_at(env, policy, a, now, to, on)
+    }
+
+    /// Gives a stuck vehicle a new route from where it stands that does not go on into `place`;
+    /// false when there is none (it is then re-inserted).
+    fn reroute_in_place(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        a: usize,
+        place: &[usize],
+        now: f64,
+    ) -> Result<bool> {
+        let vid = self.agents[a].vid.clone();
+        let Ok(road) = self.sim.road_id(&vid) else {
+            return Ok(false);
+        };
+        if road.is_empty() {
+            return Ok(false);
+        }
+        let prefix = self.prefix(a, &road);
+        if prefix[1..].iter().any(|v| place.contains(v)) {
+            // Already inside the junction towards the blocked edge.
+            return Ok(false);
+        }
+        let here = prefix[prefix.len() - 1];
+        if self.out[here].iter().all(|v| place.contains(v)) {
+            // No other way on from here.
+            return Ok(false);
+        }
+        let route = if self.agents[a].state == State::Homing {
+            let start = self.agents[a].start;
+            let (r, i) = self.plan(env, &prefix, start, false);
+            self.agents[a].target_idx = i;
+            r
+        } else {
+            self.decide(env, policy, a, prefix.clone(), now)?
+        };
+        let ahead = route.get(prefix.len()).copied();
+        if ahead.is_none_or(|v| place.contains(&v)) {
+            return Ok(false);
+        }
+        self.reroute(a, route.clone())?;
+        let ag = &mut self.agents[a];
+        ag.failures += 1;
+        ag.last_progress = now;
+        let shown = &route[..route.len().min(prefix.len() + 5)];
+        let detail = format!(
+            "{vid} re-routed where it stands, around the blocked edges (attempt {} of {MAX_REINSERTS})",
+            self.agents[a].failures
+        );
+        self.event(now, Some(a), "reroute", detail, shown, "rerouted");
+        Ok(true)
+    }
+
+    /// Where a holding vehicle drives: on from `prefix` for a little over [`RUN_ON_M`], each
+    /// step onto a successor that is not blocked and from which most of the region stays
+    /// reachable without entering a blocked edge (not into a pocket that only the block
+    /// leaves), the one believed quickest; the quickest successor where none is.
+    fn hold_route(&self, env: &Env<'_>, prefix: &[usize]) -> Vec<usize> {
+        let mut route = prefix.to_vec();
+        let open = (0..self.out.len()).filter(|&v| !env.is_blocked(v)).count();
+        let mut v = route[route.len() - 1];
+        let mut len = 0.0;
+        while len < RUN_ON_M && route.len() < prefix.len() + 20 {
+            let quickest = |a: &&usize, b: &&usize| {
+                env.believed_time(**a)
+                    .total_cmp(&env.believed_time(**b))
+                    .then(a.cmp(b))
+            };
+            let safe = self.out[v]
+                .iter()
+                .filter(|&&u| !env.is_blocked(u) && 2 * self.open_reach(env, u) >= open)
+                .min_by(quickest);
+            let Some(&u) = safe.or_else(|| self.out[v].iter().min_by(quickest)) else {
+                break;
+            };
+            route.push(u);
+            len += self.region.segments[u].length_m;
+            v = u;
+        }
+        route
+    }
+
+    /// The edge nearest to `from` (by hops along the region's transitions) that is not blocked
+    /// and that the agent has not been re-inserted on since it last drove: where it is added
+    /// again. Falls back to `from`'s first successor when every edge was tried or is blocked.
+    /// Of those, one from which most of the region can be reached without entering a blocked
+    /// edge is preferred (not a pocket behind the block).
+    fn alternative(&self, env: &Env<'_>, a: usize, from: usize) -> usize {
+        let tried = &self.agents[a].tried;
+        let open = (0..self.out.len()).filter(|&v| !env.is_blocked(v)).count();
+        let mut seen = vec![false; self.out.len()];
+        seen[from] = true;
+        let mut queue = std::collections::VecDeque::from([from]);
+        let mut first = None;
+        while let Some(u) = queue.pop_front() {
+            for &w in &self.out[u] {
+                if seen[w] {
+                    continue;
+                }
+                seen[w] = true;
+                queue.push_back(w);
+                if env.is_blocked(w) || tried.contains(&w) {
+                    continue;
+                }
+                if 2 * self.open_reach(env, w) >= open {
+                    return w;
+                }
+                first.get_or_insert(w);
+            }
+        }
+        first.unwrap_or_else(|| self.out[from].first().copied().unwrap_or(from))
+    }
+
+    /// How many edges can be reached from `from` (itself included) without entering a blocked
+    /// one.
+    fn open_reach(&self, env: &Env<'_>, from: usize) -> usize {
+        let mut seen = vec![false; self.out.len()];
+        seen[from] = true;
+        let mut stack = vec![from];
+        let mut count = 1;
+        while let Some(u) = stack.pop() {
+            for &w in &self.out[u] {
+                if !seen[w] && !env.is_blocked(w) {
+                    seen[w] = true;
+                    count += 1;
+                    stack.push(w);
+                }
+            }
+        }
+        count
+    }
+
+    /// Records `place` as blocked for [`BLOCKED_FOR_S`] in the fleet's knowledge and steers
+    /// the other vehicles whose routes run through it around it.
+    fn report_blocked(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        a: usize,
+        place: &[usize],
+        now: f64,
+        why: &str,
+    ) -> Result<()> {
+        let until = now + BLOCKED_FOR_S;
+        for &v in place {
+            env.block(v, until);
+        }
+        let names: Vec<&str> = place.iter().map(|&v| self.keys[v].as_str()).collect();
+        let detail = format!(
+            "{} reported blocked until t={until:.0}s ({why}): routes go around and targets \
+             there wait meanwhile",
+            names.join(", ")
+        );
+        self.event(now, Some(a), "blocked", detail, place, "reported");
+        self.steer_clear(env, policy, a, now)
+    }
+
+    /// Re-routes every driving vehicle but `except` whose route ahead (past the edges it is
+    /// committed to) enters a blocked segment: around it to the same target, or to a new target
+    /// where the target itself is blocked.
+    fn steer_clear(
+        &mut self,
+        env: &mut Env<'_>,
+        policy: &mut dyn Policy,
+        except: usize,
+        now: f64,
+    ) -> Result<()> {
+        for b in 0..self.agents.len() {
+            if b == except || !matches!(self.agents[b].state, State::Driving | State::Homing) {
+                continue;
+            }
+            let vid = self.agents[b].vid.clone();
+            let Ok(road) = self.sim.road_id(&vid) else {
+                continue;
+            };
+            if road.is_empty() {
+                continue;
+            }
+            let prefix = self.prefix(b, &road);
+            let ag = &self.agents[b];
+            let ahead = ag.route.get(ag.idx + prefix.len()..).unwrap_or(&[]);
+            let Some(&hit) = ahead.iter().find(|&&v| env.is_blocked(v)) else {
+                continue;
+            };
+            let route = if ag.state == State::Homing {
+                let start = ag.start;
+                let (r, i) = self.plan(env, &prefix, start, false);
+                self.agents[b].target_idx = i;
+                r
+            } else {
+                // A new decision: the target may be blocked, mapped or only reachable through
+                // the block (the vehicle then holds).
+                self.decide(env, policy, b, prefix.clone(), now)?
+            };
+            self.reroute(b, route.clone())?;
+            let shown = &route[..route.len().min(prefix.len() + 5)];
+            let around = route
+                .get(prefix.len()..=self.agents[b].target_idx.min(route.len() - 1))
+                .unwrap_or(&[])
+                .iter()
+                .all(|&v| !env.is_blocked(v));
+            let how = if around {
+                "re-routed around it"
+            } else {
+                "re-routed, but every way on from here enters a blocked edge"
+            };
+            let detail = format!(
+                "{vid}'s route ran into {}, reported blocked: {how}",
+                self.keys[hit]
+            );
+            self.event(now, Some(b), "reroute", detail, shown, "rerouted");
+        }
+        Ok(())
+    }
+
+    /// Lifts the blocks whose time has come: the segments are targets and ways again.
+    fn release(&mut self, env: &mut Env<'_>, now: f64) {
+        let freed = env.release_blocks(now);
+        if !freed.is_empty() {
+            let names: Vec<&str> = freed.iter().map(|&v| self.keys[v].as_str()).collect();
+            let detail = format!("{} no longer blocked", names.join(", "));
+            self.event(now, None, "unblocked", detail, &freed, "released");
+        }
     }
 
     /// Writes the coverage so far (an aborted run keeps it) and reports progress.
@@ -886,6 +1255,7 @@ impl<S: Simulation> Loop<'_, S> {
         ag.entered_at = now;
         ag.last_progress = now;
         ag.failures = 0;
+        ag.tried.clear();
         if ag.state == State::Driving && ri >= ag.target_idx {
             policy.observe(env, a);
             let prefix = self.prefix(a, &st.road);
@@ -979,32 +1349,42 @@ impl<S: Simulation> Loop<'_, S> {
             return Ok(());
         }
         let vid = ag.vid.clone();
+        let at = ag.route[ag.idx.min(ag.route.len() - 1)];
         self.now_incident(now, Some(a), "removed", format!("{vid} left the network before finishing (arrived early or teleported to its route's end); re-inserted"));
-        self.reinsert(env, policy, a, now, 0)
+        let to = if env.is_blocked(at) {
+            self.alternative(env, a, at)
+        } else {
+            at
+        };
+        self.reinsert_at(env, policy, a, now, to, at)
     }
 
-    /// Puts an agent back on the network `skip` edges further along its route.
-    fn reinsert(
+    /// Puts an agent back on the network on edge `v` (it was taken out at `from`), planning
+    /// from there; an agent that has needed more than [`MAX_REINSERTS`] attempts in a row is
+    /// given up instead.
+    fn reinsert_at(
         &mut self,
         env: &mut Env<'_>,
         policy: &mut dyn Policy,
         a: usize,
         now: f64,
-        skip: usize,
+        v: usize,
+        from: usize,
     ) -> Result<()> {
         let ag = &mut self.agents[a];
         ag.reinserts += 1;
         ag.failures += 1;
+        let vid = ag.vid.clone();
         if ag.failures > MAX_REINSERTS {
             ag.state = State::Lost;
             ag.end_time = Some(now);
             env.retire(a);
-            let vid = ag.vid.clone();
-            self.now_incident(now, Some(a), "lost", format!("{vid} given up after {MAX_REINSERTS} re-insertions in a row; the fleet continues without it"));
+            let detail = format!("{vid} given up after {MAX_REINSERTS} recovery attempts in a row; the fleet continues without it");
+            self.event(now, Some(a), "lost", detail, &[from], "given_up");
             return Ok(());
         }
-        let k = (ag.idx + skip).min(ag.route.len() - 1);
-        let v = ag.route[k];
+        ag.tried.push(v);
+        let attempt = ag.failures;
         let clock = now - ag.depart.unwrap_or(now);
         env.set_position(a, v, clock);
         let homing = ag.state == State::Homing || env.unmapped_count() == 0;
@@ -1018,6 +1398,11 @@ impl<S: Simulation> Loop<'_, S> {
             self.agents[a].state = State::Driving;
             self.decide(env, policy, a, vec![v], now)?
         };
+        let detail = format!(
+            "{vid} taken out on {} and added again on {} (attempt {attempt} of {MAX_REINSERTS})",
+            self.keys[from], self.keys[v]
+        );
+        self.event(now, Some(a), "reinsert", detail, &[from, v], "reinserted");
         self.insert(a, route, now)
     }
 
@@ -1249,7 +1634,7 @@ mod tests {
     }
 
     #[test]
-    fn a_vehicle_sumo_never_inserts_is_added_again_one_edge_on() {
+    fn a_vehicle_sumo_never_inserts_is_added_again_on_another_edge() {
         let script = Script {
             never_insert: vec!["fleet0".into()],
             ..Script::default()
@@ -1261,6 +1646,15 @@ mod tests {
         assert_eq!(ins[0].agent, Some(0));
         assert!(ins[0].time_s > WARMUP_S + INSERT_PATIENCE_S, "{:?}", ins[0]);
         assert_eq!(s.agents[0].reinserts, 1);
+        // Its start edge was reported blocked, and it was put back next to it.
+        assert_eq!(ins[0].edges, [s.agents[0].start.clone()]);
+        let blocked = incidents(&s, "blocked");
+        assert_eq!(blocked.len(), 1, "{:?}", s.incidents);
+        assert_eq!(blocked[0].edges, ins[0].edges);
+        let again = incidents(&s, "reinsert");
+        assert_eq!(again.len(), 1, "{:?}", s.incidents);
+        assert_eq!(again[0].edges[0], s.agents[0].start);
+        assert_ne!(again[0].edges[1], s.agents[0].start);
         assert_eq!(s.status, "complete", "{}", s.statement);
     }
 
@@ -1275,6 +1669,20 @@ mod tests {
         let stuck = incidents(&s, "stuck");
         assert_eq!(stuck.len(), 1, "{:?}", s.incidents);
         assert_eq!(stuck[0].agent, Some(1));
+        // The place was reported, and the vehicle was put back on another edge: its edge has
+        // no way on but the one it waited to enter, so re-routing it there was no use.
+        let blocked = incidents(&s, "blocked");
+        assert_eq!(blocked.len(), 1, "{:?}", s.incidents);
+        assert_eq!(blocked[0].edges, stuck[0].edges);
+        let again = incidents(&s, "reinsert");
+        assert_eq!(again.len(), 1, "{:?}", s.incidents);
+        assert_eq!(again[0].action, "reinserted");
+        assert_eq!(again[0].edges[0], stuck[0].edges[0]);
+        assert!(
+            !stuck[0].edges.contains(&again[0].edges[1]),
+            "{:?}",
+            again[0]
+        );
         // It last moved at most a step before it froze, and was caught a limit later.
         let t = stuck[0].time_s;
         assert!(t > WARMUP_S + 89.0 && t < WARMUP_S + 92.0, "{:?}", stuck[0]);
@@ -1314,6 +1722,122 @@ mod tests {
         assert_eq!(s.status, "mapped", "{}", s.statement);
         assert!(s.statement.contains("did not get back"), "{}", s.statement);
         assert_eq!(json["status"], "mapped");
+    }
+
+    /// The edge agent 1 enters sixth in a clean run and when it enters the fifth (simulation
+    /// seconds), and agent 0's start edge.
+    fn sixth_edge_of_agent_1() -> (String, f64, String) {
+        let (res, _, _dir) = run_fake(|_| {}, Script::default());
+        let s = res.expect("clean run");
+        let a = &s.agents[1];
+        (
+            a.route[5].clone(),
+            a.route_times_s[4],
+            s.agents[0].start.clone(),
+        )
+    }
+
+    #[test]
+    fn a_blocked_edge_is_reported_avoided_and_the_fleet_finishes() {
+        let (edge, before, start0) = sixth_edge_of_agent_1();
+        let stuck_limit = 60.0;
+        let block_end = WARMUP_S + 700.0;
+        // Agent 1's sixth edge is closed before it gets there, and agent 0's start edge is
+        // full when it is first added.
+        let script = Script {
+            block: vec![
+                (edge.clone(), 0.0, block_end),
+                (start0.clone(), 0.0, WARMUP_S + 400.0),
+            ],
+            ..Script::default()
+        };
+        let (res, json, _dir) = run_fake(|sc| sc.traffic.stuck_limit_s = stuck_limit, script);
+        let s = res.expect("run");
+        assert_eq!(s.status, "complete", "{}: {:?}", s.statement, s.incidents);
+        assert_eq!(s.coverage, 1.0);
+        assert!(s.unmapped.is_empty(), "{:?}", s.unmapped);
+        assert!(
+            s.agents.iter().all(|a| a.status == "home"),
+            "{:?}",
+            s.agents
+        );
+        // The closed edge was reported when agent 1, waiting to enter it, had made no progress
+        // for the limit.
+        let reported = |key: &str| -> Vec<&Incident> {
+            incidents(&s, "blocked")
+                .into_iter()
+                .filter(|i| i.edges.iter().any(|e| e == key) && i.action == "reported")
+                .collect()
+        };
+        let report = reported(&edge);
+        assert!(!report.is_empty(), "{:?}", s.incidents);
+        let t_report = report[0].time_s;
+        assert_eq!(report[0].agent, Some(1));
+        assert!(
+            t_report >= before + stuck_limit && t_report < before + stuck_limit + 5.0,
+            "entered the edge before at {before}, reported {t_report}"
+        );
+        // Agent 0's start edge was reported when its insertion failed, and it was added again
+        // on another edge.
+        let failed = incidents(&s, "insertion");
+        assert!(
+            failed
+                .iter()
+                .any(|i| i.agent == Some(0) && i.edges == [start0.clone()]),
+            "{failed:?}"
+        );
+        assert!(
+            reported(&start0).iter().any(|i| i.agent == Some(0)),
+            "{:?}",
+            s.incidents
+        );
+        let reinserts = incidents(&s, "reinsert");
+        assert!(
+            reinserts
+                .iter()
+                .any(|i| i.agent == Some(0) && i.edges[0] == start0 && i.edges[1] != start0),
+            "{reinserts:?}"
+        );
+        // Agent 1 got out: re-routed or added again elsewhere, and no vehicle was put on an
+        // edge while it was closed.
+        let got_out = s.incidents.iter().any(|i| {
+            i.agent == Some(1)
+                && i.time_s >= t_report
+                && ["reroute", "reinsert"].contains(&i.kind.as_str())
+        });
+        assert!(got_out, "{:?}", s.incidents);
+        for i in &reinserts {
+            let onto = &i.edges[1];
+            assert!(
+                !(onto == &edge && i.time_s < block_end
+                    || onto == &start0 && i.time_s < WARMUP_S + 400.0),
+                "{i:?}"
+            );
+        }
+        // While it was known to be blocked, no vehicle drove into it.
+        for a in &s.agents {
+            for (e, &t) in a.route.iter().zip(&a.route_times_s) {
+                assert!(
+                    !(e == &edge && t > t_report && t < block_end),
+                    "agent {} entered {e} at {t}, blocked from {t_report} to {block_end}",
+                    a.agent
+                );
+            }
+        }
+        // The block ends when its cooldown does; the summary carries edges and actions.
+        assert!(
+            incidents(&s, "unblocked")
+                .iter()
+                .any(|i| i.edges.contains(&edge)),
+            "{:?}",
+            s.incidents
+        );
+        let listed = json["incidents"].as_array().cloned().unwrap_or_default();
+        assert!(listed.iter().any(|i| i["kind"] == "blocked"
+            && i["action"] == "reported"
+            && i["edges"]
+                .as_array()
+                .is_some_and(|e| e.iter().any(|k| k == edge.as_str()))));
     }
 
     #[test]

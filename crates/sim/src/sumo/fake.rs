@@ -1,7 +1,7 @@
 //! A scripted stand-in for SUMO, so that the co-simulation loop's fault paths run in unit tests
 //! without Python: vehicles drive their routes at a fixed speed over the region's real segment
-//! lengths, and a [`Script`] makes chosen vehicles fail to insert, freeze, vanish or teleport, or
-//! makes a step fail.
+//! lengths, and a [`Script`] makes chosen vehicles fail to insert, freeze, vanish or teleport,
+//! blocks an edge for a while, or makes a step fail.
 
 use super::simulation::{
     BridgeError, ReadMode, SimResult, Simulation, StepReport, VehicleState, Versions,
@@ -21,6 +21,19 @@ pub struct Script {
     pub teleport: Vec<(String, f64)>,
     /// The first step at or after this time fails, as a SUMO error would.
     pub fail_step_at: Option<f64>,
+    /// An edge blocked from the first time to the second (a jam, an accident, a closed road):
+    /// meanwhile no vehicle on it makes progress, a vehicle about to enter it waits at the end
+    /// of its own edge, and no vehicle is inserted onto it.
+    pub block: Vec<(String, f64, f64)>,
+}
+
+impl Script {
+    /// Whether `edge` is blocked at time `t`.
+    pub fn blocked(&self, edge: &str, t: f64) -> bool {
+        self.block
+            .iter()
+            .any(|(e, from, until)| e == edge && t >= *from && t < *until)
+    }
 }
 
 fn matches(pattern: &str, vid: &str) -> bool {
@@ -112,13 +125,18 @@ impl FakeSumo {
             rep.teleport_start.push(vid.to_string());
             return false;
         }
-        if frozen {
+        if frozen || self.script.blocked(&v.route[v.idx], now) {
             return false;
         }
         v.along_m += step_m;
         while v.along_m >= lengths[v.idx] {
             if v.idx + 1 == v.route.len() {
                 return true;
+            }
+            if self.script.blocked(&v.route[v.idx + 1], now) {
+                // Waiting at the end of its edge to enter the blocked one.
+                v.along_m = lengths[v.idx];
+                return false;
             }
             v.along_m -= lengths[v.idx];
             v.idx += 1;
@@ -147,6 +165,10 @@ impl Simulation for FakeSumo {
             let inserted = self.vehicles[&vid].inserted;
             if !inserted {
                 if self.script.never_insert.iter().any(|p| matches(p, &vid)) {
+                    continue;
+                }
+                let onto = self.vehicles[&vid].route.first();
+                if onto.is_some_and(|e| self.script.blocked(e, self.time)) {
                     continue;
                 }
                 self.vehicles.get_mut(&vid).expect("listed").inserted = true;

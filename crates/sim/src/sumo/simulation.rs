@@ -1,7 +1,7 @@
 //! What the co-simulation loop asks of a microscopic simulator, as a trait: the bridge's
 //! [`Sumo`](marvin_bridge::Sumo) is the real one (feature `sumo`), and the unit tests drive the
-//! loop's state machine (insertion failures, stuck, removed and lost vehicles, teleports, the time
-//! limit, an aborted run) against a scripted fake, without Python.
+//! loop's state machine (insertion failures, stuck, removed and lost vehicles, teleports, blocked
+//! edges, the time limit, an aborted run) against a scripted fake, without Python.
 
 pub use marvin_bridge::{BridgeError, ReadMode, StepReport, VehicleState, Versions};
 
