@@ -13,7 +13,8 @@
 //! A fleet vehicle SUMO has not inserted after [`INSERT_PATIENCE_S`], or that made no progress
 //! for the scenario's `stuck_limit_s`, is at a blocked place: its insertion edge, or the edge it
 //! is on and the one it waits to enter. Those edges are reported to the fleet's knowledge as
-//! blocked for [`BLOCKED_FOR_S`] ([`Env::block`]; a new report extends it): routes go around
+//! blocked ([`Env::block`]) for a cooldown that starts at [`BLOCKED_FOR_S`] and doubles with
+//! each further report of the same edge, up to [`BLOCKED_MAX_S`]: routes go around
 //! them ([`Env::believed_time`] adds a large penalty), the policies leave them out of their
 //! targets ([`Env::candidates`]), and every other vehicle whose route ahead enters one gets a
 //! new route. A vehicle whose target is blocked or lies behind a block (every target left is,
@@ -174,9 +175,12 @@ const COVERAGE_FLUSH_S: f64 = 300.0;
 /// Recovery attempts in a row (re-routes and re-insertions, without driving onto an edge in
 /// between) after which an agent is given up.
 const MAX_REINSERTS: usize = 10;
-/// How long a segment reported blocked stays blocked in the fleet's knowledge, seconds; a new
-/// report extends it.
-const BLOCKED_FOR_S: f64 = 900.0;
+/// How long a segment reported blocked for the first time stays blocked in the fleet's
+/// knowledge, seconds; each further report of it doubles the time (a place that stays bad is
+/// kept out longer), up to [`BLOCKED_MAX_S`].
+const BLOCKED_FOR_S: f64 = 180.0;
+/// The longest a report keeps a segment blocked, seconds.
+const BLOCKED_MAX_S: f64 = 2880.0;
 /// An added fleet vehicle SUMO has not inserted after this long is added again.
 const INSERT_PATIENCE_S: f64 = 200.0;
 /// Metres a route runs past its target, so the vehicle cannot arrive before it is re-routed.
@@ -197,6 +201,8 @@ struct Loop<'a, S> {
     done_passes: u64,
     background_teleports: usize,
     collisions: usize,
+    /// Times each segment was reported blocked.
+    reports: Vec<u32>,
 }
 
 /// Runs a scenario under SUMO and writes its result folder; returns the summary.
@@ -454,6 +460,7 @@ pub fn co_simulate<S: Simulation>(
         done_passes: 0,
         background_teleports: 0,
         collisions: 0,
+        reports: vec![0; region.len()],
     };
     let sim_wall = Instant::now();
     let result = lp.simulate(scenario, policy, &mut env, &starts, opts, wall);
@@ -1060,7 +1067,8 @@ impl<S: Simulation> Loop<'_, S> {
         count
     }
 
-    /// Records `place` as blocked for [`BLOCKED_FOR_S`] in the fleet's knowledge and steers
+    /// Records `place` as blocked in the fleet's knowledge (for [`BLOCKED_FOR_S`], doubled for
+    /// each earlier report of the edge, at most [`BLOCKED_MAX_S`]) and steers
     /// the other vehicles whose routes run through it around it.
     fn report_blocked(
         &mut self,
@@ -1071,9 +1079,13 @@ impl<S: Simulation> Loop<'_, S> {
         now: f64,
         why: &str,
     ) -> Result<()> {
-        let until = now + BLOCKED_FOR_S;
+        let mut until = now;
         for &v in place {
-            env.block(v, until);
+            let k = self.reports[v].min(16);
+            self.reports[v] += 1;
+            let t = now + (BLOCKED_FOR_S * f64::from(1u32 << k)).min(BLOCKED_MAX_S);
+            env.block(v, t);
+            until = until.max(env.blocked_until(v).unwrap_or(t));
         }
         let names: Vec<&str> = place.iter().map(|&v| self.keys[v].as_str()).collect();
         let detail = format!(
@@ -1814,16 +1826,35 @@ mod tests {
                 "{i:?}"
             );
         }
-        // While it was known to be blocked, no vehicle drove into it.
+        // While the fleet knew it blocked (from each report to the release), no vehicle drove
+        // into it.
+        let released: Vec<f64> = incidents(&s, "unblocked")
+            .iter()
+            .filter(|i| i.edges.contains(&edge))
+            .map(|i| i.time_s)
+            .collect();
+        let windows: Vec<(f64, f64)> = report
+            .iter()
+            .map(|r| {
+                let end = released.iter().copied().find(|&t| t > r.time_s);
+                (r.time_s, end.unwrap_or(f64::INFINITY))
+            })
+            .collect();
         for a in &s.agents {
             for (e, &t) in a.route.iter().zip(&a.route_times_s) {
                 assert!(
-                    !(e == &edge && t > t_report && t < block_end),
-                    "agent {} entered {e} at {t}, blocked from {t_report} to {block_end}",
+                    !(e == &edge && windows.iter().any(|&(from, to)| t > from && t < to)),
+                    "agent {} entered {e} at {t}, known blocked {windows:?}",
                     a.agent
                 );
             }
         }
+        // The script's block outlasts the first cooldown: the edge is tried again, reported
+        // again, and kept out longer the second time.
+        assert!(windows.len() >= 2, "{windows:?}");
+        let first = windows[0].1 - windows[0].0;
+        let last = windows[windows.len() - 1];
+        assert!(last.1 - last.0 > first, "{windows:?}");
         // The block ends when its cooldown does; the summary carries edges and actions.
         assert!(
             incidents(&s, "unblocked")
