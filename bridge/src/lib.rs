@@ -7,6 +7,10 @@
 //! reads every watched vehicle in one interpreter crossing, so the bridge's cost does not grow
 //! with one Python call per vehicle.
 //!
+//! Features: `python` holds the pyo3 code and runs in whatever interpreter the process has (a
+//! Python extension's); `embed` adds pyo3's `auto-initialize`, so that a program (the CLI) gets
+//! an interpreter embedded on first use. Neither: nothing links libpython.
+//!
 //! Every Python or SUMO exception becomes a [`BridgeError`] carrying SUMO's own message.
 
 use std::path::{Path, PathBuf};

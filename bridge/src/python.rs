@@ -1,5 +1,8 @@
-//! The embedded interpreter (feature `python`): libsumo imported from the venv and driven through
-//! `helper.py`, one interpreter crossing per simulation step.
+//! libsumo driven from Rust (feature `python`): imported from the venv and driven through
+//! `helper.py`, one interpreter crossing per simulation step. Every call goes through
+//! `Python::attach`, so the same code runs in an interpreter pyo3 embeds on first use (feature
+//! `embed`, the CLI) and in the interpreter that loaded a Python extension (the `marvin`
+//! package), where the GIL is usually held already.
 
 use crate::{
     BridgeError, Install, ReadMode, Result, StepReport, VehicleState, Versions, SUMO_VERSION,
@@ -350,7 +353,7 @@ impl Drop for Sumo {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "embed"))]
 mod tests {
     use super::*;
     use std::path::PathBuf;

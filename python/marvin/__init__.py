@@ -9,6 +9,8 @@ The environments are the episodes of ``marvin eval``, stepped one decision at a 
   ``act(observation) -> action``.
 - :func:`evaluate` — episodes driven from Python, costs per method.
 - :class:`VecEnv` — many episodes stepped together in Rust with the GIL released.
+- :func:`run_scenario` — a scenario file run as ``marvin run`` runs it (SUMO in this process, or
+  the built-in models), with a method or a Python policy; returns the summary.
 
 See docs/python.md for the observation columns and how the hidden draws match ``marvin eval``.
 """
@@ -17,11 +19,13 @@ from ._marvin import (
     EpisodeFinishedError,
     InvalidActionError,
     MarvinError,
+    RunAbortedError,
     feature_names,
     methods,
 )
 from .env import MarvinAEC, MarvinParallel, Observation, env, parallel_env
 from .policy import Policy, evaluate, policy
+from .run import run_scenario
 from .vec import VecEnv
 
 FEATURE_NAMES = tuple(feature_names())
@@ -40,9 +44,11 @@ __all__ = [
     "MarvinParallel",
     "Observation",
     "Policy",
+    "RunAbortedError",
     "VecEnv",
     "env",
     "evaluate",
     "parallel_env",
     "policy",
+    "run_scenario",
 ]

@@ -16,6 +16,10 @@ class Policy:
     new episode."""
 
     def __init__(self, name, models=None, weights=None, objective="paper"):
+        # Kept for :func:`marvin.run_scenario`, which runs the method in Rust as `marvin run
+        # --policy NAME --weights FILE --models DIR` does.
+        self._models = None if models is None else str(models)
+        self._weights = None if weights is None else str(weights)
         self._inner = _marvin.RustPolicy(
             name,
             None if models is None else str(models),

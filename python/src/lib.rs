@@ -7,6 +7,10 @@
 //! draws, its costs) lives in the library crates and is only called from here, so an episode
 //! driven from Python is the episode `marvin eval` runs.
 //!
+//! [`run`] runs whole scenario files as `marvin run` does, SUMO included, in this process: the
+//! bridge's pyo3 code runs in the interpreter that loaded the extension (`marvin-sim` feature
+//! `sumo-in-process`, no embedded interpreter).
+//!
 //! Every failure a user can cause comes back as a Python exception ([`error`]); nothing here
 //! unwraps on user input.
 
@@ -14,6 +18,7 @@ mod buf;
 mod data;
 mod episode;
 mod error;
+mod run;
 mod vec;
 
 use pyo3::prelude::*;
@@ -31,6 +36,7 @@ fn _marvin(m: &Bound<'_, PyModule>) -> PyResult<()> {
         "EpisodeFinishedError",
         py.get_type::<error::EpisodeFinishedError>(),
     )?;
+    m.add("RunAbortedError", py.get_type::<run::RunAbortedError>())?;
     m.add_class::<episode::Episode>()?;
     m.add_class::<episode::RustPolicy>()?;
     m.add_class::<vec::VecCore>()?;
@@ -38,5 +44,6 @@ fn _marvin(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(episode::feature_names, m)?)?;
     m.add_function(wrap_pyfunction!(data::episode_count, m)?)?;
     m.add_function(wrap_pyfunction!(vec::run_rust, m)?)?;
+    m.add_function(wrap_pyfunction!(run::run_scenario, m)?)?;
     Ok(())
 }

@@ -8,6 +8,7 @@ use crate::scenario::result::{Summary, FOLDER};
 use crate::scenario::{Backend, Scenario};
 use crate::sumo::{self, cosim, ReadMode};
 use marvin_base::error::{Error, Result};
+use marvin_core::policy::Policy;
 use marvin_graph::picture::Painter;
 use std::cell::Cell;
 use std::path::{Path, PathBuf};
@@ -63,17 +64,44 @@ pub enum RunResult {
 /// lock, so a kill or a second writer never leaves a mixed folder. An error means nothing
 /// replaced the previous result.
 pub fn run(scenario: &Scenario, backend: Backend, opts: &RunOptions<'_>) -> Result<RunResult> {
+    check_folder(scenario, opts)?;
+    let mut policy = scenario.policy()?;
+    run_checked(scenario, backend, policy.as_mut(), opts)
+}
+
+/// [`run`] with `policy` deciding instead of the scenario's own (a policy written in Python,
+/// from the `marvin` package). The result folder, the summary and the aborted runs are
+/// [`run`]'s; the summary's `policy` is `policy.name()`.
+pub fn run_with_policy(
+    scenario: &Scenario,
+    backend: Backend,
+    policy: &mut dyn Policy,
+    opts: &RunOptions<'_>,
+) -> Result<RunResult> {
+    check_folder(scenario, opts)?;
+    run_checked(scenario, backend, policy, opts)
+}
+
+fn check_folder(scenario: &Scenario, opts: &RunOptions<'_>) -> Result<()> {
     let network = scenario.network_path();
     let inputs = [scenario.file.as_path(), network.as_path()];
     marvin_base::fsutil::check_output(&opts.out, &FOLDER, &inputs)?;
-    let mut policy = scenario.policy()?;
+    Ok(())
+}
+
+fn run_checked(
+    scenario: &Scenario,
+    backend: Backend,
+    policy: &mut dyn Policy,
+    opts: &RunOptions<'_>,
+) -> Result<RunResult> {
     let into = |dir: &Path| match backend {
         Backend::Episode(traffic) => {
-            crate::scenario::run_macro(scenario, traffic, policy.as_mut(), dir, opts.painter)
+            crate::scenario::run_macro(scenario, traffic, &mut *policy, dir, opts.painter)
         }
         Backend::Sumo => {
             let run = sumo_options(dir, opts)?;
-            cosim::run(scenario, policy.as_mut(), &run, opts.painter)
+            cosim::run(scenario, &mut *policy, &run, opts.painter)
         }
     };
     // A failed run that still wrote its summary (status `aborted`; the summary is written

@@ -165,7 +165,7 @@ struct Loop<'a, S> {
 }
 
 /// Runs a scenario under SUMO and writes its result folder; returns the summary.
-#[cfg(feature = "sumo")]
+#[cfg(feature = "sumo-in-process")]
 pub fn run(
     scenario: &Scenario,
     policy: &mut dyn Policy,
@@ -183,7 +183,7 @@ pub fn run(
 }
 
 /// Without the `sumo` feature there is no libsumo to run: says how to get it.
-#[cfg(not(feature = "sumo"))]
+#[cfg(not(feature = "sumo-in-process"))]
 pub fn run(
     _scenario: &Scenario,
     _policy: &mut dyn Policy,
@@ -342,7 +342,7 @@ pub fn prepare(
 }
 
 /// SUMO's command line (without the program) for a prepared run.
-#[cfg(feature = "sumo")]
+#[cfg(feature = "sumo-in-process")]
 fn sumo_args(scenario: &Scenario, opts: &RunOptions) -> Vec<String> {
     let t = &scenario.traffic;
     let path = |p: PathBuf| p.to_string_lossy().into_owned();

@@ -62,19 +62,21 @@ pub unsafe fn prepare_process_environment() {
 
 /// Imports libsumo from `venv` in the embedded interpreter and reports the versions, without
 /// starting a simulation.
-#[cfg(feature = "sumo")]
+#[cfg(feature = "sumo-in-process")]
 pub fn probe(venv: &Path) -> Result<(Install, Versions)> {
     marvin_bridge::probe(venv).map_err(bridge_err)
 }
 
 /// Without the `sumo` feature there is no interpreter to import libsumo into.
-#[cfg(not(feature = "sumo"))]
+#[cfg(not(feature = "sumo-in-process"))]
 pub fn probe(_venv: &Path) -> Result<(Install, Versions)> {
     Err(without_feature())
 }
 
-/// Whether this marvin was built with the `sumo` feature (the embedded Python for libsumo).
-pub const AVAILABLE: bool = cfg!(feature = "sumo");
+/// Whether this marvin was built with the co-simulation: feature `sumo` (the embedded Python for
+/// libsumo) or `sumo-in-process` (run from a Python extension, in the interpreter that loaded
+/// it).
+pub const AVAILABLE: bool = cfg!(feature = "sumo-in-process");
 
 /// The error of a SUMO co-simulation asked of a marvin built without the `sumo` feature.
 pub fn without_feature() -> Error {

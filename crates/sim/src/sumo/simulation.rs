@@ -47,7 +47,7 @@ pub trait Simulation {
     fn timings(&self) -> (f64, f64);
 }
 
-#[cfg(feature = "sumo")]
+#[cfg(feature = "sumo-in-process")]
 impl Simulation for marvin_bridge::Sumo {
     fn step(&mut self, watch: &[String]) -> SimResult<StepReport> {
         marvin_bridge::Sumo::step(self, watch)
