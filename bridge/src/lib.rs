@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 #[cfg(feature = "python")]
 mod python;
 #[cfg(feature = "python")]
-pub use python::{probe, Sumo};
+pub use python::{interpreter_running, probe, Sumo};
 
 /// The SUMO version `bridge/requirements.txt` pins; the bridge refuses any other.
 pub const SUMO_VERSION: &str = "1.28.0";

@@ -37,6 +37,14 @@ fn sumo_err(call: &str, py: Python<'_>, e: PyErr) -> BridgeError {
     }
 }
 
+/// Whether a Python interpreter runs in this process (the one that loaded an extension built
+/// on this bridge, or one this bridge embedded): what an in-process co-simulation needs.
+pub fn interpreter_running() -> bool {
+    // SAFETY: `Py_IsInitialized` may be called at any time, before initialisation and without
+    // holding the GIL (CPython's documentation says so); it only reads a flag.
+    unsafe { pyo3::ffi::Py_IsInitialized() != 0 }
+}
+
 /// Imports libsumo from a venv and reports versions, without starting a simulation.
 pub fn probe(venv: &Path) -> Result<(Install, Versions)> {
     let install = Install::locate(venv)?;

@@ -122,7 +122,7 @@ fn run_checked(
 /// The co-simulation's options for a run into `dir`, the venv set up first where it is missing
 /// and the options allow it.
 fn sumo_options(dir: &Path, opts: &RunOptions<'_>) -> Result<cosim::RunOptions> {
-    if !sumo::AVAILABLE {
+    if !sumo::available() {
         return Err(sumo::without_feature());
     }
     let venv = opts

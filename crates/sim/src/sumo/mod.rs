@@ -73,10 +73,23 @@ pub fn probe(_venv: &Path) -> Result<(Install, Versions)> {
     Err(without_feature())
 }
 
-/// Whether this marvin was built with the co-simulation: feature `sumo` (the embedded Python for
-/// libsumo) or `sumo-in-process` (run from a Python extension, in the interpreter that loaded
-/// it).
-pub const AVAILABLE: bool = cfg!(feature = "sumo-in-process");
+/// Whether this process can co-simulate with SUMO: a marvin built with feature `sumo` embeds its
+/// own interpreter; one built with `sumo-in-process` alone (the Python package) runs libsumo in
+/// the interpreter that loaded it, so it can only where one is running. (A workspace build that
+/// unifies `sumo-in-process` into a CLI without `sumo` has no interpreter, and says so.)
+pub fn available() -> bool {
+    cfg!(feature = "sumo") || (cfg!(feature = "sumo-in-process") && interpreter_running())
+}
+
+#[cfg(feature = "sumo-in-process")]
+fn interpreter_running() -> bool {
+    marvin_bridge::interpreter_running()
+}
+
+#[cfg(not(feature = "sumo-in-process"))]
+fn interpreter_running() -> bool {
+    false
+}
 
 /// The error of a SUMO co-simulation asked of a marvin built without the `sumo` feature.
 pub fn without_feature() -> Error {
