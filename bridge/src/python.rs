@@ -1,5 +1,8 @@
-//! The embedded interpreter (feature `python`): libsumo imported from the venv and driven through
-//! `helper.py`, one interpreter crossing per simulation step.
+//! libsumo driven from Rust (feature `python`): imported from the venv and driven through
+//! `helper.py`, one interpreter crossing per simulation step. Every call goes through
+//! `Python::attach`, so the same code runs in an interpreter pyo3 embeds on first use (feature
+//! `embed`, the CLI) and in the interpreter that loaded a Python extension (the `marvin`
+//! package), where the GIL is usually held already.
 
 use crate::{
     BridgeError, Install, ReadMode, Result, StepReport, VehicleState, Versions, SUMO_VERSION,
@@ -32,6 +35,14 @@ fn sumo_err(call: &str, py: Python<'_>, e: PyErr) -> BridgeError {
         call: call.to_string(),
         message,
     }
+}
+
+/// Whether a Python interpreter runs in this process (the one that loaded an extension built
+/// on this bridge, or one this bridge embedded): what an in-process co-simulation needs.
+pub fn interpreter_running() -> bool {
+    // SAFETY: `Py_IsInitialized` may be called at any time, before initialisation and without
+    // holding the GIL (CPython's documentation says so); it only reads a flag.
+    unsafe { pyo3::ffi::Py_IsInitialized() != 0 }
 }
 
 /// Imports libsumo from a venv and reports versions, without starting a simulation.
@@ -350,7 +361,7 @@ impl Drop for Sumo {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "embed"))]
 mod tests {
     use super::*;
     use std::path::PathBuf;

@@ -62,19 +62,34 @@ pub unsafe fn prepare_process_environment() {
 
 /// Imports libsumo from `venv` in the embedded interpreter and reports the versions, without
 /// starting a simulation.
-#[cfg(feature = "sumo")]
+#[cfg(feature = "sumo-in-process")]
 pub fn probe(venv: &Path) -> Result<(Install, Versions)> {
     marvin_bridge::probe(venv).map_err(bridge_err)
 }
 
 /// Without the `sumo` feature there is no interpreter to import libsumo into.
-#[cfg(not(feature = "sumo"))]
+#[cfg(not(feature = "sumo-in-process"))]
 pub fn probe(_venv: &Path) -> Result<(Install, Versions)> {
     Err(without_feature())
 }
 
-/// Whether this marvin was built with the `sumo` feature (the embedded Python for libsumo).
-pub const AVAILABLE: bool = cfg!(feature = "sumo");
+/// Whether this process can co-simulate with SUMO: a marvin built with feature `sumo` embeds its
+/// own interpreter; one built with `sumo-in-process` alone (the Python package) runs libsumo in
+/// the interpreter that loaded it, so it can only where one is running. (A workspace build that
+/// unifies `sumo-in-process` into a CLI without `sumo` has no interpreter, and says so.)
+pub fn available() -> bool {
+    cfg!(feature = "sumo") || (cfg!(feature = "sumo-in-process") && interpreter_running())
+}
+
+#[cfg(feature = "sumo-in-process")]
+fn interpreter_running() -> bool {
+    marvin_bridge::interpreter_running()
+}
+
+#[cfg(not(feature = "sumo-in-process"))]
+fn interpreter_running() -> bool {
+    false
+}
 
 /// The error of a SUMO co-simulation asked of a marvin built without the `sumo` feature.
 pub fn without_feature() -> Error {
