@@ -2,6 +2,11 @@
 //! the parity of episodes driven from Python with `marvin eval`, the errors, VecEnv and the
 //! example. They need the package installed into the project's venv
 //! (`./scripts/setup-sumo.sh` does it, or `.venv/bin/pip install ./python`).
+//!
+//! They run with the `sumo` feature only: some compare a SUMO run from Python with `marvin run
+//! --traffic sumo`, which a CLI built without the feature cannot run (the package itself does
+//! not depend on the CLI's features; the default-features test run covers it).
+#![cfg(feature = "sumo")]
 
 use std::path::Path;
 use std::process::Command;
