@@ -1,7 +1,7 @@
 //! Datasets and graphs, read once per process and kept: an episode borrows its graph for as long
 //! as Python holds it, so the graphs live for the process (`'static`), interned by the dataset's
-//! canonical path and the graph's id. A session reads a handful of datasets of at most a few
-//! thousand small graphs, which is what the CLI holds in memory for one command.
+//! canonical path and the graph's id. A Python process reads a handful of datasets of at most a
+//! few thousand small graphs, which is what the CLI holds in memory for one command.
 //!
 //! [`Draw`] is everything that picks an episode, as `marvin eval` picks it: the graphs of a split
 //! and bucket ([`eval::select_graphs`]), the graph of episode `e` ([`eval::episode_graph`]) and
