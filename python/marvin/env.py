@@ -296,6 +296,21 @@ class MarvinParallel(_Core, ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
 
+def _sumo(dataset, kwargs):
+    """The arguments of a SUMO scenario environment, or None for another environment."""
+    if kwargs.get("traffic") != "sumo" or "scenario" not in kwargs:
+        return None
+    if dataset is not None:
+        raise TypeError("give dataset= or scenario=, not both")
+    extra = sorted(set(kwargs) - {"scenario", "traffic", "out", "venv"})
+    if extra:
+        raise TypeError(
+            f"a SUMO scenario environment takes traffic=, out= and venv= only (the scenario "
+            f"file fixes the region, the fleet, the objective and the seeds), not {', '.join(extra)}"
+        )
+    return kwargs
+
+
 def env(dataset=None, **kwargs) -> MarvinAEC:
     """Episode ``episode`` of a ``marvin eval`` setting as a PettingZoo ``AECEnv``; or, with
     ``scenario=FILE`` (and ``traffic="macro"`` or ``"none"``), the episode ``marvin run FILE
@@ -305,10 +320,24 @@ def env(dataset=None, **kwargs) -> MarvinAEC:
     dataset generate``), ``split="test"``, ``max_size=25`` (the test bucket), ``agents=2``,
     ``episode=0``, ``episodes=None`` (how many the setting has; default one per graph),
     ``objective="paper"``, ``traffic="macro"`` or ``"none"``, ``passes="uniform:3"``, ``seed=0``.
+
+    With ``scenario=FILE, traffic="sumo"`` the episode is a SUMO co-simulation in this process
+    (``marvin run FILE --traffic sumo``), stepped one decision at a time (:mod:`marvin.sumo`);
+    ``out=`` is its result folder (default the scenario's), ``venv=`` SUMO's environment.
     """
+    s = _sumo(dataset, kwargs)
+    if s is not None:
+        from .sumo import SumoAEC
+
+        return SumoAEC(**s)
     return MarvinAEC(dataset, **kwargs)
 
 
 def parallel_env(dataset=None, **kwargs) -> MarvinParallel:
     """The same episode as :func:`env`, as a PettingZoo ``ParallelEnv``."""
+    s = _sumo(dataset, kwargs)
+    if s is not None:
+        from .sumo import SumoParallel
+
+        return SumoParallel(**s)
     return MarvinParallel(dataset, **kwargs)

@@ -37,6 +37,12 @@ class Policy:
                 "a marvin policy acts on an observation of a marvin environment "
                 f"(marvin.Observation), not on {type(observation).__name__}"
             )
+        if isinstance(observation.episode, _marvin.SumoRun):
+            # A SUMO environment's decision: the method runs in the co-simulation's thread, on
+            # its environment, as `marvin run --policy NAME` runs it.
+            return observation.episode.advise(
+                self.name, observation.agent, observation.decisions, self._weights, self._models
+            )
         return self._inner.act(observation.episode, observation.agent, observation.decisions)
 
     def __repr__(self):

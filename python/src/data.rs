@@ -168,9 +168,9 @@ pub fn scenario(path: &Path, traffic: &str) -> Result<&'static ScenarioEpisode> 
     use marvin_sim::scenario::{macro_episode, Scenario};
     if traffic == "sumo" {
         return Err(invalid(
-            "traffic=\"sumo\" co-simulates with SUMO, which runs whole scenarios through the CLI: \
-             `marvin run SCENARIO --traffic sumo`; a Python environment takes traffic=\"macro\" \
-             or \"none\"",
+            "a stepped episode takes traffic=\"macro\" or \"none\"; a SUMO co-simulation is \
+             marvin.env(scenario=FILE, traffic=\"sumo\") (marvin.sumo), or a whole run with \
+             marvin.run_scenario",
         ));
     }
     let model: EpisodeTraffic = traffic.parse()?;

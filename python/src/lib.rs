@@ -10,6 +10,8 @@
 //! [`run`] runs whole scenario files as `marvin run` does, SUMO included, in this process: the
 //! bridge's pyo3 code runs in the interpreter that loaded the extension (`marvin-sim` feature
 //! `sumo-in-process`, no embedded interpreter).
+//! [`sumo`] steps such a SUMO co-simulation one decision at a time for the PettingZoo
+//! environments (`marvin.env(scenario=FILE, traffic="sumo")`): the run on a background thread.
 //!
 //! Every failure a user can cause comes back as a Python exception ([`error`]); nothing here
 //! unwraps on user input.
@@ -19,6 +21,7 @@ mod data;
 mod episode;
 mod error;
 mod run;
+mod sumo;
 mod vec;
 
 use pyo3::prelude::*;
@@ -40,6 +43,7 @@ fn _marvin(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<episode::Episode>()?;
     m.add_class::<episode::RustPolicy>()?;
     m.add_class::<vec::VecCore>()?;
+    m.add_class::<sumo::SumoRun>()?;
     m.add_function(wrap_pyfunction!(episode::methods, m)?)?;
     m.add_function(wrap_pyfunction!(episode::feature_names, m)?)?;
     m.add_function(wrap_pyfunction!(data::episode_count, m)?)?;

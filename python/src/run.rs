@@ -41,10 +41,10 @@ pyo3::create_exception!(
 static SUMO_RUNNING: AtomicBool = AtomicBool::new(false);
 
 /// Clears [`SUMO_RUNNING`] however the run ends.
-struct SumoSlot;
+pub(crate) struct SumoSlot;
 
 impl SumoSlot {
-    fn take() -> Result<SumoSlot> {
+    pub(crate) fn take() -> Result<SumoSlot> {
         if SUMO_RUNNING.swap(true, Ordering::SeqCst) {
             return Err(invalid(
                 "a SUMO run is already going on in this process (libsumo holds one simulation \
@@ -290,7 +290,7 @@ pub fn run_scenario(
 
 /// SUMO's venv for a run from Python: the running interpreter's own environment where it holds
 /// eclipse-sumo (`sys.prefix`), else the project's (`$MARVIN_VENV`, else `.venv` of the project).
-fn default_venv(py: Python<'_>) -> PathBuf {
+pub(crate) fn default_venv(py: Python<'_>) -> PathBuf {
     let prefix = py
         .import("sys")
         .and_then(|s| s.getattr("prefix"))

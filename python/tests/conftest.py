@@ -32,3 +32,29 @@ def dataset(marvin_bin, tmp_path_factory):
         capture_output=True,
     )
     return out
+
+
+SMALL = """name = "aberdeen-small"
+network = "{net}"
+seed = 4
+passes = "uniform:2"
+
+[region]
+segments = 60
+seed = 5
+
+[fleet]
+size = 2
+
+[traffic]
+demand = "light"
+warmup_s = 60
+"""
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """About 60 segments of Aberdeen, two vehicles: a SUMO run of about a second."""
+    p = tmp_path_factory.mktemp("scen") / "small.toml"
+    p.write_text(SMALL.format(net=ROOT / "networks" / "aberdeen.osm.pbf"))
+    return p

@@ -11,32 +11,6 @@ import pytest
 import marvin
 from conftest import ROOT
 
-SMALL = """name = "aberdeen-small"
-network = "{net}"
-seed = 4
-passes = "uniform:2"
-
-[region]
-segments = 60
-seed = 5
-
-[fleet]
-size = 2
-
-[traffic]
-demand = "light"
-warmup_s = 60
-"""
-
-
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    """About 60 segments of Aberdeen, two vehicles: a SUMO run of about a second."""
-    p = tmp_path_factory.mktemp("scen") / "small.toml"
-    p.write_text(SMALL.format(net=ROOT / "networks" / "aberdeen.osm.pbf"))
-    return p
-
-
 def nearest_unmapped(obs):
     open_ = obs["action_mask"][:-1].astype(bool)
     return int(np.where(open_, obs["distance"][obs["position"]], np.inf).argmin())

@@ -48,8 +48,10 @@ def test_pettingzoo_api_on_a_scenario():
 
 
 def test_sumo_and_bad_arguments_are_refused():
-    with pytest.raises(marvin.MarvinError, match="marvin run"):
-        marvin.env(scenario=KREMS, traffic="sumo")
+    with pytest.raises(TypeError, match="traffic=, out= and venv= only"):
+        marvin.env(scenario=KREMS, traffic="sumo", agents=3)
+    with pytest.raises(marvin.MarvinError, match="marvin.env"):
+        marvin._marvin.Episode.scenario(str(KREMS), "sumo")
     with pytest.raises(TypeError, match="traffic= only"):
         marvin.env(scenario=KREMS, agents=3)
     with pytest.raises(TypeError, match="not both"):
