@@ -549,7 +549,7 @@ fn eval_reports_every_method_on_the_same_draws() {
     let replan = a
         .methods
         .iter()
-        .find(|m| m.name == eval::PAIRED_REFERENCE)
+        .find(|m| m.name == eval::PAIRED_REFERENCE.to_string())
         .expect("replan row");
     assert_eq!(a.paired.len(), Method::baselines().len() - 1);
     for p in &a.paired {

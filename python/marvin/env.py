@@ -103,27 +103,46 @@ def _name(a):
     return f"vehicle_{a}"
 
 
+def _declare(env, n, agents, features):
+    """Sets an environment's agents and spaces: `agents` vehicles on `n` segments, `features`
+    node feature columns (the dataset, scenario and SUMO environments declare the same)."""
+    env.n = n
+    env.possible_agents = [_name(a) for a in range(agents)]
+    env._index = {name: a for a, name in enumerate(env.possible_agents)}
+    obs_space = spaces.Dict(
+        {
+            "features": spaces.Box(0.0, 1.0, (n, features), np.float32),
+            "distance": spaces.Box(0.0, np.inf, (n, n), np.float32),
+            "adjacency": spaces.Box(0, 1, (n, n), np.int8),
+            "position": spaces.Discrete(n),
+            "action_mask": spaces.Box(0, 1, (n + 1,), np.int8),
+        }
+    )
+    env.observation_spaces = {a: obs_space for a in env.possible_agents}
+    env.action_spaces = {a: spaces.Discrete(n + 1) for a in env.possible_agents}
+
+
+def _action_index(agent, action, n):
+    """The deciding `agent`'s action as an int (the mask is checked where the episode is)."""
+    if action is None:
+        raise _marvin.InvalidActionError(
+            f"{agent} is deciding and got no action (None is for finished vehicles)"
+        )
+    try:
+        return int(action)
+    except (TypeError, ValueError):
+        raise _marvin.InvalidActionError(
+            f"action {action!r} of {agent} is not an integer of Discrete({n + 1})"
+        ) from None
+
+
 class _Core:
     """What both environments share: the episode, its spaces and its observations."""
 
     def _build(self, dataset, kwargs):
         self.setting = _setting(dataset, kwargs)
         self.episode = _episode(self.setting)
-        n = self.episode.n
-        self.n = n
-        self.possible_agents = [_name(a) for a in range(self.episode.agents)]
-        self._index = {name: a for a, name in enumerate(self.possible_agents)}
-        obs_space = spaces.Dict(
-            {
-                "features": spaces.Box(0.0, 1.0, (n, self.episode.features), np.float32),
-                "distance": spaces.Box(0.0, np.inf, (n, n), np.float32),
-                "adjacency": spaces.Box(0, 1, (n, n), np.int8),
-                "position": spaces.Discrete(n),
-                "action_mask": spaces.Box(0, 1, (n + 1,), np.int8),
-            }
-        )
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: spaces.Discrete(n + 1) for a in self.possible_agents}
+        _declare(self, self.episode.n, self.episode.agents, self.episode.features)
         self._static()
 
     def _static(self):
@@ -181,16 +200,7 @@ class _Core:
 
     def _act(self, agent, action):
         """Steps the episode with ``agent``'s action; returns the reward."""
-        if action is None:
-            raise _marvin.InvalidActionError(
-                f"{agent} is deciding and got no action (None is for finished vehicles)"
-            )
-        try:
-            action = int(action)
-        except (TypeError, ValueError):
-            raise _marvin.InvalidActionError(
-                f"action {action!r} of {agent} is not an integer of Discrete({self.n + 1})"
-            ) from None
+        action = _action_index(agent, action, self.n)
         return self.episode.step(self._index[agent], action)
 
     def state(self):

@@ -10,11 +10,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from gymnasium import spaces
 from pettingzoo import AECEnv, ParallelEnv
 
 from . import _marvin
-from .env import Observation, _name
+from .env import Observation, _action_index, _declare, _name
 
 
 def _final_cost_h(summary):
@@ -31,21 +30,8 @@ class _SumoCore:
         self.setting = {"scenario": str(scenario), "traffic": traffic}
         # The spaces, before any SUMO run: the scenario's graph and fleet (SUMO's are the same).
         probe = _marvin.Episode.scenario(str(scenario), "none")
-        n, agents, self._features = probe.n, probe.agents, probe.features
-        self.n = n
-        self.possible_agents = [_name(a) for a in range(agents)]
-        self._index = {name: a for a, name in enumerate(self.possible_agents)}
-        obs_space = spaces.Dict(
-            {
-                "features": spaces.Box(0.0, 1.0, (n, self._features), np.float32),
-                "distance": spaces.Box(0.0, np.inf, (n, n), np.float32),
-                "adjacency": spaces.Box(0, 1, (n, n), np.int8),
-                "position": spaces.Discrete(n),
-                "action_mask": spaces.Box(0, 1, (n + 1,), np.int8),
-            }
-        )
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: spaces.Discrete(n + 1) for a in self.possible_agents}
+        self._features = probe.features
+        _declare(self, probe.n, probe.agents, probe.features)
         self._run = _marvin.SumoRun(
             str(scenario),
             None if out is None else str(out),
@@ -116,16 +102,7 @@ class _SumoCore:
 
     def _send(self, agent, action):
         """Checks and sends ``agent``'s action; returns the reward."""
-        if action is None:
-            raise _marvin.InvalidActionError(
-                f"{agent} is deciding and got no action (None is for finished vehicles)"
-            )
-        try:
-            a = int(action)
-        except (TypeError, ValueError):
-            raise _marvin.InvalidActionError(
-                f"action {action!r} of {agent} is not an integer of Discrete({self.n + 1})"
-            ) from None
+        a = _action_index(agent, action, self.n)
         mask = self._decision["mask"]
         if not 0 <= a <= self.n or not mask[a]:
             raise _marvin.InvalidActionError(

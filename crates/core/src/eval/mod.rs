@@ -87,7 +87,7 @@ pub struct MethodRow {
 
 /// The method every other one is paired with: the bar a method has to clear is "cheaper than
 /// re-planning".
-pub const PAIRED_REFERENCE: &str = "replan";
+pub const PAIRED_REFERENCE: Method = Method::Replan;
 
 /// One method against [`PAIRED_REFERENCE`] on the same episodes. Both ran on identical draws,
 /// so the per-episode difference removes the spread between graphs, which dominates the
@@ -334,7 +334,7 @@ fn ci95(xs: &[f64]) -> f64 {
 /// Every other method against [`PAIRED_REFERENCE`] on the same episodes; none when the
 /// reference did not run.
 fn paired_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<Paired> {
-    let Some(r) = setting.methods.iter().position(|m| *m == Method::Replan) else {
+    let Some(r) = setting.methods.iter().position(|m| *m == PAIRED_REFERENCE) else {
         return Vec::new();
     };
     (0..setting.methods.len())
@@ -347,7 +347,7 @@ fn paired_rows(setting: &Setting, results: &[Vec<Outcome>]) -> Vec<Paired> {
             let tie = 1e-3 / 3600.0;
             Paired {
                 name: setting.methods[m].to_string(),
-                reference: PAIRED_REFERENCE.into(),
+                reference: PAIRED_REFERENCE.to_string(),
                 mean_diff_h: mean(&diff),
                 ci95_h: ci95(&diff),
                 cheaper: share(&|d| d < -tie),

@@ -128,15 +128,6 @@ impl Method {
             .collect()
     }
 
-    /// The names of the methods that need no weights.
-    pub fn baseline_names() -> Vec<&'static str> {
-        BASELINES
-            .iter()
-            .map(|(n, _)| *n)
-            .chain(["rollout"])
-            .collect()
-    }
-
     /// The names of the learned methods.
     pub fn learned_names() -> Vec<&'static str> {
         Network::ALL.iter().map(|n| n.name()).collect()
