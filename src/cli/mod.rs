@@ -64,6 +64,9 @@ enum Command {
     Sumo(sumo::SumoCmd),
     /// Run scenario files (SUMO co-simulation or the macroscopic model) into result folders.
     Run(run::RunArgs),
+    /// Plan a scenario's routes before anyone drives (pass counts known, expected traffic);
+    /// drive the plan with `marvin run SCENARIO --follow PLAN_DIR`.
+    Plan(run::PlanArgs),
     /// Scenario files: write a new one for an extract, a region and a fleet.
     #[command(subcommand)]
     Scenario(scenario::ScenarioCmd),
@@ -100,6 +103,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Sumo(c) => sumo::run(c),
         Command::Run(a) => run::run(a),
+        Command::Plan(a) => run::plan(a),
         Command::Report(a) => report::run(a),
         Command::Compare(a) => run::compare(a),
         Command::Scenario(c) => scenario::run(c),

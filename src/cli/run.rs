@@ -62,23 +62,49 @@ pub struct RunArgs {
     /// models/ of marvin's project).
     #[arg(long)]
     models: Option<PathBuf>,
+    /// Drive the plan in this folder (what `marvin plan` wrote) instead of a policy,
+    /// re-planning only where it cannot be followed; the summary's `follow` and follow.csv
+    /// say how far traffic moved the run from the plan's times.
+    /// The run takes the plan's objective unless --objective is given; a plan made with
+    /// --seed is followed with the same --seed.
+    #[arg(long, conflicts_with_all = ["policy", "weights"])]
+    follow: Option<PathBuf>,
+}
+
+/// Loads a scenario with the command line's seed and objective in place of the file's.
+fn load_scenario(
+    path: &std::path::Path,
+    seed: Option<u64>,
+    objective: Option<marvin::objective::Objective>,
+) -> anyhow::Result<Scenario> {
+    let mut sc = Scenario::load(path)?;
+    if let Some(s) = seed {
+        sc.seed = s;
+        sc.traffic.seed = s;
+        sc.fleet.seed = Some(s);
+    }
+    if let Some(o) = objective {
+        sc.fleet.objective = o;
+    }
+    Ok(sc)
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
     super::check_jobs(a.jobs)?;
     if a.scenarios.len() > 1 {
+        if a.follow.is_some() {
+            anyhow::bail!("--follow drives one plan: give one scenario file");
+        }
         return run_many(&a);
     }
     let path = &a.scenarios[0];
-    let mut sc = Scenario::load(path)?;
-    if let Some(s) = a.seed {
-        sc.seed = s;
-        sc.traffic.seed = s;
-        sc.fleet.seed = Some(s);
-    }
-    if let Some(o) = a.objective {
-        sc.fleet.objective = o;
-    }
+    let follow = match &a.follow {
+        Some(dir) => Some(marvin::scenario::plan::Plan::load(dir)?),
+        None => None,
+    };
+    // A followed plan is judged by its own objective unless the command line says other.
+    let objective = a.objective.or(follow.as_ref().map(|(_, p)| p.objective));
+    let mut sc = load_scenario(path, a.seed, objective)?;
     sc.override_policy(a.policy.as_ref(), a.weights.as_deref())?;
     sc.models.clone_from(&a.models);
     if let Some(t) = a.time_to_teleport {
@@ -93,6 +119,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         },
         time_to_teleport_s: a.time_to_teleport,
         progress: !marvin::progress::quiet(),
+        follow,
         ..RunOptions::new(&out, &marvin::viz::Plotters)
     };
     let summary = match marvin::run::run(&sc, backend, &opts)
@@ -126,6 +153,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             summary.real_time_factor,
             out.display()
         );
+        if let Some(f) = &summary.follow {
+            print!("{}", follow_table(f));
+        }
     }
     if summary.status != "complete" {
         return Err(crate::cli::Unfinished {
@@ -139,6 +169,87 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         }
         .into());
     }
+    Ok(())
+}
+
+/// The plan beside the run: each vehicle's planned and driven hours, how many decisions left
+/// the plan, and how late the segments were mapped.
+fn follow_table(f: &marvin::scenario::plan::FollowReport) -> String {
+    use std::fmt::Write;
+    let mut t = format!(
+        "followed {}: {} decisions on the plan, {} re-planned ({} re-plans); {} of {} segments \
+         mapped by the planned vehicle\nsegments mapped later than planned by: median {:.0} s, \
+         p90 {:.0} s, max {:.0} s\n\n| vehicle | planned h | driven h | change |\n|---|---|---|---|\n",
+        f.plan,
+        f.followed,
+        f.replanned,
+        f.replans,
+        f.same_vehicle,
+        f.segments,
+        f.delay_s.median,
+        f.delay_s.p90,
+        f.delay_s.max
+    );
+    for v in &f.vehicles {
+        let change = if v.planned_s > 0.0 {
+            format!("{:+.1}%", 100.0 * (v.driven_s / v.planned_s - 1.0))
+        } else {
+            "-".into()
+        };
+        let _ = writeln!(
+            t,
+            "| {} | {:.3} | {:.3} | {change} |",
+            v.agent,
+            v.planned_s / 3600.0,
+            v.driven_s / 3600.0
+        );
+    }
+    t
+}
+
+#[derive(Debug, Args)]
+pub struct PlanArgs {
+    /// The scenario file.
+    scenario: PathBuf,
+    /// Plan folder (default: the scenario's result folder with `-plan` after its name).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Override the scenario's seed (its draw of starts and pass counts).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Override the scenario's objective: paper, fleet-hours or makespan.
+    #[arg(long)]
+    objective: Option<marvin::objective::Objective>,
+    /// Also print the plan's summary JSON to stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn plan(a: PlanArgs) -> anyhow::Result<()> {
+    let sc = load_scenario(&a.scenario, a.seed, a.objective)?;
+    let out = match &a.out {
+        Some(o) => o.clone(),
+        None => {
+            let run = sc.output_dir(None);
+            let mut name = run.file_name().unwrap_or_default().to_os_string();
+            name.push("-plan");
+            run.with_file_name(name)
+        }
+    };
+    let summary = marvin::run::plan(&sc, &out, &marvin::viz::Plotters)
+        .with_context(|| format!("planning {}", a.scenario.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {}; plan in {}\ndrive it with: marvin run {} --follow {}",
+        sc.name,
+        summary.statement,
+        out.display(),
+        a.scenario.display(),
+        out.display()
+    );
     Ok(())
 }
 

@@ -2,13 +2,15 @@
 //! scenario's policy, runs it on its [`Backend`] (the built-in episode simulation, or SUMO,
 //! setting up SUMO's venv first where asked) and puts the result folder in place whole. What
 //! `marvin run` does for one scenario; the command line only parses, prints and picks the exit
-//! code from the [`RunResult`].
+//! code from the [`RunResult`]. [`plan`] makes a plan folder (`marvin plan`), and a run with
+//! [`RunOptions::follow`] drives one.
 
+use crate::scenario::plan::{self, Plan};
 use crate::scenario::result::{Summary, FOLDER};
-use crate::scenario::{Backend, Scenario};
+use crate::scenario::{Backend, Region, Scenario};
 use crate::sumo::{self, cosim, ReadMode};
 use marvin_base::error::{Error, Result};
-use marvin_core::policy::Policy;
+use marvin_core::policy::{Follow, Policy};
 use marvin_graph::picture::Painter;
 use std::cell::Cell;
 use std::path::{Path, PathBuf};
@@ -30,6 +32,10 @@ pub struct RunOptions<'a> {
     pub progress: bool,
     /// Draws the result folder's pictures.
     pub painter: &'a dyn Painter,
+    /// A plan to drive instead of the scenario's policy (its `plan.json`, and the plan as
+    /// read): the run re-plans only where it cannot be followed, and its summary's `follow`
+    /// says how far it went from the plan.
+    pub follow: Option<(PathBuf, Plan)>,
 }
 
 impl<'a> RunOptions<'a> {
@@ -44,6 +50,7 @@ impl<'a> RunOptions<'a> {
             time_to_teleport_s: None,
             progress: false,
             painter,
+            follow: None,
         }
     }
 }
@@ -65,8 +72,64 @@ pub enum RunResult {
 /// replaced the previous result.
 pub fn run(scenario: &Scenario, backend: Backend, opts: &RunOptions<'_>) -> Result<RunResult> {
     check_folder(scenario, opts)?;
+    if let Some((file, plan)) = &opts.follow {
+        return run_following(scenario, backend, file, plan, opts);
+    }
     let mut policy = scenario.policy()?;
-    run_checked(scenario, backend, policy.as_mut(), opts)
+    replace_folder(opts, |dir| {
+        drive(scenario, backend, policy.as_mut(), dir, opts)
+    })
+}
+
+/// Makes the plan of `scenario` (`marvin plan`) into the plan folder `out`, checked and
+/// replaced whole like a run's result folder; returns the plan's summary.
+pub fn plan(scenario: &Scenario, out: &Path, painter: &dyn Painter) -> Result<Summary> {
+    let network = scenario.network_path();
+    let inputs = [scenario.file.as_path(), network.as_path()];
+    marvin_base::fsutil::check_output(out, &FOLDER, &inputs)?;
+    let (summary, _) = marvin_base::fsutil::write_folder(
+        out,
+        &FOLDER,
+        |dir| plan::make(scenario, dir, painter),
+        |_| false,
+    )?;
+    Ok(summary)
+}
+
+/// A run that drives the plan in `file` with [`Follow`], its summary's `follow` and
+/// `follow.csv` comparing the two.
+fn run_following(
+    scenario: &Scenario,
+    backend: Backend,
+    file: &Path,
+    plan: &Plan,
+    opts: &RunOptions<'_>,
+) -> Result<RunResult> {
+    plan.check(scenario, file)?;
+    let full = scenario.region()?;
+    // The plan by segment key, placed on the region the backend holds.
+    let held: Region = match backend {
+        Backend::Episode(_) => full.clone(),
+        Backend::Sumo => cosim::sumo_region(scenario, &cosim::RunOptions::new(&opts.out))?.region,
+    };
+    let mut follow = Follow::new(plan.queues(&held), scenario.seed);
+    let plan_dir = file.parent().unwrap_or(Path::new("."));
+    replace_folder(opts, |dir| {
+        let mut summary = drive(scenario, backend, &mut follow, dir, opts)?;
+        // The comparison goes in before the summary is rewritten, so a failure leaves no
+        // summary and the previous result stands.
+        let written = plan::follow_report(plan_dir, plan, &summary, follow.stats(), &full)
+            .and_then(|(report, csv)| {
+                marvin_base::fsutil::write_atomic(&dir.join(plan::FOLLOW_FILE), csv.as_bytes())?;
+                summary.follow = Some(report);
+                crate::scenario::result::write_summary(dir, &summary)
+            });
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(dir.join("summary.json"));
+            return Err(e);
+        }
+        Ok(summary)
+    })
 }
 
 /// [`run`] with `policy` deciding instead of the scenario's own (a policy written in Python,
@@ -79,31 +142,47 @@ pub fn run_with_policy(
     opts: &RunOptions<'_>,
 ) -> Result<RunResult> {
     check_folder(scenario, opts)?;
-    run_checked(scenario, backend, policy, opts)
+    replace_folder(opts, |dir| {
+        drive(scenario, backend, &mut *policy, dir, opts)
+    })
 }
 
+/// Checks the result folder before any work: a run replaces only a result folder marvin wrote,
+/// and never the one holding what it reads (the scenario, its network, a followed plan).
 fn check_folder(scenario: &Scenario, opts: &RunOptions<'_>) -> Result<()> {
     let network = scenario.network_path();
-    let inputs = [scenario.file.as_path(), network.as_path()];
+    let mut inputs = vec![scenario.file.as_path(), network.as_path()];
+    if let Some((plan, _)) = &opts.follow {
+        inputs.push(plan.as_path());
+    }
     marvin_base::fsutil::check_output(&opts.out, &FOLDER, &inputs)?;
     Ok(())
 }
 
-fn run_checked(
+/// Runs `policy` on `backend` into `dir` (a folder being written).
+fn drive(
     scenario: &Scenario,
     backend: Backend,
     policy: &mut dyn Policy,
+    dir: &Path,
     opts: &RunOptions<'_>,
-) -> Result<RunResult> {
-    let into = |dir: &Path| match backend {
+) -> Result<Summary> {
+    match backend {
         Backend::Episode(traffic) => {
-            crate::scenario::run_macro(scenario, traffic, &mut *policy, dir, opts.painter)
+            crate::scenario::run_macro(scenario, traffic, policy, dir, opts.painter)
         }
         Backend::Sumo => {
             let run = sumo_options(dir, opts)?;
-            cosim::run(scenario, &mut *policy, &run, opts.painter)
+            cosim::run(scenario, policy, &run, opts.painter)
         }
-    };
+    }
+}
+
+/// Fills the result folder with `into` and puts it in place whole.
+fn replace_folder(
+    opts: &RunOptions<'_>,
+    into: impl FnOnce(&Path) -> Result<Summary>,
+) -> Result<RunResult> {
     // A failed run that still wrote its summary (status `aborted`; the summary is written
     // last) replaces the folder too: it holds what was mapped. A failure to write is not an
     // aborted run, and the previous result stays.

@@ -7,7 +7,11 @@ use super::graph::EnvGraph;
 use super::passes::PassDist;
 use crate::traffic::EpisodeTraffic;
 use marvin_base::error::Result;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+
+/// Congestion fields the prior's expected slowdown averages.
+const MEAN_FIELDS: usize = 8;
 
 /// The distributions of an episode's hidden state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,5 +38,19 @@ impl Prior {
     /// Draws one congestion field of `g` from the traffic prior.
     pub fn draw_congestion(&self, g: &EnvGraph, rng: &mut ChaCha8Rng) -> Result<Vec<f64>> {
         Ok(self.traffic.model().congestion(g, rng)?.rho)
+    }
+
+    /// The expected slowdown of each segment of `g` under the traffic prior (1 = free flow):
+    /// the mean over a few congestion fields drawn with `seed`. What a plan made before the
+    /// fleet drives anything expects of the traffic.
+    pub fn mean_slowdown(&self, g: &EnvGraph, seed: u64) -> Result<Vec<f64>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut sum = vec![0.0; g.n];
+        for _ in 0..MEAN_FIELDS {
+            for (s, r) in sum.iter_mut().zip(self.draw_congestion(g, &mut rng)?) {
+                *s += crate::traffic::slowdown(r);
+            }
+        }
+        Ok(sum.into_iter().map(|s| s / MEAN_FIELDS as f64).collect())
     }
 }

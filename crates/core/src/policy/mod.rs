@@ -6,11 +6,13 @@
 //! [`Policy::full_information`] and may read [`Env::hidden`](crate::env::Env::hidden).
 
 mod baselines;
+mod follow;
 mod hint;
 mod method;
 mod rollout;
 
 pub use baselines::{next_unmapped, oracle_instance, Greedy, Oracle, RandomPolicy, Replan};
+pub use follow::{Follow, FollowStats};
 pub use hint::PlanHint;
 pub use method::{Method, Network, Networks, NoNetworks};
 pub use rollout::{ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};

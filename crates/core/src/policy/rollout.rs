@@ -568,9 +568,6 @@ pub struct ExpectedReplan {
     active: Vec<bool>,
 }
 
-/// Prior congestion fields averaged for the expected slowdown of unobserved segments.
-const MEAN_FIELDS: usize = 8;
-
 impl ExpectedReplan {
     /// A seeded expected-cost re-planner.
     pub fn new(seed: u64) -> Self {
@@ -640,15 +637,7 @@ impl Policy for ExpectedReplan {
         let prior = env.prior();
         let g = env.graph();
         self.posterior = Some(PassPosterior::new(prior.passes));
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x4558_5045_4354);
-        let mut sum = vec![0.0; g.n];
-        for _ in 0..MEAN_FIELDS {
-            let rho = prior.draw_congestion(g, &mut rng)?;
-            for (s, r) in sum.iter_mut().zip(rho) {
-                *s += crate::traffic::slowdown(r);
-            }
-        }
-        self.mean_factor = sum.into_iter().map(|s| s / MEAN_FIELDS as f64).collect();
+        self.mean_factor = prior.mean_slowdown(g, self.seed ^ 0x4558_5045_4354)?;
         self.plans = 0;
         self.tours = vec![VecDeque::new(); env.agents()];
         self.active = vec![true; env.agents()];

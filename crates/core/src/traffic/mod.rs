@@ -24,6 +24,13 @@ pub fn slowdown(rho: f64) -> f64 {
     1.0 / (1.0 - rho.clamp(0.0, 1.0).powi(GAMMA)).max(MIN_SPEED_FRACTION)
 }
 
+/// The density whose [`slowdown`] is `factor` (1 to 4; outside, the nearest end): how a
+/// segment with an expected slowdown is written as a congestion field.
+pub fn density_of_slowdown(factor: f64) -> f64 {
+    let f = factor.clamp(1.0, 1.0 / MIN_SPEED_FRACTION);
+    (1.0 - 1.0 / f).cbrt()
+}
+
 /// The congestion a traffic model found, with what it took to find it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Congestion {
@@ -274,6 +281,15 @@ mod tests {
         assert!((slowdown(0.5) - 1.0 / 0.875).abs() < 1e-12);
         assert_eq!(slowdown(1.0), 4.0);
         assert_eq!(slowdown(0.95), 4.0);
+    }
+
+    #[test]
+    fn density_of_slowdown_inverts_slowdown() {
+        for f in [1.0, 1.2, 2.0, 3.5, 4.0] {
+            assert!((slowdown(density_of_slowdown(f)) - f).abs() < 1e-9, "{f}");
+        }
+        assert_eq!(density_of_slowdown(0.5), 0.0);
+        assert_eq!(slowdown(density_of_slowdown(9.0)), 4.0);
     }
 
     #[test]

@@ -31,13 +31,46 @@ pub fn run_macro(
     // The macro model holds the whole region: the draw places on it as drawn.
     let placed = scenario.fleet_draw(&region)?.onto(&region, &region)?;
     let env = episode(scenario, traffic, &g, &placed)?;
+    let drive = Drive {
+        region: &region,
+        placed: &placed,
+        traffic: traffic.name(),
+        wall,
+    };
+    drive_episode(scenario, env, &drive, policy, out, painter)
+}
+
+/// What an episode of a scenario is driven on, and what its summary calls the traffic.
+pub(crate) struct Drive<'a> {
+    /// The scenario's region (the episode's graph is its `env_graph`).
+    pub region: &'a Region,
+    /// The draw placed on it.
+    pub placed: &'a PlacedDraw,
+    /// The summary's `traffic`.
+    pub traffic: &'a str,
+    /// When the run started.
+    pub wall: Instant,
+}
+
+/// Drives `env` (an episode of the scenario on `d.region`) with `policy` to its end and writes
+/// the result folder into `out`: what a macro run and a plan share.
+pub(crate) fn drive_episode(
+    scenario: &Scenario,
+    env: Env<'_>,
+    d: &Drive<'_>,
+    policy: &mut dyn Policy,
+    out: &Path,
+    painter: &dyn Painter,
+) -> Result<Summary> {
+    let (region, placed) = (d.region, d.placed);
+    let n = env.graph().n;
     let t0 = Instant::now();
     // A policy that fails part-way still leaves a result folder with what was mapped.
     let (res, failure) = env.clone().run_partial(policy, Execution::Async);
     let policy_s = t0.elapsed().as_secs_f64();
     let keys: Vec<String> = region.segments.iter().map(|s| s.key()).collect();
-    let agents = agent_summaries(&res, &region, &keys, &placed.starts, failure.is_some());
-    let coverage = coverage_curve(&res, &env.hidden().passes, g.n);
+    let agents = agent_summaries(&res, region, &keys, &placed.starts, failure.is_some());
+    let coverage = coverage_curve(&res, &env.hidden().passes, n);
     let mut env_done = env;
     for (a, r) in res.routes.iter().enumerate() {
         for &v in &r[1..] {
@@ -46,15 +79,15 @@ pub fn run_macro(
     }
     // The fleet works in parallel, so the simulated span is the longest agent's time.
     let span_s = res.agent_times_s.iter().copied().fold(0.0f64, f64::max);
-    let wall_s = wall.elapsed().as_secs_f64();
+    let wall_s = d.wall.elapsed().as_secs_f64();
     let (status, statement) = status_line(&env_done, failure.as_ref(), scenario.traffic.max_time_s);
     let mut summary = Summary::of_run(
         scenario,
-        traffic.name(),
+        d.traffic,
         policy.name(),
         &env_done,
         &keys,
-        &placed,
+        placed,
         agents,
     )?;
     summary.status = status.into();
@@ -70,7 +103,7 @@ pub fn run_macro(
     summary.observed_over_free_flow = observed_over_free_flow(&res, &env_done);
     std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
     result::write_all(
-        out, &summary, &coverage, &region, &env_done, scenario, painter,
+        out, &summary, &coverage, region, &env_done, scenario, painter,
     )?;
     match failure {
         Some(e) => Err(e),

@@ -10,6 +10,7 @@ pub mod bench;
 pub mod compare;
 mod macro_run;
 pub mod new;
+pub mod plan;
 pub mod result;
 pub mod routes;
 

@@ -239,6 +239,9 @@ pub struct Summary {
     pub network: NetReport,
     /// SUMO versions.
     pub versions: Option<VersionInfo>,
+    /// How far a run that followed a plan (`marvin run --follow`) went from it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub follow: Option<super::plan::FollowReport>,
 }
 
 impl Summary {
@@ -536,6 +539,8 @@ pub const FOLDER: marvin_base::fsutil::FolderKind = marvin_base::fsutil::FolderK
         "routes.geojson",
         "routes.gpx",
         "legs.csv",
+        super::plan::PLAN_FILE,
+        super::plan::FOLLOW_FILE,
         "coverage.csv",
         "coverage.png",
         "map.png",
