@@ -98,6 +98,13 @@ pub fn make(scenario: &Scenario, out: &Path, painter: &dyn Painter) -> Result<(S
         traffic: "plan",
         wall,
     };
+    marvin_base::progress::note(format!(
+        "planning {} segments ({} passes) for {} vehicles under {}",
+        region.len(),
+        placed.passes.iter().map(|&p| u64::from(p)).sum::<u64>(),
+        placed.starts.len(),
+        scenario.fleet.objective
+    ));
     let mut oracle = Oracle::new(scenario.seed);
     let mut summary = drive_episode(scenario, env, &drive, &mut oracle, out, painter)?;
     summary.policy = format!(
