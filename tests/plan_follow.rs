@@ -2,19 +2,13 @@
 //! driven by `marvin run --follow` in the built-in models and in SUMO, and the plan's times
 //! beside the run's.
 
+mod common;
+
+use common::marvin;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn marvin(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_marvin"))
-        .args(args)
-        .env("MARVIN_VENV", marvin::project::venv().path)
-        .output()
-        .expect("run marvin")
 }
 
 fn ok(args: &[&str]) -> String {

@@ -6,6 +6,7 @@ use std::path::Path;
 
 /// A tiny dataset in `out` from three shipped extracts copied into `nets`: 16 training graphs
 /// of at most 14 segments, 4 test graphs of the held-out Aberdeen.
+#[allow(dead_code)] // not every test binary that shares this module needs it
 pub fn tiny_dataset(nets: &Path, out: &Path) {
     tiny_dataset_seeded(nets, out, 5);
 }
@@ -33,4 +34,14 @@ pub fn tiny_dataset_seeded(nets: &Path, out: &Path, seed: u64) {
     };
     let ds = dataset::generate(&params, &ProgressBar::hidden()).expect("generates");
     dataset::write(out, &ds).expect("writes");
+}
+
+/// Runs the `marvin` binary with SUMO's venv where the project keeps it.
+#[allow(dead_code)] // not every test binary that shares this module needs it
+pub fn marvin(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args(args)
+        .env("MARVIN_VENV", marvin::project::venv().path)
+        .output()
+        .expect("run marvin")
 }

@@ -345,13 +345,13 @@ impl Policy for Replan {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::env::{graph::EnvGraph, EpisodeSetup, BLOCKED_PENALTY_S};
     use crate::traffic::Congestion;
 
     /// A one-way ring of `n` segments of 10 s each: 0 -> 1 -> ... -> n-1 -> 0.
-    fn ring(n: usize) -> EnvGraph {
+    pub(crate) fn ring(n: usize) -> EnvGraph {
         let edges: Vec<Edge> = (0..n)
             .map(|v| Edge {
                 from: v as u32,

@@ -129,31 +129,11 @@ impl Policy for Follow {
 
 #[cfg(test)]
 mod tests {
+    use super::super::baselines::tests::ring;
     use super::*;
     use crate::env::graph::EnvGraph;
     use crate::env::{EpisodeSetup, Execution};
     use crate::traffic::Congestion;
-    use marvin_graph::dataset::Edge;
-
-    /// A one-way ring of `n` segments of 10 s each: 0 -> 1 -> ... -> n-1 -> 0.
-    fn ring(n: usize) -> EnvGraph {
-        let edges: Vec<Edge> = (0..n)
-            .map(|v| Edge {
-                from: v as u32,
-                to: ((v + 1) % n) as u32,
-                weight_s: 10.0,
-            })
-            .collect();
-        EnvGraph::from_parts(
-            n,
-            &edges,
-            vec![10.0; n],
-            vec![100.0; n],
-            vec![10.0; n],
-            vec![1; n],
-            None,
-        )
-    }
 
     fn env(g: &EnvGraph, passes: Vec<u32>) -> Env<'_> {
         let n = g.n;
