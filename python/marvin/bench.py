@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from . import _marvin
+from .env import _dataset_args
 from .vec import VecEnv
 
 GREEDY_PARTS = ("action_mask", "believed_distance")
@@ -54,10 +55,7 @@ def _python(dataset, n_envs, episodes, threads, observe, kwargs):
 def run(dataset, n_envs, episodes, threads=1, observe=GREEDY_PARTS, **kwargs):
     """(python rate, rust rate, python mean cost, rust mean cost), decisions per second."""
     py_rate, py_cost, s = _python(dataset, n_envs, episodes, threads, observe, kwargs)
-    decisions, rust_s, rust_cost = _marvin.run_rust(
-        "greedy", episodes, s["dataset"], s["split"], s["max_size"], s["agents"],
-        s["episode"], s["episodes"], s["objective"], s["traffic"], s["passes"], s["seed"],
-    )
+    decisions, rust_s, rust_cost = _marvin.run_rust("greedy", episodes, *_dataset_args(s))
     return py_rate, decisions / rust_s, py_cost, rust_cost
 
 
@@ -73,10 +71,7 @@ def same_costs(dataset, **kwargs):
         new = obs["done"] & np.isnan(first)
         first[new] = obs["cost_h"][new]
     s = env.setting
-    _, _, rust_cost = _marvin.run_rust(
-        "greedy", count, s["dataset"], s["split"], s["max_size"], s["agents"],
-        s["episode"], s["episodes"], s["objective"], s["traffic"], s["passes"], s["seed"],
-    )
+    _, _, rust_cost = _marvin.run_rust("greedy", count, *_dataset_args(s))
     total = 0.0
     for c in first:  # summed in order, as the Rust side sums
         total += c

@@ -82,21 +82,17 @@ def _setting(dataset, kwargs):
     return s
 
 
+def _dataset_args(s):
+    """A dataset setting's values in the order the Rust constructors take them."""
+    keys = ("dataset", "split", "max_size", "agents", "episode", "episodes", "objective",
+            "traffic", "passes", "seed")
+    return tuple(s[k] for k in keys)
+
+
 def _episode(s):
     if "scenario" in s:
         return _marvin.Episode.scenario(s["scenario"], s["traffic"])
-    return _marvin.Episode(
-        s["dataset"],
-        s["split"],
-        s["max_size"],
-        s["agents"],
-        s["episode"],
-        s["episodes"],
-        s["objective"],
-        s["traffic"],
-        s["passes"],
-        s["seed"],
-    )
+    return _marvin.Episode(*_dataset_args(s))
 
 
 def _name(a):

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _marvin
-from .env import _setting
+from .env import _dataset_args, _setting
 
 PARTS = ("features", "action_mask", "believed_distance", "agent", "position", "n")
 """The observation parts a :class:`VecEnv` can compute."""
@@ -75,16 +75,7 @@ class VecEnv:
         self.observe = observe
         self._core = _marvin.VecCore(
             int(n_envs),
-            s["dataset"],
-            s["split"],
-            s["max_size"],
-            s["agents"],
-            s["episode"],
-            s["episodes"],
-            s["objective"],
-            s["traffic"],
-            s["passes"],
-            s["seed"],
+            *_dataset_args(s),
             list(observe),
             None if threads is None else int(threads),
         )

@@ -110,7 +110,10 @@ fn run_following(
     // The plan by segment key, placed on the region the backend holds.
     let held: Region = match backend {
         Backend::Episode(_) => full.clone(),
-        Backend::Sumo => cosim::sumo_region(scenario, &cosim::RunOptions::new(&opts.out))?.region,
+        Backend::Sumo => {
+            let quiet = cosim::RunOptions::new(&opts.out);
+            cosim::sumo_region_of(scenario, full.clone(), &quiet)?.region
+        }
     };
     let mut follow = Follow::new(plan.queues(&held), scenario.seed);
     let plan_dir = file.parent().unwrap_or(Path::new("."));

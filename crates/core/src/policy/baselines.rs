@@ -129,6 +129,24 @@ pub(crate) fn plan_into(
     Ok(())
 }
 
+/// The free-flow tour costs of the episode's graph (all-pairs times and the shortest cycle
+/// through each segment) that the re-planners plan over, computed once into `cache`.
+pub(crate) fn free_flow_costs(
+    env: &Env<'_>,
+    cache: &mut Option<(DMatrix<f64>, Vec<f64>)>,
+) -> Result<(DMatrix<f64>, Vec<f64>)> {
+    if let Some(c) = cache {
+        return Ok(c.clone());
+    }
+    let g = env.graph();
+    let c = (
+        g.dist_s.clone(),
+        solver::shortest_cycles(&g.dist_s, &g.out_edges)?,
+    );
+    *cache = Some(c.clone());
+    Ok(c)
+}
+
 /// Turns solved tours into one queue of target locations per vehicle.
 fn queues(inst: &Instance, tours: &solver::Tours) -> Vec<VecDeque<usize>> {
     tours
@@ -299,18 +317,7 @@ impl Replan {
     }
 
     fn plan(&mut self, env: &Env<'_>) -> Result<()> {
-        let (cost, cycle) = match &self.cost {
-            Some(c) => c.clone(),
-            None => {
-                let g = env.graph();
-                let c = (
-                    g.dist_s.clone(),
-                    solver::shortest_cycles(&g.dist_s, &g.out_edges)?,
-                );
-                self.cost = Some(c.clone());
-                c
-            }
-        };
+        let (cost, cycle) = free_flow_costs(env, &mut self.cost)?;
         let agents: Vec<usize> = (0..env.agents()).filter(|&a| self.active[a]).collect();
         let sites: Vec<usize> = env.candidates().collect();
         let seed = self.seed.wrapping_add(self.plans as u64);

@@ -9,11 +9,11 @@
 //! than planned) — the vehicle plans a tour of its own over those orphans, as the re-planner
 //! would, and counts it: the counts say how far the run stayed on the plan.
 
-use super::baselines::{next_unmapped, plan_into};
+use super::baselines::{free_flow_costs, next_unmapped, plan_into};
 use super::Policy;
 use crate::env::Env;
-use crate::solver;
 use marvin_base::error::Result;
+use nalgebra::DMatrix;
 use std::collections::VecDeque;
 
 /// How a followed run went, decision by decision.
@@ -37,6 +37,8 @@ pub struct Follow {
     queues: Vec<VecDeque<usize>>,
     /// Each vehicle's own re-plan, once its plan is done.
     own: Vec<VecDeque<usize>>,
+    /// The free-flow tour costs the re-plans use, once computed.
+    cost: Option<(DMatrix<f64>, Vec<f64>)>,
     stats: FollowStats,
 }
 
@@ -49,6 +51,7 @@ impl Follow {
             queues: plan.clone(),
             own: vec![VecDeque::new(); plan.len()],
             plan,
+            cost: None,
             stats: FollowStats::default(),
         }
     }
@@ -92,6 +95,7 @@ impl Policy for Follow {
         }
         self.queues.clone_from(&self.plan);
         self.own = vec![VecDeque::new(); env.agents()];
+        self.cost = None;
         self.stats = FollowStats::default();
         Ok(())
     }
@@ -111,11 +115,7 @@ impl Policy for Follow {
             // the plan has it.
             return Ok(None);
         }
-        let g = env.graph();
-        let costs = (
-            g.dist_s.clone(),
-            solver::shortest_cycles(&g.dist_s, &g.out_edges)?,
-        );
+        let costs = free_flow_costs(env, &mut self.cost)?;
         let seed = self.seed.wrapping_add(self.stats.plans as u64);
         plan_into(env, costs, &[agent], orphans, seed, &mut self.own)?;
         self.stats.plans += 1;

@@ -117,7 +117,13 @@ pub fn make(scenario: &Scenario, out: &Path, painter: &dyn Painter) -> Result<(S
         seed: scenario.seed,
         objective: scenario.fleet.objective,
         traffic,
-        inputs: plan_inputs(scenario)?,
+        // The run's summary already holds the checksums of what was read.
+        inputs: summary
+            .inputs
+            .iter()
+            .filter(|(k, _)| PLAN_INPUTS.contains(&k.as_str()))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect(),
         vehicles: summary
             .agents
             .iter()
@@ -153,11 +159,14 @@ fn plan_statement(scenario: &Scenario, s: &Summary, traffic: &str) -> String {
     t
 }
 
+/// The inputs whose checksums a plan keeps: what it was made from.
+const PLAN_INPUTS: [&str; 2] = ["scenario", "network"];
+
 /// The checksums a plan keeps of what it was made from: the scenario file and its network.
 fn plan_inputs(scenario: &Scenario) -> Result<BTreeMap<String, String>> {
     let cwd = std::env::current_dir().map_err(|e| Error::io(Path::new("."), e))?;
     let mut inputs = scenario.inputs(&cwd)?;
-    inputs.retain(|k, _| k == "scenario" || k == "network");
+    inputs.retain(|k, _| PLAN_INPUTS.contains(&k.as_str()));
     Ok(inputs)
 }
 

@@ -275,7 +275,11 @@ const CUT_OFF: &str =
 /// The scenario's region as SUMO will hold it. The draw is made over the whole region first and
 /// placed on what SUMO keeps by key, so a SUMO run draws what a macro run of the scenario draws.
 pub fn sumo_region(scenario: &Scenario, opts: &RunOptions) -> Result<SumoRegion> {
-    let full = scenario.region()?;
+    sumo_region_of(scenario, scenario.region()?, opts)
+}
+
+/// [`sumo_region`] of the scenario's region `full` already cut out of its network.
+pub fn sumo_region_of(scenario: &Scenario, full: Region, opts: &RunOptions) -> Result<SumoRegion> {
     say(
         opts,
         &format!(
