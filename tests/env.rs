@@ -642,7 +642,11 @@ fn every_objective_is_won_by_its_oracle() {
                 split: Split::Test,
                 max_size,
                 agents: 2,
-                methods: methods.clone(),
+                methods: methods
+                    .iter()
+                    .filter(|m| m.supports(objective))
+                    .cloned()
+                    .collect(),
                 passes: "uniform:3".into(),
                 traffic,
                 episodes: Some(6),

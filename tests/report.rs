@@ -78,6 +78,7 @@ fn quick_report_runs_every_experiment_and_resumes() {
             "oracle",
             "random",
             "greedy",
+            "replan-rounds",
             "replan",
             "replan-expected",
             "rollout"
@@ -103,6 +104,14 @@ fn quick_report_runs_every_experiment_and_resumes() {
     assert!(md.contains("no weights file"));
     assert!(md.contains("report-trained"));
     assert!(md.contains("| oracle | "));
+    // The paper's LKH3 numbers stand beside the baseline built as the paper describes it, and
+    // our own re-planner is labelled as ours.
+    let lkh3 = md
+        .lines()
+        .find(|l| l.starts_with("| re-planning in rounds (paper: LKH3) |"))
+        .expect("a replan-rounds row");
+    assert!(lkh3.contains("| 1.26 | 8.8% | 71.2 |"), "{lkh3}");
+    assert!(md.contains("| re-planning when a vehicle is done (ours) |"));
     let html = std::fs::read_to_string(&first.html).unwrap();
     assert!(html.contains("<table>") && html.contains("data:image/png;base64,"));
 

@@ -858,3 +858,134 @@ fn a_shared_depot_runs_under_sumo() {
         "{departs:?}"
     );
 }
+
+/// `marvin sumo calibrate` on Krems: the short runs bracket the onset of jams (a rate that
+/// flowed, a higher one that did not, each verdict naming its numbers), the chosen rate is the
+/// highest that flowed, and the folder holds the record, the table with the scenario's line and
+/// the picture. A folder with someone else's file in it is refused before any work.
+#[test]
+fn calibration_brackets_the_onset_of_jams() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = root().join("scenarios/krems.toml");
+    let foreign = dir.path().join("theirs");
+    std::fs::create_dir_all(&foreign).expect("mkdir");
+    std::fs::write(foreign.join("notes.txt"), "mine").expect("write");
+    let o = marvin(&[
+        "sumo",
+        "calibrate",
+        sc.to_str().expect("utf8"),
+        "--out",
+        foreign.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("notes.txt"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(foreign.join("notes.txt").is_file());
+    let out = dir.path().join("cal");
+    // Half an hour measured (the default is two): enough to see Krems jam, and quick.
+    let o = marvin(&[
+        "sumo",
+        "calibrate",
+        sc.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--window-s",
+        "1800",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let text = std::fs::read_to_string(out.join("calibration.json")).expect("calibration.json");
+    let c: marvin::scenario::result::Calibration = serde_json::from_str(&text).expect("parses");
+    assert!(c.per_lane_km > 0.0 && !c.at_cap, "{c:?}");
+    assert!(
+        stdout.contains(&format!("demand = {:.0}", c.vehicles_per_hour)),
+        "{stdout}"
+    );
+    let chosen = c
+        .trials
+        .iter()
+        .find(|t| t.per_lane_km == c.per_lane_km)
+        .expect("the chosen rate was run");
+    assert!(chosen.flows, "{}", chosen.verdict);
+    assert!(chosen.departed > 100, "{chosen:?}");
+    let failed: Vec<_> = c.trials.iter().filter(|t| !t.flows).collect();
+    assert!(!failed.is_empty(), "nothing jammed: {:?}", c.trials);
+    for t in &c.trials {
+        assert_eq!(t.flows, t.per_lane_km <= c.per_lane_km, "{t:?}");
+        assert!(!t.on_network.is_empty());
+    }
+    for t in failed {
+        assert!(
+            ["jams:", "fills up:", "entries blocked:"]
+                .iter()
+                .any(|k| t.verdict.starts_with(k)),
+            "{}",
+            t.verdict
+        );
+    }
+    let md = std::fs::read_to_string(out.join("calibration.md")).expect("calibration.md");
+    assert!(md.contains("marvin sumo calibrate") && md.contains("demand ="));
+    assert!(out.join("calibration.png").is_file());
+    // Run again, it replaces its own folder.
+    let again = marvin(&[
+        "sumo",
+        "calibrate",
+        sc.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+        "--window-s",
+        "600",
+    ]);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+}
+
+/// `demand = "auto"`: the run calibrates on its seed first, drives at the rate found, and says
+/// so in its summary.
+#[test]
+fn auto_demand_runs_at_the_calibrated_rate() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let text = std::fs::read_to_string(&sc).expect("read");
+    std::fs::write(&sc, text.replace("demand = \"light\"", "demand = \"auto\"")).expect("write");
+    let out = dir.path().join("res");
+    let o = marvin(&[
+        "run",
+        sc.to_str().expect("utf8"),
+        "--traffic",
+        "sumo",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = summary(&out);
+    assert_eq!(s["status"], "complete", "{}", s["statement"]);
+    let d = &s["demand"];
+    let cal = &d["calibration"];
+    assert!(
+        cal["trials"].as_array().is_some_and(|t| !t.is_empty()),
+        "{d}"
+    );
+    assert_eq!(cal["seeds"], serde_json::json!([1]));
+    let found = cal["vehicles_per_hour"].as_f64().expect("rate");
+    assert!(found > 0.0);
+    assert!(
+        (d["vehicles_per_hour"].as_f64().expect("vph") - found).abs() < 1e-9,
+        "{d}"
+    );
+    // The macroscopic model has no background vehicles: `auto` needs nothing there.
+    let m = run_macro(&sc, &dir.path().join("macro"));
+    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+}

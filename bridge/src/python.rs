@@ -343,6 +343,12 @@ impl Sumo {
         self.extract("vehicle.getRoute", v)
     }
 
+    /// Vehicles on the network now.
+    pub fn vehicle_count(&mut self) -> Result<usize> {
+        let v = self.libsumo("vehicle", "getIDCount", ())?;
+        self.extract("vehicle.getIDCount", v)
+    }
+
     /// Ends the simulation (writes SUMO's output files). Safe to call twice.
     pub fn close(&mut self) -> Result<()> {
         if !self.open {

@@ -23,7 +23,8 @@ pub struct EvalArgs {
     /// Fleet size.
     #[arg(long, default_value_t = 2)]
     agents: usize,
-    /// Methods, comma-separated: oracle, random, greedy, replan, replan-expected, rollout (its
+    /// Methods, comma-separated: oracle, random, greedy, replan, replan-rounds (the paper's LKH3
+    /// baseline: a new plan only when the last is driven), replan-expected, rollout (its
     /// effort in the name: rollout:w=16:k=4:near=2:it=300), marvin-il, marvin-rl, marvin-plan
     /// (MARVIN reading the re-planner's plan), gvin, gat (weights from
     /// models/<objective>/<name>.safetensors, else models/<name>.safetensors), marvin (weights

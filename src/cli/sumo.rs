@@ -1,7 +1,10 @@
 //! `marvin sumo`: set up and check the SUMO side of the co-simulation.
 
+use anyhow::Context;
 use clap::Subcommand;
-use marvin::sumo::{self, SUMO_VERSION};
+use marvin::scenario::Scenario;
+use marvin::sumo::{self, calibrate, SUMO_VERSION};
+use std::path::PathBuf;
 
 #[derive(Debug, Subcommand)]
 pub enum SumoCmd {
@@ -13,6 +16,33 @@ pub enum SumoCmd {
     },
     /// Report the versions and paths the co-simulation would use.
     Doctor,
+    /// Find the highest background demand the scenario's region carries under SUMO: short runs
+    /// of the background traffic alone at rising rates, judged by teleports, blocked entries
+    /// and a growing queue (docs/scenarios.md, "Background demand"). Writes calibration.json,
+    /// calibration.md and calibration.png, and prints the `demand = ...` line for the scenario.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CalibrateArgs {
+    /// The scenario file.
+    scenario: PathBuf,
+    /// Background seeds: a rate counts as flowing only if it flows on every one (default: the
+    /// scenario's `traffic.seed`).
+    #[arg(long, value_delimiter = ',')]
+    seeds: Vec<u64>,
+    /// Simulated seconds of filling before the measured window.
+    #[arg(long, default_value_t = calibrate::FILL_S)]
+    fill_s: f64,
+    /// Simulated seconds measured.
+    #[arg(long, default_value_t = calibrate::WINDOW_S)]
+    window_s: f64,
+    /// Output folder (default: the scenario's result folder with `-calibrate` appended).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print calibration.json to stdout instead of the table.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(cmd: SumoCmd) -> anyhow::Result<()> {
@@ -50,5 +80,53 @@ pub fn run(cmd: SumoCmd) -> anyhow::Result<()> {
             println!("ok");
             Ok(())
         }
+        SumoCmd::Calibrate(a) => run_calibrate(a),
     }
+}
+
+fn run_calibrate(a: CalibrateArgs) -> anyhow::Result<()> {
+    let sc = Scenario::load(&a.scenario)?;
+    for (flag, v) in [("--fill-s", a.fill_s), ("--window-s", a.window_s)] {
+        if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+            anyhow::bail!("{flag} must be in (0, 86400] seconds, got {v}");
+        }
+    }
+    let seeds = if a.seeds.is_empty() {
+        vec![sc.traffic.seed]
+    } else {
+        a.seeds.clone()
+    };
+    let out = match &a.out {
+        Some(o) => o.clone(),
+        None => {
+            let run = sc.output_dir(None);
+            let mut name = run.file_name().unwrap_or_default().to_os_string();
+            name.push("-calibrate");
+            run.with_file_name(name)
+        }
+    };
+    let opts = marvin::run::RunOptions {
+        progress: !marvin::progress::quiet(),
+        ..marvin::run::RunOptions::new(&out, &marvin::viz::Plotters)
+    };
+    let cal = calibrate::Options {
+        seeds,
+        fill_s: a.fill_s,
+        window_s: a.window_s,
+    };
+    let found = marvin::run::calibrate(&sc, &opts, &cal)
+        .with_context(|| format!("calibrating {}", a.scenario.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&found)?);
+        return Ok(());
+    }
+    for t in &found.trials {
+        println!(
+            "{:>6.1}/lane-km {:>6.0}/h  seed {:<3} {}",
+            t.per_lane_km, t.vehicles_per_hour, t.seed, t.verdict
+        );
+    }
+    println!("{}", calibrate::found_line(&found));
+    println!("details: {}", out.join("calibration.md").display());
+    Ok(())
 }

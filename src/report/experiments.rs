@@ -28,10 +28,11 @@ pub const SETTINGS: [(&str, usize, usize); 4] = [
 ];
 
 /// Methods of Table 1, in the paper's order.
-pub const TABLE1_METHODS: [&str; 10] = [
+pub const TABLE1_METHODS: [&str; 11] = [
     "oracle",
     "random",
     "greedy",
+    "replan-rounds",
     "replan",
     "replan-expected",
     "rollout",
@@ -102,7 +103,9 @@ pub fn evaluate(ctx: &Ctx<'_>, spec: &EvalSpec<'_>, bar: &ProgressBar) -> Result
     let mut methods = Vec::new();
     for &m in spec.methods {
         let method: Method = m.parse()?;
-        if !method.is_learned() || pool.nets.contains_key(m) {
+        if !method.supports(spec.objective) {
+            missing.push((m.to_string(), format!("not under {}", spec.objective)));
+        } else if !method.is_learned() || pool.nets.contains_key(m) {
             methods.push(method);
         } else {
             let why = pool
@@ -213,7 +216,8 @@ fn to_json<T: Serialize>(v: &T) -> serde_json::Value {
 
 fn display_name(m: &str) -> String {
     match m {
-        "replan" => "re-planning (paper: LKH3)".into(),
+        "replan-rounds" => "re-planning in rounds (paper: LKH3)".into(),
+        "replan" => "re-planning when a vehicle is done (ours)".into(),
         "replan-expected" => "re-planning, expected costs".into(),
         "rollout" => "rollout on sampled worlds".into(),
         "marvin-il" => "MARVIN IL".into(),

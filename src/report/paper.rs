@@ -25,8 +25,9 @@ pub fn table1(method: &str) -> Option<[(f64, f64, f64); 4]> {
             (3.55, 91.5, 3.57),
             (10.4, 227.0, 22.3),
         ],
-        // The paper's re-planning baseline is LKH3.
-        "replan" => [
+        // The paper's re-planning baseline, LKH3: a new plan only when the last one is driven
+        // (our `replan-rounds`; our `replan` has no row in the paper).
+        "replan-rounds" => [
             (1.26, 8.84, 71.2),
             (1.80, 40.5, 438.0),
             (2.54, 37.3, 902.0),

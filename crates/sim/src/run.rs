@@ -6,9 +6,10 @@
 //! [`RunOptions::follow`] drives one.
 
 use crate::scenario::plan::{self, Plan};
+use crate::scenario::result::Calibration;
 use crate::scenario::result::{Summary, FOLDER};
 use crate::scenario::{Backend, Region, Scenario};
-use crate::sumo::{self, cosim, ReadMode};
+use crate::sumo::{self, calibrate, cosim, ReadMode};
 use marvin_base::error::{Error, Result};
 use marvin_core::policy::{Follow, Policy};
 use marvin_graph::picture::Painter;
@@ -94,6 +95,34 @@ pub fn plan(scenario: &Scenario, out: &Path, painter: &dyn Painter) -> Result<Su
         |_| false,
     )?;
     Ok(summary)
+}
+
+/// Calibrates the background demand of `scenario` (`marvin sumo calibrate`) into the folder
+/// `opts.out`, checked and replaced whole like a result folder: the SUMO network, each short
+/// run's routes, `calibration.json`, `calibration.md` and `calibration.png`.
+pub fn calibrate(
+    scenario: &Scenario,
+    opts: &RunOptions<'_>,
+    cal: &calibrate::Options,
+) -> Result<Calibration> {
+    let network = scenario.network_path();
+    let inputs = [scenario.file.as_path(), network.as_path()];
+    marvin_base::fsutil::check_output(&opts.out, &calibrate::FOLDER, &inputs)?;
+    marvin_base::fsutil::write_folder(
+        &opts.out,
+        &calibrate::FOLDER,
+        |dir| {
+            let run = sumo_options(dir, opts)?;
+            let install = marvin_bridge::Install::locate(&run.venv).map_err(|e| Error::Sumo {
+                message: e.to_string(),
+            })?;
+            let net = cosim::build_network(scenario, &install, &run)?;
+            let found = calibrate::measure(scenario, &net.region, &run, cal)?;
+            calibrate::write(dir, &found, &scenario.file, opts.painter)?;
+            Ok(found)
+        },
+        |_| false,
+    )
 }
 
 /// A run that drives the plan in `file` with [`Follow`], its summary's `follow` and

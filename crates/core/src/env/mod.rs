@@ -46,6 +46,15 @@ pub trait Policy {
     fn full_information(&self) -> bool {
         false
     }
+
+    /// Whether `agent` waits where it is for the rest of the fleet instead of deciding now (the
+    /// round-based re-planner between its rounds). [`Env::run`] passes over a waiting agent
+    /// while another can decide, and asks it all the same when every working agent waits.
+    /// Waiting costs no time: an agent's clock is its travel. Drivers that cannot hold a vehicle
+    /// back (SUMO, a Python agent stepping the episode) never ask.
+    fn waits(&self, _env: &Env<'_>, _agent: usize) -> bool {
+        false
+    }
 }
 
 /// Number of node features per agent without the communication channels (docs/design.md §6): the
@@ -735,14 +744,18 @@ impl<'g> Env<'g> {
                 }
             }
             let free = |a: usize| !self.retired[a] && !stopped[a];
-            let agent = match mode {
-                Execution::Async => (0..self.agents())
-                    .filter(|&a| free(a))
-                    .min_by(|&a, &b| self.clock[a].total_cmp(&self.clock[b]).then(a.cmp(&b))),
-                Execution::Sync => (0..self.agents())
-                    .map(|k| (turn + k) % self.agents())
-                    .find(|&a| free(a)),
+            let pick = |skip_waiting: bool| {
+                let ready = |a: usize| free(a) && !(skip_waiting && policy.waits(self, a));
+                match mode {
+                    Execution::Async => (0..self.agents())
+                        .filter(|&a| ready(a))
+                        .min_by(|&a, &b| self.clock[a].total_cmp(&self.clock[b]).then(a.cmp(&b))),
+                    Execution::Sync => (0..self.agents())
+                        .map(|k| (turn + k) % self.agents())
+                        .find(|&a| ready(a)),
+                }
             };
+            let agent = pick(true).or_else(|| pick(false));
             let Some(agent) = agent else {
                 return Err(Error::Invalid(format!(
                     "policy {} retired every agent with {} segments still unmapped",

@@ -277,6 +277,9 @@ fn check_run(
         return Err(Error::Invalid("--episodes must be at least 1".into()));
     }
     for m in &setting.methods {
+        if let Some(why) = m.unsupported(setting.objective) {
+            return Err(Error::Invalid(why));
+        }
         factory(m, 0)?;
     }
     Ok(episodes)

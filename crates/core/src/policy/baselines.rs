@@ -252,9 +252,20 @@ impl Policy for Oracle {
 /// again over what is still unmapped, from where the active agents are back to their starts,
 /// under the episode's objective: balanced over the active agents under `paper`, and under
 /// `makespan` minimising the largest (time spent so far + remaining tour).
+///
+/// [`Replan::rounds`] is the paper's LKH3 baseline instead (`replan-rounds`, docs/design.md
+/// §7): the same plan, but a new one only when the whole plan is driven. An agent whose share
+/// of the round is done [waits](Policy::waits) where it is, at no cost, until every other
+/// agent's share is done too; then the next round is planned over what is still unmapped. As in
+/// the paper's protocol a vehicle's cost is its driving: its waits are not counted, neither in
+/// its time nor in the makespan, so the round-based planner refuses the `makespan` objective. Where
+/// a driver cannot hold a vehicle back (SUMO, a Python agent) an agent that asks with nothing
+/// left ends the round early, as `replan` would.
 #[derive(Debug, Clone)]
 pub struct Replan {
     seed: u64,
+    /// Plan again only when every agent's share of the plan is done.
+    rounds: bool,
     plans: usize,
     cost: Option<(DMatrix<f64>, Vec<f64>)>,
     tours: Vec<VecDeque<usize>>,
@@ -266,11 +277,29 @@ impl Replan {
     pub fn new(seed: u64) -> Self {
         Replan {
             seed,
+            rounds: false,
             plans: 0,
             cost: None,
             tours: Vec::new(),
             active: Vec::new(),
         }
+    }
+
+    /// The paper's round-based re-planner, seeded: a new plan only when the last one is
+    /// driven.
+    pub fn rounds(seed: u64) -> Self {
+        Replan {
+            rounds: true,
+            ..Replan::new(seed)
+        }
+    }
+
+    /// Whether `agent`'s queue still holds a target it can go for.
+    fn has_work(&self, env: &Env<'_>, agent: usize) -> bool {
+        self.active[agent]
+            && self.tours[agent]
+                .iter()
+                .any(|&v| !env.is_mapped(v) && !env.avoids(v))
     }
 
     /// Number of plans made so far in the episode.
@@ -329,9 +358,24 @@ impl Replan {
 
 impl Policy for Replan {
     fn name(&self) -> &str {
-        "replan"
+        if self.rounds {
+            "replan-rounds"
+        } else {
+            "replan"
+        }
+    }
+    fn waits(&self, env: &Env<'_>, agent: usize) -> bool {
+        self.rounds
+            && self.active.get(agent) == Some(&true)
+            && !self.has_work(env, agent)
+            && (0..env.agents()).any(|b| b != agent && self.has_work(env, b))
     }
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        if self.rounds {
+            if let Some(why) = super::Method::ReplanRounds.unsupported(env.objective()) {
+                return Err(marvin_base::error::Error::Invalid(why));
+            }
+        }
         self.plans = 0;
         self.cost = None;
         self.tours = vec![VecDeque::new(); env.agents()];
@@ -383,6 +427,59 @@ pub(crate) mod tests {
             passes: vec![1; n],
             congestion: Congestion::free_flow(n),
         }
+    }
+
+    /// The round-based re-planner holds back an agent whose share of the plan is done while
+    /// another's is not, plans again only when every share is done, and maps everything; the
+    /// plain re-planner never holds an agent back.
+    #[test]
+    fn rounds_wait_for_the_whole_plan_to_be_driven() {
+        let g = ring(8);
+        let setup = EpisodeSetup {
+            starts: vec![0, 4],
+            passes: vec![3; 8],
+            congestion: Congestion::free_flow(8),
+        };
+        let paper = crate::objective::Objective::Paper;
+        let env = Env::new(&g, setup.clone())
+            .expect("env")
+            .with_objective(paper);
+        let mut r = Replan::rounds(1);
+        r.reset(&env).expect("reset");
+        assert_eq!(r.name(), "replan-rounds");
+        assert!(!r.waits(&env, 0) && !r.waits(&env, 1), "{:?}", r.tours);
+        r.tours[0].clear();
+        assert!(
+            r.waits(&env, 0),
+            "agent 0's share is done, agent 1's is not"
+        );
+        assert!(!r.waits(&env, 1));
+        r.tours[1].clear();
+        assert!(!r.waits(&env, 0), "every share is done: the round is over");
+        let mut plain = Replan::new(1);
+        plain.reset(&env).expect("reset");
+        plain.tours[0].clear();
+        assert!(!plain.waits(&env, 0));
+
+        let run = |p: &mut Replan| {
+            let env = Env::new(&g, setup.clone())
+                .expect("env")
+                .with_objective(paper);
+            let res = env.run(p, crate::env::Execution::Async).expect("run");
+            assert_eq!(res.unmapped, 0);
+            res
+        };
+        let mut rounds = Replan::rounds(1);
+        run(&mut rounds);
+        let mut replan = Replan::new(1);
+        run(&mut replan);
+        assert!(rounds.plans() >= 2, "{} rounds", rounds.plans());
+        assert!(
+            rounds.plans() <= replan.plans(),
+            "{} rounds, {} re-plans",
+            rounds.plans(),
+            replan.plans()
+        );
     }
 
     #[test]

@@ -76,6 +76,8 @@ pub enum Method {
     Greedy,
     /// The tour solver on what the fleet knows, re-planned as it learns.
     Replan,
+    /// The paper's LKH3 baseline: the same tours, re-planned only when a whole plan is driven.
+    ReplanRounds,
     /// Re-planning on the expected remaining passes.
     ReplanExpected,
     /// The rollout planner; `name` is as written (`rollout`, `rollout:w=16:k=4`).
@@ -94,11 +96,12 @@ pub enum Method {
 
 /// The methods that need no trained weights, by name (the rollout planner also with its effort
 /// in the name).
-const BASELINES: [(&str, Method); 5] = [
+const BASELINES: [(&str, Method); 6] = [
     ("oracle", Method::Oracle),
     ("random", Method::Random),
     ("greedy", Method::Greedy),
     ("replan", Method::Replan),
+    ("replan-rounds", Method::ReplanRounds),
     ("replan-expected", Method::ReplanExpected),
 ];
 
@@ -146,6 +149,24 @@ impl Method {
         matches!(self, Method::Learned(_) | Method::Trained(_))
     }
 
+    /// Whether the method can be judged by `objective`: the round-based re-planner's waits are
+    /// free, as in the paper's protocol, so it has no `makespan` (docs/design.md §7).
+    pub fn supports(&self, objective: crate::objective::Objective) -> bool {
+        !(matches!(self, Method::ReplanRounds)
+            && objective == crate::objective::Objective::Makespan)
+    }
+
+    /// Why the method cannot be judged by `objective`, if it cannot.
+    pub fn unsupported(&self, objective: crate::objective::Objective) -> Option<String> {
+        (!self.supports(objective)).then(|| {
+            format!(
+                "{self} is the paper's baseline under its protocol, where a vehicle's cost is its \
+                 driving and waiting is free; under {objective} its waits would be time it does \
+                 not count: use replan, or the paper or fleet-hours objective"
+            )
+        })
+    }
+
     /// The policy of this method for one episode, seeded by `seed`; a learned method takes its
     /// network from `networks`.
     pub fn build(&self, seed: u64, networks: &dyn Networks) -> Result<Box<dyn Policy>> {
@@ -154,6 +175,7 @@ impl Method {
             Method::Random => Box::new(RandomPolicy::new(seed)),
             Method::Greedy => Box::new(Greedy::default()),
             Method::Replan => Box::new(Replan::new(seed)),
+            Method::ReplanRounds => Box::new(Replan::rounds(seed)),
             Method::ReplanExpected => Box::new(ExpectedReplan::new(seed)),
             Method::Rollout { name, options } => {
                 Box::new(Rollout::new(name, options.clone(), seed))

@@ -293,11 +293,13 @@ impl FleetSpec {
     }
 }
 
-/// Background demand: a level or vehicles per hour.
+/// Background demand: a level, vehicles per hour, or `auto`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum Demand {
-    /// `light`, `medium`, `heavy` or `none`.
+    /// `light`, `medium`, `heavy` or `none`; or `auto`: the highest rate at which the region
+    /// keeps flowing, found under SUMO by short runs of the background traffic before the run
+    /// (`sumo::calibrate`).
     Level(String),
     /// Vehicles inserted per hour over the whole region.
     PerHour(f64),
@@ -352,10 +354,23 @@ pub fn check_time_to_teleport(t: f64) -> Result<()> {
     }
 }
 
+/// The demand that is found by calibration rather than given.
+pub const AUTO_DEMAND: &str = "auto";
+
 impl Demand {
-    /// Vehicles per hour for a region with `lane_km` lane-kilometres.
+    /// Whether the rate is to be found by calibration (`demand = "auto"`).
+    pub fn is_auto(&self) -> bool {
+        matches!(self, Demand::Level(l) if l == AUTO_DEMAND)
+    }
+
+    /// Vehicles per hour for a region with `lane_km` lane-kilometres; `auto` has none until a
+    /// calibration finds it.
     pub fn per_hour(&self, lane_km: f64) -> Result<f64> {
         match self {
+            d if d.is_auto() => Err(Error::Invalid(
+                "traffic.demand = \"auto\" is found by calibration under SUMO (marvin sumo calibrate)"
+                    .into(),
+            )),
             Demand::PerHour(q) if (0.0..=MAX_DEMAND_VPH).contains(q) => Ok(*q),
             Demand::PerHour(q) => Err(Error::Invalid(format!(
                 "traffic.demand must be from 0 to {MAX_DEMAND_VPH} vehicles per hour, got {q}"
@@ -366,7 +381,7 @@ impl Demand {
                 .map(|(_, k)| k * lane_km)
                 .ok_or_else(|| {
                     Error::Invalid(format!(
-                        "unknown traffic.demand {l:?}; known: none, light, medium, heavy, or vehicles per hour"
+                        "unknown traffic.demand {l:?}; known: none, light, medium, heavy, auto, or vehicles per hour"
                     ))
                 }),
         }
@@ -714,9 +729,11 @@ fn check_region(r: &RegionSpec, bad: &Bad<'_>) -> Result<()> {
 
 /// `[traffic]`: a demand that reads, SUMO's step bounds, and every time limit in its range.
 fn check_traffic(t: &TrafficSpec, bad: &Bad<'_>) -> Result<()> {
-    t.demand
-        .per_hour(1.0)
-        .map_err(|e| bad("traffic.demand", e.to_string()))?;
+    if !t.demand.is_auto() {
+        t.demand
+            .per_hour(1.0)
+            .map_err(|e| bad("traffic.demand", e.to_string()))?;
+    }
     // SUMO's own bounds: steps below a millisecond are refused by SUMO itself.
     if !(t.step_s >= 0.001 && t.step_s <= 10.0) {
         return Err(bad(
@@ -843,6 +860,9 @@ impl Scenario {
     /// objective in the models folder, found like `marvin eval`'s). Weights
     /// trained for another objective are used with a note on stderr.
     pub fn policy(&self) -> Result<Box<dyn marvin_core::policy::Policy>> {
+        if let Some(why) = self.policy.method.unsupported(self.fleet.objective) {
+            return Err(self.key_err("policy.name", why));
+        }
         let name = self.policy.name.as_str();
         let Some(path) = self.weights_path()? else {
             return self.policy.method.build(self.seed, &NoNetworks);

@@ -25,6 +25,73 @@ pub struct DemandReport {
     pub routes: usize,
     /// Mean route length, metres.
     pub mean_route_m: f64,
+    /// How `demand = "auto"` found the rate (absent for a level or a number).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<Calibration>,
+}
+
+/// What a calibration of the background demand found (`demand = "auto"`, `marvin sumo
+/// calibrate`; see `sumo::calibrate`).
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+pub struct Calibration {
+    /// Scenario name.
+    pub scenario: String,
+    /// Segments SUMO holds.
+    pub segments: usize,
+    /// Lane-kilometres of the region SUMO holds (rates per lane-km scale with it).
+    pub lane_km: f64,
+    /// Background seeds every rate was tried on (a rate counts as flowing only on all).
+    pub seeds: Vec<u64>,
+    /// Simulated seconds before the measured window (the network fills up).
+    pub fill_s: f64,
+    /// Simulated seconds measured.
+    pub window_s: f64,
+    /// What "flowing" means, in words.
+    pub criteria: String,
+    /// Every short run, in the order run.
+    pub trials: Vec<CalibrationTrial>,
+    /// The highest rate that kept flowing, vehicles per hour per lane-km (0: none did).
+    pub per_lane_km: f64,
+    /// The same over the region, vehicles per hour (what a scenario's `demand` takes).
+    pub vehicles_per_hour: f64,
+    /// The highest named level at or below it (`none` when even `light` is too much).
+    pub level: String,
+    /// The rate that flowed is the highest tried, so the region may carry more.
+    pub at_cap: bool,
+}
+
+/// One short run of the background traffic alone, at one rate and seed.
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize)]
+pub struct CalibrationTrial {
+    /// Vehicles per hour per lane-km.
+    pub per_lane_km: f64,
+    /// Vehicles per hour over the region.
+    pub vehicles_per_hour: f64,
+    /// Background seed.
+    pub seed: u64,
+    /// Simulated seconds run (less than fill + window where a jam ended it early).
+    pub simulated_s: f64,
+    /// Vehicles inserted in the measured window.
+    pub departed: u64,
+    /// Teleports in the measured window (SUMO's sign of a jam).
+    pub teleports: u64,
+    /// Vehicles SUMO loaded but never inserted (dropped after the depart delay, or still
+    /// waiting at the end), over the whole run.
+    pub not_inserted: u64,
+    /// Vehicles loaded over the whole run.
+    pub loaded: u64,
+    /// Mean vehicles on the network over the window.
+    pub mean_on_network: f64,
+    /// Rise over the window of the straight line fitted to the vehicles on the network.
+    pub rise: f64,
+    /// Whether the region kept flowing.
+    pub flows: bool,
+    /// `flows`, or the criterion it failed, with the numbers.
+    pub verdict: String,
+    /// Vehicles on the network over time, (seconds, vehicles), for the picture.
+    pub on_network: Vec<(f64, f64)>,
+    /// Wall seconds of the run.
+    pub wall_s: f64,
 }
 
 /// What the SUMO network built for a region (`sumo::net`) holds and how it differs from the segment graph.

@@ -343,12 +343,25 @@ pub fn sumo_region_of(scenario: &Scenario, full: Region, opts: &RunOptions) -> R
     })
 }
 
-/// Builds the SUMO network and the background demand under `opts.out/sumo`.
-pub fn prepare(
+/// The scenario's region as SUMO holds it and the network netconvert built for it.
+pub struct Network {
+    /// The scenario's region without what SUMO cannot represent, and without the transitions
+    /// netconvert dropped.
+    pub region: Region,
+    /// The segments left out, and why.
+    pub dropped: Vec<DroppedSegment>,
+    /// The scenario's draw placed on `region`.
+    pub draw: PlacedDraw,
+    /// What netconvert built.
+    pub net: NetReport,
+}
+
+/// Builds the SUMO network of the scenario's region under `opts.out/sumo`.
+pub fn build_network(
     scenario: &Scenario,
     install: &marvin_bridge::Install,
     opts: &RunOptions,
-) -> Result<Prepared> {
+) -> Result<Network> {
     let SumoRegion {
         mut region,
         dropped,
@@ -373,10 +386,45 @@ pub fn prepare(
             netrep.edges, netrep.connections, netrep.traffic_lights, netrep.warning_count, netrep.length_ratio
         ),
     );
+    Ok(Network {
+        region,
+        dropped,
+        draw,
+        net: netrep,
+    })
+}
+
+/// Builds the SUMO network and the background demand under `opts.out/sumo`; `demand = "auto"`
+/// is calibrated there first, on the scenario's background seed.
+pub fn prepare(
+    scenario: &Scenario,
+    install: &marvin_bridge::Install,
+    opts: &RunOptions,
+) -> Result<Prepared> {
+    let Network {
+        region,
+        dropped,
+        draw,
+        net: netrep,
+    } = build_network(scenario, install, opts)?;
     let t = &scenario.traffic;
-    let vph = t.demand.per_hour(region.lane_km())?;
-    let rou = net_dir.join("background.rou.xml");
-    let demand = demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
+    let (vph, calibration) = if t.demand.is_auto() {
+        let cal = super::calibrate::Options::new(vec![t.seed]);
+        let found = super::calibrate::measure(scenario, &region, opts, &cal)?;
+        say(
+            opts,
+            &format!(
+                "demand = \"auto\": {:.0} vehicles/h ({:.1} per lane-km)",
+                found.vehicles_per_hour, found.per_lane_km
+            ),
+        );
+        (found.vehicles_per_hour, Some(found))
+    } else {
+        (t.demand.per_hour(region.lane_km())?, None)
+    };
+    let rou = opts.out.join("sumo").join("background.rou.xml");
+    let mut demand = demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
+    demand.calibration = calibration;
     Ok(Prepared {
         region,
         dropped,
@@ -393,33 +441,62 @@ fn sumo_args(scenario: &Scenario, opts: &RunOptions) -> Vec<String> {
     let path = |p: PathBuf| p.to_string_lossy().into_owned();
     let net_dir = opts.out.join("sumo");
     let ttt = opts.time_to_teleport_s.unwrap_or(t.time_to_teleport_s);
-    vec![
-        "-n".into(),
-        path(net_dir.join("region.net.xml")),
-        "-r".into(),
-        path(net_dir.join("background.rou.xml")),
-        "--step-length".into(),
-        format!("{}", t.step_s),
-        "--seed".into(),
-        format!("{}", t.seed),
-        "--time-to-teleport".into(),
-        format!("{ttt}"),
-        "--max-depart-delay".into(),
-        "120".into(),
-        "--collision.action".into(),
-        "teleport".into(),
+    let mut args = traffic_args(
+        &net_dir.join("region.net.xml"),
+        &net_dir.join("background.rou.xml"),
+        t.step_s,
+        t.seed,
+        ttt,
+        &opts.out.join("sumo-errors.log"),
+    );
+    args.extend([
         "--tripinfo-output".into(),
         path(opts.out.join("tripinfo.xml")),
         "--tripinfo-output.write-unfinished".into(),
         "--summary-output".into(),
         path(opts.out.join("sumo-summary.xml")),
+    ]);
+    args
+}
+
+/// The part of SUMO's command line that sets how traffic moves, shared by a run and a
+/// calibration's short runs so that both see the same traffic: network and routes, step,
+/// seed, teleport time, how long a vehicle may wait to be inserted, collisions, logging.
+#[cfg(feature = "sumo-in-process")]
+pub(super) fn traffic_args(
+    net: &Path,
+    routes: &Path,
+    step_s: f64,
+    seed: u64,
+    time_to_teleport_s: f64,
+    error_log: &Path,
+) -> Vec<String> {
+    let path = |p: &Path| p.to_string_lossy().into_owned();
+    vec![
+        "-n".into(),
+        path(net),
+        "-r".into(),
+        path(routes),
+        "--step-length".into(),
+        format!("{step_s}"),
+        "--seed".into(),
+        format!("{seed}"),
+        "--time-to-teleport".into(),
+        format!("{time_to_teleport_s}"),
+        "--max-depart-delay".into(),
+        format!("{MAX_DEPART_DELAY_S}"),
+        "--collision.action".into(),
+        "teleport".into(),
         "--no-step-log".into(),
         "--no-warnings".into(),
         "--duration-log.disable".into(),
         "--error-log".into(),
-        path(opts.out.join("sumo-errors.log")),
+        path(error_log),
     ]
 }
+
+/// Seconds a loaded vehicle may wait to be inserted before SUMO drops it (`--max-depart-delay`).
+pub const MAX_DEPART_DELAY_S: u32 = 120;
 
 /// Drives a started simulation through the scenario and writes the result folder, also when
 /// the run fails part-way (its summary then says `aborted` and holds what was mapped so far).

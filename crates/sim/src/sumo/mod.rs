@@ -8,6 +8,7 @@
 //!
 //! [`Policy`]: marvin_core::policy::Policy
 
+pub mod calibrate;
 pub mod cosim;
 pub mod demand;
 #[cfg(test)]
