@@ -78,6 +78,21 @@ fn run_macro(scenario: &Path, out: &Path) -> std::process::Output {
     ])
 }
 
+/// `marvin run SCENARIO --traffic sumo --out OUT --quiet`, which must succeed; its summary.
+fn run_sumo(scenario: &Path, out: &Path) -> serde_json::Value {
+    let o = marvin(&[
+        "run",
+        scenario.to_str().expect("utf8"),
+        "--traffic",
+        "sumo",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    summary(out)
+}
+
 fn summary(dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
     serde_json::from_str(&text).expect("summary parses")
@@ -820,17 +835,7 @@ fn a_shared_depot_runs_under_sumo() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = dir.path().join("res");
-    let o = marvin(&[
-        "run",
-        sc.to_str().expect("utf8"),
-        "--traffic",
-        "sumo",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let s = summary(&out);
+    let s = run_sumo(&sc, &out);
     assert_eq!(s["status"], "complete", "{}", s["statement"]);
     let agents = s["agents"].as_array().expect("agents");
     assert_eq!(agents.len(), 3);
@@ -959,18 +964,7 @@ fn auto_demand_runs_at_the_calibrated_rate() {
     let sc = small_scenario(dir.path(), "");
     let text = std::fs::read_to_string(&sc).expect("read");
     std::fs::write(&sc, text.replace("demand = \"light\"", "demand = \"auto\"")).expect("write");
-    let out = dir.path().join("res");
-    let o = marvin(&[
-        "run",
-        sc.to_str().expect("utf8"),
-        "--traffic",
-        "sumo",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let s = summary(&out);
+    let s = run_sumo(&sc, &dir.path().join("res"));
     assert_eq!(s["status"], "complete", "{}", s["statement"]);
     let d = &s["demand"];
     let cal = &d["calibration"];

@@ -229,12 +229,7 @@ pub fn plan(a: PlanArgs) -> anyhow::Result<()> {
     let sc = load_scenario(&a.scenario, a.seed, a.objective)?;
     let out = match &a.out {
         Some(o) => o.clone(),
-        None => {
-            let run = sc.output_dir(None);
-            let mut name = run.file_name().unwrap_or_default().to_os_string();
-            name.push("-plan");
-            run.with_file_name(name)
-        }
+        None => sc.sibling_dir("-plan"),
     };
     let summary = marvin::run::plan(&sc, &out, &marvin::viz::Plotters)
         .with_context(|| format!("planning {}", a.scenario.display()))?;

@@ -98,12 +98,7 @@ fn run_calibrate(a: CalibrateArgs) -> anyhow::Result<()> {
     };
     let out = match &a.out {
         Some(o) => o.clone(),
-        None => {
-            let run = sc.output_dir(None);
-            let mut name = run.file_name().unwrap_or_default().to_os_string();
-            name.push("-calibrate");
-            run.with_file_name(name)
-        }
+        None => sc.sibling_dir("-calibrate"),
     };
     let opts = marvin::run::RunOptions {
         progress: !marvin::progress::quiet(),

@@ -1014,6 +1014,15 @@ impl Scenario {
         }
     }
 
+    /// A folder beside the scenario's result folder, its name with `suffix` appended
+    /// (`runs/krems-plan`): where `marvin plan` and `marvin sumo calibrate` write by default.
+    pub fn sibling_dir(&self, suffix: &str) -> PathBuf {
+        let run = self.output_dir(None);
+        let mut name = run.file_name().unwrap_or_default().to_os_string();
+        name.push(suffix);
+        run.with_file_name(name)
+    }
+
     /// Imports the network and cuts the scenario's region out of it. A region a fleet cannot
     /// drive is refused: a bbox that misses the extract (the error says where the extract
     /// is), or a region of fewer than two segments, which has no cycle through its segments.
