@@ -961,7 +961,8 @@ fn calibration_brackets_the_onset_of_jams() {
 fn auto_demand_runs_at_the_calibrated_rate() {
     require_venv();
     let dir = tempfile::tempdir().expect("tempdir");
-    let sc = small_scenario(dir.path(), "");
+    // Two hours: the calibration measures as long as a run lasts.
+    let sc = small_scenario(dir.path(), "max_time_s = 7200");
     let text = std::fs::read_to_string(&sc).expect("read");
     std::fs::write(&sc, text.replace("demand = \"light\"", "demand = \"auto\"")).expect("write");
     let s = run_sumo(&sc, &dir.path().join("res"));
@@ -973,6 +974,7 @@ fn auto_demand_runs_at_the_calibrated_rate() {
         "{d}"
     );
     assert_eq!(cal["seeds"], serde_json::json!([1]));
+    assert_eq!(cal["window_s"], 7200.0);
     let found = cal["vehicles_per_hour"].as_f64().expect("rate");
     assert!(found > 0.0);
     assert!(

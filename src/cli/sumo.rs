@@ -34,9 +34,9 @@ pub struct CalibrateArgs {
     /// Simulated seconds of filling before the measured window.
     #[arg(long, default_value_t = calibrate::FILL_S)]
     fill_s: f64,
-    /// Simulated seconds measured.
-    #[arg(long, default_value_t = calibrate::WINDOW_S)]
-    window_s: f64,
+    /// Simulated seconds measured (default: the scenario's `max_time_s`, as long as a run).
+    #[arg(long)]
+    window_s: Option<f64>,
     /// Output folder (default: the scenario's result folder with `-calibrate` appended).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -86,7 +86,8 @@ pub fn run(cmd: SumoCmd) -> anyhow::Result<()> {
 
 fn run_calibrate(a: CalibrateArgs) -> anyhow::Result<()> {
     let sc = Scenario::load(&a.scenario)?;
-    for (flag, v) in [("--fill-s", a.fill_s), ("--window-s", a.window_s)] {
+    let window_s = a.window_s.unwrap_or(sc.traffic.max_time_s);
+    for (flag, v) in [("--fill-s", a.fill_s), ("--window-s", window_s)] {
         if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
             anyhow::bail!("{flag} must be in (0, 86400] seconds, got {v}");
         }
@@ -105,9 +106,9 @@ fn run_calibrate(a: CalibrateArgs) -> anyhow::Result<()> {
         ..marvin::run::RunOptions::new(&out, &marvin::viz::Plotters)
     };
     let cal = calibrate::Options {
-        seeds,
         fill_s: a.fill_s,
-        window_s: a.window_s,
+        window_s,
+        ..calibrate::Options::for_scenario(&sc, seeds)
     };
     let found = marvin::run::calibrate(&sc, &opts, &cal)
         .with_context(|| format!("calibrating {}", a.scenario.display()))?;

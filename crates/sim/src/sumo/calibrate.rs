@@ -5,8 +5,8 @@
 //!
 //! A run fills the network for `fill_s` simulated seconds and then measures `window_s`. The
 //! region keeps flowing when, in that window,
-//! - few vehicles are teleported ([`MAX_TELEPORT_SHARE`] of those inserted, at least one
-//!   allowed): SUMO teleports a vehicle that has waited `time_to_teleport_s` in a queue, its own
+//! - few vehicles are teleported ([`MAX_TELEPORT_SHARE`] of those inserted, at least
+//!   [`MIN_TELEPORTS`] allowed): SUMO teleports a vehicle that has waited `time_to_teleport_s` in a queue, its own
 //!   sign of a jam;
 //! - nearly every vehicle SUMO loaded got onto the network ([`MAX_NOT_INSERTED_SHARE`]): an
 //!   entry blocked by a queue drops vehicles after [`MAX_DEPART_DELAY_S`];
@@ -14,10 +14,12 @@
 //!   the window rises by at most [`MAX_RISE`] of their mean (at least [`MIN_RISE`] vehicles),
 //!   plus [`RISE_SLACK`] times its square root. A region in steady flow holds a constant number; a region that jams fills.
 //!
-//! The window is long because jams start slowly: on the 2,000-segment Monaco region at 20
-//! vehicles/h per lane-km, seed 2, the network held 425 vehicles after 30 minutes and 452 after
-//! an hour, then 584, 739 and 920 at each further half hour, with almost no teleports (queues
-//! creep, so nobody waits `time_to_teleport_s`); a 30-minute window passed it. A run stops early
+//! The window is as long as a run of the scenario (`max_time_s`) because jams start slowly: on
+//! the 2,000-segment Monaco region at 20 vehicles/h per lane-km, seed 2, the network held 425
+//! vehicles after 30 minutes and 452 after an hour, then 584, 739 and 920 at each further half
+//! hour, with almost no teleports (queues creep, so nobody waits `time_to_teleport_s`); a
+//! 30-minute window passed it. At 12 per lane-km the same seed flowed for two hours (a rise of
+//! 11) and then filled from about 400 vehicles to 1,200 by the eighth hour. A run stops early
 //! once its teleports exceed what the whole window may have, or the network holds
 //! [`EARLY_FILL`] times what it held in the window's first quarter.
 //!
@@ -41,8 +43,6 @@ use std::path::Path;
 /// [`MAX_TRIP_S`](super::demand::MAX_TRIP_S) of free-flow driving, so after ten minutes the
 /// network holds what it will hold in steady flow.
 pub const FILL_S: f64 = 600.0;
-/// Simulated seconds measured: two hours, long enough for a slow jam to show (module doc).
-pub const WINDOW_S: f64 = 7200.0;
 /// First rate tried, vehicles per hour per lane-km (half the `light` level).
 pub const START_RATE: f64 = 5.0;
 /// Highest rate tried, vehicles per hour per lane-km (four times `heavy`).
@@ -88,12 +88,13 @@ pub struct Options {
 }
 
 impl Options {
-    /// The default fill and window on `seeds`.
-    pub fn new(seeds: Vec<u64>) -> Options {
+    /// The default fill, and a window as long as a run of `scenario` (its `max_time_s`): the
+    /// region must keep flowing for as long as the fleet drives in it.
+    pub fn for_scenario(scenario: &Scenario, seeds: Vec<u64>) -> Options {
         Options {
             seeds,
             fill_s: FILL_S,
-            window_s: WINDOW_S,
+            window_s: scenario.traffic.max_time_s,
         }
     }
 }
@@ -102,7 +103,7 @@ impl Options {
 pub fn criteria(o: &Options) -> String {
     format!(
         "after {:.0} s of filling, over {:.0} s: teleports at most {:.1}% of inserted vehicles \
-         (at least 1 allowed), at most {:.0}% of loaded vehicles never inserted, and the line \
+         (at least {MIN_TELEPORTS:.0} allowed), at most {:.0}% of loaded vehicles never inserted, and the line \
          fitted to the vehicles on the network rising by at most {:.0}% of their mean (at \
          least {MIN_RISE:.0} vehicles) plus {RISE_SLACK:.0}·sqrt(mean)",
         o.fill_s,
@@ -133,9 +134,14 @@ pub fn rise(points: &[(f64, f64)], from: f64, to: f64) -> (f64, f64) {
     (slope * (to - from), mn)
 }
 
+/// Teleports allowed whatever the share: a small region's few vehicles can still meet at an
+/// awkward junction now and then (Heidelberg's 131 segments at 5 vehicles/h per lane-km, seed 2:
+/// 4 teleports of 337 vehicles in six hours, with two or three on the network at a time).
+pub const MIN_TELEPORTS: f64 = 5.0;
+
 /// Teleports a window of `departed` inserted vehicles may have.
 fn teleport_allowance(departed: f64) -> f64 {
-    (MAX_TELEPORT_SHARE * departed).max(1.0)
+    (MAX_TELEPORT_SHARE * departed).max(MIN_TELEPORTS)
 }
 
 /// Judges a trial by the criteria: sets `flows` and `verdict`.
@@ -529,7 +535,7 @@ mod tests {
     /// Each criterion fails a trial on its own, with the numbers in the verdict.
     #[test]
     fn a_trial_fails_on_jams_blocked_entries_or_a_filling_network() {
-        let mut ok = trial(1, 1000, 200.0, 40.0);
+        let mut ok = trial(5, 1000, 200.0, 40.0);
         judge(&mut ok);
         assert!(ok.flows, "{}", ok.verdict);
         let mut jam = trial(11, 1000, 200.0, 0.0);

@@ -409,7 +409,7 @@ pub fn prepare(
     } = build_network(scenario, install, opts)?;
     let t = &scenario.traffic;
     let (vph, calibration) = if t.demand.is_auto() {
-        let cal = super::calibrate::Options::new(vec![t.seed]);
+        let cal = super::calibrate::Options::for_scenario(scenario, vec![t.seed]);
         let found = super::calibrate::measure(scenario, &region, opts, &cal)?;
         say(
             opts,
