@@ -41,6 +41,29 @@ fn scenario(dir: &Path) -> PathBuf {
     path
 }
 
+/// The arguments of `marvin run SCENARIO --traffic TRAFFIC --follow PLAN --out OUT`, then
+/// `extra`.
+fn follow<'a>(
+    sc: &'a Path,
+    traffic: &'a str,
+    plan: &'a Path,
+    out: &'a Path,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut args = vec![
+        "run",
+        s(sc),
+        "--traffic",
+        traffic,
+        "--follow",
+        s(plan),
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
 fn json(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).expect("json")
@@ -90,17 +113,7 @@ fn a_plan_is_driven_as_planned_and_its_times_stand_beside_the_run() {
     // Free flow is never slower than the traffic the plan expected: every vehicle drives its
     // planned route in its planned order, no later than planned.
     let run_dir = dir.path().join("free");
-    let out = ok(&[
-        "run",
-        s(&sc),
-        "--traffic",
-        "none",
-        "--follow",
-        s(&plan_dir),
-        "--out",
-        s(&run_dir),
-        "--quiet",
-    ]);
+    let out = ok(&follow(&sc, "none", &plan_dir, &run_dir, &["--quiet"]));
     assert!(out.contains("| vehicle | planned h | driven h |"), "{out}");
     let summary = json(&run_dir.join("summary.json"));
     assert_eq!(summary["status"], "complete");
@@ -124,17 +137,7 @@ fn a_plan_is_driven_as_planned_and_its_times_stand_beside_the_run() {
 
     // The macro model's own congestion: the plan's order all the same, other times.
     let run_dir = dir.path().join("macro");
-    ok(&[
-        "run",
-        s(&sc),
-        "--traffic",
-        "macro",
-        "--follow",
-        s(&plan_dir),
-        "--out",
-        s(&run_dir),
-        "--quiet",
-    ]);
+    ok(&follow(&sc, "macro", &plan_dir, &run_dir, &["--quiet"]));
     let summary = json(&run_dir.join("summary.json"));
     assert_eq!(summary["status"], "complete");
     assert_eq!(summary["follow"]["replanned"], 0);
@@ -147,48 +150,19 @@ fn a_plan_made_for_another_draw_or_not_a_plan_is_refused_before_anything_runs() 
     let plan_dir = dir.path().join("plan");
     ok(&["plan", s(&sc), "--out", s(&plan_dir), "--quiet"]);
     let run_dir = dir.path().join("run");
-    let o = marvin(&[
-        "run",
-        s(&sc),
-        "--traffic",
-        "none",
-        "--follow",
-        s(&plan_dir),
-        "--seed",
-        "4",
-        "--out",
-        s(&run_dir),
-    ]);
+    let o = marvin(&follow(&sc, "none", &plan_dir, &run_dir, &["--seed", "4"]));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(e.contains("seed 3") && e.contains("--seed 3"), "{e}");
     assert!(!run_dir.exists());
 
-    let o = marvin(&[
-        "run",
-        s(&sc),
-        "--traffic",
-        "none",
-        "--follow",
-        s(dir.path()),
-        "--out",
-        s(&run_dir),
-    ]);
+    let o = marvin(&follow(&sc, "none", dir.path(), &run_dir, &[]));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(e.contains("no plan.json"), "{e}");
 
     // The plan folder is an input of the run: the run never writes over it.
-    let o = marvin(&[
-        "run",
-        s(&sc),
-        "--traffic",
-        "none",
-        "--follow",
-        s(&plan_dir),
-        "--out",
-        s(&plan_dir),
-    ]);
+    let o = marvin(&follow(&sc, "none", &plan_dir, &plan_dir, &[]));
     assert!(!o.status.success());
     assert!(plan_dir.join("plan.json").is_file());
 }
@@ -206,17 +180,7 @@ fn a_plan_is_followed_in_sumo_with_the_plan_and_sumo_times_side_by_side() {
     ok(&["plan", s(&sc), "--out", s(&plan_dir), "--quiet"]);
     let plan = check_plan(&plan_dir);
     let run_dir = dir.path().join("sumo");
-    let out = ok(&[
-        "run",
-        s(&sc),
-        "--traffic",
-        "sumo",
-        "--follow",
-        s(&plan_dir),
-        "--out",
-        s(&run_dir),
-        "--quiet",
-    ]);
+    let out = ok(&follow(&sc, "sumo", &plan_dir, &run_dir, &["--quiet"]));
     assert!(out.contains("planned h"), "{out}");
     let summary = json(&run_dir.join("summary.json"));
     assert_eq!(summary["status"], "complete", "{summary}");

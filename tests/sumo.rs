@@ -65,30 +65,22 @@ fn marvin(args: &[&str]) -> std::process::Output {
         .expect("run marvin")
 }
 
-/// `marvin run SCENARIO --traffic macro --out OUT --quiet`.
-fn run_macro(scenario: &Path, out: &Path) -> std::process::Output {
+/// `marvin run SCENARIO --traffic TRAFFIC --out OUT --quiet`.
+fn run(scenario: &Path, traffic: &str, out: &Path) -> std::process::Output {
     marvin(&[
         "run",
         scenario.to_str().expect("utf8"),
         "--traffic",
-        "macro",
+        traffic,
         "--out",
         out.to_str().expect("utf8"),
         "--quiet",
     ])
 }
 
-/// `marvin run SCENARIO --traffic sumo --out OUT --quiet`, which must succeed; its summary.
-fn run_sumo(scenario: &Path, out: &Path) -> serde_json::Value {
-    let o = marvin(&[
-        "run",
-        scenario.to_str().expect("utf8"),
-        "--traffic",
-        "sumo",
-        "--out",
-        out.to_str().expect("utf8"),
-        "--quiet",
-    ]);
+/// [`run`], which must succeed; its summary.
+fn run_ok(scenario: &Path, traffic: &str, out: &Path) -> serde_json::Value {
+    let o = run(scenario, traffic, out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     summary(out)
 }
@@ -324,18 +316,7 @@ fn learned_policy_drives_a_scenario_and_compare_shows_both_traffic_models() {
     }
     // The scenario names no objective, so it is judged by the paper's protocol: the retire head
     // is masked and both vehicles work; the makespan is then below the fleet's hours.
-    let paper = dir.path().join("paper");
-    let o = marvin(&[
-        "run",
-        sc.to_str().expect("utf8"),
-        "--traffic",
-        "macro",
-        "--out",
-        paper.to_str().expect("utf8"),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let s = summary(&paper);
+    let s = run_ok(&sc, "macro", &dir.path().join("paper"));
     assert_eq!(s["objective"], "paper");
     assert_eq!(s["coverage"], 1.0, "{}", s["statement"]);
     for a in s["agents"].as_array().expect("agents") {
@@ -421,16 +402,7 @@ fn macro_and_sumo_draw_the_same_when_sumo_leaves_segments_out() {
     let mut outs = Vec::new();
     for traffic in ["macro", "sumo"] {
         let out = dir.path().join(traffic);
-        let o = marvin(&[
-            "run",
-            sc.to_str().expect("utf8"),
-            "--traffic",
-            traffic,
-            "--out",
-            out.to_str().expect("utf8"),
-            "--quiet",
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        run_ok(&sc, traffic, &out);
         outs.push(out);
     }
     let (m, s) = (summary(&outs[0]), summary(&outs[1]));
@@ -514,16 +486,7 @@ fn macro_and_sumo_draw_the_same_when_sumo_leaves_segments_out() {
     let mut outs = Vec::new();
     for traffic in ["macro", "sumo"] {
         let out = dir.path().join(format!("{traffic}-3"));
-        let o = marvin(&[
-            "run",
-            sc.to_str().expect("utf8"),
-            "--traffic",
-            traffic,
-            "--out",
-            out.to_str().expect("utf8"),
-            "--quiet",
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        run_ok(&sc, traffic, &out);
         outs.push(out);
     }
     let (m, s) = (summary(&outs[0]), summary(&outs[1]));
@@ -598,7 +561,7 @@ fn the_macro_run_keeps_the_time_limit() {
     let dir = tempfile::tempdir().expect("tempdir");
     let sc = small_scenario(dir.path(), "max_time_s = 120");
     let out = dir.path().join("out");
-    let o = run_macro(&sc, &out);
+    let o = run(&sc, "macro", &out);
     assert_eq!(
         o.status.code(),
         Some(marvin::process::EXIT_UNFINISHED),
@@ -709,7 +672,7 @@ fn a_macro_result_folder_has_real_routes_and_coverage() {
     let dir = tempfile::tempdir().expect("tempdir");
     let sc = small_scenario(dir.path(), "");
     let out = dir.path().join("out");
-    let o = run_macro(&sc, &out);
+    let o = run(&sc, "macro", &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = summary(&out);
     let segments = s["segments"].as_u64().expect("segments") as usize;
@@ -835,7 +798,7 @@ fn a_shared_depot_runs_under_sumo() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out = dir.path().join("res");
-    let s = run_sumo(&sc, &out);
+    let s = run_ok(&sc, "sumo", &out);
     assert_eq!(s["status"], "complete", "{}", s["statement"]);
     let agents = s["agents"].as_array().expect("agents");
     assert_eq!(agents.len(), 3);
@@ -965,7 +928,7 @@ fn auto_demand_runs_at_the_calibrated_rate() {
     let sc = small_scenario(dir.path(), "max_time_s = 7200");
     let text = std::fs::read_to_string(&sc).expect("read");
     std::fs::write(&sc, text.replace("demand = \"light\"", "demand = \"auto\"")).expect("write");
-    let s = run_sumo(&sc, &dir.path().join("res"));
+    let s = run_ok(&sc, "sumo", &dir.path().join("res"));
     assert_eq!(s["status"], "complete", "{}", s["statement"]);
     let d = &s["demand"];
     let cal = &d["calibration"];
@@ -982,6 +945,5 @@ fn auto_demand_runs_at_the_calibrated_rate() {
         "{d}"
     );
     // The macroscopic model has no background vehicles: `auto` needs nothing there.
-    let m = run_macro(&sc, &dir.path().join("macro"));
-    assert!(m.status.success(), "{}", String::from_utf8_lossy(&m.stderr));
+    run_ok(&sc, "macro", &dir.path().join("macro"));
 }

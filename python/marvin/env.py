@@ -194,6 +194,19 @@ class _Core:
             info["result"] = r
         return info
 
+    # What the shared steps (_AECSteps, _ParallelSteps) ask of an environment.
+    _what = "episode"
+
+    @property
+    def _ended(self):
+        return self.episode.done
+
+    def _deciding(self):
+        return self.episode.next_agent()
+
+    def _terminated(self, a):
+        return self.episode.done or self.episode.is_retired(a)
+
     def _act(self, agent, action):
         """Steps the episode with ``agent``'s action; returns the reward."""
         action = _action_index(agent, action, self.n)
@@ -213,7 +226,60 @@ class _Core:
         return None
 
 
-class MarvinAEC(_Core, AECEnv):
+class _AECSteps:
+    """PettingZoo's AEC step, for a core that gives ``_ended``, ``_act(agent, action)`` (the
+    reward), ``_terminated(index)`` and ``_deciding()`` (the index of the vehicle that decides
+    next, or None): the dataset, scenario and SUMO environments step alike."""
+
+    def step(self, action):
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            self._was_dead_step(action)
+            return
+        if self._ended:
+            raise _marvin.EpisodeFinishedError(f"the {self._what} has ended; call reset()")
+        reward = self._act(agent, action)
+        self._cumulative_rewards[agent] = 0.0
+        self.rewards = {a: 0.0 for a in self.agents}
+        self.rewards[agent] = reward
+        for a in self.agents:
+            i = self._index[a]
+            self.infos[a] = self._info(i)
+            if self._terminated(i):
+                self.terminations[a] = True
+        nxt = self._deciding()
+        if nxt is not None:
+            self.agent_selection = _name(nxt)
+        self._accumulate_rewards()
+        self._deads_step_first()
+
+
+class _ParallelSteps:
+    """PettingZoo's parallel step over the same core as :class:`_AECSteps`."""
+
+    def deciding(self):
+        """The vehicles that must decide now."""
+        a = self._deciding()
+        return [] if a is None else [_name(a)]
+
+    def step(self, actions):
+        if self._ended or not self.agents:
+            raise _marvin.EpisodeFinishedError(f"the {self._what} has ended; call reset()")
+        rewards = {a: 0.0 for a in self.agents}
+        for agent in self.deciding():
+            if agent not in actions:
+                raise _marvin.InvalidActionError(f"{agent} must decide and has no action")
+            rewards[agent] += self._act(agent, actions[agent])
+        live = list(self.agents)
+        obs = {a: self.observe(a) for a in live}
+        infos = {a: self._info(self._index[a]) for a in live}
+        terminations = {a: self._terminated(self._index[a]) for a in live}
+        truncations = {a: False for a in live}
+        self.agents = [a for a in live if not terminations[a]]
+        return obs, rewards, terminations, truncations, infos
+
+
+class MarvinAEC(_Core, _AECSteps, AECEnv):
     """One ``marvin eval`` episode as a PettingZoo ``AECEnv``: the vehicle selected is the one
     that reached its target (the working vehicle with the lowest clock)."""
 
@@ -238,31 +304,8 @@ class MarvinAEC(_Core, AECEnv):
         self._new_episode(seed, options)
         self._start()
 
-    def step(self, action):
-        agent = self.agent_selection
-        if self.terminations[agent] or self.truncations[agent]:
-            self._was_dead_step(action)
-            return
-        if self.episode.done:
-            raise _marvin.EpisodeFinishedError("the episode has ended; call reset()")
-        reward = self._act(agent, action)
-        self._cumulative_rewards[agent] = 0.0
-        self.rewards = {a: 0.0 for a in self.agents}
-        self.rewards[agent] = reward
-        ep = self.episode
-        for a in self.agents:
-            i = self._index[a]
-            self.infos[a] = self._info(i)
-            if ep.done or ep.is_retired(i):
-                self.terminations[a] = True
-        nxt = ep.next_agent()
-        if nxt is not None:
-            self.agent_selection = _name(nxt)
-        self._accumulate_rewards()
-        self._deads_step_first()
 
-
-class MarvinParallel(_Core, ParallelEnv):
+class MarvinParallel(_Core, _ParallelSteps, ParallelEnv):
     """The same episodes as a PettingZoo ``ParallelEnv``: each step takes the action of the
     vehicle that must decide (the others' actions are ignored; their masks are all zero)."""
 
@@ -273,33 +316,11 @@ class MarvinParallel(_Core, ParallelEnv):
         self._build(dataset, kwargs)
         self.agents = list(self.possible_agents)
 
-    def deciding(self):
-        """The vehicles that must decide now."""
-        a = self.episode.next_agent()
-        return [] if a is None else [_name(a)]
-
     def reset(self, seed=None, options=None):
         self._new_episode(seed, options)
         self.agents = list(self.possible_agents)
         obs = {a: self.observe(a) for a in self.agents}
         return obs, {a: self._info(self._index[a]) for a in self.agents}
-
-    def step(self, actions):
-        if self.episode.done or not self.agents:
-            raise _marvin.EpisodeFinishedError("the episode has ended; call reset()")
-        rewards = {a: 0.0 for a in self.agents}
-        for agent in self.deciding():
-            if agent not in actions:
-                raise _marvin.InvalidActionError(f"{agent} must decide and has no action")
-            rewards[agent] += self._act(agent, actions[agent])
-        ep = self.episode
-        live = list(self.agents)
-        obs = {a: self.observe(a) for a in live}
-        infos = {a: self._info(self._index[a]) for a in live}
-        terminations = {a: ep.done or ep.is_retired(self._index[a]) for a in live}
-        truncations = {a: False for a in live}
-        self.agents = [a for a in live if not terminations[a]]
-        return obs, rewards, terminations, truncations, infos
 
 
 def _sumo(dataset, kwargs):

@@ -13,7 +13,7 @@ import numpy as np
 from pettingzoo import AECEnv, ParallelEnv
 
 from . import _marvin
-from .env import Observation, _action_index, _declare, _name
+from .env import Observation, _action_index, _AECSteps, _declare, _name, _ParallelSteps
 
 
 def _final_cost_h(summary):
@@ -95,12 +95,16 @@ class _SumoCore:
     def done(self):
         return self.summary is not None
 
+    # What the shared steps (_AECSteps, _ParallelSteps) ask of an environment.
+    _what = "run"
+    _ended = done
+
     def _deciding(self):
         if self.done or self._decision is None:
             return None
         return self._decision["agent"]
 
-    def _send(self, agent, action):
+    def _act(self, agent, action):
         """Checks and sends ``agent``'s action; returns the reward."""
         a = _action_index(agent, action, self.n)
         mask = self._decision["mask"]
@@ -179,7 +183,7 @@ class _SumoCore:
         return None
 
 
-class SumoAEC(_SumoCore, AECEnv):
+class SumoAEC(_SumoCore, _AECSteps, AECEnv):
     """A SUMO co-simulation of a scenario file as a PettingZoo ``AECEnv``: the vehicle selected
     is the one that reached its target. ``reset`` starts a run (stopping one still going)."""
 
@@ -204,30 +208,8 @@ class SumoAEC(_SumoCore, AECEnv):
         nxt = self._deciding()
         self.agent_selection = _name(0 if nxt is None else nxt)
 
-    def step(self, action):
-        agent = self.agent_selection
-        if self.terminations[agent] or self.truncations[agent]:
-            self._was_dead_step(action)
-            return
-        if self.done:
-            raise _marvin.EpisodeFinishedError("the run has ended; call reset()")
-        reward = self._send(agent, action)
-        self._cumulative_rewards[agent] = 0.0
-        self.rewards = {a: 0.0 for a in self.agents}
-        self.rewards[agent] = reward
-        for a in self.agents:
-            i = self._index[a]
-            self.infos[a] = self._info(i)
-            if self._terminated(i):
-                self.terminations[a] = True
-        nxt = self._deciding()
-        if nxt is not None:
-            self.agent_selection = _name(nxt)
-        self._accumulate_rewards()
-        self._deads_step_first()
 
-
-class SumoParallel(_SumoCore, ParallelEnv):
+class SumoParallel(_SumoCore, _ParallelSteps, ParallelEnv):
     """The same runs as a PettingZoo ``ParallelEnv``: each step takes the action of the vehicle
     that must decide (the others' are ignored; their masks are all zero)."""
 
@@ -238,29 +220,9 @@ class SumoParallel(_SumoCore, ParallelEnv):
         self._build(scenario, traffic, out, venv)
         self.agents = []
 
-    def deciding(self):
-        a = self._deciding()
-        return [] if a is None else [_name(a)]
-
     def reset(self, seed=None, options=None):
         self._last = None
         self._start_run()
         self.agents = list(self.possible_agents)
         obs = {a: self.observe(a) for a in self.agents}
         return obs, {a: self._info(self._index[a]) for a in self.agents}
-
-    def step(self, actions):
-        if self.done or not self.agents:
-            raise _marvin.EpisodeFinishedError("the run has ended; call reset()")
-        rewards = {a: 0.0 for a in self.agents}
-        for agent in self.deciding():
-            if agent not in actions:
-                raise _marvin.InvalidActionError(f"{agent} must decide and has no action")
-            rewards[agent] += self._send(agent, actions[agent])
-        live = list(self.agents)
-        obs = {a: self.observe(a) for a in live}
-        infos = {a: self._info(self._index[a]) for a in live}
-        terminations = {a: self._terminated(self._index[a]) for a in live}
-        truncations = {a: False for a in live}
-        self.agents = [a for a in live if not terminations[a]]
-        return obs, rewards, terminations, truncations, infos

@@ -280,23 +280,12 @@ impl Episode {
 
     /// Free-flow shortest times D between segments, seconds: n × n float32, row i = from i.
     fn distance<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
-        let n = self.g.n;
-        let d: Vec<f32> = (0..n * n)
-            .map(|k| self.g.dist_s[(k / n, k % n)] as f32)
-            .collect();
-        f32_bytes(py, &d)
+        f32_bytes(py, &distance_matrix(self.g))
     }
 
     /// Adjacency: n × n bytes, 1 where segment j can be entered from the end of segment i.
     fn adjacency<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
-        let n = self.g.n;
-        let mut a = vec![0u8; n * n];
-        for (i, out) in self.g.out_edges.iter().enumerate() {
-            for &(j, _) in out {
-                a[i * n + j] = 1;
-            }
-        }
-        PyBytes::new(py, &a)
+        PyBytes::new(py, &adjacency_matrix(self.g))
     }
 
     /// Executes `agent`'s decision `action` (a segment, or n to retire); returns the reward,
@@ -366,6 +355,28 @@ impl Episode {
     fn decisions_taken(&self) -> usize {
         self.env.decisions()
     }
+}
+
+/// The graph's free-flow shortest times between segments as an n × n row-major float32
+/// matrix (row i = from i): what every environment hands Python as `distance`.
+pub fn distance_matrix(g: &EnvGraph) -> Vec<f32> {
+    let n = g.n;
+    (0..n * n)
+        .map(|k| g.dist_s[(k / n, k % n)] as f32)
+        .collect()
+}
+
+/// The graph's adjacency as n × n row-major bytes, 1 where segment j can be entered from the
+/// end of segment i: what every environment hands Python as `adjacency`.
+pub fn adjacency_matrix(g: &EnvGraph) -> Vec<u8> {
+    let n = g.n;
+    let mut a = vec![0u8; n * n];
+    for (i, out) in g.out_edges.iter().enumerate() {
+        for &(j, _) in out {
+            a[i * n + j] = 1;
+        }
+    }
+    a
 }
 
 /// `xs` as native-order bytes.

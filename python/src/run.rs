@@ -14,7 +14,7 @@
 //! run: the result folder is written with what was mapped, and the exception comes back to the
 //! caller as the cause of a `RunAbortedError`.
 
-use crate::episode::{f32_bytes, mask_into, FEATURES};
+use crate::episode::{adjacency_matrix, distance_matrix, f32_bytes, mask_into, FEATURES};
 use crate::error::{invalid, Error, Result};
 use marvin_core::env::{Env, Policy};
 use marvin_graph::picture::NoPictures;
@@ -95,22 +95,12 @@ impl Policy for PyPolicy {
     fn reset(&mut self, env: &Env<'_>) -> marvin_base::error::Result<()> {
         Python::attach(|py| {
             let g = env.graph();
-            let n = g.n;
-            let d: Vec<f32> = (0..n * n)
-                .map(|k| g.dist_s[(k / n, k % n)] as f32)
-                .collect();
-            let mut a = vec![0u8; n * n];
-            for (i, out) in g.out_edges.iter().enumerate() {
-                for &(j, _) in out {
-                    a[i * n + j] = 1;
-                }
-            }
             let args = (
-                n,
+                g.n,
                 env.agents(),
                 FEATURES,
-                f32_bytes(py, &d),
-                PyBytes::new(py, &a),
+                f32_bytes(py, &distance_matrix(g)),
+                PyBytes::new(py, &adjacency_matrix(g)),
             );
             self.decisions = 0;
             match self.decider.bind(py).call_method1("reset", args) {
@@ -223,9 +213,7 @@ pub fn run_scenario(
     };
     let mut sc = Scenario::load(&scenario).map_err(Error::from)?;
     if let Some(s) = seed {
-        sc.seed = s;
-        sc.traffic.seed = s;
-        sc.fleet.seed = Some(s);
+        sc.override_seed(s);
     }
     if let Chosen::Method {
         name,

@@ -12,7 +12,7 @@
 //! `run_scenario` takes) and the run keeps it until it ends; `stop` aborts a run still going
 //! (its policy's next `act` fails, the run writes its folder as aborted) and joins the thread.
 
-use crate::episode::{cost_s, mask_into, FEATURES};
+use crate::episode::{adjacency_matrix, cost_s, distance_matrix, mask_into, FEATURES};
 use crate::error::{invalid, Error, Result};
 use crate::run::SumoSlot;
 use marvin_core::env::{Env, Policy};
@@ -137,23 +137,13 @@ impl Policy for ChannelPolicy {
 
     fn reset(&mut self, env: &Env<'_>) -> marvin_base::error::Result<()> {
         let g = env.graph();
-        let n = g.n;
-        let distance = (0..n * n)
-            .map(|k| g.dist_s[(k / n, k % n)] as f32)
-            .collect();
-        let mut adjacency = vec![0u8; n * n];
-        for (i, out) in g.out_edges.iter().enumerate() {
-            for &(j, _) in out {
-                adjacency[i * n + j] = 1;
-            }
-        }
         self.decisions = 0;
         self.advisors.clear();
         let started = ToEnv::Started {
-            n,
+            n: g.n,
             agents: env.agents(),
-            distance,
-            adjacency,
+            distance: distance_matrix(g),
+            adjacency: adjacency_matrix(g),
         };
         self.tx.send(started).map_err(|_| stopped())
     }
@@ -258,9 +248,7 @@ impl SumoRun {
         self.stop(py);
         let mut sc = Scenario::load(&self.scenario)?;
         if let Some(s) = seed {
-            sc.seed = s;
-            sc.traffic.seed = s;
-            sc.fleet.seed = Some(s);
+            sc.override_seed(s);
         }
         let out = sc.output_dir(self.out.as_deref());
         let venv = match &self.venv {

@@ -79,9 +79,7 @@ fn load_scenario(
 ) -> anyhow::Result<Scenario> {
     let mut sc = Scenario::load(path)?;
     if let Some(s) = seed {
-        sc.seed = s;
-        sc.traffic.seed = s;
-        sc.fleet.seed = Some(s);
+        sc.override_seed(s);
     }
     if let Some(o) = objective {
         sc.fleet.objective = o;

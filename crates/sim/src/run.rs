@@ -85,15 +85,9 @@ pub fn run(scenario: &Scenario, backend: Backend, opts: &RunOptions<'_>) -> Resu
 /// Makes the plan of `scenario` (`marvin plan`) into the plan folder `out`, checked and
 /// replaced whole like a run's result folder; returns the plan's summary.
 pub fn plan(scenario: &Scenario, out: &Path, painter: &dyn Painter) -> Result<Summary> {
-    let network = scenario.network_path();
-    let inputs = [scenario.file.as_path(), network.as_path()];
-    marvin_base::fsutil::check_output(out, &FOLDER, &inputs)?;
-    let (summary, _) = marvin_base::fsutil::write_folder(
-        out,
-        &FOLDER,
-        |dir| plan::make(scenario, dir, painter),
-        |_| false,
-    )?;
+    let (summary, _) = write_new(scenario, out, &FOLDER, |dir| {
+        plan::make(scenario, dir, painter)
+    })?;
     Ok(summary)
 }
 
@@ -105,24 +99,29 @@ pub fn calibrate(
     opts: &RunOptions<'_>,
     cal: &calibrate::Options,
 ) -> Result<Calibration> {
+    write_new(scenario, &opts.out, &calibrate::FOLDER, |dir| {
+        let run = sumo_options(dir, opts)?;
+        let install = marvin_bridge::Install::locate(&run.venv).map_err(sumo::bridge_err)?;
+        let net = cosim::build_network(scenario, &install, &run)?;
+        let found = calibrate::measure(scenario, &net.region, &run, cal)?;
+        calibrate::write(dir, &found, &scenario.file, opts.painter)?;
+        Ok(found)
+    })
+}
+
+/// Fills the folder `out` of `kind` with `write` and puts it in place whole, after checking
+/// that marvin may write it and that it holds neither the scenario nor its network; nothing
+/// of a failed write is kept.
+fn write_new<T>(
+    scenario: &Scenario,
+    out: &Path,
+    kind: &marvin_base::fsutil::FolderKind,
+    write: impl FnOnce(&Path) -> Result<T>,
+) -> Result<T> {
     let network = scenario.network_path();
     let inputs = [scenario.file.as_path(), network.as_path()];
-    marvin_base::fsutil::check_output(&opts.out, &calibrate::FOLDER, &inputs)?;
-    marvin_base::fsutil::write_folder(
-        &opts.out,
-        &calibrate::FOLDER,
-        |dir| {
-            let run = sumo_options(dir, opts)?;
-            let install = marvin_bridge::Install::locate(&run.venv).map_err(|e| Error::Sumo {
-                message: e.to_string(),
-            })?;
-            let net = cosim::build_network(scenario, &install, &run)?;
-            let found = calibrate::measure(scenario, &net.region, &run, cal)?;
-            calibrate::write(dir, &found, &scenario.file, opts.painter)?;
-            Ok(found)
-        },
-        |_| false,
-    )
+    marvin_base::fsutil::check_output(out, kind, &inputs)?;
+    marvin_base::fsutil::write_folder(out, kind, write, |_| false)
 }
 
 /// A run that drives the plan in `file` with [`Follow`], its summary's `follow` and

@@ -24,9 +24,14 @@ pub fn slowdown(rho: f64) -> f64 {
     1.0 / (1.0 - rho.clamp(0.0, 1.0).powi(GAMMA)).max(MIN_SPEED_FRACTION)
 }
 
-/// The density whose [`slowdown`] is `factor` (1 to 4; outside, the nearest end): how a
-/// segment with an expected slowdown is written as a congestion field.
+/// The density whose [`slowdown`] is `factor` (observed / free-flow time, 1 to 4; outside, the
+/// nearest end; not a number: free flow): how an expected slowdown is written as a congestion
+/// field, and how the co-simulation turns a measured traversal time into the congestion the
+/// fleet knows.
 pub fn density_of_slowdown(factor: f64) -> f64 {
+    if !factor.is_finite() {
+        return 0.0;
+    }
     let f = factor.clamp(1.0, 1.0 / MIN_SPEED_FRACTION);
     (1.0 - 1.0 / f).cbrt()
 }
@@ -290,6 +295,11 @@ mod tests {
         }
         assert_eq!(density_of_slowdown(0.5), 0.0);
         assert_eq!(slowdown(density_of_slowdown(9.0)), 4.0);
+        for &r in &[0.0, 0.3, 0.6, 0.8, 0.9] {
+            let f = slowdown(r);
+            assert!((density_of_slowdown(f) - r).abs() < 1e-9, "{r}");
+        }
+        assert!((slowdown(density_of_slowdown(10.0)) - 4.0).abs() < 1e-9);
     }
 
     #[test]

@@ -824,6 +824,14 @@ impl Scenario {
         named
     }
 
+    /// Puts `seed` in place of the file's seeds: the scenario's draw of starts and pass counts,
+    /// the fleet's, and the background traffic's (what `--seed` means everywhere).
+    pub fn override_seed(&mut self, seed: u64) {
+        self.seed = seed;
+        self.traffic.seed = seed;
+        self.fleet.seed = Some(seed);
+    }
+
     /// Runs another policy than the file names (`marvin run --policy NAME [--weights FILE]`):
     /// the same checks as the file's `[policy]`. Weights are taken as given (relative to the
     /// current folder), not relative to the scenario file.

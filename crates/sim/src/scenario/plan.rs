@@ -409,13 +409,13 @@ pub fn follow_report(
             }
         }
     }
-    let mut sorted = delays.clone();
-    sorted.sort_by(f64::total_cmp);
+    let mean = delays.iter().sum::<f64>() / delays.len().max(1) as f64;
+    delays.sort_by(f64::total_cmp);
     let delay_s = DelayStats {
-        mean: delays.iter().sum::<f64>() / delays.len().max(1) as f64,
-        median: quantile(&sorted, 0.5),
-        p90: quantile(&sorted, 0.9),
-        max: sorted.last().copied().unwrap_or(0.0),
+        mean,
+        median: quantile(&delays, 0.5),
+        p90: quantile(&delays, 0.9),
+        max: delays.last().copied().unwrap_or(0.0),
     };
     let vehicles = plan
         .vehicles

@@ -44,7 +44,7 @@ use crate::scenario::{PlacedDraw, Region, Scenario};
 use marvin_base::error::Result;
 use marvin_core::env::{Env, EpisodeSetup};
 use marvin_core::policy::Policy;
-use marvin_core::traffic::{Congestion, MIN_SPEED_FRACTION};
+use marvin_core::traffic::{density_of_slowdown, Congestion};
 use marvin_graph::picture::Painter;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -76,15 +76,6 @@ impl RunOptions {
             progress: false,
         }
     }
-}
-
-/// Congestion rho whose [`slowdown`](marvin_core::traffic::slowdown) is `factor` (observed / free flow).
-pub fn rho_from_factor(factor: f64) -> f64 {
-    if !factor.is_finite() || factor <= 1.0 {
-        return 0.0;
-    }
-    let f = factor.min(1.0 / MIN_SPEED_FRACTION);
-    (1.0 - 1.0 / f).max(0.0).cbrt().min(1.0)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -237,14 +228,8 @@ pub fn run(
 /// What a run needs before the simulator starts: the region SUMO can hold, its network and its
 /// background demand.
 pub struct Prepared {
-    /// The scenario's region without what SUMO cannot represent.
-    pub region: Region,
-    /// The segments left out, and why (see [`Summary::dropped_segments`]).
-    pub dropped: Vec<DroppedSegment>,
-    /// The scenario's draw placed on `region`.
-    pub draw: PlacedDraw,
-    /// What netconvert built.
-    pub net: NetReport,
+    /// The region as SUMO holds it, and its network.
+    pub network: Network,
     /// The background demand written for SUMO.
     pub demand: DemandReport,
 }
@@ -348,7 +333,7 @@ pub struct Network {
     /// The scenario's region without what SUMO cannot represent, and without the transitions
     /// netconvert dropped.
     pub region: Region,
-    /// The segments left out, and why.
+    /// The segments left out, and why (see [`Summary::dropped_segments`]).
     pub dropped: Vec<DroppedSegment>,
     /// The scenario's draw placed on `region`.
     pub draw: PlacedDraw,
@@ -401,16 +386,12 @@ pub fn prepare(
     install: &marvin_bridge::Install,
     opts: &RunOptions,
 ) -> Result<Prepared> {
-    let Network {
-        region,
-        dropped,
-        draw,
-        net: netrep,
-    } = build_network(scenario, install, opts)?;
+    let network = build_network(scenario, install, opts)?;
+    let region = &network.region;
     let t = &scenario.traffic;
     let (vph, calibration) = if t.demand.is_auto() {
         let cal = super::calibrate::Options::for_scenario(scenario, vec![t.seed]);
-        let found = super::calibrate::measure(scenario, &region, opts, &cal)?;
+        let found = super::calibrate::measure(scenario, region, opts, &cal)?;
         say(
             opts,
             &format!(
@@ -423,15 +404,9 @@ pub fn prepare(
         (t.demand.per_hour(region.lane_km())?, None)
     };
     let rou = opts.out.join("sumo").join("background.rou.xml");
-    let mut demand = demand::write(&region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
+    let mut demand = demand::write(region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
     demand.calibration = calibration;
-    Ok(Prepared {
-        region,
-        dropped,
-        draw,
-        net: netrep,
-        demand,
-    })
+    Ok(Prepared { network, demand })
 }
 
 /// SUMO's command line (without the program) for a prepared run.
@@ -511,10 +486,10 @@ pub fn co_simulate<S: Simulation>(
     painter: &dyn Painter,
     wall: Instant,
 ) -> Result<Summary> {
-    let region = &prepared.region;
+    let region = &prepared.network.region;
     let g = region.env_graph();
-    let starts = prepared.draw.starts.clone();
-    let passes = prepared.draw.passes.clone();
+    let starts = prepared.network.draw.starts.clone();
+    let passes = prepared.network.draw.passes.clone();
     let total_passes: u64 = passes.iter().map(|&p| u64::from(p)).sum();
     let setup = EpisodeSetup {
         starts: starts.clone(),
@@ -1326,7 +1301,7 @@ impl<S: Simulation> Loop<'_, S> {
             t_enter += dt;
             let ff = env.graph().free_flow_s[left];
             if self.agents[a].driven.last().map(|d| d.1) == Some(left) {
-                env.record_congestion(left, rho_from_factor(dt / ff));
+                env.record_congestion(left, density_of_slowdown(dt / ff));
                 self.ff_sum += ff;
                 self.obs_sum += dt;
             }
@@ -1519,11 +1494,11 @@ impl<S: Simulation> Loop<'_, S> {
             policy.name(),
             env,
             &self.keys,
-            &prepared.draw,
+            &prepared.network.draw,
             agents,
         )?;
         (s.status, s.statement) = self.status(s.segments, s.unmapped.len());
-        s.dropped_segments = prepared.dropped.clone();
+        s.dropped_segments = prepared.network.dropped.clone();
         s.passes_needed = self.total_passes;
         s.passes_made = self.done_passes;
         s.teleports = self.agents.iter().map(|a| a.teleports).sum();
@@ -1555,7 +1530,7 @@ impl<S: Simulation> Loop<'_, S> {
             1.0
         };
         s.demand = prepared.demand.clone();
-        s.network = prepared.net.clone();
+        s.network = prepared.network.net.clone();
         s.versions = self.sim.versions().map(Into::into);
         Ok(s)
     }
@@ -1629,17 +1604,6 @@ mod tests {
     use super::*;
     use crate::scenario::result::Incident;
     use crate::sumo::fake::{FakeSumo, Script};
-    use marvin_core::traffic::slowdown;
-
-    #[test]
-    fn rho_inverts_slowdown() {
-        for &r in &[0.0, 0.3, 0.6, 0.8, 0.9] {
-            let f = slowdown(r);
-            assert!((rho_from_factor(f) - r).abs() < 1e-9, "{r}");
-        }
-        assert_eq!(rho_from_factor(0.5), 0.0);
-        assert!((slowdown(rho_from_factor(10.0)) - 4.0).abs() < 1e-9);
-    }
 
     const WARMUP_S: f64 = 20.0;
 
@@ -1667,10 +1631,12 @@ mod tests {
             .map(|s| (s.key(), s.length_m))
             .collect();
         let prepared = Prepared {
-            region,
-            dropped,
-            draw,
-            net: NetReport::default(),
+            network: Network {
+                region,
+                dropped,
+                draw,
+                net: NetReport::default(),
+            },
             demand: DemandReport::default(),
         };
         let fake = FakeSumo::new(edges, sc.traffic.step_s, 12.0, script);
