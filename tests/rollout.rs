@@ -114,9 +114,10 @@ fn never_reads_the_hidden_state() {
 }
 
 #[test]
-fn plans_locally_on_large_graphs_without_reading_the_hidden_state() {
-    // Above LOCAL_ABOVE segments the rollout plans over the agent's nearest unmapped segments;
-    // the same check as above, on a synthetic street graph of 220 segments.
+fn challenges_the_fleet_plan_on_large_graphs_without_reading_the_hidden_state() {
+    // Above LOCAL_ABOVE segments the rollout challenges the fleet's plan (and with `fleet=0`
+    // plans over the agent's nearest unmapped segments); the same check as above, on a
+    // synthetic street graph of 220 segments.
     let g = marvin::env::graph::synthetic(220, 3);
     assert!(g.n > marvin::policy::LOCAL_ABOVE);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
@@ -126,12 +127,15 @@ fn plans_locally_on_large_graphs_without_reading_the_hidden_state() {
         b.passes[v] = 1 + (a.passes[v] % 3);
         b.congestion.rho[v] = rng.random_range(0.0..1.0);
     }
-    for objective in Objective::ALL {
-        let first = first_decision(&g, &a, "rollout", objective);
+    for (objective, name) in Objective::ALL
+        .into_iter()
+        .flat_map(|o| [(o, "rollout"), (o, "rollout:fleet=0")])
+    {
+        let first = first_decision(&g, &a, name, objective);
         assert_eq!(
             first,
-            first_decision(&g, &b, "rollout", objective),
-            "{objective}"
+            first_decision(&g, &b, name, objective),
+            "{name} under {objective}"
         );
         let v = first.expect("a target: the last working vehicle never retires");
         // At the start only a start segment with a one-pass count is mapped.

@@ -234,6 +234,10 @@ pub struct ScenariosArgs {
     /// Seeds; each overrides the scenario's seed (starts, pass counts, background traffic).
     #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
     seeds: Vec<u64>,
+    /// The objective every run is judged by, in place of each scenario's `[fleet] objective`:
+    /// paper, fleet-hours or makespan.
+    #[arg(long)]
+    objective: Option<marvin::objective::Objective>,
     /// Runs at once (separate processes).
     #[arg(long, default_value_t = 2)]
     jobs: usize,
@@ -257,6 +261,7 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
         policies: a.policies,
         traffic,
         seeds: a.seeds,
+        objective: a.objective,
     };
     let inputs: Vec<&std::path::Path> = grid.scenarios.iter().map(|p| p.as_path()).collect();
     marvin::fsutil::check_output(&a.out, &marvin::scenario::bench::FOLDER, &inputs)?;

@@ -340,6 +340,16 @@ impl Replan {
         &self.tours[agent]
     }
 
+    /// The agent's remaining plan, to be repaired in place.
+    pub(crate) fn queue_mut(&mut self, agent: usize) -> &mut VecDeque<usize> {
+        &mut self.tours[agent]
+    }
+
+    /// Whether the plan still gives `agent` work (a plan that left it nothing retired it).
+    pub(crate) fn is_active(&self, agent: usize) -> bool {
+        self.active.get(agent) == Some(&true)
+    }
+
     /// The agent took its planned target (the one [`Self::peek`] gave): the plan goes on.
     pub(crate) fn take(&mut self, agent: usize) {
         self.tours[agent].pop_front();

@@ -6,6 +6,7 @@
 //! [`Policy::full_information`] and may read [`Env::hidden`](crate::env::Env::hidden).
 
 mod baselines;
+mod fleet;
 mod follow;
 mod hint;
 mod method;

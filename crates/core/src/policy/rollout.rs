@@ -30,10 +30,13 @@
 //! ([`solver::improve`]) instead of from scratch; it measured no better, so it is off.
 //!
 //! On graphs of more than [`LOCAL_ABOVE`] segments (whole cities) all-pairs times per world
-//! and fleet-wide solves over thousands of sites no longer fit a decision: the worlds, votes
-//! and candidates stay, but each world is closed by a one-vehicle tour over the agent's `local`
-//! nearest unmapped segments, from the candidate back to where the agent decides, on times from
-//! Dijkstras in that world. The other vehicles and retiring are left out of that estimate.
+//! and fleet-wide solves over thousands of sites no longer fit a decision. There the fleet's
+//! plan is the incumbent, repaired around every new fact and challenged at every decision on
+//! the same sampled worlds ([`super::fleet`]). With `fleet=0` each world is instead closed by
+//! a one-vehicle tour over the agent's `local` nearest unmapped segments, from the candidate
+//! back to where the agent decides, on times from Dijkstras in that world, with the other
+//! vehicles and retiring left out of the estimate (the older mode, kept for comparison:
+//! docs/rollout.md).
 //!
 //! # `replan-expected`
 //! The re-planner with expected costs: each unmapped segment is planned with its expected
@@ -47,6 +50,7 @@
 //! crate offers sampled-world rollout over a custom simulator.
 
 use super::baselines::{first_of_new_plan, fleet_instance, next_unmapped, plan_into, tour_costs};
+use super::fleet::FleetPlan;
 use super::Policy;
 use crate::env::passes::PassPosterior;
 use crate::env::Env;
@@ -81,6 +85,10 @@ pub struct RolloutOptions {
     /// from scratch (`warm=1`). Off by default: at n ≤ 25 it was no better, within the noise
     /// (docs/rollout.md).
     pub warm: bool,
+    /// On graphs of more than [`LOCAL_ABOVE`] segments, challenge the fleet's plan
+    /// ([`super::fleet`]) instead of planning the deciding vehicle's neighbourhood alone
+    /// (`fleet=0`).
+    pub fleet: bool,
 }
 
 /// Graphs of more segments are planned locally: all-pairs times per world and fleet-wide
@@ -97,6 +105,7 @@ impl Default for RolloutOptions {
             close: None,
             local: 24,
             warm: false,
+            fleet: true,
         }
     }
 }
@@ -120,7 +129,7 @@ impl RolloutOptions {
         for part in spec.split(':') {
             let bad = || {
                 Error::Invalid(format!(
-                    "method {name:?}: {part:?} is not KEY=COUNT with KEY one of w, k, near, it, local, warm \
+                    "method {name:?}: {part:?} is not KEY=COUNT with KEY one of w, k, near, it, local, warm, fleet \
                      (for example rollout:w=16:k=4)"
                 ))
             };
@@ -138,6 +147,10 @@ impl RolloutOptions {
                 "local" => &mut o.local,
                 "warm" => {
                     o.warm = value != 0;
+                    continue;
+                }
+                "fleet" => {
+                    o.fleet = value != 0;
                     continue;
                 }
                 _ => return Err(bad()),
@@ -168,6 +181,8 @@ pub struct Rollout {
     /// One prior congestion field per world, drawn at reset.
     fields: Vec<Vec<f64>>,
     decisions: u64,
+    /// The fleet's plan on graphs of more than [`LOCAL_ABOVE`] segments.
+    fleet: Option<FleetPlan>,
 }
 
 impl Rollout {
@@ -180,19 +195,30 @@ impl Rollout {
             posterior: None,
             fields: Vec::new(),
             decisions: 0,
+            fleet: None,
         }
     }
 
     /// The worlds of this decision: the real episode's public state with its hidden state
     /// drawn from the posterior.
     fn draw_worlds<'g>(&self, env: &Env<'g>, posterior: &PassPosterior) -> Vec<Env<'g>> {
+        self.draw_remaining(env, posterior)
+            .iter()
+            .enumerate()
+            .map(|(w, remaining)| env.imagine(remaining, &self.fields[w % self.fields.len()]))
+            .collect()
+    }
+
+    /// Each world's remaining passes of every segment (0 where mapped), drawn from the
+    /// posterior of what the fleet has seen.
+    fn draw_remaining(&self, env: &Env<'_>, posterior: &PassPosterior) -> Vec<Vec<u32>> {
         let mut rng = ChaCha8Rng::seed_from_u64(marvin_base::seed::splitmix64(
             self.seed ^ self.decisions.wrapping_mul(marvin_base::seed::GOLDEN),
         ));
         let n = env.graph().n;
         (0..self.opts.worlds.max(1))
-            .map(|w| {
-                let remaining: Vec<u32> = (0..n)
+            .map(|_| {
+                (0..n)
                     .map(|v| {
                         if env.is_mapped(v) {
                             0
@@ -200,8 +226,7 @@ impl Rollout {
                             posterior.sample_remaining(env.passes_made(v), &mut rng)
                         }
                     })
-                    .collect();
-                env.imagine(&remaining, &self.fields[w % self.fields.len()])
+                    .collect()
             })
             .collect()
     }
@@ -365,6 +390,11 @@ impl Policy for Rollout {
             .map(|_| prior.draw_congestion(env.graph(), &mut rng))
             .collect::<Result<_>>()?;
         self.decisions = 0;
+        self.fleet = if self.opts.fleet && env.graph().n > LOCAL_ABOVE {
+            Some(FleetPlan::new(env, self.seed)?)
+        } else {
+            None
+        };
         Ok(())
     }
 
@@ -374,6 +404,9 @@ impl Policy for Rollout {
             return self.act(env, agent);
         };
         if env.graph().n > LOCAL_ABOVE {
+            if self.fleet.is_some() {
+                return self.act_fleet(env, agent, &posterior);
+            }
             return self.act_local(env, agent, &posterior);
         }
         let worlds: Vec<Scored<'_>> = self
@@ -425,6 +458,24 @@ impl Policy for Rollout {
 }
 
 impl Rollout {
+    /// A decision on a large graph that challenges the fleet's plan ([`super::fleet`]).
+    fn act_fleet(
+        &mut self,
+        env: &Env<'_>,
+        agent: usize,
+        posterior: &PassPosterior,
+    ) -> Result<Option<usize>> {
+        let worlds = self.draw_remaining(env, posterior);
+        self.decisions += 1;
+        let mut near = nearest_unmapped(env, agent);
+        near.truncate(self.opts.nearest);
+        let effort = (self.opts.candidates, self.opts.nearest);
+        match &mut self.fleet {
+            Some(fleet) => fleet.decide(env, agent, &worlds, &near, effort),
+            None => Ok(None),
+        }
+    }
+
     /// A decision on a large graph: the same sampled worlds, candidates and common random
     /// numbers, but each world is closed by a one-vehicle tour over the agent's `local`
     /// nearest unmapped segments (their passes in that world), from the candidate back to where

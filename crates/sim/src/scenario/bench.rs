@@ -44,6 +44,8 @@ pub struct Grid {
     pub traffic: Vec<Backend>,
     /// Seeds (each overrides the scenario's seed: pass counts, starts, background traffic).
     pub seeds: Vec<u64>,
+    /// The objective every run is judged by, in place of each scenario's own.
+    pub objective: Option<Objective>,
 }
 
 /// One run of the grid.
@@ -90,7 +92,7 @@ impl Grid {
                         cells.push(Cell {
                             scenario: sc.name.clone(),
                             file: file.clone(),
-                            objective: sc.fleet.objective,
+                            objective: self.objective.unwrap_or(sc.fleet.objective),
                             policy: policy.to_string(),
                             traffic,
                             seed,
@@ -113,6 +115,7 @@ impl Cell {
             ("--policy", self.policy.clone()),
             ("--traffic", self.traffic.name().to_string()),
             ("--seed", self.seed.to_string()),
+            ("--objective", self.objective.name().to_string()),
         ] {
             a.push(k.into());
             a.push(v.into());
@@ -677,5 +680,47 @@ mod tests {
         assert!(wins(krems("marvin-plan", [4.5, 4.416, 5.792], 3)));
         assert!(!wins(krems("marvin-plan", [4.5, 4.416, 5.792], 2)));
         assert!(!wins(krems("marvin-plan", [4.7, 4.416, 5.792], 3)));
+    }
+
+    /// `--objective` judges every cell by one objective and passes it to each run; without it
+    /// each cell keeps its scenario's.
+    #[test]
+    fn an_objective_given_to_the_grid_reaches_every_cell_and_its_run() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/bautzen.toml");
+        let own = Scenario::load(&file).expect("scenario").fleet.objective;
+        let mut grid = Grid {
+            scenarios: vec![file],
+            policies: vec!["greedy".parse().expect("method")],
+            traffic: vec![Backend::MACRO],
+            seeds: vec![1, 2],
+            objective: None,
+        };
+        let out = Path::new("unused");
+        // The value after `--objective` in a cell's run arguments.
+        let passed = |c: &Cell| -> Option<String> {
+            let a: Vec<String> = c
+                .args()
+                .iter()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect();
+            let k = a.iter().position(|x| x == "--objective")?;
+            a.get(k + 1).cloned()
+        };
+        for c in grid.cells(out).expect("cells") {
+            assert_eq!(c.objective, own);
+            assert_eq!(passed(&c).as_deref(), Some(own.name()));
+        }
+        let other = if own == Objective::Makespan {
+            Objective::Paper
+        } else {
+            Objective::Makespan
+        };
+        grid.objective = Some(other);
+        let cells = grid.cells(out).expect("cells");
+        assert_eq!(cells.len(), 2);
+        for c in &cells {
+            assert_eq!(c.objective, other);
+            assert_eq!(passed(c).as_deref(), Some(other.name()));
+        }
     }
 }
