@@ -74,6 +74,7 @@ pub const MIN_RISE: f64 = 20.0;
 /// window's first quarter (plus the slack of the rise test).
 pub const EARLY_FILL: f64 = 1.5;
 /// Simulated seconds between two counts of the vehicles on the network.
+#[cfg(feature = "sumo-in-process")]
 const SAMPLE_S: f64 = 30.0;
 
 /// How a calibration runs.
@@ -469,7 +470,8 @@ fn trial(
 }
 
 /// Whether the network, in the window's second quarter or later, holds [`EARLY_FILL`] times
-/// what it held in the first.
+/// what it held in the first (the short runs' early stop; without SUMO only the tests use it).
+#[cfg_attr(not(feature = "sumo-in-process"), allow(dead_code))]
 fn filled(points: &[(f64, f64)], o: &Options) -> bool {
     let q1 = o.fill_s + o.window_s / 4.0;
     let Some(&(t, n)) = points.last() else {
