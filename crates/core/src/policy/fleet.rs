@@ -19,6 +19,12 @@
 //!   passes, as for the small graphs) by the objective's cost of the whole fleet: each tour's
 //!   time from where its vehicle is, through its targets, home, plus one shortest cycle for
 //!   every pass a target needs beyond the planned one. The plan's own move wins ties.
+//! - **Spoken-for targets.** Under SUMO a decision does not move the vehicle, so while one
+//!   vehicle decides the others are still on their way. A target some vehicle is driving to is
+//!   left out of the repair and the candidates, and that vehicle's tour is scored from there:
+//!   without this the repair put such targets into a second tour, and the rollout measured
+//!   dearer than re-planning under SUMO while cheaper in the macroscopic model
+//!   (docs/rollout.md, "Whole cities").
 //!
 //! The times are the free-flow all-pairs times the re-planner plans with, so what the rollout
 //! changes is only what it decides, never what it believes about the roads.
