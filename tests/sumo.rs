@@ -65,6 +65,22 @@ fn marvin(args: &[&str]) -> std::process::Output {
         .expect("run marvin")
 }
 
+/// `marvin sumo calibrate SCENARIO --out OUT --quiet`, with `--window-s` where given.
+fn calibrate(scenario: &Path, out: &Path, window_s: Option<&str>) -> std::process::Output {
+    let mut args = vec![
+        "sumo",
+        "calibrate",
+        scenario.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ];
+    if let Some(w) = window_s {
+        args.extend(["--window-s", w]);
+    }
+    marvin(&args)
+}
+
 /// `marvin run SCENARIO --traffic TRAFFIC --out OUT --quiet`.
 fn run(scenario: &Path, traffic: &str, out: &Path) -> std::process::Output {
     marvin(&[
@@ -839,14 +855,7 @@ fn calibration_brackets_the_onset_of_jams() {
     let foreign = dir.path().join("theirs");
     std::fs::create_dir_all(&foreign).expect("mkdir");
     std::fs::write(foreign.join("notes.txt"), "mine").expect("write");
-    let o = marvin(&[
-        "sumo",
-        "calibrate",
-        sc.to_str().expect("utf8"),
-        "--out",
-        foreign.to_str().expect("utf8"),
-        "--quiet",
-    ]);
+    let o = calibrate(&sc, &foreign, None);
     assert!(!o.status.success());
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("notes.txt"),
@@ -855,17 +864,9 @@ fn calibration_brackets_the_onset_of_jams() {
     );
     assert!(foreign.join("notes.txt").is_file());
     let out = dir.path().join("cal");
-    // Half an hour measured (the default is two): enough to see Krems jam, and quick.
-    let o = marvin(&[
-        "sumo",
-        "calibrate",
-        sc.to_str().expect("utf8"),
-        "--out",
-        out.to_str().expect("utf8"),
-        "--window-s",
-        "1800",
-        "--quiet",
-    ]);
+    // Half an hour measured (the default is the scenario's run length): enough to see Krems
+    // jam, and quick.
+    let o = calibrate(&sc, &out, Some("1800"));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
     let text = std::fs::read_to_string(out.join("calibration.json")).expect("calibration.json");
@@ -901,16 +902,7 @@ fn calibration_brackets_the_onset_of_jams() {
     assert!(md.contains("marvin sumo calibrate") && md.contains("demand ="));
     assert!(out.join("calibration.png").is_file());
     // Run again, it replaces its own folder.
-    let again = marvin(&[
-        "sumo",
-        "calibrate",
-        sc.to_str().expect("utf8"),
-        "--out",
-        out.to_str().expect("utf8"),
-        "--quiet",
-        "--window-s",
-        "600",
-    ]);
+    let again = calibrate(&sc, &out, Some("600"));
     assert!(
         again.status.success(),
         "{}",

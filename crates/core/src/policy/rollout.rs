@@ -385,16 +385,19 @@ impl Policy for Rollout {
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
         let prior = env.prior();
         self.posterior = Some(PassPosterior::new(prior.passes));
+        self.decisions = 0;
+        // The fleet's plan scores with free-flow times: its worlds draw passes only, so the
+        // congestion fields are drawn only for the modes that play worlds out.
+        if self.opts.fleet && env.graph().n > LOCAL_ABOVE {
+            self.fields = Vec::new();
+            self.fleet = Some(FleetPlan::new(env, self.seed)?);
+            return Ok(());
+        }
+        self.fleet = None;
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x0052_4f4c_4c4f_5554);
         self.fields = (0..self.opts.worlds.max(1))
             .map(|_| prior.draw_congestion(env.graph(), &mut rng))
             .collect::<Result<_>>()?;
-        self.decisions = 0;
-        self.fleet = if self.opts.fleet && env.graph().n > LOCAL_ABOVE {
-            Some(FleetPlan::new(env, self.seed)?)
-        } else {
-            None
-        };
         Ok(())
     }
 
@@ -404,8 +407,10 @@ impl Policy for Rollout {
             return self.act(env, agent);
         };
         if env.graph().n > LOCAL_ABOVE {
-            if self.fleet.is_some() {
-                return self.act_fleet(env, agent, &posterior);
+            if let Some(mut fleet) = self.fleet.take() {
+                let decided = self.act_fleet(&mut fleet, env, agent, &posterior);
+                self.fleet = Some(fleet);
+                return decided;
             }
             return self.act_local(env, agent, &posterior);
         }
@@ -461,6 +466,7 @@ impl Rollout {
     /// A decision on a large graph that challenges the fleet's plan ([`super::fleet`]).
     fn act_fleet(
         &mut self,
+        fleet: &mut FleetPlan,
         env: &Env<'_>,
         agent: usize,
         posterior: &PassPosterior,
@@ -469,11 +475,13 @@ impl Rollout {
         self.decisions += 1;
         let mut near = nearest_unmapped(env, agent);
         near.truncate(self.opts.nearest);
-        let effort = (self.opts.candidates, self.opts.nearest);
-        match &mut self.fleet {
-            Some(fleet) => fleet.decide(env, agent, &worlds, &near, effort),
-            None => Ok(None),
-        }
+        fleet.decide(
+            env,
+            agent,
+            &worlds,
+            &near,
+            (self.opts.candidates, self.opts.nearest),
+        )
     }
 
     /// A decision on a large graph: the same sampled worlds, candidates and common random

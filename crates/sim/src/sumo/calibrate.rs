@@ -446,12 +446,15 @@ fn trial(
             tr.departed += rep.departed.len() as u64;
             tr.teleports += rep.teleport_start.len() as u64;
         }
+        // The count changes only when it is sampled, so the fill is judged only then.
+        let mut full = false;
         if now >= next_sample {
             let running = sim.vehicle_count().map_err(bridge_err)?;
             tr.on_network.push((now, running as f64));
             next_sample += SAMPLE_S;
+            full = filled(&tr.on_network, o);
         }
-        if tr.teleports as f64 > teleport_allowance(expected) || filled(&tr.on_network, o) {
+        if full || tr.teleports as f64 > teleport_allowance(expected) {
             break;
         }
     }
