@@ -5,8 +5,8 @@ use marvin::dataset::{self, Edge, GenerateParams, Split};
 use marvin::env::graph::EnvGraph;
 use marvin::env::passes::PassDist;
 use marvin::env::{
-    gini, Env, EpisodeSetup, Execution, FEATURE_NAMES, FLEET_FEATURES, HOME_FEATURES,
-    NODE_FEATURES, PLAN_FEATURES, ROUTE_FEATURES,
+    gini, Env, EpisodeSetup, Execution, NearestUnmapped, FEATURE_NAMES, FLEET_FEATURES,
+    HOME_FEATURES, NODE_FEATURES, PLAN_FEATURES, ROUTE_FEATURES,
 };
 use marvin::error::Result;
 use marvin::eval::{self, EpisodeTraffic, Setting};
@@ -316,6 +316,54 @@ fn route_columns_show_the_way_home_and_the_stragglers() {
     );
     // The first thirteen columns are the fleet observation.
     assert_prefix(&env, f, FLEET_FEATURES);
+}
+
+/// A window of the graph is observed as if it were the whole graph: its rows in the order
+/// given, each scaled column scaled by its maximum over the window, the quantities themselves
+/// the whole graph's; the window of every segment in order is the whole observation.
+#[test]
+fn a_window_is_observed_as_its_own_graph() {
+    let g = ring6();
+    let mut env = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
+    // Vehicle 0 maps 1 and 2 and stands on 2; 4 and 5 are left.
+    env.advance(0, Some(2));
+    let all: Vec<usize> = (0..g.n).collect();
+    for f in [
+        NODE_FEATURES,
+        HOME_FEATURES,
+        FLEET_FEATURES,
+        ROUTE_FEATURES,
+        PLAN_FEATURES,
+    ] {
+        for agent in 0..2 {
+            let (mut whole, mut window) = (vec![0.0f32; g.n * f], vec![1.0f32; g.n * f]);
+            env.observe_into(agent, f, &mut whole);
+            env.observe_window(agent, f, &all, &mut NearestUnmapped::default(), &mut window);
+            assert_eq!(whole, window, "{f} columns, agent {agent}");
+        }
+    }
+    let f = ROUTE_FEATURES;
+    let nodes = [4, 5, 1, 3];
+    let mut buf = vec![0.0f32; nodes.len() * f];
+    // A memo kept from before 1 and 2 were mapped gives what a fresh one gives.
+    let mut memo = NearestUnmapped::default();
+    let fresh = Env::new(&g, setup(&[0, 3], &[1; 6], &[0.0; 6])).expect("valid");
+    fresh.observe_window(0, f, &nodes, &mut memo, &mut buf);
+    env.observe_window(0, f, &nodes, &mut memo, &mut buf);
+    let mut again = buf.clone();
+    env.observe_window(0, f, &nodes, &mut NearestUnmapped::default(), &mut again);
+    assert_eq!(buf, again);
+    let column = |c: usize| -> Vec<f32> { (0..nodes.len()).map(|i| buf[i * f + c]).collect() };
+    // From 2: 20, 30, 50 and 10 s, scaled by the window's longest (the whole graph's is the
+    // 60 s lap back to 2).
+    assert_eq!(column(7), [0.4, 0.6, 1.0, 0.2]);
+    // The nearest other unmapped segment, over the whole graph: from 4 it is 5, from 5, 1 and
+    // 3 it is 4.
+    assert_eq!(column(14), [0.2, 1.0, 0.6, 0.2]);
+    // The vehicle is not in the window; 3 is the segment it can enter next.
+    assert_eq!(column(4), [0.0; 4]);
+    assert_eq!(column(9), [0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(column(11), [0.0, 0.0, 1.0, 1.0]);
 }
 
 /// The `plan` inputs: "plan_next" marks the re-planner's next target for the agent

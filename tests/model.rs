@@ -1321,3 +1321,54 @@ fn weights_average_and_info_through_the_cli() {
         "{e}"
     );
 }
+
+/// A network on a window of a large graph: the window holds the vehicle's segment, its home,
+/// the fleet plan's next targets and its nearest unmapped segments, sorted; the episode maps
+/// every segment under every objective, the same on every run of one seed, with the shipped
+/// networks of both kinds (`route` inputs, and `plan` inputs that the fleet plan fills).
+#[test]
+fn a_windowed_network_maps_a_large_graph_with_the_fleet_plan() {
+    let g = marvin::env::graph::synthetic(220, 3);
+    let env = Env::new(&g, setup(&g, 3, 4)).unwrap();
+    let mut plan = marvin::policy::FleetPlan::new(&env, 1).expect("plans");
+    let tour = plan
+        .tour(&env, 1)
+        .expect("repairs")
+        .expect("work for vehicle 1");
+    let nodes = model::window_nodes(&env, 1, &tour, 30, |_| false);
+    assert_eq!(nodes.len(), 30);
+    assert!(
+        nodes.windows(2).all(|w| w[0] < w[1]),
+        "{nodes:?} is not sorted"
+    );
+    for v in [env.position(1), env.start(1)].iter().chain(&tour[..14]) {
+        assert!(nodes.contains(v), "{v} is not in the window {nodes:?}");
+    }
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for (file, objective) in [
+        ("paper/marvin-rl", Objective::Paper),
+        ("fleet-hours/marvin-plan", Objective::FleetHours),
+        ("makespan/marvin-plan", Objective::Makespan),
+    ] {
+        let (m, _) = model::load(&dir.join(format!("{file}.safetensors"))).expect("shipped");
+        let run = || {
+            let mut p = MarvinPolicy::new(
+                m.clone(),
+                PolicyOptions {
+                    window: Some(30),
+                    seed: 2,
+                    ..PolicyOptions::default()
+                },
+            );
+            Env::new(&g, setup(&g, 3, 4))
+                .unwrap()
+                .with_objective(objective)
+                .run(&mut p, Execution::Async)
+                .expect("runs")
+        };
+        let (a, b) = (run(), run());
+        assert_eq!(a.unmapped, 0, "{file}: segments left unmapped");
+        assert!(a.cost_h.is_finite() && a.cost_h > 0.0, "{file}");
+        assert_eq!(a.routes, b.routes, "{file}: one seed, two routes");
+    }
+}

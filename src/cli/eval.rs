@@ -28,7 +28,9 @@ pub struct EvalArgs {
     /// effort in the name: rollout:w=16:k=4:near=2:it=300), marvin-il, marvin-rl, marvin-plan
     /// (MARVIN reading the re-planner's plan), gvin, gat (weights from
     /// models/<objective>/<name>.safetensors, else models/<name>.safetensors), marvin (weights
-    /// from --weights).
+    /// from --weights); a learned method with :window=N (marvin-rl:window=64) reads N segments
+    /// around the deciding vehicle and the re-planner's fleet plan drives the rest
+    /// (docs/design.md §8).
     #[arg(
         long,
         value_delimiter = ',',

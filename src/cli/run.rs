@@ -51,7 +51,8 @@ pub struct RunArgs {
     #[arg(long)]
     objective: Option<marvin::objective::Objective>,
     /// Override the scenario's policy (`[policy] name`): a baseline or a learned method, so
-    /// that one scenario file runs every method.
+    /// that one scenario file runs every method (a learned one on a window of the city with
+    /// :window=N, e.g. marvin-rl:window=64, docs/design.md §8).
     #[arg(long)]
     policy: Option<Method>,
     /// Weights file for a learned --policy (relative to the current folder); without it the

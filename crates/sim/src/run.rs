@@ -235,6 +235,16 @@ fn sumo_options(dir: &Path, opts: &RunOptions<'_>) -> Result<cosim::RunOptions> 
     if !sumo::available() {
         return Err(sumo::without_feature());
     }
+    // SUMO reads a log file name with a colon as HOST:PORT and refuses it; the logs are
+    // written inside the result folder.
+    let abs = std::path::absolute(dir).map_err(|e| Error::io(dir, e))?;
+    if abs.to_string_lossy().contains(':') {
+        return Err(Error::Invalid(format!(
+            "--out {}: SUMO takes a file name with ':' for a network address, so a SUMO run \
+             cannot write its logs there; choose a folder whose path has no ':'",
+            opts.out.display()
+        )));
+    }
     let venv = opts
         .venv
         .clone()

@@ -381,16 +381,16 @@ impl<'g> Env<'g> {
     /// Free-flow time from `v` to the nearest other segment not yet fully mapped (the
     /// observation's "next_unmapped"), 0 when none is left: what comes after `v` on a route.
     pub fn next_unmapped_s(&self, v: usize) -> f64 {
-        let nearest = self
-            .unmapped()
+        self.nearest_other_unmapped(v).map_or(0.0, |(_, d)| d)
+    }
+
+    /// The unmapped segment other than `v` nearest to it, and the free-flow time to it.
+    fn nearest_other_unmapped(&self, v: usize) -> Option<(usize, f64)> {
+        self.unmapped()
             .filter(|&u| u != v)
-            .map(|u| self.g.dense_s(v, u))
-            .fold(f64::INFINITY, f64::min);
-        if nearest.is_finite() {
-            nearest
-        } else {
-            0.0
-        }
+            .map(|u| (u, self.g.dense_s(v, u)))
+            .filter(|(_, d)| d.is_finite())
+            .min_by(|a, b| a.1.total_cmp(&b.1))
     }
 
     /// Writes "next_unmapped" scaled by its maximum into `cells[v * stride]` for every segment
@@ -400,7 +400,6 @@ impl<'g> Env<'g> {
     /// (u's own cell is put back afterwards instead of skipped). A row-wise loop, measured once
     /// at n = 1000, added about a fifth to the time of a decision.
     fn next_unmapped_into(&self, cells: &mut [f32], stride: usize) {
-        let n = self.g.n;
         for cell in cells.iter_mut().step_by(stride) {
             *cell = f32::INFINITY;
         }
@@ -412,18 +411,28 @@ impl<'g> Env<'g> {
             }
             cells[u * stride] = own;
         }
-        let mut max = 0.0f32;
-        for v in 0..n {
-            let cell = &mut cells[v * stride];
+        for cell in cells.iter_mut().step_by(stride) {
             if cell.is_infinite() {
                 *cell = 0.0;
             }
-            max = max.max(*cell);
         }
-        for v in 0..n {
-            let cell = &mut cells[v * stride];
-            *cell = if max > 0.0 { *cell / max } else { 0.0 };
+        scale_column(cells, stride, self.g.n);
+    }
+
+    /// [`Self::next_unmapped_s`] through `memo`, which remembers each segment's nearest other
+    /// unmapped one for the rest of the episode.
+    fn next_unmapped_memo(&self, v: usize, memo: &mut NearestUnmapped) -> f64 {
+        if memo.nearest.len() != self.g.n {
+            memo.nearest = vec![None; self.g.n];
         }
+        if let Some((u, d)) = memo.nearest[v] {
+            if !self.mapped[u] {
+                return d;
+            }
+        }
+        let best = self.nearest_other_unmapped(v);
+        memo.nearest[v] = best;
+        best.map_or(0.0, |(_, d)| d)
     }
 
     /// Iterator over the segments not yet fully mapped.
@@ -882,7 +891,43 @@ impl<'g> Env<'g> {
     /// segment to the nearest other unmapped segment: a straggler that will cost a long detour
     /// later reads high), each scaled by its maximum.
     pub fn observe_into(&self, agent: usize, features: usize, out: &mut [f32]) {
-        let n = self.g.n;
+        self.observe_rows(agent, features, None, out);
+    }
+
+    /// [`Self::observe_into`] for a window of the graph: one row per segment of `nodes`, in
+    /// their order, and the columns that are scaled by their maximum scaled by their maximum
+    /// over `nodes`, as if the window were the whole graph. The quantities themselves are the whole
+    /// graph's: distances are shortest times through the city, "next_unmapped" looks at every
+    /// unmapped segment, and "nearer_other" at every vehicle. `out` holds `nodes.len()` rows.
+    /// `memo` keeps what "next_unmapped" found for the episode's later decisions (one memo per
+    /// episode: segments only ever become mapped, so while a segment's nearest unmapped one
+    /// stays unmapped it is still the nearest, and a decision looks it up instead of scanning
+    /// every unmapped segment for every row).
+    pub fn observe_window(
+        &self,
+        agent: usize,
+        features: usize,
+        nodes: &[usize],
+        memo: &mut NearestUnmapped,
+        out: &mut [f32],
+    ) {
+        self.observe_rows(agent, features, Some((nodes, memo)), out);
+    }
+
+    /// The rows of `window`'s segments (every segment when `None`) of [`Self::observe_into`].
+    fn observe_rows(
+        &self,
+        agent: usize,
+        features: usize,
+        window: Option<(&[usize], &mut NearestUnmapped)>,
+        out: &mut [f32],
+    ) {
+        let (nodes, memo) = match window {
+            Some((nodes, memo)) => (Some(nodes), Some(memo)),
+            None => (None, None),
+        };
+        let count = nodes.map_or(self.g.n, <[usize]>::len);
+        let node = |i: usize| nodes.map_or(i, |s| s[i]);
         assert!(
             [
                 NODE_FEATURES,
@@ -897,33 +942,40 @@ impl<'g> Env<'g> {
         );
         assert_eq!(
             out.len(),
-            n * features,
+            count * features,
             "observation buffer has the wrong size"
         );
         let pos = self.pos[agent];
         let home = self.setup.starts[agent];
         let dist = |v: usize| self.g.dense_s(pos, v);
-        let dmax = (0..n).map(dist).fold(0.0f64, f64::max);
-        let mut tmax = 0.0f64;
-        for v in 0..n {
+        let over = |f: &dyn Fn(usize) -> f64| (0..count).map(|i| f(node(i))).fold(0.0f64, f64::max);
+        let dmax = over(&dist);
+        let tmax = over(&|v| {
             if self.observed[v] {
-                tmax = tmax.max(self.setup.congestion.rho[v]);
+                self.setup.congestion.rho[v]
+            } else {
+                0.0
             }
-        }
+        });
+        let static_max: [f64; 4] = match nodes {
+            None => self.static_max,
+            Some(_) => std::array::from_fn(|c| over(&|v| self.g.static_features[(v, c)])),
+        };
         let scale = |x: f64, m: f64| if m > 0.0 { (x / m) as f32 } else { 0.0 };
         let flag = |b: bool| f32::from(u8::from(b));
         // D itself, not the network's `dense_s`: 0 on home, not the cycle through it.
         let home_s = |v: usize| self.g.dist_s[(v, home)];
         let home_max = if features >= ROUTE_FEATURES {
-            (0..n).map(home_s).fold(0.0f64, f64::max)
+            over(&home_s)
         } else {
             0.0
         };
-        let row_of = |v: usize| v * features..(v + 1) * features;
-        for v in 0..n {
-            let row = &mut out[row_of(v)];
+        let row_of = |i: usize| i * features..(i + 1) * features;
+        for i in 0..count {
+            let v = node(i);
+            let row = &mut out[row_of(i)];
             for (c, cell) in row.iter_mut().take(4).enumerate() {
-                *cell = scale(self.g.static_features[(v, c)], self.static_max[c]);
+                *cell = scale(self.g.static_features[(v, c)], static_max[c]);
             }
             row[4] = flag(v == pos);
             row[5] = flag(!self.visited[agent][v]);
@@ -950,12 +1002,45 @@ impl<'g> Env<'g> {
             }
         }
         if features >= ROUTE_FEATURES {
-            self.next_unmapped_into(&mut out[14..], features);
+            match (nodes, memo) {
+                (Some(nodes), Some(memo)) => {
+                    for (i, &v) in nodes.iter().enumerate() {
+                        out[i * features + 14] = self.next_unmapped_memo(v, memo) as f32;
+                    }
+                    scale_column(&mut out[14..], features, count);
+                }
+                _ => self.next_unmapped_into(&mut out[14..], features),
+            }
         }
         for &(u, _) in &self.g.out_edges[pos] {
-            out[row_of(u)][9] = 1.0;
+            let at = match nodes {
+                None => Some(u),
+                Some(s) => s.iter().position(|&v| v == u),
+            };
+            if let Some(i) = at {
+                out[row_of(i)][9] = 1.0;
+            }
         }
     }
+}
+
+/// Scales the first `count` cells of a column (`cells[i * stride]`) by their maximum.
+fn scale_column(cells: &mut [f32], stride: usize, count: usize) {
+    let max = cells
+        .iter()
+        .step_by(stride)
+        .take(count)
+        .fold(0.0f32, |m, &c| m.max(c));
+    for cell in cells.iter_mut().step_by(stride).take(count) {
+        *cell = if max > 0.0 { *cell / max } else { 0.0 };
+    }
+}
+
+/// Each segment's nearest other unmapped segment and the time to it, remembered across the
+/// decisions of one episode ([`Env::observe_window`]); a new episode takes a new memo.
+#[derive(Debug, Clone, Default)]
+pub struct NearestUnmapped {
+    nearest: Vec<Option<(usize, f64)>>,
 }
 
 /// The segments an agent on `from` can enter next, with the time to enter each.

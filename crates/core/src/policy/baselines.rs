@@ -350,6 +350,13 @@ impl Replan {
         self.active.get(agent) == Some(&true)
     }
 
+    /// The agent went home for good on another's decision (a policy choosing beside the
+    /// plan): no later plan gives it work.
+    pub(crate) fn drop_agent(&mut self, agent: usize) {
+        self.tours[agent].clear();
+        self.active[agent] = false;
+    }
+
     /// The agent took its planned target (the one [`Self::peek`] gave): the plan goes on.
     pub(crate) fn take(&mut self, agent: usize) {
         self.tours[agent].pop_front();

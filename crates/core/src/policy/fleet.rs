@@ -38,8 +38,12 @@ use crate::env::Env;
 use marvin_base::error::Result;
 
 /// The incumbent fleet plan and the times it is scored with.
+///
+/// The rollout challenges it ([`Self::decide`]); a policy that chooses the next target itself
+/// (windowed MARVIN, `marvin_model`) asks for the deciding vehicle's repaired tour
+/// ([`Self::tour`]) and hands its choice back ([`Self::assign`]), so the plan goes on around it.
 #[derive(Debug, Clone)]
-pub(crate) struct FleetPlan {
+pub struct FleetPlan {
     incumbent: Replan,
     /// Each vehicle's last target: while it is on its way there (under SUMO a decision does
     /// not move the vehicle), the target is spoken for and its tour goes on from there.
@@ -56,7 +60,7 @@ struct Tour {
 
 impl FleetPlan {
     /// The re-planner's first plan of the episode.
-    pub(crate) fn new(env: &Env<'_>, seed: u64) -> Result<Self> {
+    pub fn new(env: &Env<'_>, seed: u64) -> Result<Self> {
         let mut incumbent = Replan::new(seed);
         crate::env::Policy::reset(&mut incumbent, env)?;
         Ok(FleetPlan {
@@ -232,16 +236,7 @@ impl FleetPlan {
         nearest: &[usize],
         (k, near): (usize, usize),
     ) -> Result<Option<usize>> {
-        // Whatever it was heading for is open again (a vehicle decides again on its way when
-        // its way is blocked).
-        self.heading[agent] = None;
-        // A vehicle with nothing left is planned afresh, as the re-planner does (which may
-        // send it home for good); otherwise the plan is repaired around what changed.
-        if self.incumbent.peek(env, agent)?.is_none() {
-            return Ok(None);
-        }
-        self.repair(env);
-        let Some(front) = self.incumbent.peek(env, agent)? else {
+        let Some(front) = self.prepare(env, agent)? else {
             return Ok(None);
         };
         let tours = self.tours(env);
@@ -256,9 +251,8 @@ impl FleetPlan {
                 candidates.push(v);
             }
         }
-        let taken = |v: usize| (0..env.agents()).any(|b| self.on_the_way_to(env, b) == Some(v));
         for &v in nearest.iter().take(near) {
-            if !candidates.contains(&v) && !taken(v) {
+            if !candidates.contains(&v) && !self.spoken_for(env, agent, v) {
                 candidates.push(v);
             }
         }
@@ -280,15 +274,71 @@ impl FleetPlan {
             }
         }
         let chosen = best.1;
+        self.remove_first(env, chosen);
+        self.heading[agent] = Some(chosen);
+        Ok(Some(chosen))
+    }
+
+    /// The deciding `agent`'s plan, made ready for a decision: its next target, or `None`
+    /// where the plan sends it home. Whatever it was heading for is open again (a vehicle
+    /// decides again on its way when its way is blocked). A vehicle with nothing left is
+    /// planned afresh, as the re-planner does (which may send it home for good); otherwise the
+    /// plan is repaired around what changed.
+    fn prepare(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        self.heading[agent] = None;
+        if self.incumbent.peek(env, agent)?.is_none() {
+            return Ok(None);
+        }
+        self.repair(env);
+        self.incumbent.peek(env, agent)
+    }
+
+    /// Takes the first tour entry of `v` out of the plan (a vehicle is now sent there).
+    fn remove_first(&mut self, env: &Env<'_>, v: usize) {
         for a in 0..env.agents() {
             let q = self.incumbent.queue_mut(a);
-            if let Some(i) = q.iter().position(|&u| u == chosen) {
+            if let Some(i) = q.iter().position(|&u| u == v) {
                 q.remove(i);
                 break;
             }
         }
-        self.heading[agent] = Some(chosen);
-        Ok(Some(chosen))
+    }
+
+    /// The deciding `agent`'s tour for a policy that chooses itself: its unmapped targets in
+    /// the plan's order after the plan is repaired around what changed ([`Self::decide`]'s
+    /// first step), or `None` where the plan sends the vehicle home (a retired vehicle, or
+    /// the re-planner's fresh plan leaving it nothing).
+    pub fn tour(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<Vec<usize>>> {
+        if self.prepare(env, agent)?.is_none() {
+            return Ok(None);
+        }
+        Ok(self.tours(env).into_iter().nth(agent).map(|t| t.targets))
+    }
+
+    /// Whether another vehicle than `agent` is on its way to `v` (the spoken-for targets of
+    /// the module doc: a chooser leaves them alone).
+    pub fn spoken_for(&self, env: &Env<'_>, agent: usize, v: usize) -> bool {
+        (0..env.agents()).any(|b| b != agent && self.on_the_way_to(env, b) == Some(v))
+    }
+
+    /// Hands `agent`'s tour back to the fleet: a chooser retired the vehicle, and the next
+    /// repair inserts its targets into the tours of those still working.
+    pub fn release(&mut self, agent: usize) {
+        self.incumbent.drop_agent(agent);
+        self.heading[agent] = None;
+    }
+
+    /// Sends `agent` to `v`, chosen after [`Self::tour`]: `v` leaves the tour that held it
+    /// (the agent's own first), and the rest of the plan goes on as it was.
+    pub fn assign(&mut self, env: &Env<'_>, agent: usize, v: usize) {
+        let own = self.incumbent.queue_mut(agent);
+        match own.iter().position(|&u| u == v) {
+            Some(i) => {
+                own.remove(i);
+            }
+            None => self.remove_first(env, v),
+        }
+        self.heading[agent] = Some(v);
     }
 
     /// The tours with `agent` going to `c` first and `c` taken out of whichever tour held it.
@@ -434,5 +484,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_chooser_takes_any_target_and_a_released_tour_goes_to_the_others() {
+        let g = synthetic(60, 9);
+        let env = env(&g, Objective::Paper);
+        let mut p = FleetPlan::new(&env, 3).expect("plan");
+        let own = p
+            .tour(&env, 0)
+            .expect("repair")
+            .expect("work for vehicle 0");
+        assert_eq!(own, p.tours(&env)[0].targets);
+        // Vehicle 0 takes a target of vehicle 2's tour: it leaves that tour, and it is spoken
+        // for while vehicle 0 drives there.
+        let theirs = p.tours(&env)[2].targets[1];
+        p.assign(&env, 0, theirs);
+        assert_eq!(planned(&p, &env)[theirs], 0);
+        assert!(p.spoken_for(&env, 1, theirs) && !p.spoken_for(&env, 0, theirs));
+        // Vehicle 1 retires: its tour is repaired into the tours of 0 and 2 at the next
+        // decision, and no plan gives it work again.
+        let left = p.tours(&env)[1].targets.clone();
+        p.release(1);
+        let next = p
+            .tour(&env, 2)
+            .expect("repair")
+            .expect("work for vehicle 2");
+        let counts = planned(&p, &env);
+        for v in left {
+            assert_eq!(
+                counts[v], 1,
+                "segment {v} of the released tour is planned once"
+            );
+        }
+        assert!(p.tours(&env)[1].targets.is_empty());
+        assert!(!next.is_empty());
     }
 }

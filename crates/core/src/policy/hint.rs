@@ -50,19 +50,15 @@ impl PlanHint {
     /// Returns the planned target ([`Self::next`]).
     pub fn write(&mut self, env: &Env<'_>, agent: usize, obs: &mut [f32]) -> Result<Option<usize>> {
         let next = self.next(env, agent)?;
-        if let Some(first) = next {
-            let planned = || {
-                self.planner
-                    .queue(agent)
-                    .iter()
-                    .copied()
-                    .filter(|&v| !env.is_mapped(v))
-            };
-            let m = planned().count() as f32;
-            for (i, v) in planned().enumerate() {
-                obs[v * PLAN_FEATURES + PLAN_NEXT + 1] = 1.0 - i as f32 / m;
-            }
-            obs[first * PLAN_FEATURES + PLAN_NEXT] = 1.0;
+        if next.is_some() {
+            let planned: Vec<usize> = self
+                .planner
+                .queue(agent)
+                .iter()
+                .copied()
+                .filter(|&v| !env.is_mapped(v))
+                .collect();
+            write_plan(&planned, Some, obs);
         }
         Ok(next)
     }
@@ -91,6 +87,22 @@ impl PlanHint {
                 }
             }
             _ => self.stale = true,
+        }
+    }
+}
+
+/// Writes a vehicle's plan into the two plan columns of `obs` (rows of [`PLAN_FEATURES`]):
+/// "plan_next" 1 on the first of `planned` (its unmapped targets in order), "plan_order" from
+/// 1 on it down to 1/m on the last of the m. `row` gives a segment's row, `None` for one the
+/// observation does not hold (a window of the graph).
+pub fn write_plan(planned: &[usize], row: impl Fn(usize) -> Option<usize>, obs: &mut [f32]) {
+    let m = planned.len() as f32;
+    for (i, &v) in planned.iter().enumerate() {
+        if let Some(r) = row(v) {
+            obs[r * PLAN_FEATURES + PLAN_NEXT + 1] = 1.0 - i as f32 / m;
+            if i == 0 {
+                obs[r * PLAN_FEATURES + PLAN_NEXT] = 1.0;
+            }
         }
     }
 }

@@ -89,10 +89,26 @@ pub enum Method {
     },
     /// A learned network.
     Learned(Network),
+    /// A network on a window of the graph around the deciding vehicle
+    /// (`marvin-rl:window=100`): the re-planner's fleet plan drives everything outside it
+    /// (docs/design.md §7).
+    Windowed {
+        /// The network.
+        network: Network,
+        /// Segments the network reads.
+        window: usize,
+    },
     /// A network trained by `marvin report` for its own tables, under its label
     /// (`trained-<variant>`); built only by the [`Networks`] that trained it.
     Trained(String),
 }
+
+/// The smallest window a network reads (the vehicle's segment and one target).
+pub const MIN_WINDOW: usize = 2;
+
+/// The widest window: the networks were trained on graphs of at most 100 segments, and a
+/// window this wide costs what a whole city does.
+pub const MAX_WINDOW: usize = 1000;
 
 /// The methods that need no trained weights, by name (the rollout planner also with its effort
 /// in the name).
@@ -139,14 +155,17 @@ impl Method {
     /// The network of a learned method.
     pub fn network(&self) -> Option<Network> {
         match self {
-            Method::Learned(n) => Some(*n),
+            Method::Learned(n) | Method::Windowed { network: n, .. } => Some(*n),
             _ => None,
         }
     }
 
     /// Whether the method needs trained weights.
     pub fn is_learned(&self) -> bool {
-        matches!(self, Method::Learned(_) | Method::Trained(_))
+        matches!(
+            self,
+            Method::Learned(_) | Method::Windowed { .. } | Method::Trained(_)
+        )
     }
 
     /// Whether the method can be judged by `objective`: the round-based re-planner's waits are
@@ -180,7 +199,7 @@ impl Method {
             Method::Rollout { name, options } => {
                 Box::new(Rollout::new(name, options.clone(), seed))
             }
-            Method::Learned(_) | Method::Trained(_) => {
+            Method::Learned(_) | Method::Windowed { .. } | Method::Trained(_) => {
                 networks.policy(self, seed).ok_or_else(|| {
                     Error::Invalid(format!(
                         "method {self} needs its network's weights, and none were loaded for it"
@@ -196,6 +215,9 @@ impl fmt::Display for Method {
         let name = match self {
             Method::Rollout { name, .. } => name.as_str(),
             Method::Learned(n) => n.name(),
+            Method::Windowed { network, window } => {
+                return write!(f, "{}:window={window}", network.name());
+            }
             Method::Trained(label) => label.as_str(),
             other => BASELINES
                 .iter()
@@ -217,6 +239,9 @@ impl FromStr for Method {
         if let Some(n) = Network::ALL.iter().find(|n| n.name() == s) {
             return Ok(Method::Learned(*n));
         }
+        if let Some(m) = windowed(s)? {
+            return Ok(m);
+        }
         if s.starts_with(TRAINED_PREFIX) && s.len() > TRAINED_PREFIX.len() {
             return Ok(Method::Trained(s.to_string()));
         }
@@ -228,10 +253,37 @@ impl FromStr for Method {
         }
         Err(Error::Invalid(format!(
             "unknown method {s:?}; known: {} (rollout:w=W:k=K:near=N:it=I sets the rollout's \
-             effort)",
+             effort; a learned method with :window=N reads N segments around the deciding \
+             vehicle)",
             Method::names().join(", ")
         )))
     }
+}
+
+/// `<network>:window=N`, a learned method on a window ([`Method::Windowed`]); `None` where `s`
+/// does not start with a network's name and a colon.
+fn windowed(s: &str) -> Result<Option<Method>> {
+    let Some((head, knobs)) = s.split_once(':') else {
+        return Ok(None);
+    };
+    let Some(network) = Network::ALL.iter().copied().find(|n| n.name() == head) else {
+        return Ok(None);
+    };
+    let bad = |why: String| Error::Invalid(format!("method {s:?}: {why}"));
+    let Some(value) = knobs.strip_prefix("window=") else {
+        return Err(bad(format!(
+            "{knobs:?} is not window=N; a learned method's one knob is the window it reads"
+        )));
+    };
+    let window: usize = value
+        .parse()
+        .map_err(|_| bad(format!("window {value:?} is not a whole number")))?;
+    if !(MIN_WINDOW..=MAX_WINDOW).contains(&window) {
+        return Err(bad(format!(
+            "window {window} is outside {MIN_WINDOW}..={MAX_WINDOW} segments"
+        )));
+    }
+    Ok(Some(Method::Windowed { network, window }))
 }
 
 impl serde::Serialize for Method {
@@ -283,6 +335,29 @@ mod tests {
             e.contains("\"lkh\"") && e.contains("replan") && e.contains("marvin-rl"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_window_is_a_learned_methods_one_knob() {
+        let m: Method = "marvin-rl:window=100".parse().expect("a windowed network");
+        assert_eq!(
+            m,
+            Method::Windowed {
+                network: Network::MarvinRl,
+                window: 100
+            }
+        );
+        assert_eq!(m.to_string(), "marvin-rl:window=100");
+        assert_eq!(m.network(), Some(Network::MarvinRl));
+        assert!(m.is_learned());
+        for (bad, says) in [
+            ("marvin-rl:window=1", "outside 2..=1000"),
+            ("marvin-plan:window=lots", "not a whole number"),
+            ("gat:w=4", "is not window=N"),
+        ] {
+            let e = bad.parse::<Method>().expect_err(bad).to_string();
+            assert!(e.contains(bad) && e.contains(says), "{e}");
+        }
     }
 
     #[test]

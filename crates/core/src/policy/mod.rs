@@ -13,9 +13,10 @@ mod method;
 mod rollout;
 
 pub use baselines::{next_unmapped, oracle_instance, Greedy, Oracle, RandomPolicy, Replan};
+pub use fleet::FleetPlan;
 pub use follow::{Follow, FollowStats};
-pub use hint::PlanHint;
-pub use method::{Method, Network, Networks, NoNetworks};
+pub use hint::{write_plan, PlanHint};
+pub use method::{Method, Network, Networks, NoNetworks, MAX_WINDOW, MIN_WINDOW};
 pub use rollout::{ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};
 
 pub use crate::env::Policy;

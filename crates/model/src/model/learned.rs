@@ -163,14 +163,26 @@ impl Learned {
         })
     }
 
-    /// The policy of a loaded network for one episode, or `None` if it was not loaded.
-    pub fn policy(&self, network: Network, seed: u64) -> Option<Box<dyn Policy>> {
+    /// The policy of a loaded network for one episode, or `None` if it was not loaded; with a
+    /// `window` it reads that many segments around the deciding vehicle
+    /// ([`super::policy::window_nodes`]).
+    pub fn policy(
+        &self,
+        network: Network,
+        window: Option<usize>,
+        seed: u64,
+    ) -> Option<Box<dyn Policy>> {
         let model = self.models.get(&network)?;
+        let name = match window {
+            Some(w) => Method::Windowed { network, window: w }.to_string(),
+            None => network.name().to_string(),
+        };
         let opts = PolicyOptions {
-            name: network.name().to_string(),
+            name,
             iterations: self.iterations,
             sample: false,
             seed,
+            window,
             ..PolicyOptions::default()
         };
         if self.samples > 1 {
@@ -192,7 +204,11 @@ impl Learned {
 
 impl Networks for Learned {
     fn policy(&self, method: &Method, seed: u64) -> Option<Box<dyn Policy>> {
-        Learned::policy(self, method.network()?, seed)
+        let window = match method {
+            Method::Windowed { window, .. } => Some(*window),
+            _ => None,
+        };
+        Learned::policy(self, method.network()?, window, seed)
     }
 }
 

@@ -26,7 +26,7 @@ pub mod weights;
 pub use fast::{FastGraph, FastModel};
 pub use learned::Learned;
 pub(crate) use policy::argmax_valid;
-pub use policy::{choice_flags, may_retire, MarvinPolicy, PolicyOptions};
+pub use policy::{choice_flags, may_retire, window_nodes, MarvinPolicy, PolicyOptions};
 pub use weights::{average, load, load_bytes, save, save_bytes, to_bytes};
 
 use candle_core::{DType, Device, Tensor, Var, D};
@@ -301,25 +301,44 @@ pub struct GraphInput {
 impl GraphInput {
     /// Derives W, A and the binary adjacency from an environment graph.
     pub fn from_env_graph(g: &EnvGraph) -> Self {
-        let n = g.n;
+        let all: Vec<usize> = (0..g.n).collect();
+        Self::window(g, &all)
+    }
+
+    /// W, A and the binary adjacency of a window of `g`: node i is segment `nodes[i]` (distinct
+    /// segments). A holds the shortest times through the whole graph between them (the metric
+    /// closure; the shortest cycles on its diagonal), normalised over the window; W and the
+    /// adjacency keep the transitions between two segments of the window.
+    pub fn window(g: &EnvGraph, nodes: &[usize]) -> Self {
+        let n = nodes.len();
+        let mut local = vec![usize::MAX; g.n];
+        for (i, &v) in nodes.iter().enumerate() {
+            local[v] = i;
+        }
+        let local = &local;
+        let edges = || {
+            nodes.iter().enumerate().flat_map(move |(i, &u)| {
+                g.out_edges[u]
+                    .iter()
+                    .filter(|&&(v, _)| local[v] != usize::MAX)
+                    .map(move |&(v, w)| (i, local[v], w))
+            })
+        };
         let mut weight = vec![0.0f32; n * n];
         let mut binary = vec![0.0f32; n * n];
-        let wmax = g
-            .out_edges
-            .iter()
-            .flatten()
-            .map(|&(_, w)| w)
-            .fold(0.0f64, f64::max);
-        for (u, succ) in g.out_edges.iter().enumerate() {
-            for &(v, w) in succ {
-                weight[u * n + v] = if wmax > 0.0 { (w / wmax) as f32 } else { 0.0 };
-                binary[u * n + v] = 1.0;
-            }
-            binary[u * n + u] = 1.0;
+        let wmax = edges().map(|(_, _, w)| w).fold(0.0f64, f64::max);
+        for (i, j, w) in edges() {
+            weight[i * n + j] = if wmax > 0.0 { (w / wmax) as f32 } else { 0.0 };
+            binary[i * n + j] = 1.0;
+        }
+        for i in 0..n {
+            binary[i * n + i] = 1.0;
         }
         let count = (n * n) as f64;
         // Row-major D with the shortest cycles on the diagonal, as the original code has it.
-        let d: Vec<f64> = (0..n * n).map(|k| g.dense_s(k / n, k % n)).collect();
+        let d: Vec<f64> = (0..n * n)
+            .map(|k| g.dense_s(nodes[k / n], nodes[k % n]))
+            .collect();
         let mean = d.iter().sum::<f64>() / count.max(1.0);
         let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / count.max(1.0);
         let std = if var > 0.0 { var.sqrt() } else { 1.0 };

@@ -4,8 +4,8 @@ use super::fast::{FastGraph, FastModel};
 use super::{choice_bias, model_err, GraphBatch, GraphInput, Inputs, Marvin, CHANNELS};
 use candle_core::Tensor;
 use marvin_base::error::Result;
-use marvin_core::env::Env;
-use marvin_core::policy::{PlanHint, Policy};
+use marvin_core::env::{Env, NearestUnmapped};
+use marvin_core::policy::{write_plan, FleetPlan, PlanHint, Policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -28,6 +28,9 @@ pub struct PolicyOptions {
     /// Let the network retire agents (when it has a retire head). Off keeps every vehicle
     /// working: more fleet hours, an earlier finish.
     pub retire: bool,
+    /// Read a window of this many segments around the deciding vehicle instead of the whole
+    /// graph, with the re-planner's fleet plan outside it ([`window_nodes`]).
+    pub window: Option<usize>,
 }
 
 impl Default for PolicyOptions {
@@ -39,20 +42,35 @@ impl Default for PolicyOptions {
             seed: 0,
             fast: true,
             retire: true,
+            window: None,
         }
     }
+}
+
+/// The graph tensors of one input graph: candle's batch (with its prepared pairs where the
+/// graph is small enough) or the fast path's graph.
+#[derive(Debug)]
+struct Prepared {
+    gb: Option<GraphBatch>,
+    s1: Option<Tensor>,
+    fg: Option<FastGraph>,
 }
 
 /// Per-episode state: the graph tensors and every agent's latest message.
 #[derive(Debug)]
 struct Episode {
     n: usize,
-    gb: Option<GraphBatch>,
-    s1: Option<Tensor>,
-    fg: Option<FastGraph>,
+    /// The whole graph's tensors; `None` on a window, whose tensors are made per decision.
+    graph: Option<Prepared>,
+    /// Each agent's latest message over the whole graph (n × C; zero outside the window it
+    /// was computed on).
     msgs: Vec<Vec<f32>>,
     pending: Option<(usize, Vec<f32>)>,
     obs: Vec<f32>,
+    /// The re-planner's fleet plan that drives everything outside the window.
+    fleet: Option<FleetPlan>,
+    /// What the window's "next_unmapped" column found so far this episode.
+    nearest: NearestUnmapped,
 }
 
 /// The MARVIN network deciding for every agent of the fleet (each agent runs its own copy; they
@@ -78,7 +96,9 @@ impl MarvinPolicy {
         } else {
             None
         };
-        let hint = (model.config.inputs == Inputs::Plan).then(|| PlanHint::new(opts.seed));
+        // On a window the fleet plan writes the plan columns.
+        let hint = (model.config.inputs == Inputs::Plan && opts.window.is_none())
+            .then(|| PlanHint::new(opts.seed));
         MarvinPolicy {
             model,
             fast,
@@ -105,47 +125,101 @@ impl MarvinPolicy {
     }
 
     /// Scores of every segment for `agent` (masked logits; −1e9 where mapped; with a retire head
-    /// one more, the retire action, last) and the message it would broadcast.
+    /// one more, the retire action, last) and the message it would broadcast: the whole
+    /// graph's network, so a windowed policy (which scores its window inside `act`) has none.
     pub fn scores(&mut self, env: &Env<'_>, agent: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        if let Some(w) = self.opts.window {
+            return Err(marvin_base::error::Error::Invalid(format!(
+                "{}: a network on a window of {w} segments scores only its window, as it \
+                 decides; whole-graph scores need the policy without a window",
+                self.opts.name
+            )));
+        }
         let valid = self.choices(env, agent);
         self.scores_for(env, agent, &valid)
     }
 
-    /// [`Self::scores`] with the open choices already known.
+    /// [`Self::scores`] with the open choices already known (always over the whole graph).
     fn scores_for(
         &mut self,
         env: &Env<'_>,
         agent: usize,
         valid: &[bool],
     ) -> Result<(Vec<f32>, Vec<f32>)> {
-        if self.ep.is_none() {
-            self.reset(env)?;
+        if self.ep.as_ref().is_none_or(|ep| ep.graph.is_none()) {
+            self.reset_whole(env)?;
         }
-        let m = &self.model;
-        let Some(ep) = self.ep.as_mut() else {
+        let Some(mut ep) = self.ep.take() else {
             unreachable!("reset creates the episode")
         };
-        let n = ep.n;
-        env.observe_into(agent, m.config.features(), &mut ep.obs);
-        if let Some(hint) = self.hint.as_mut() {
-            hint.write(env, agent, &mut ep.obs)?;
-        }
-        if let (Some(fm), Some(fg)) = (self.fast.as_ref(), ep.fg.as_ref()) {
-            let u = fm.receive(&ep.msgs, agent, n);
-            let (logits, enc) = fm.forward(fg, &ep.obs, &u, valid, self.opts.iterations);
+        env.observe_into(agent, self.model.config.features(), &mut ep.obs);
+        let hinted = match self.hint.as_mut() {
+            Some(hint) => hint.write(env, agent, &mut ep.obs).map(|_| ()),
+            None => Ok(()),
+        };
+        let out = hinted.and_then(|()| {
+            let Some(graph) = ep.graph.as_ref() else {
+                unreachable!("the whole graph is prepared")
+            };
+            self.network(graph, ep.n, &ep.obs, &ep.msgs, agent, valid)
+        });
+        self.ep = Some(ep);
+        out
+    }
+
+    /// The graph tensors of `input` for whichever path runs the network.
+    fn prepare(&self, input: &GraphInput) -> Result<Prepared> {
+        Ok(match &self.fast {
+            Some(fm) => Prepared {
+                gb: None,
+                s1: None,
+                fg: Some(fm.graph(input)),
+            },
+            None => {
+                let gb = self.model.batch(&[input])?;
+                let s1 = if input.n <= CHUNK_ABOVE {
+                    self.model.prepare(&gb)?
+                } else {
+                    None
+                };
+                Prepared {
+                    gb: Some(gb),
+                    s1,
+                    fg: None,
+                }
+            }
+        })
+    }
+
+    /// One forward pass on an n-node graph: masked logits (`valid`, with the retire choice
+    /// last where the network has it) and the message `agent` would broadcast, from its
+    /// observation `obs` (n rows) and every agent's latest message (n × C each).
+    fn network(
+        &self,
+        graph: &Prepared,
+        n: usize,
+        obs: &[f32],
+        msgs: &[Vec<f32>],
+        agent: usize,
+        valid: &[bool],
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let m = &self.model;
+        if let (Some(fm), Some(fg)) = (self.fast.as_ref(), graph.fg.as_ref()) {
+            let u = fm.receive(msgs, agent, n);
+            let (logits, enc) = fm.forward(fg, obs, &u, valid, self.opts.iterations);
             return Ok((logits, fm.message(&enc, n)));
         }
-        let Some(gb) = ep.gb.as_ref() else {
+        let Some(gb) = graph.gb.as_ref() else {
             unreachable!("the candle path prepares its batch")
         };
         let dev = m.device().clone();
         let dt = m.dtype();
         let f = m.config.features();
-        let x = Tensor::from_slice(&ep.obs, (1, n, f), &dev)
+        let x = Tensor::from_slice(obs, (1, n, f), &dev)
             .and_then(|t| t.to_dtype(dt))
             .map_err(model_err)?;
-        let l = ep.msgs.len();
-        let flat: Vec<f32> = ep.msgs.iter().flatten().copied().collect();
+        let l = msgs.len();
+        let flat: Vec<f32> = msgs.iter().flatten().copied().collect();
         let msgs = Tensor::from_vec(flat, (1, l, n, CHANNELS), &dev)
             .and_then(|t| t.to_dtype(dt))
             .map_err(model_err)?;
@@ -156,7 +230,7 @@ impl MarvinPolicy {
             .map_err(model_err)?;
         let u = m.receive(&msgs, &own).map_err(model_err)?;
         let bias = choice_bias(valid, 1, valid.len(), dt, &dev)?;
-        let out = m.forward(gb, ep.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
+        let out = m.forward(gb, graph.s1.as_ref(), &x, &u, &bias, self.opts.iterations)?;
         let logits: Vec<f32> = out
             .logits
             .flatten_all()
@@ -171,6 +245,165 @@ impl MarvinPolicy {
             .map_err(model_err)?;
         Ok((logits, msg))
     }
+
+    /// A new episode on the whole graph.
+    fn reset_whole(&mut self, env: &Env<'_>) -> Result<()> {
+        let g = env.graph();
+        let graph = self.prepare(&GraphInput::from_env_graph(g))?;
+        self.ep = Some(Episode {
+            n: g.n,
+            graph: Some(graph),
+            msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
+            pending: None,
+            obs: vec![0.0; g.n * self.model.config.features()],
+            fleet: None,
+            nearest: NearestUnmapped::default(),
+        });
+        if let Some(hint) = self.hint.as_mut() {
+            hint.reset(env)?;
+        }
+        Ok(())
+    }
+
+    /// A decision on a window of `size` segments ([`window_nodes`]): the network chooses among
+    /// the window's open segments, and the fleet plan, repaired around what changed, goes on
+    /// everywhere else. Where the plan has nothing left for the vehicle, it goes home, as
+    /// under the re-planner.
+    fn act_window(&mut self, env: &Env<'_>, agent: usize, size: usize) -> Result<Option<usize>> {
+        if self.ep.as_ref().is_none_or(|ep| ep.fleet.is_none()) {
+            self.reset(env)?;
+        }
+        let Some(mut ep) = self.ep.take() else {
+            unreachable!("reset creates the episode")
+        };
+        let decided = self.decide_window(env, agent, size, &mut ep);
+        self.ep = Some(ep);
+        decided
+    }
+
+    /// [`Self::act_window`] on the episode's state.
+    fn decide_window(
+        &mut self,
+        env: &Env<'_>,
+        agent: usize,
+        size: usize,
+        ep: &mut Episode,
+    ) -> Result<Option<usize>> {
+        let Some(fleet) = ep.fleet.as_mut() else {
+            unreachable!("a windowed episode holds its fleet plan")
+        };
+        let Some(tour) = fleet.tour(env, agent)? else {
+            return Ok(None);
+        };
+        let fleet = &*fleet;
+        let nodes = window_nodes(env, agent, &tour, size, |v| fleet.spoken_for(env, agent, v));
+        let w = nodes.len();
+        let row = |v: usize| nodes.binary_search(&v).ok();
+        let graph = self.prepare(&GraphInput::window(env.graph(), &nodes))?;
+        let f = self.model.config.features();
+        let mut obs = vec![0.0f32; w * f];
+        env.observe_window(agent, f, &nodes, &mut ep.nearest, &mut obs);
+        if self.model.config.inputs == Inputs::Plan {
+            write_plan(&tour, row, &mut obs);
+        }
+        let msgs: Vec<Vec<f32>> = ep
+            .msgs
+            .iter()
+            .map(|m| {
+                nodes
+                    .iter()
+                    .flat_map(|&v| m[v * CHANNELS..(v + 1) * CHANNELS].iter().copied())
+                    .collect()
+            })
+            .collect();
+        let mut open: Vec<bool> = nodes
+            .iter()
+            .map(|&v| !env.is_mapped(v) && !env.avoids(v) && !fleet.spoken_for(env, agent, v))
+            .collect();
+        if self.model.has_retire() {
+            open.push(self.opts.retire && may_retire(env, agent));
+        }
+        let (scores, msg) = self.network(&graph, w, &obs, &msgs, agent, &open)?;
+        let pick = if self.opts.sample {
+            sample_valid(&scores, |i| open[i], &mut self.rng)
+        } else {
+            argmax_valid(&scores, |i| open[i])
+        };
+        let mut broadcast = vec![0.0f32; ep.n * CHANNELS];
+        for (i, &v) in nodes.iter().enumerate() {
+            broadcast[v * CHANNELS..(v + 1) * CHANNELS]
+                .copy_from_slice(&msg[i * CHANNELS..(i + 1) * CHANNELS]);
+        }
+        let Some(fleet) = ep.fleet.as_mut() else {
+            unreachable!("a windowed episode holds its fleet plan")
+        };
+        match pick {
+            // The network retires the vehicle: its tour goes back to the fleet's repair.
+            Some(i) if i == w => {
+                fleet.release(agent);
+                ep.msgs[agent] = broadcast;
+                Ok(None)
+            }
+            Some(i) => {
+                fleet.assign(env, agent, nodes[i]);
+                ep.pending = Some((agent, broadcast));
+                Ok(Some(nodes[i]))
+            }
+            // Nothing in the window is open (the plan's next target always is): follow it.
+            None => {
+                let next = tour[0];
+                fleet.assign(env, agent, next);
+                ep.pending = Some((agent, broadcast));
+                Ok(Some(next))
+            }
+        }
+    }
+}
+
+/// The segments a window of `size` holds for `agent`, sorted by index (a graph's own order):
+/// the segment it is on, the next target of its `tour` (its unmapped targets in the fleet
+/// plan's order), its home, the rest of the first half of the window from its tour, and then
+/// the unmapped segments nearest to it by believed time that the fleet does not avoid and no
+/// other vehicle is on its way to (`spoken_for`), until the window is full.
+///
+/// The other vehicles' positions are not added: they are mostly far outside a 100-segment
+/// window and would stretch its distance columns; the messages and "nearer_other" carry the
+/// fleet.
+pub fn window_nodes(
+    env: &Env<'_>,
+    agent: usize,
+    tour: &[usize],
+    size: usize,
+    spoken_for: impl Fn(usize) -> bool,
+) -> Vec<usize> {
+    let mut nodes = Vec::with_capacity(size);
+    let add = |nodes: &mut Vec<usize>, v: usize| {
+        if nodes.len() < size && !nodes.contains(&v) {
+            nodes.push(v);
+        }
+    };
+    add(&mut nodes, env.position(agent));
+    if let Some(&next) = tour.first() {
+        add(&mut nodes, next);
+    }
+    add(&mut nodes, env.start(agent));
+    for &v in tour.iter().take(size / 2) {
+        add(&mut nodes, v);
+    }
+    if nodes.len() < size {
+        let mut dist = Vec::new();
+        env.believed_distances(agent, &mut dist);
+        let mut near: Vec<usize> = env.candidates().filter(|&v| !spoken_for(v)).collect();
+        near.sort_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)));
+        for v in near {
+            if nodes.len() == size {
+                break;
+            }
+            add(&mut nodes, v);
+        }
+    }
+    nodes.sort_unstable();
+    nodes
 }
 
 /// Whether `agent` may retire: only while another agent is still working, so that the fleet
@@ -258,36 +491,26 @@ impl Policy for MarvinPolicy {
     }
 
     fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        if self.opts.window.is_none() {
+            return self.reset_whole(env);
+        }
         let g = env.graph();
-        let input = GraphInput::from_env_graph(g);
-        let (gb, s1, fg) = match &self.fast {
-            Some(fm) => (None, None, Some(fm.graph(&input))),
-            None => {
-                let gb = self.model.batch(&[&input])?;
-                let s1 = if g.n <= CHUNK_ABOVE {
-                    self.model.prepare(&gb)?
-                } else {
-                    None
-                };
-                (Some(gb), s1, None)
-            }
-        };
         self.ep = Some(Episode {
             n: g.n,
-            gb,
-            s1,
-            fg,
+            graph: None,
             msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
             pending: None,
-            obs: vec![0.0; g.n * self.model.config.features()],
+            obs: Vec::new(),
+            fleet: Some(FleetPlan::new(env, self.opts.seed)?),
+            nearest: NearestUnmapped::default(),
         });
-        if let Some(hint) = self.hint.as_mut() {
-            hint.reset(env)?;
-        }
         Ok(())
     }
 
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {
+        if let Some(size) = self.opts.window {
+            return self.act_window(env, agent, size);
+        }
         let open = self.choices(env, agent);
         let (scores, msg) = self.scores_for(env, agent, &open)?;
         let pick = if self.opts.sample {

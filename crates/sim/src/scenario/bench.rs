@@ -82,17 +82,25 @@ impl Grid {
             for policy in &self.policies {
                 let mut as_run = sc.clone();
                 as_run.override_policy(Some(policy), None)?;
+                // The run is judged by the bench's objective, and a learned policy reads that
+                // objective's weights: the inputs are those of the run as it will be made.
+                if let Some(o) = self.objective {
+                    as_run.fleet.objective = o;
+                }
                 let inputs = as_run.inputs(Path::new(""))?;
                 for &traffic in &self.traffic {
                     for &seed in &self.seeds {
+                        // A method's knobs are written with ':' (`rollout:w=4`), which
+                        // SUMO cannot have in a log path.
+                        let folder = policy.to_string().replace(':', "_");
                         let dir = out
                             .join("cells")
                             .join(&sc.name)
-                            .join(format!("{policy}-{traffic}-s{seed}"));
+                            .join(format!("{folder}-{traffic}-s{seed}"));
                         cells.push(Cell {
                             scenario: sc.name.clone(),
                             file: file.clone(),
-                            objective: self.objective.unwrap_or(sc.fleet.objective),
+                            objective: as_run.fleet.objective,
                             policy: policy.to_string(),
                             traffic,
                             seed,
@@ -721,6 +729,24 @@ mod tests {
         for c in &cells {
             assert_eq!(c.objective, other);
             assert_eq!(passed(c).as_deref(), Some(other.name()));
+        }
+        // A learned policy's cell records the weights its run reads, the bench objective's
+        // file (else every finished cell would look out of date on a rerun), and its folder
+        // has no ':' (which SUMO cannot have in a log path).
+        grid.policies = vec!["marvin-rl:window=64".parse().expect("method")];
+        grid.objective = Some(Objective::Makespan);
+        let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+        let want =
+            marvin_base::fsutil::file_checksum(&models.join("makespan/marvin-rl.safetensors"))
+                .expect("shipped weights");
+        for c in grid.cells(out).expect("cells") {
+            assert_eq!(c.inputs.get("weights"), Some(&want));
+            assert!(
+                c.dir.ends_with("marvin-rl_window=64-macro-s1")
+                    || c.dir.ends_with("marvin-rl_window=64-macro-s2"),
+                "{}",
+                c.dir.display()
+            );
         }
     }
 }

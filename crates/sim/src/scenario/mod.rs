@@ -841,7 +841,7 @@ impl Scenario {
         weights: Option<&Path>,
     ) -> Result<()> {
         if let Some(m) = method {
-            if *m == Method::Learned(Network::Marvin) && weights.is_none() {
+            if m.network() == Some(Network::Marvin) && weights.is_none() {
                 return Err(Error::Invalid(
                     "--policy marvin needs --weights FILE (marvin-il, marvin-rl and marvin-plan \
                      run with the shipped weights)"
@@ -876,7 +876,11 @@ impl Scenario {
             return self.policy.method.build(self.seed, &NoNetworks);
         };
         let (model, meta) = marvin_model::model::load(&path)?;
-        marvin_model::model::learned::check_variant(name, &model, &path)?;
+        let network: &str = match self.policy.method.network() {
+            Some(n) => n.name(),
+            None => name,
+        };
+        marvin_model::model::learned::check_variant(network, &model, &path)?;
         let trained = marvin_model::model::learned::trained_objective(&meta);
         if trained != self.fleet.objective {
             marvin_base::progress::warn(format!(
@@ -893,6 +897,10 @@ impl Scenario {
                 name: name.to_string(),
                 seed: self.seed,
                 retire: self.policy.retire,
+                window: match self.policy.method {
+                    Method::Windowed { window, .. } => Some(window),
+                    _ => None,
+                },
                 ..marvin_model::model::PolicyOptions::default()
             },
         )))
@@ -903,10 +911,10 @@ impl Scenario {
     /// folder ([`Scenario::models`], else [`marvin_base::project::models`]); an error naming where
     /// it looked where that folder has none.
     pub fn weights_path(&self) -> Result<Option<PathBuf>> {
-        let name = self.policy.name.as_str();
         let Some(network) = self.policy.method.network() else {
             return Ok(None);
         };
+        let name = network.name();
         Ok(Some(match (&self.policy.weights, network) {
             (Some(w), _) => self.base.join(w),
             (None, Network::Marvin) => {
