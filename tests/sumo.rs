@@ -569,6 +569,26 @@ fn a_fleet_larger_than_its_region_is_refused() {
     }
 }
 
+/// SUMO reads a log file name with ':' as HOST:PORT: a SUMO run into such a folder is refused
+/// before any work with what to do, and leaves nothing behind; the macroscopic run may go
+/// there.
+#[test]
+fn a_sumo_run_into_a_folder_with_a_colon_says_why_it_cannot() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let out = dir.path().join("marvin-rl:window=64");
+    let o = run(&sc, "sumo", &out);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("marvin-rl:window=64") && err.contains("no ':'"),
+        "{err}"
+    );
+    assert!(!out.exists(), "a refused run leaves no folder");
+    let s = run_ok(&sc, "macro", &out);
+    assert_eq!(s["status"], "complete");
+}
+
 /// The macroscopic run keeps `max_time_s` as SUMO does (it once reported full coverage where
 /// SUMO stopped at 4%): it stops the fleet at the limit, says so, and exits with the code of an
 /// unfinished run.
