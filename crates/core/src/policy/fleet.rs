@@ -98,30 +98,31 @@ impl FleetPlan {
     /// Every vehicle's tour of the incumbent: its targets still unmapped and not avoided
     /// (empty for a vehicle the plan has retired).
     fn tours(&self, env: &Env<'_>) -> Vec<Tour> {
-        (0..env.agents())
-            .map(|a| {
-                let here = env.position(a);
-                let (from, clock) = match self.on_the_way_to(env, a) {
-                    Some(t) => (t, env.clock(a) + self.leg(env, here, t)),
-                    None => (here, env.clock(a)),
-                };
-                Tour {
-                    from,
-                    targets: if self.incumbent.is_active(a) && !env.is_retired(a) {
-                        self.incumbent
-                            .queue(a)
-                            .iter()
-                            .copied()
-                            .filter(|&v| !env.is_mapped(v) && !env.avoids(v))
-                            .collect()
-                    } else {
-                        Vec::new()
-                    },
-                    home: env.start(a),
-                    clock,
-                }
-            })
-            .collect()
+        (0..env.agents()).map(|a| self.tour_of(env, a)).collect()
+    }
+
+    /// Vehicle `a`'s tour of the incumbent (see [`Self::tours`]).
+    fn tour_of(&self, env: &Env<'_>, a: usize) -> Tour {
+        let here = env.position(a);
+        let (from, clock) = match self.on_the_way_to(env, a) {
+            Some(t) => (t, env.clock(a) + self.leg(env, here, t)),
+            None => (here, env.clock(a)),
+        };
+        Tour {
+            from,
+            targets: if self.incumbent.is_active(a) && !env.is_retired(a) {
+                self.incumbent
+                    .queue(a)
+                    .iter()
+                    .copied()
+                    .filter(|&v| !env.is_mapped(v) && !env.avoids(v))
+                    .collect()
+            } else {
+                Vec::new()
+            },
+            home: env.start(a),
+            clock,
+        }
     }
 
     /// The target vehicle `a` is driving to and has not reached yet (never in the macroscopic
@@ -312,7 +313,7 @@ impl FleetPlan {
         if self.prepare(env, agent)?.is_none() {
             return Ok(None);
         }
-        Ok(self.tours(env).into_iter().nth(agent).map(|t| t.targets))
+        Ok(Some(self.tour_of(env, agent).targets))
     }
 
     /// Whether another vehicle than `agent` is on its way to `v` (the spoken-for targets of

@@ -160,6 +160,15 @@ impl Method {
         }
     }
 
+    /// The window a learned method reads (`marvin-rl:window=64`), `None` for the whole graph
+    /// or a method without a network.
+    pub fn window(&self) -> Option<usize> {
+        match self {
+            Method::Windowed { window, .. } => Some(*window),
+            _ => None,
+        }
+    }
+
     /// Whether the method needs trained weights.
     pub fn is_learned(&self) -> bool {
         matches!(

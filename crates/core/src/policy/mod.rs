@@ -17,6 +17,6 @@ pub use fleet::FleetPlan;
 pub use follow::{Follow, FollowStats};
 pub use hint::{write_plan, PlanHint};
 pub use method::{Method, Network, Networks, NoNetworks, MAX_WINDOW, MIN_WINDOW};
-pub use rollout::{ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};
+pub use rollout::{nearest_unmapped, ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};
 
 pub use crate::env::Policy;

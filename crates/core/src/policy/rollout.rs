@@ -275,7 +275,7 @@ fn cheapest(
 
 /// Unmapped segments the fleet does not avoid ([`Env::candidates`]) by believed distance from
 /// `agent`, nearest first (ties by index).
-fn nearest_unmapped(env: &Env<'_>, agent: usize) -> Vec<usize> {
+pub fn nearest_unmapped(env: &Env<'_>, agent: usize) -> Vec<usize> {
     let mut dist = Vec::new();
     env.believed_distances(agent, &mut dist);
     let mut near: Vec<usize> = env.candidates().collect();

@@ -204,11 +204,7 @@ impl Learned {
 
 impl Networks for Learned {
     fn policy(&self, method: &Method, seed: u64) -> Option<Box<dyn Policy>> {
-        let window = match method {
-            Method::Windowed { window, .. } => Some(*window),
-            _ => None,
-        };
-        Learned::policy(self, method.network()?, window, seed)
+        Learned::policy(self, method.network()?, method.window(), seed)
     }
 }
 

@@ -5,7 +5,7 @@ use super::{choice_bias, model_err, GraphBatch, GraphInput, Inputs, Marvin, CHAN
 use candle_core::Tensor;
 use marvin_base::error::Result;
 use marvin_core::env::{Env, NearestUnmapped};
-use marvin_core::policy::{write_plan, FleetPlan, PlanHint, Policy};
+use marvin_core::policy::{nearest_unmapped, write_plan, FleetPlan, PlanHint, Policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -295,8 +295,8 @@ impl MarvinPolicy {
         let Some(tour) = fleet.tour(env, agent)? else {
             return Ok(None);
         };
-        let fleet = &*fleet;
-        let nodes = window_nodes(env, agent, &tour, size, |v| fleet.spoken_for(env, agent, v));
+        let plan = &*fleet;
+        let nodes = window_nodes(env, agent, &tour, size, |v| plan.spoken_for(env, agent, v));
         let w = nodes.len();
         let row = |v: usize| nodes.binary_search(&v).ok();
         let graph = self.prepare(&GraphInput::window(env.graph(), &nodes))?;
@@ -318,7 +318,7 @@ impl MarvinPolicy {
             .collect();
         let mut open: Vec<bool> = nodes
             .iter()
-            .map(|&v| !env.is_mapped(v) && !env.avoids(v) && !fleet.spoken_for(env, agent, v))
+            .map(|&v| !env.is_mapped(v) && !env.avoids(v) && !plan.spoken_for(env, agent, v))
             .collect();
         if self.model.has_retire() {
             open.push(self.opts.retire && may_retire(env, agent));
@@ -334,9 +334,6 @@ impl MarvinPolicy {
             broadcast[v * CHANNELS..(v + 1) * CHANNELS]
                 .copy_from_slice(&msg[i * CHANNELS..(i + 1) * CHANNELS]);
         }
-        let Some(fleet) = ep.fleet.as_mut() else {
-            unreachable!("a windowed episode holds its fleet plan")
-        };
         match pick {
             // The network retires the vehicle: its tour goes back to the fleet's repair.
             Some(i) if i == w => {
@@ -391,11 +388,10 @@ pub fn window_nodes(
         add(&mut nodes, v);
     }
     if nodes.len() < size {
-        let mut dist = Vec::new();
-        env.believed_distances(agent, &mut dist);
-        let mut near: Vec<usize> = env.candidates().filter(|&v| !spoken_for(v)).collect();
-        near.sort_by(|&a, &b| dist[a].total_cmp(&dist[b]).then(a.cmp(&b)));
-        for v in near {
+        for v in nearest_unmapped(env, agent)
+            .into_iter()
+            .filter(|&v| !spoken_for(v))
+        {
             if nodes.len() == size {
                 break;
             }

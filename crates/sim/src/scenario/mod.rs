@@ -897,10 +897,7 @@ impl Scenario {
                 name: name.to_string(),
                 seed: self.seed,
                 retire: self.policy.retire,
-                window: match self.policy.method {
-                    Method::Windowed { window, .. } => Some(window),
-                    _ => None,
-                },
+                window: self.policy.method.window(),
                 ..marvin_model::model::PolicyOptions::default()
             },
         )))
