@@ -1372,3 +1372,80 @@ fn a_windowed_network_maps_a_large_graph_with_the_fleet_plan() {
         assert_eq!(a.routes, b.routes, "{file}: one seed, two routes");
     }
 }
+
+/// `rollout:prior=K` adds MARVIN's K highest valued open targets to the rollout's candidates:
+/// it reads the weights of its network, is refused without them, ranks only the targets its
+/// caller leaves open (on a sampled-size graph over the whole graph, on a whole-city-size one
+/// over a window around the vehicle), and the rollout that uses it maps every segment with one
+/// route per seed.
+#[test]
+fn a_rollout_prior_ranks_open_targets_and_the_rollout_maps_with_it() {
+    use marvin::policy::{CandidatePrior, Method, Network, NoNetworks, PRIOR_NETWORK};
+    let method: Method = "rollout:prior=2".parse().expect("parses");
+    assert!(method.is_learned());
+    assert_eq!(method.network(), Some(PRIOR_NETWORK));
+    assert_eq!(PRIOR_NETWORK, Network::MarvinRl);
+    let Err(e) = method.build(0, &NoNetworks) else {
+        panic!("a prior without weights built")
+    };
+    assert!(e.to_string().contains("prior"), "{e}");
+    let plain: Method = "rollout".parse().expect("parses");
+    assert!(!plain.is_learned() && plain.network().is_none());
+
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let (m, _) = model::load(&dir.join("paper/marvin-rl.safetensors")).expect("shipped");
+    for (n, tour_of) in [(24, false), (220, true)] {
+        let g = marvin::env::graph::synthetic(n, 3);
+        let env = Env::new(&g, setup(&g, 3, 4))
+            .unwrap()
+            .with_objective(Objective::Paper);
+        let tour = if tour_of {
+            let mut plan = marvin::policy::FleetPlan::new(&env, 1).expect("plans");
+            plan.tour(&env, 1).expect("repairs").expect("work")
+        } else {
+            Vec::new()
+        };
+        let mut prior = model::NetworkPrior::new(m.clone(), None, 1);
+        prior.reset(&env).expect("resets");
+        let open = |v: usize| v.is_multiple_of(2);
+        let ranked = prior.rank(&env, 1, &tour, &open, 3).expect("ranks");
+        assert_eq!(ranked.len(), 3, "{n} segments: {ranked:?}");
+        let mut distinct = ranked.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert_eq!(
+            distinct.len(),
+            3,
+            "{n} segments: {ranked:?} repeats a target"
+        );
+        for &v in &ranked {
+            assert!(
+                open(v) && !env.is_mapped(v),
+                "{n} segments: {v} is not open"
+            );
+        }
+        assert!(prior
+            .rank(&env, 1, &tour, &|_| false, 3)
+            .expect("ranks")
+            .is_empty());
+    }
+
+    let models = marvin::project::models(Some(&dir));
+    let methods = vec![method.clone()];
+    let learned =
+        marvin::model::Learned::load(&methods, None, (&models, Objective::Paper), None, 0)
+            .expect("loads the prior's weights");
+    let g = marvin::env::graph::synthetic(24, 5);
+    let run = || {
+        let mut p = method.build(3, &learned).expect("builds with its prior");
+        Env::new(&g, setup(&g, 2, 6))
+            .unwrap()
+            .with_objective(Objective::Paper)
+            .run(&mut *p, Execution::Async)
+            .expect("runs")
+    };
+    let (a, b) = (run(), run());
+    assert_eq!(a.unmapped, 0, "segments left unmapped");
+    assert!(a.cost_h.is_finite() && a.cost_h > 0.0);
+    assert_eq!(a.routes, b.routes, "one seed, two routes");
+}

@@ -25,7 +25,8 @@ pub struct EvalArgs {
     agents: usize,
     /// Methods, comma-separated: oracle, random, greedy, replan, replan-rounds (the paper's LKH3
     /// baseline: a new plan only when the last is driven), replan-expected, rollout (its
-    /// effort in the name: rollout:w=16:k=4:near=2:it=300), marvin-il, marvin-rl, marvin-plan
+    /// effort in the name: rollout:w=16:k=4:near=2:it=300; prior=K adds MARVIN RL's K best
+    /// targets to its candidates), marvin-il, marvin-rl, marvin-plan
     /// (MARVIN reading the re-planner's plan), gvin, gat (weights from
     /// models/<objective>/<name>.safetensors, else models/<name>.safetensors), marvin (weights
     /// from --weights); a learned method with :window=N (marvin-rl:window=64) reads N segments

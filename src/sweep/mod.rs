@@ -569,16 +569,14 @@ pub fn cell_inputs(cell: &Cell) -> Result<BTreeMap<String, String>> {
             .get("methods")
             .map_or("", String::as_str)
             .split(',');
-        let shipped = |m: &&str| {
-            m.parse::<crate::policy::Method>()
-                .ok()
-                .and_then(|m| m.network())
-                .is_some_and(crate::policy::Network::shipped)
-        };
-        for m in methods.filter(shipped) {
-            let w = crate::model::learned::weights_for(&models, m, objective);
+        // A windowed method or a rollout's prior reads its network's weights file.
+        let networks = methods
+            .filter_map(|m| m.parse::<crate::policy::Method>().ok()?.network())
+            .filter(|n| n.shipped());
+        for n in networks {
+            let w = crate::model::learned::weights_for(&models, n.name(), objective);
             if w.is_file() {
-                inputs.insert(format!("weights of {m}"), file_checksum(&w)?);
+                inputs.insert(format!("weights of {n}"), file_checksum(&w)?);
             }
         }
     }

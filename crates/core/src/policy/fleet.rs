@@ -58,6 +58,11 @@ struct Tour {
     clock: f64,
 }
 
+/// Targets a caller adds to a decision's candidates, given the deciding vehicle's repaired tour
+/// and which targets are open to it (a learned prior's, `rollout:prior=K`).
+pub(crate) type ExtraCandidates<'a> =
+    dyn FnMut(&[usize], &dyn Fn(usize) -> bool) -> Result<Vec<usize>> + 'a;
+
 impl FleetPlan {
     /// The re-planner's first plan of the episode.
     pub fn new(env: &Env<'_>, seed: u64) -> Result<Self> {
@@ -227,8 +232,9 @@ impl FleetPlan {
 
     /// The deciding `agent`'s next target: the plan's, or a candidate that scores better over
     /// `worlds` (each world: the remaining passes of every segment). `k` more of the agent's
-    /// own targets and its `near` nearest unmapped segments (`nearest`, nearest first) are
-    /// challenged.
+    /// own targets, its `near` nearest unmapped segments (`nearest`, nearest first) and what
+    /// `extra` adds (a learned prior's targets, given the agent's repaired tour and which
+    /// targets are open to it) are challenged.
     pub(crate) fn decide(
         &mut self,
         env: &Env<'_>,
@@ -236,6 +242,7 @@ impl FleetPlan {
         worlds: &[Vec<u32>],
         nearest: &[usize],
         (k, near): (usize, usize),
+        extra: &mut ExtraCandidates<'_>,
     ) -> Result<Option<usize>> {
         let Some(front) = self.prepare(env, agent)? else {
             return Ok(None);
@@ -254,6 +261,13 @@ impl FleetPlan {
         }
         for &v in nearest.iter().take(near) {
             if !candidates.contains(&v) && !self.spoken_for(env, agent, v) {
+                candidates.push(v);
+            }
+        }
+        let open =
+            |v: usize| !env.is_mapped(v) && !env.avoids(v) && !self.spoken_for(env, agent, v);
+        for v in extra(&tours[agent].targets, &open)? {
+            if !candidates.contains(&v) && open(v) {
                 candidates.push(v);
             }
         }
@@ -444,6 +458,8 @@ mod tests {
                     candidates.push(v);
                 }
             }
+            // A prior's target: the last of another vehicle's tour, far from the plan's front.
+            let far = *tours[1].targets.last().expect("vehicle 1 works");
             // Worlds where every unmapped segment needs one pass, and worlds where the plan's
             // front needs many.
             let mut heavy = vec![vec![1u32; g.n]; 3];
@@ -459,29 +475,41 @@ mod tests {
                         .map(|w| p.score(&env, &moved, &base, w))
                         .sum::<f64>()
                 };
-                let best = candidates
-                    .iter()
-                    .copied()
-                    .min_by(|&a, &b| mean(a).total_cmp(&mean(b)))
-                    .expect("candidates");
-                let mut q = p.clone();
-                let c = q
-                    .decide(&env, 0, &worlds, &near, (3, 2))
-                    .expect("decide")
-                    .expect("a target");
-                assert!(candidates.contains(&c), "{objective}: {c} is a candidate");
-                assert!(
-                    mean(c) <= mean(best) + 1e-9,
-                    "{objective}: chose {c}, cheapest {best}"
-                );
-                if mean(front) <= mean(best) + 1e-9 {
-                    assert_eq!(c, front, "{objective}: ties go to the plan");
-                }
-                // The chosen target left every tour; everything else is still planned once.
-                let counts = planned(&q, &env);
-                assert_eq!(counts[c], 0);
-                for v in env.candidates().filter(|&v| v != c) {
-                    assert_eq!(counts[v], 1, "{objective}: segment {v}");
+                for extra in [Vec::new(), vec![far]] {
+                    let mut offered = candidates.clone();
+                    offered.extend(extra.iter().filter(|v| !candidates.contains(v)));
+                    let best = offered
+                        .iter()
+                        .copied()
+                        .min_by(|&a, &b| mean(a).total_cmp(&mean(b)))
+                        .expect("candidates");
+                    let mut q = p.clone();
+                    let mut seen_tour = Vec::new();
+                    let c = q
+                        .decide(&env, 0, &worlds, &near, (3, 2), &mut |tour, open| {
+                            seen_tour = tour.to_vec();
+                            Ok(extra.iter().copied().filter(|&v| open(v)).collect())
+                        })
+                        .expect("decide")
+                        .expect("a target");
+                    assert_eq!(
+                        seen_tour, tours[0].targets,
+                        "the prior reads the repaired tour"
+                    );
+                    assert!(offered.contains(&c), "{objective}: {c} is a candidate");
+                    assert!(
+                        mean(c) <= mean(best) + 1e-9,
+                        "{objective}: chose {c}, cheapest {best} of {offered:?}"
+                    );
+                    if mean(front) <= mean(best) + 1e-9 {
+                        assert_eq!(c, front, "{objective}: ties go to the plan");
+                    }
+                    // The chosen target left every tour; everything else is still planned once.
+                    let counts = planned(&q, &env);
+                    assert_eq!(counts[c], 0);
+                    for v in env.candidates().filter(|&v| v != c) {
+                        assert_eq!(counts[v], 1, "{objective}: segment {v}");
+                    }
                 }
             }
         }

@@ -7,7 +7,8 @@
 //! that has loaded them passes them as [`Networks`]; [`NoNetworks`] builds the rest.
 
 use super::{
-    ExpectedReplan, Greedy, Oracle, Policy, RandomPolicy, Replan, Rollout, RolloutOptions,
+    CandidatePrior, ExpectedReplan, Greedy, Oracle, Policy, RandomPolicy, Replan, Rollout,
+    RolloutOptions,
 };
 use marvin_base::error::{Error, Result};
 use std::fmt;
@@ -121,6 +122,14 @@ const BASELINES: [(&str, Method); 6] = [
     ("replan-expected", Method::ReplanExpected),
 ];
 
+/// The network a rollout's learned prior runs (`rollout:prior=K`), with its weights for the
+/// episode's objective.
+pub const PRIOR_NETWORK: Network = Network::MarvinRl;
+
+/// The window the prior's network reads on whole cities (the windowed MARVIN that measured
+/// closest to re-planning); on graphs the rollout plans afresh it reads the whole graph.
+pub const PRIOR_WINDOW: usize = 64;
+
 /// The prefix of the labels of [`Method::Trained`] networks.
 pub const TRAINED_PREFIX: &str = "trained-";
 
@@ -152,10 +161,11 @@ impl Method {
         Network::ALL.iter().map(|n| n.name()).collect()
     }
 
-    /// The network of a learned method.
+    /// The network of a learned method, or of a rollout's learned prior.
     pub fn network(&self) -> Option<Network> {
         match self {
             Method::Learned(n) | Method::Windowed { network: n, .. } => Some(*n),
+            Method::Rollout { options, .. } if options.prior > 0 => Some(PRIOR_NETWORK),
             _ => None,
         }
     }
@@ -169,12 +179,13 @@ impl Method {
         }
     }
 
-    /// Whether the method needs trained weights.
+    /// Whether the method needs trained weights (a rollout with a learned prior does).
     pub fn is_learned(&self) -> bool {
-        matches!(
-            self,
-            Method::Learned(_) | Method::Windowed { .. } | Method::Trained(_)
-        )
+        match self {
+            Method::Learned(_) | Method::Windowed { .. } | Method::Trained(_) => true,
+            Method::Rollout { options, .. } => options.prior > 0,
+            _ => false,
+        }
     }
 
     /// Whether the method can be judged by `objective`: the round-based re-planner's waits are
@@ -206,7 +217,17 @@ impl Method {
             Method::ReplanRounds => Box::new(Replan::rounds(seed)),
             Method::ReplanExpected => Box::new(ExpectedReplan::new(seed)),
             Method::Rollout { name, options } => {
-                Box::new(Rollout::new(name, options.clone(), seed))
+                let rollout = Rollout::new(name, options.clone(), seed);
+                if options.prior == 0 {
+                    return Ok(Box::new(rollout));
+                }
+                let prior = networks.prior(seed).ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "method {self}: its prior needs the weights of {PRIOR_NETWORK}, and \
+                         none were loaded"
+                    ))
+                })?;
+                Box::new(rollout.with_prior(prior))
             }
             Method::Learned(_) | Method::Windowed { .. } | Method::Trained(_) => {
                 networks.policy(self, seed).ok_or_else(|| {
@@ -261,8 +282,8 @@ impl FromStr for Method {
             });
         }
         Err(Error::Invalid(format!(
-            "unknown method {s:?}; known: {} (rollout:w=W:k=K:near=N:it=I sets the rollout's \
-             effort; a learned method with :window=N reads N segments around the deciding \
+            "unknown method {s:?}; known: {} (rollout:w=W:k=K:near=N:it=I:prior=P sets the \
+             rollout's effort; a learned method with :window=N reads N segments around the deciding \
              vehicle)",
             Method::names().join(", ")
         )))
@@ -314,6 +335,12 @@ impl<'de> serde::Deserialize<'de> for Method {
 pub trait Networks: Sync {
     /// The policy of the learned `method` for one episode, if its weights were loaded.
     fn policy(&self, method: &Method, seed: u64) -> Option<Box<dyn Policy>>;
+
+    /// A rollout's learned prior for one episode ([`PRIOR_NETWORK`]), if its weights were
+    /// loaded.
+    fn prior(&self, _seed: u64) -> Option<Box<dyn CandidatePrior>> {
+        None
+    }
 }
 
 /// No networks: the methods that need no weights build, a learned one is an error.

@@ -16,7 +16,11 @@ pub use baselines::{next_unmapped, oracle_instance, Greedy, Oracle, RandomPolicy
 pub use fleet::FleetPlan;
 pub use follow::{Follow, FollowStats};
 pub use hint::{write_plan, PlanHint};
-pub use method::{Method, Network, Networks, NoNetworks, MAX_WINDOW, MIN_WINDOW};
-pub use rollout::{nearest_unmapped, ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE};
+pub use method::{
+    Method, Network, Networks, NoNetworks, MAX_WINDOW, MIN_WINDOW, PRIOR_NETWORK, PRIOR_WINDOW,
+};
+pub use rollout::{
+    nearest_unmapped, CandidatePrior, ExpectedReplan, Rollout, RolloutOptions, LOCAL_ABOVE,
+};
 
 pub use crate::env::Policy;

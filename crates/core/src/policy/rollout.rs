@@ -38,6 +38,13 @@
 //! vehicles and retiring left out of the estimate (the older mode, kept for comparison:
 //! docs/rollout.md).
 //!
+//! With `prior=K` a learned [`CandidatePrior`] (MARVIN, on a window around the vehicle on whole
+//! cities) adds its K highest valued open targets to the candidates. They are scored like every
+//! other candidate, so the network can widen the choice but never makes it. It measured cheaper
+//! under SUMO on the shipped whole cities and no better on the sampled graphs or in the
+//! macroscopic model (docs/rollout.md), so the default is 0 and the whole-city scenarios ask
+//! for it.
+//!
 //! # `replan-expected`
 //! The re-planner with expected costs: each unmapped segment is planned with its expected
 //! remaining passes (rounded, at least one), observed congestion on observed segments and the
@@ -89,6 +96,32 @@ pub struct RolloutOptions {
     /// ([`super::fleet`]) instead of planning the deciding vehicle's neighbourhood alone
     /// (`fleet=0`).
     pub fleet: bool,
+    /// Targets a learned prior adds to the candidates (`prior=K`: the network's K highest
+    /// valued open segments, [`CandidatePrior`]); 0, the default, uses none.
+    pub prior: usize,
+}
+
+/// A learned ranking of the deciding vehicle's targets that the rollout adds to its candidates
+/// (`rollout:prior=K`): the candidates are still judged only by their cost over the sampled
+/// worlds, so a prior can widen the choice but never decides it.
+pub trait CandidatePrior: Send + Sync + std::fmt::Debug {
+    /// A new episode.
+    fn reset(&mut self, env: &Env<'_>) -> Result<()>;
+
+    /// At most `k` targets for `agent`, best first, among those `open` allows; `tour` is the
+    /// vehicle's tour in the fleet plan on whole cities (empty on graphs the rollout plans
+    /// afresh).
+    fn rank(
+        &mut self,
+        env: &Env<'_>,
+        agent: usize,
+        tour: &[usize],
+        open: &dyn Fn(usize) -> bool,
+        k: usize,
+    ) -> Result<Vec<usize>>;
+
+    /// `agent` reached its target (a network broadcasts its message here).
+    fn observe(&mut self, _env: &Env<'_>, _agent: usize) {}
 }
 
 /// Graphs of more segments are planned locally: all-pairs times per world and fleet-wide
@@ -106,14 +139,16 @@ impl Default for RolloutOptions {
             local: 24,
             warm: false,
             fleet: true,
+            prior: 0,
         }
     }
 }
 
 impl RolloutOptions {
     /// The options a method name asks for: `rollout` is the defaults, and
-    /// `rollout:w=16:k=4:near=2:it=300` sets worlds, candidates, nearest segments and solver
-    /// iterations (any subset, in any order). `None` for a name of another method.
+    /// `rollout:w=16:k=4:near=2:it=300:prior=2` sets worlds, candidates, nearest segments,
+    /// solver iterations and the learned prior's targets (any subset, in any order). `None`
+    /// for a name of another method.
     pub fn from_method(name: &str) -> Result<Option<Self>> {
         let Some(rest) = name.strip_prefix("rollout") else {
             return Ok(None);
@@ -129,7 +164,7 @@ impl RolloutOptions {
         for part in spec.split(':') {
             let bad = || {
                 Error::Invalid(format!(
-                    "method {name:?}: {part:?} is not KEY=COUNT with KEY one of w, k, near, it, local, warm, fleet \
+                    "method {name:?}: {part:?} is not KEY=COUNT with KEY one of w, k, near, it, local, warm, fleet, prior \
                      (for example rollout:w=16:k=4)"
                 ))
             };
@@ -145,6 +180,7 @@ impl RolloutOptions {
                 "near" => &mut o.nearest,
                 "it" => &mut o.iterations,
                 "local" => &mut o.local,
+                "prior" => &mut o.prior,
                 "warm" => {
                     o.warm = value != 0;
                     continue;
@@ -172,7 +208,7 @@ impl RolloutOptions {
 }
 
 /// The rollout planner (see the module doc).
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Rollout {
     name: String,
     opts: RolloutOptions,
@@ -183,6 +219,8 @@ pub struct Rollout {
     decisions: u64,
     /// The fleet's plan on graphs of more than [`LOCAL_ABOVE`] segments.
     fleet: Option<FleetPlan>,
+    /// The learned prior of `prior=K`.
+    prior: Option<Box<dyn CandidatePrior>>,
 }
 
 impl Rollout {
@@ -196,7 +234,14 @@ impl Rollout {
             fields: Vec::new(),
             decisions: 0,
             fleet: None,
+            prior: None,
         }
+    }
+
+    /// The planner with a learned prior adding its targets to the candidates (`prior=K`).
+    pub fn with_prior(mut self, prior: Box<dyn CandidatePrior>) -> Self {
+        self.prior = Some(prior);
+        self
     }
 
     /// The worlds of this decision: the real episode's public state with its hidden state
@@ -238,6 +283,20 @@ impl Rollout {
             restarts: 1,
             time_limit: Duration::from_secs(10),
         }
+    }
+}
+
+/// The targets `prior` adds for `agent` with `prior=k` (none without a prior or with `k` 0).
+fn prior_targets(
+    prior: &mut Option<Box<dyn CandidatePrior>>,
+    k: usize,
+    (env, agent): (&Env<'_>, usize),
+    tour: &[usize],
+    open: &dyn Fn(usize) -> bool,
+) -> Result<Vec<usize>> {
+    match prior.as_mut() {
+        Some(p) if k > 0 => p.rank(env, agent, tour, open, k),
+        _ => Ok(Vec::new()),
     }
 }
 
@@ -386,6 +445,9 @@ impl Policy for Rollout {
         let prior = env.prior();
         self.posterior = Some(PassPosterior::new(prior.passes));
         self.decisions = 0;
+        if let Some(p) = self.prior.as_mut() {
+            p.reset(env)?;
+        }
         // The fleet's plan scores with free-flow times: its worlds draw passes only, so the
         // congestion fields are drawn only for the modes that play worlds out.
         if self.opts.fleet && env.graph().n > LOCAL_ABOVE {
@@ -440,7 +502,13 @@ impl Policy for Rollout {
             })
             .collect::<Result<_>>()?;
         let votes: Vec<Option<usize>> = roots.iter().map(|r| r.first).collect();
-        let candidates = self.candidates(env, agent, &votes, &nearest_unmapped(env, agent));
+        let mut candidates = self.candidates(env, agent, &votes, &nearest_unmapped(env, agent));
+        let open = |v: usize| !env.is_mapped(v) && !env.avoids(v);
+        for v in prior_targets(&mut self.prior, self.opts.prior, (env, agent), &[], &open)? {
+            if !candidates.contains(&Some(v)) {
+                candidates.push(Some(v));
+            }
+        }
         if candidates.len() == 1 {
             return Ok(candidates[0]);
         }
@@ -460,6 +528,12 @@ impl Policy for Rollout {
         })?;
         Ok(candidates[best])
     }
+
+    fn observe(&mut self, env: &Env<'_>, agent: usize) {
+        if let Some(p) = self.prior.as_mut() {
+            p.observe(env, agent);
+        }
+    }
 }
 
 impl Rollout {
@@ -475,12 +549,14 @@ impl Rollout {
         self.decisions += 1;
         let mut near = nearest_unmapped(env, agent);
         near.truncate(self.opts.nearest);
+        let (prior, k) = (&mut self.prior, self.opts.prior);
         fleet.decide(
             env,
             agent,
             &worlds,
             &near,
             (self.opts.candidates, self.opts.nearest),
+            &mut |tour, open| prior_targets(prior, k, (env, agent), tour, open),
         )
     }
 

@@ -1,11 +1,11 @@
 //! The learned methods of `marvin eval`: names, default weights files, and the policies built
 //! from them (greedy, or best of N sampled rollouts).
 
-use super::{MarvinPolicy, PolicyOptions};
+use super::{MarvinPolicy, NetworkPrior, PolicyOptions};
 use marvin_base::error::{Error, Result};
 use marvin_core::env::{Env, Execution};
 use marvin_core::objective::Objective;
-use marvin_core::policy::{Method, Network, Networks, Policy};
+use marvin_core::policy::{CandidatePrior, Method, Network, Networks, Policy, PRIOR_NETWORK};
 use std::collections::{HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 
@@ -205,6 +205,15 @@ impl Learned {
 impl Networks for Learned {
     fn policy(&self, method: &Method, seed: u64) -> Option<Box<dyn Policy>> {
         Learned::policy(self, method.network()?, method.window(), seed)
+    }
+
+    fn prior(&self, seed: u64) -> Option<Box<dyn CandidatePrior>> {
+        let model = self.models.get(&PRIOR_NETWORK)?;
+        Some(Box::new(NetworkPrior::new(
+            model.clone(),
+            self.iterations,
+            seed,
+        )))
     }
 }
 

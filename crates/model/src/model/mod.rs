@@ -26,7 +26,9 @@ pub mod weights;
 pub use fast::{FastGraph, FastModel};
 pub use learned::Learned;
 pub(crate) use policy::argmax_valid;
-pub use policy::{choice_flags, may_retire, window_nodes, MarvinPolicy, PolicyOptions};
+pub use policy::{
+    choice_flags, may_retire, window_nodes, MarvinPolicy, NetworkPrior, PolicyOptions,
+};
 pub use weights::{average, load, load_bytes, save, save_bytes, to_bytes};
 
 use candle_core::{DType, Device, Tensor, Var, D};

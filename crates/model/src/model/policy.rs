@@ -5,7 +5,10 @@ use super::{choice_bias, model_err, GraphBatch, GraphInput, Inputs, Marvin, CHAN
 use candle_core::Tensor;
 use marvin_base::error::Result;
 use marvin_core::env::{Env, NearestUnmapped};
-use marvin_core::policy::{nearest_unmapped, write_plan, FleetPlan, PlanHint, Policy};
+use marvin_core::policy::{
+    nearest_unmapped, write_plan, CandidatePrior, FleetPlan, PlanHint, Policy, LOCAL_ABOVE,
+    PRIOR_WINDOW,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -271,69 +274,48 @@ impl MarvinPolicy {
     /// under the re-planner.
     fn act_window(&mut self, env: &Env<'_>, agent: usize, size: usize) -> Result<Option<usize>> {
         if self.ep.as_ref().is_none_or(|ep| ep.fleet.is_none()) {
-            self.reset(env)?;
+            self.reset_window(env, true)?;
         }
         let Some(mut ep) = self.ep.take() else {
             unreachable!("reset creates the episode")
         };
-        let decided = self.decide_window(env, agent, size, &mut ep);
+        let Some(mut fleet) = ep.fleet.take() else {
+            unreachable!("a windowed episode holds its fleet plan")
+        };
+        let decided = self.choose_in_window(env, agent, size, &mut ep, &mut fleet);
+        ep.fleet = Some(fleet);
         self.ep = Some(ep);
         decided
     }
 
-    /// [`Self::act_window`] on the episode's state.
-    fn decide_window(
+    /// The network's choice on the window around `agent`, handed back to `fleet`.
+    fn choose_in_window(
         &mut self,
         env: &Env<'_>,
         agent: usize,
         size: usize,
         ep: &mut Episode,
+        fleet: &mut FleetPlan,
     ) -> Result<Option<usize>> {
-        let Some(fleet) = ep.fleet.as_mut() else {
-            unreachable!("a windowed episode holds its fleet plan")
-        };
         let Some(tour) = fleet.tour(env, agent)? else {
             return Ok(None);
         };
         let plan = &*fleet;
-        let nodes = window_nodes(env, agent, &tour, size, |v| plan.spoken_for(env, agent, v));
+        let scored = self.score_window(env, agent, &tour, size, ep, &|v| {
+            !plan.spoken_for(env, agent, v)
+        })?;
+        let Scored {
+            nodes,
+            scores,
+            open,
+            broadcast,
+        } = scored;
         let w = nodes.len();
-        let row = |v: usize| nodes.binary_search(&v).ok();
-        let graph = self.prepare(&GraphInput::window(env.graph(), &nodes))?;
-        let f = self.model.config.features();
-        let mut obs = vec![0.0f32; w * f];
-        env.observe_window(agent, f, &nodes, &mut ep.nearest, &mut obs);
-        if self.model.config.inputs == Inputs::Plan {
-            write_plan(&tour, row, &mut obs);
-        }
-        let msgs: Vec<Vec<f32>> = ep
-            .msgs
-            .iter()
-            .map(|m| {
-                nodes
-                    .iter()
-                    .flat_map(|&v| m[v * CHANNELS..(v + 1) * CHANNELS].iter().copied())
-                    .collect()
-            })
-            .collect();
-        let mut open: Vec<bool> = nodes
-            .iter()
-            .map(|&v| !env.is_mapped(v) && !env.avoids(v) && !plan.spoken_for(env, agent, v))
-            .collect();
-        if self.model.has_retire() {
-            open.push(self.opts.retire && may_retire(env, agent));
-        }
-        let (scores, msg) = self.network(&graph, w, &obs, &msgs, agent, &open)?;
         let pick = if self.opts.sample {
             sample_valid(&scores, |i| open[i], &mut self.rng)
         } else {
             argmax_valid(&scores, |i| open[i])
         };
-        let mut broadcast = vec![0.0f32; ep.n * CHANNELS];
-        for (i, &v) in nodes.iter().enumerate() {
-            broadcast[v * CHANNELS..(v + 1) * CHANNELS]
-                .copy_from_slice(&msg[i * CHANNELS..(i + 1) * CHANNELS]);
-        }
         match pick {
             // The network retires the vehicle: its tour goes back to the fleet's repair.
             Some(i) if i == w => {
@@ -354,6 +336,190 @@ impl MarvinPolicy {
                 Ok(Some(next))
             }
         }
+    }
+
+    /// The network on the window of `size` segments around `agent` ([`window_nodes`]), whose
+    /// tour in the fleet plan is `tour`: its scores of the window's segments (with a retire
+    /// head, the retire choice last), which of them are open (unmapped, not avoided, and
+    /// allowed by `allowed`), and the message over the whole graph it would broadcast.
+    fn score_window(
+        &self,
+        env: &Env<'_>,
+        agent: usize,
+        tour: &[usize],
+        size: usize,
+        ep: &mut Episode,
+        allowed: &dyn Fn(usize) -> bool,
+    ) -> Result<Scored> {
+        let nodes = window_nodes(env, agent, tour, size, |v| !allowed(v));
+        let w = nodes.len();
+        let row = |v: usize| nodes.binary_search(&v).ok();
+        let graph = self.prepare(&GraphInput::window(env.graph(), &nodes))?;
+        let f = self.model.config.features();
+        let mut obs = vec![0.0f32; w * f];
+        env.observe_window(agent, f, &nodes, &mut ep.nearest, &mut obs);
+        if self.model.config.inputs == Inputs::Plan {
+            write_plan(tour, row, &mut obs);
+        }
+        let msgs: Vec<Vec<f32>> = ep
+            .msgs
+            .iter()
+            .map(|m| {
+                nodes
+                    .iter()
+                    .flat_map(|&v| m[v * CHANNELS..(v + 1) * CHANNELS].iter().copied())
+                    .collect()
+            })
+            .collect();
+        let mut open: Vec<bool> = nodes
+            .iter()
+            .map(|&v| !env.is_mapped(v) && !env.avoids(v) && allowed(v))
+            .collect();
+        if self.model.has_retire() {
+            open.push(self.opts.retire && may_retire(env, agent));
+        }
+        let (scores, msg) = self.network(&graph, w, &obs, &msgs, agent, &open)?;
+        let mut broadcast = vec![0.0f32; ep.n * CHANNELS];
+        for (i, &v) in nodes.iter().enumerate() {
+            broadcast[v * CHANNELS..(v + 1) * CHANNELS]
+                .copy_from_slice(&msg[i * CHANNELS..(i + 1) * CHANNELS]);
+        }
+        Ok(Scored {
+            nodes,
+            scores,
+            open,
+            broadcast,
+        })
+    }
+
+    /// A new episode on windows, for a policy whose fleet plan is another's (a rollout's
+    /// prior) or its own (`with_fleet`).
+    fn reset_window(&mut self, env: &Env<'_>, with_fleet: bool) -> Result<()> {
+        let g = env.graph();
+        self.ep = Some(Episode {
+            n: g.n,
+            graph: None,
+            msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
+            pending: None,
+            obs: Vec::new(),
+            fleet: if with_fleet {
+                Some(FleetPlan::new(env, self.opts.seed)?)
+            } else {
+                None
+            },
+            nearest: NearestUnmapped::default(),
+        });
+        Ok(())
+    }
+
+    /// Whether the prior reads a window on `env`'s graph: where it has one and the rollout
+    /// keeps a fleet plan (above [`LOCAL_ABOVE`] segments); below, the whole graph.
+    fn prior_window(&self, env: &Env<'_>) -> Option<usize> {
+        self.opts.window.filter(|_| env.graph().n > LOCAL_ABOVE)
+    }
+}
+
+/// The network's reading of a window ([`MarvinPolicy::score_window`]).
+struct Scored {
+    /// The window's segments, by index.
+    nodes: Vec<usize>,
+    /// A score per segment of `nodes`, the retire choice last where the network has one.
+    scores: Vec<f32>,
+    /// Which of `scores` are open choices.
+    open: Vec<bool>,
+    /// The message over the whole graph.
+    broadcast: Vec<f32>,
+}
+
+/// MARVIN as the rollout's candidate prior (see its [`CandidatePrior`] impl).
+#[derive(Debug)]
+pub struct NetworkPrior(MarvinPolicy);
+
+impl NetworkPrior {
+    /// The network as a prior reading [`PRIOR_WINDOW`] segments on whole cities, running
+    /// `iterations` value iterations (default: the trained K).
+    pub fn new(model: Marvin, iterations: Option<usize>, seed: u64) -> Self {
+        NetworkPrior(MarvinPolicy::new(
+            model,
+            PolicyOptions {
+                name: "prior".into(),
+                iterations,
+                seed,
+                window: Some(PRIOR_WINDOW),
+                ..PolicyOptions::default()
+            },
+        ))
+    }
+}
+
+/// The `k` open choices of highest score, best first (ties: lowest index); `None` entries of
+/// `of` (the retire choice) are left out.
+fn top_k(
+    scores: &[f32],
+    open: impl Fn(usize) -> bool,
+    of: impl Fn(usize) -> Option<usize>,
+    k: usize,
+) -> Vec<usize> {
+    let mut ranked: Vec<(usize, usize)> = (0..scores.len())
+        .filter(|&i| open(i))
+        .filter_map(|i| of(i).map(|v| (i, v)))
+        .collect();
+    ranked.sort_by(|a, b| scores[b.0].total_cmp(&scores[a.0]).then(a.0.cmp(&b.0)));
+    ranked.into_iter().take(k).map(|(_, v)| v).collect()
+}
+
+/// MARVIN as the rollout's candidate prior (`rollout:prior=K`): its K highest valued open
+/// targets for the deciding vehicle, on a window around it on whole cities (the rollout's
+/// fleet plan gives the tour the window reads) and on the whole graph elsewhere. The network
+/// never decides: the rollout scores its targets beside its own candidates, and the messages it
+/// broadcasts are those of the deciding vehicle's reading, as when it drives.
+impl CandidatePrior for NetworkPrior {
+    fn reset(&mut self, env: &Env<'_>) -> Result<()> {
+        let p = &mut self.0;
+        match p.prior_window(env) {
+            Some(_) => p.reset_window(env, false),
+            None => p.reset_whole(env),
+        }
+    }
+
+    fn rank(
+        &mut self,
+        env: &Env<'_>,
+        agent: usize,
+        tour: &[usize],
+        open: &dyn Fn(usize) -> bool,
+        k: usize,
+    ) -> Result<Vec<usize>> {
+        let p = &mut self.0;
+        let Some(size) = p.prior_window(env) else {
+            let n = env.graph().n;
+            let mut valid: Vec<bool> = (0..n).map(|v| !env.is_mapped(v) && open(v)).collect();
+            if p.model.has_retire() {
+                valid.push(false);
+            }
+            let (scores, msg) = p.scores_for(env, agent, &valid)?;
+            if let Some(ep) = p.ep.as_mut() {
+                ep.pending = Some((agent, msg));
+            }
+            return Ok(top_k(&scores, |v| valid[v], |v| (v < n).then_some(v), k));
+        };
+        if p.ep.is_none() {
+            p.reset_window(env, false)?;
+        }
+        let Some(mut ep) = p.ep.take() else {
+            unreachable!("reset creates the episode")
+        };
+        let scored = p.score_window(env, agent, tour, size, &mut ep, open);
+        let out = scored.map(|s| {
+            ep.pending = Some((agent, s.broadcast));
+            top_k(&s.scores, |i| s.open[i], |i| s.nodes.get(i).copied(), k)
+        });
+        p.ep = Some(ep);
+        out
+    }
+
+    fn observe(&mut self, env: &Env<'_>, agent: usize) {
+        self.0.observe(env, agent);
     }
 }
 
@@ -490,17 +656,7 @@ impl Policy for MarvinPolicy {
         if self.opts.window.is_none() {
             return self.reset_whole(env);
         }
-        let g = env.graph();
-        self.ep = Some(Episode {
-            n: g.n,
-            graph: None,
-            msgs: vec![vec![0.0; g.n * CHANNELS]; env.agents()],
-            pending: None,
-            obs: Vec::new(),
-            fleet: Some(FleetPlan::new(env, self.opts.seed)?),
-            nearest: NearestUnmapped::default(),
-        });
-        Ok(())
+        self.reset_window(env, true)
     }
 
     fn act(&mut self, env: &Env<'_>, agent: usize) -> Result<Option<usize>> {

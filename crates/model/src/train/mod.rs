@@ -180,6 +180,10 @@ fn default_expert() -> Method {
 fn expert_teacher(expert: &Method, seed: u64) -> Result<Teacher> {
     match expert {
         Method::Replan => Ok(Teacher::Replan { seed }),
+        Method::Rollout { options, .. } if options.prior > 0 => Err(Error::Invalid(format!(
+            "--expert {expert}: DAgger's expert plans without a learned prior (the network it \
+             trains would be its own teacher); drop prior="
+        ))),
         Method::Rollout { options, .. } => Ok(Teacher::Rollout {
             opts: options.clone(),
             seed,

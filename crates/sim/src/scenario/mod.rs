@@ -891,6 +891,12 @@ impl Scenario {
                 self.fleet.objective
             ));
         }
+        if let Method::Rollout { name, options } = &self.policy.method {
+            // The weights are those of the rollout's learned prior.
+            let prior = marvin_model::model::NetworkPrior::new(model, None, self.seed);
+            let rollout = marvin_core::policy::Rollout::new(name, options.clone(), self.seed);
+            return Ok(Box::new(rollout.with_prior(Box::new(prior))));
+        }
         Ok(Box::new(marvin_model::model::MarvinPolicy::new(
             model,
             marvin_model::model::PolicyOptions {
