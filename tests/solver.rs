@@ -328,6 +328,49 @@ fn larger_instances_are_covered_and_deterministic() {
     }
 }
 
+/// A work budget that binds before the iterations end stops the search at the same point on
+/// every run, whatever the clock: a whole city's solve (where the work budget binds) is
+/// repeatable. More work never finds worse tours than the same seed with less.
+#[test]
+fn a_binding_work_budget_gives_the_same_tours_on_every_run() {
+    let c = city("aberdeen.osm.pbf");
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let (cost, cycle) = region(&c, 40, 60, &mut rng);
+    let n = cycle.len();
+    let sites: Vec<usize> = (0..n)
+        .flat_map(|v| std::iter::repeat_n(v, 1 + v % 2))
+        .collect();
+    let inst = Instance::new(cost, cycle, vec![0, n / 2], sites).expect("valid");
+    let full = SolverOptions::for_size(inst.sites.len()).with_seed(2);
+    // The construction and its local search alone, then a few hundred iterations' worth.
+    let tight = |work: u64| SolverOptions {
+        max_work: work,
+        ..full.clone()
+    };
+    let first = solve(&inst, &tight(1)).expect("valid");
+    check(&inst, &first);
+    let some = tight(200 * (inst.sites.len() as u64 + 4).pow(2));
+    let a = solve(&inst, &some).expect("valid");
+    let b = solve(
+        &inst,
+        &SolverOptions {
+            time_limit: Duration::from_secs(600),
+            ..some.clone()
+        },
+    )
+    .expect("valid");
+    assert_eq!(a, b, "the same work gives the same tours");
+    let all = solve(&inst, &full).expect("valid");
+    assert!(
+        a.cost <= first.cost + 1e-9,
+        "{} after {}",
+        a.cost,
+        first.cost
+    );
+    assert!(all.cost <= a.cost + 1e-9, "{} after {}", all.cost, a.cost);
+    assert_ne!(first, all, "the budget bound: the full search went further");
+}
+
 #[test]
 fn trivial_instances() {
     let cost = DMatrix::from_row_slice(3, 3, &[0.0, 1.0, 2.0, 2.0, 0.0, 1.0, 1.0, 2.0, 0.0]);

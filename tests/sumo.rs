@@ -236,6 +236,116 @@ fn small_city_runs_to_full_coverage_under_sumo() {
     assert_eq!(summary(&out2)["fleet_cost_h"], s["fleet_cost_h"]);
 }
 
+/// A SUMO run writes what its fleet drove (travel-times.csv), `marvin sumo fit-travel-time`
+/// fits the travel-time model on it, and a run with `--expect learned` plans by that model and
+/// still maps everything; the fit replaces only a model file.
+#[test]
+fn a_travel_time_model_fitted_on_a_run_times_the_next_run() {
+    require_venv();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let sc = small_scenario(dir.path(), "");
+    let first = dir.path().join("first");
+    let s = run_ok(&sc, "sumo", &first);
+    assert_eq!(s["expect"], "free-flow");
+    let table = std::fs::read_to_string(first.join("travel-times.csv")).expect("table");
+    let mut lines = table.lines();
+    let header = lines.next().expect("header");
+    assert!(
+        header.starts_with("segment,free_flow_s,driven,median_s,ln_length_m"),
+        "{header}"
+    );
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.split(',')
+                .skip(1)
+                .map(|c| c.parse().expect("number"))
+                .collect()
+        })
+        .collect();
+    // Every segment was mapped, so nearly every one was driven and timed.
+    assert!(rows.len() * 10 >= s["segments"].as_u64().expect("segments") as usize * 9);
+    assert!(
+        rows.iter().all(|r| r[1] >= 1.0 && r[2] > 0.0),
+        "driven and timed"
+    );
+    // Background traffic and junctions make the fleet slower than free flow on the whole.
+    let (ff, taken): (f64, f64) = rows
+        .iter()
+        .fold((0.0, 0.0), |(a, b), r| (a + r[0], b + r[2]));
+    assert!(taken > ff, "observed {taken} s against free flow {ff} s");
+
+    let models = dir.path().join("models");
+    let model = models.join("sumo/travel-time.json");
+    let fit = marvin(&[
+        "sumo",
+        "fit-travel-time",
+        first.to_str().expect("utf8"),
+        "--out",
+        model.to_str().expect("utf8"),
+    ]);
+    assert!(
+        fit.status.success(),
+        "{}",
+        String::from_utf8_lossy(&fit.stderr)
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&model).expect("model")).expect("json");
+    assert_eq!(m["features"].as_array().expect("features").len(), 11);
+    assert!(
+        m["intercept"].as_f64().expect("intercept") > 0.0,
+        "slower than free flow"
+    );
+
+    let second = dir.path().join("second");
+    let o = Command::new(env!("CARGO_BIN_EXE_marvin"))
+        .args([
+            "run",
+            sc.to_str().expect("utf8"),
+            "--expect",
+            "learned",
+            "--out",
+        ])
+        .arg(&second)
+        .arg("--quiet")
+        .env("MARVIN_VENV", venv())
+        .env("MARVIN_MODELS", &models)
+        .output()
+        .expect("run marvin");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s2 = summary(&second);
+    assert_eq!(s2["status"], "complete", "{}", s2["statement"]);
+    assert!(
+        s2["expect"]
+            .as_str()
+            .expect("expect")
+            .starts_with("learned ("),
+        "{}",
+        s2["expect"]
+    );
+    assert!(
+        s2["inputs"]["travel-time model"].is_string(),
+        "{}",
+        s2["inputs"]
+    );
+    // Observed over free flow is still measured against free flow, not the expected times.
+    let ratio = s2["observed_over_free_flow"].as_f64().expect("ratio");
+    assert!(ratio > 1.0 && ratio < 3.0, "{ratio}");
+
+    // A file that is not a travel-time model is never replaced.
+    let before = std::fs::read(&sc).expect("scenario");
+    let refused = marvin(&[
+        "sumo",
+        "fit-travel-time",
+        first.to_str().expect("utf8"),
+        "--out",
+        sc.to_str().expect("utf8"),
+    ]);
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("is not a travel-time model"), "{err}");
+    assert_eq!(std::fs::read(&sc).expect("scenario"), before);
+}
+
 #[test]
 fn forced_teleports_are_handled() {
     require_venv();

@@ -238,6 +238,10 @@ pub struct ScenariosArgs {
     /// paper, fleet-hours or makespan.
     #[arg(long)]
     objective: Option<marvin::objective::Objective>,
+    /// What every SUMO run expects of the segments its fleet has not driven, in place of
+    /// each scenario's `traffic.expect`: free-flow or learned (docs/design.md §12).
+    #[arg(long)]
+    expect: Option<marvin::scenario::Expect>,
     /// Runs at once (separate processes).
     #[arg(long, default_value_t = 2)]
     jobs: usize,
@@ -262,6 +266,7 @@ fn scenarios(a: ScenariosArgs) -> anyhow::Result<()> {
         traffic,
         seeds: a.seeds,
         objective: a.objective,
+        expect: a.expect,
     };
     let inputs: Vec<&std::path::Path> = grid.scenarios.iter().map(|p| p.as_path()).collect();
     marvin::fsutil::check_output(&a.out, &marvin::scenario::bench::FOLDER, &inputs)?;

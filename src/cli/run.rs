@@ -50,6 +50,11 @@ pub struct RunArgs {
     /// makespan.
     #[arg(long)]
     objective: Option<marvin::objective::Objective>,
+    /// Override what a SUMO run's fleet expects of the segments it has not driven
+    /// (`traffic.expect`): free-flow or learned (the travel-time model in the models folder,
+    /// docs/design.md §12).
+    #[arg(long)]
+    expect: Option<marvin::scenario::Expect>,
     /// Override the scenario's policy (`[policy] name`): a baseline or a learned method, so
     /// that one scenario file runs every method (a learned one on a window of the city with
     /// :window=N, e.g. marvin-rl:window=64, docs/design.md §8).
@@ -104,6 +109,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     // A followed plan is judged by its own objective unless the command line says other.
     let objective = a.objective.or(follow.as_ref().map(|(_, p)| p.objective));
     let mut sc = load_scenario(path, a.seed, objective)?;
+    if let Some(e) = a.expect {
+        sc.traffic.expect = e;
+    }
     sc.override_policy(a.policy.as_ref(), a.weights.as_deref())?;
     sc.models.clone_from(&a.models);
     if let Some(t) = a.time_to_teleport {
@@ -353,6 +361,9 @@ fn child_command(exe: &std::path::Path, a: &RunArgs, scenario: &PathBuf) -> Comm
     }
     if let Some(o) = a.objective {
         cmd.arg("--objective").arg(o.name());
+    }
+    if let Some(e) = a.expect {
+        cmd.arg("--expect").arg(e.to_string());
     }
     if let Some(p) = &a.policy {
         cmd.arg("--policy").arg(p.to_string());

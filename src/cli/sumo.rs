@@ -3,7 +3,7 @@
 use anyhow::Context;
 use clap::Subcommand;
 use marvin::scenario::Scenario;
-use marvin::sumo::{self, calibrate, SUMO_VERSION};
+use marvin::sumo::{self, calibrate, travel_time, SUMO_VERSION};
 use std::path::PathBuf;
 
 #[derive(Debug, Subcommand)]
@@ -21,6 +21,21 @@ pub enum SumoCmd {
     /// and a growing queue (docs/scenarios.md, "Background demand"). Writes calibration.json,
     /// calibration.md and calibration.png, and prints the `demand = ...` line for the scenario.
     Calibrate(CalibrateArgs),
+    /// Fit the travel-time model a scenario with `expect = "learned"` plans by
+    /// (docs/design.md §12, "Expected travel times") on the travel-times.csv of SUMO result
+    /// folders, and print each scenario's error with that scenario left out of the fit.
+    FitTravelTime(FitArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FitArgs {
+    /// Result folders of SUMO runs (each holds travel-times.csv).
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// The model file to write (default: sumo/travel-time.json in the models folder). An
+    /// existing file is replaced only if it is a travel-time model.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -81,7 +96,46 @@ pub fn run(cmd: SumoCmd) -> anyhow::Result<()> {
             Ok(())
         }
         SumoCmd::Calibrate(a) => run_calibrate(a),
+        SumoCmd::FitTravelTime(a) => run_fit(a),
     }
+}
+
+fn run_fit(a: FitArgs) -> anyhow::Result<()> {
+    let out = a.out.unwrap_or_else(marvin::scenario::Expect::model_file);
+    if out.exists() {
+        travel_time::TravelTimeModel::load(&out).with_context(|| {
+            format!(
+                "{} exists and is not a travel-time model; marvin replaces only its own \
+                 model files (choose another --out)",
+                out.display()
+            )
+        })?;
+    }
+    let model = travel_time::fit(&a.runs)?;
+    println!(
+        "{:<12} {:>8} {:>10} {:>10} {:>10}",
+        "held out", "segments", "free flow", "constant", "model"
+    );
+    for h in &model.held_out {
+        println!(
+            "{:<12} {:>8} {:>10.4} {:>10.4} {:>10.4}",
+            h.scenario, h.segments, h.free_flow, h.constant, h.model
+        );
+    }
+    println!("(mean squared error of the log slowdown, each scenario left out of the fit)");
+    let rows: usize = model.trained_on.values().sum();
+    println!(
+        "fitted on {rows} segments of {} runs: mean slowdown {:.3}",
+        model.trained_on.len(),
+        model.intercept.exp()
+    );
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let text = serde_json::to_string_pretty(&model)?;
+    marvin::fsutil::write_atomic(&out, format!("{text}\n").as_bytes())?;
+    println!("wrote {}", out.display());
+    Ok(())
 }
 
 fn run_calibrate(a: CalibrateArgs) -> anyhow::Result<()> {

@@ -831,12 +831,20 @@ impl<'g> Env<'g> {
         self.pass(agent, v);
     }
 
-    /// Externally driven episodes: congestion of `v` as measured outside (rho in [0, 1]); the
-    /// fleet believes it from now on.
-    pub fn record_congestion(&mut self, v: usize, rho: f64) {
-        let rho = rho.clamp(0.0, 1.0);
-        self.setup.congestion.rho[v] = rho;
-        self.factor[v] = crate::traffic::slowdown(rho);
+    /// Externally driven episodes: driving `v` took `factor` times its time in the graph, as
+    /// measured outside; the fleet believes it from now on. The factor is kept within
+    /// `[MIN_SPEED_FRACTION, 1 / MIN_SPEED_FRACTION]` (not a number: 1); below 1 (the graph's
+    /// times are expected times, and this drive was quicker) the congestion feature is free
+    /// flow.
+    pub fn record_slowdown(&mut self, v: usize, factor: f64) {
+        let max = 1.0 / crate::traffic::MIN_SPEED_FRACTION;
+        let f = if factor.is_finite() {
+            factor.clamp(1.0 / max, max)
+        } else {
+            1.0
+        };
+        self.setup.congestion.rho[v] = crate::traffic::density_of_slowdown(f);
+        self.factor[v] = f;
         self.observed[v] = true;
     }
 

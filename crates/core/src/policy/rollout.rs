@@ -69,7 +69,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::collections::VecDeque;
-use std::time::Duration;
 
 /// How hard the rollout planner looks.
 #[derive(Debug, Clone, PartialEq)]
@@ -281,7 +280,7 @@ impl Rollout {
             seed: self.seed ^ (world as u64).wrapping_mul(marvin_base::seed::GOLDEN),
             max_iterations: self.opts.iterations,
             restarts: 1,
-            time_limit: Duration::from_secs(10),
+            ..SolverOptions::default()
         }
     }
 }

@@ -31,6 +31,11 @@ pub(crate) struct LsBuffers {
     fwd: Vec<Vec<f64>>,
     /// `bwd[k][p]`: cost of driving route k's first p legs backwards (position p to 0).
     bwd: Vec<Vec<f64>>,
+    /// Work done so far by the solve these buffers serve: every scan of a move's neighbourhood
+    /// counts the squared number of route positions it looks through (what each scan's pairs of
+    /// positions cost), and the search adds its insertions. A count of what was done, not of
+    /// time, so that a budget on it gives the same result on any machine and under any load.
+    pub(crate) work: u64,
 }
 
 impl LsBuffers {
@@ -61,22 +66,18 @@ impl LsBuffers {
 pub(crate) fn improve(model: &Model, sol: &mut Sol, buf: &mut LsBuffers) -> bool {
     let before = sol.total;
     buf.prepare(model, sol);
+    let positions: u64 = sol.routes.iter().map(|r| r.len() as u64).sum();
+    let moves: [fn(&Model, &mut Sol, &mut LsBuffers) -> bool; 5] =
+        [two_opt_star, or_opt, exchange, two_opt, reroot];
     loop {
         let mut moved = false;
-        while two_opt_star(model, sol, buf) {
-            moved = true;
-        }
-        while or_opt(model, sol, buf) {
-            moved = true;
-        }
-        while exchange(model, sol, buf) {
-            moved = true;
-        }
-        while two_opt(model, sol, buf) {
-            moved = true;
-        }
-        while reroot(model, sol, buf) {
-            moved = true;
+        for m in moves {
+            while {
+                buf.work += positions * positions;
+                m(model, sol, buf)
+            } {
+                moved = true;
+            }
         }
         if !moved {
             break;

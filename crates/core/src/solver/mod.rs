@@ -232,6 +232,13 @@ pub const SEARCH_VERSION: u32 = 2;
 /// and a makespan of 620.6 s; three quarters 196 ms and 621.7 s (+0.18%).
 pub const MAKESPAN_ITERATIONS: f64 = 0.75;
 
+/// The work budget of every solve ([`SolverOptions::max_work`]; docs/design.md §7). Measured on
+/// Monaco's re-planning (macro, 2-core x86_64): the first plan, 1,994 sites, does 3.1e9 in 10 s;
+/// one of 1,042 sites 3.0e9 in 10 s (its third restart cut); one of 727 sites finishes all its
+/// iterations at 3.3e9 in 4 s. So instances up to about 800 sites end on their iterations as
+/// before, and a whole city's first plan gets about what the former 10 s clock gave it.
+pub const MAX_WORK: u64 = 4_000_000_000;
+
 /// Search effort of [`solve`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct SolverOptions {
@@ -242,7 +249,12 @@ pub struct SolverOptions {
     pub max_iterations: usize,
     /// Independent runs (at least one); the best is returned.
     pub restarts: usize,
-    /// Wall-clock safety net over all restarts; when it binds the result depends on timing.
+    /// Work over all restarts (scanned move neighbourhoods and insertion positions): what
+    /// bounds a whole city's solve, where the iterations would take minutes. Counted, not
+    /// timed, so the result stays a function of the instance and the seed.
+    pub max_work: u64,
+    /// Wall-clock safety net over all restarts, far above what [`SolverOptions::max_work`]
+    /// takes; only if it binds does the result depend on timing.
     pub time_limit: Duration,
 }
 
@@ -265,7 +277,8 @@ impl SolverOptions {
             seed: 0,
             max_iterations: (700 + 50 * n).min(50_000),
             restarts: 3,
-            time_limit: Duration::from_secs(10),
+            max_work: MAX_WORK,
+            time_limit: Duration::from_secs(120),
         }
     }
 

@@ -207,6 +207,7 @@ pub fn quality_report(
                 times.push(t.elapsed().as_secs_f64() * 1e3);
                 let long = SolverOptions {
                     max_iterations: base.max_iterations * opts.reference_factor,
+                    max_work: base.max_work.saturating_mul(opts.reference_factor as u64),
                     time_limit: Duration::from_secs(3_600),
                     ..base.clone()
                 };

@@ -148,7 +148,7 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
     let mut ls = LsBuffers::default();
     let mut best: Option<Sol> = None;
     for r in 0..opts.restarts.max(1) {
-        if r > 0 && Instant::now() >= deadline {
+        if r > 0 && (ls.work >= opts.max_work || Instant::now() >= deadline) {
             break;
         }
         let mut rng = ChaCha8Rng::seed_from_u64(restart_seed(opts.seed, r as u64));
@@ -156,7 +156,12 @@ pub(crate) fn solve_model(model: &Model, opts: &SolverOptions, deadline: Instant
         // to another vehicle step by step), so restarts after the first begin from one
         // vehicle serving everything, the most promising vehicles first.
         let only = (r > 0 && ctx.solo.len() > 1).then(|| ctx.solo[(r - 1) % ctx.solo.len()]);
-        let sol = anneal(&ctx, only, opts.max_iterations, deadline, &mut rng, &mut ls);
+        let budget = Budget {
+            iterations: opts.max_iterations,
+            work: opts.max_work,
+            deadline,
+        };
+        let sol = anneal(&ctx, only, &budget, &mut rng, &mut ls);
         if best.as_ref().is_none_or(|b| sol.total < b.total) {
             best = Some(sol);
         }
@@ -172,13 +177,26 @@ fn restart_seed(seed: u64, r: u64) -> u64 {
     marvin_base::seed::splitmix64(seed ^ r.wrapping_mul(marvin_base::seed::GOLDEN))
 }
 
+/// How long a restart may search: `iterations` annealing steps, while the work of the whole
+/// solve (`LsBuffers::work`, over all restarts) stays under `work` and the clock before the
+/// safety net's `deadline`.
+struct Budget {
+    iterations: usize,
+    work: u64,
+    deadline: Instant,
+}
+
+/// What recreate's insertion of `sites` sites costs in work: each looks at every position.
+fn insertion_work(model: &Model, sites: usize) -> u64 {
+    (sites * (model.s + 2 * model.v)) as u64
+}
+
 /// One restart: construction (into vehicle `only` if given), local search, then annealed ruin
 /// and recreate.
 fn anneal(
     ctx: &Context,
     only: Option<usize>,
-    iterations: usize,
-    deadline: Instant,
+    budget: &Budget,
     rng: &mut ChaCha8Rng,
     ls: &mut LsBuffers,
 ) -> Sol {
@@ -188,9 +206,10 @@ fn anneal(
     order.shuffle(rng);
     let mut blink = Blink::new(rng);
     recreate(model, &mut cur, &order, only, &mut blink, Some(rng));
+    ls.work += insertion_work(model, order.len());
     cur.recompute(model);
     local_search::improve(model, &mut cur, ls);
-    anneal_from(ctx, cur, &mut blink, iterations, deadline, rng, ls)
+    anneal_from(ctx, cur, &mut blink, budget, rng, ls)
 }
 
 /// Warm start: the given routes (site indices per vehicle, every site once), improved by local
@@ -215,16 +234,12 @@ pub(crate) fn improve_routes(
     cur.recompute(model);
     local_search::improve(model, &mut cur, &mut ls);
     let mut blink = Blink::new(&mut rng);
-    anneal_from(
-        &ctx,
-        cur,
-        &mut blink,
-        opts.max_iterations,
+    let budget = Budget {
+        iterations: opts.max_iterations,
+        work: opts.max_work,
         deadline,
-        &mut rng,
-        &mut ls,
-    )
-    .routes
+    };
+    anneal_from(&ctx, cur, &mut blink, &budget, &mut rng, &mut ls).routes
 }
 
 /// The annealed ruin-and-recreate loop from a solution already through local search.
@@ -232,11 +247,11 @@ fn anneal_from(
     ctx: &Context,
     mut cur: Sol,
     blink: &mut Blink,
-    iterations: usize,
-    deadline: Instant,
+    budget: &Budget,
     rng: &mut ChaCha8Rng,
     ls: &mut LsBuffers,
 ) -> Sol {
+    let iterations = budget.iterations;
     let model = ctx.model;
     let avg_leg = (cur.total / (model.s + 1) as f64).max(f64::MIN_POSITIVE);
     let (t0, t1) = (T_START * avg_leg, T_END * avg_leg);
@@ -247,7 +262,10 @@ fn anneal_from(
     let mut removed = Vec::new();
     let mut ruined = vec![false; model.v];
     for it in 0..iterations {
-        if it % CLOCK_EVERY == 0 && it > 0 && Instant::now() >= deadline {
+        if it > 0
+            && (ls.work >= budget.work
+                || (it % CLOCK_EVERY == 0 && Instant::now() >= budget.deadline))
+        {
             break;
         }
         let temperature = t0 * (t1 / t0).powf(it as f64 / iterations as f64);
@@ -255,6 +273,7 @@ fn anneal_from(
         ruin(ctx, &mut cand, &place, &mut ruined, &mut removed, rng);
         sort_for_insertion(ctx, &mut removed, rng);
         recreate(model, &mut cand, &removed, None, blink, Some(rng));
+        ls.work += insertion_work(model, removed.len());
         cand.recompute(model);
         // 1 - U lies in (0, 1], so the threshold is finite and never negative.
         let threshold = -temperature * (1.0 - rng.random::<f64>()).ln();

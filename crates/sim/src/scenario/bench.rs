@@ -8,7 +8,7 @@
 //! on the scenario's objective, and per policy the two traffic models (how much a policy judged
 //! in the macroscopic model loses in microscopic traffic).
 
-use super::{Backend, Scenario};
+use super::{Backend, Expect, Scenario};
 use marvin_base::error::{Error, Result};
 use marvin_base::fsutil::write_atomic;
 use marvin_core::objective::Objective;
@@ -46,6 +46,8 @@ pub struct Grid {
     pub seeds: Vec<u64>,
     /// The objective every run is judged by, in place of each scenario's own.
     pub objective: Option<Objective>,
+    /// What every SUMO run expects of undriven segments, in place of each scenario's own.
+    pub expect: Option<Expect>,
 }
 
 /// One run of the grid.
@@ -61,6 +63,8 @@ pub struct Cell {
     pub policy: String,
     /// Traffic model.
     pub traffic: Backend,
+    /// What a SUMO run expects of undriven segments.
+    pub expect: Expect,
     /// Seed.
     pub seed: u64,
     /// Result folder of the run.
@@ -87,6 +91,9 @@ impl Grid {
                 if let Some(o) = self.objective {
                     as_run.fleet.objective = o;
                 }
+                if let Some(e) = self.expect {
+                    as_run.traffic.expect = e;
+                }
                 let inputs = as_run.inputs(Path::new(""))?;
                 for &traffic in &self.traffic {
                     for &seed in &self.seeds {
@@ -103,6 +110,7 @@ impl Grid {
                             objective: as_run.fleet.objective,
                             policy: policy.to_string(),
                             traffic,
+                            expect: as_run.traffic.expect,
                             seed,
                             dir,
                             inputs: inputs.clone(),
@@ -124,6 +132,7 @@ impl Cell {
             ("--traffic", self.traffic.name().to_string()),
             ("--seed", self.seed.to_string()),
             ("--objective", self.objective.name().to_string()),
+            ("--expect", self.expect.to_string()),
         ] {
             a.push(k.into());
             a.push(v.into());
@@ -702,6 +711,7 @@ mod tests {
             traffic: vec![Backend::MACRO],
             seeds: vec![1, 2],
             objective: None,
+            expect: None,
         };
         let out = Path::new("unused");
         // The value after `--objective` in a cell's run arguments.

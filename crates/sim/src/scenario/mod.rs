@@ -416,6 +416,60 @@ pub struct TrafficSpec {
     /// Simulated seconds after which the run stops, whatever is left.
     #[serde(default = "default_max_time")]
     pub max_time_s: f64,
+    /// Under SUMO, what the fleet expects of the segments it has not driven: `free-flow` (the
+    /// default) or `learned` (the shipped travel-time model, `sumo::travel_time`).
+    #[serde(default)]
+    pub expect: Expect,
+}
+
+/// What the fleet expects a segment nobody has driven to take under SUMO.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Expect {
+    /// Its free-flow time.
+    #[default]
+    FreeFlow,
+    /// Free flow times the slowdown the travel-time model predicts
+    /// (`models/sumo/travel-time.json`).
+    Learned,
+}
+
+impl Expect {
+    /// Every value, as written.
+    pub const NAMES: [&'static str; 2] = ["free-flow", "learned"];
+    /// Where `learned` finds its model, under the models folder.
+    pub const MODEL_FILE: &'static str = "sumo/travel-time.json";
+
+    /// The model file `learned` reads: [`Expect::MODEL_FILE`] in the models folder
+    /// (`$MARVIN_MODELS`, else `models/` of marvin's project).
+    pub fn model_file() -> std::path::PathBuf {
+        marvin_base::project::models(None)
+            .path
+            .join(Self::MODEL_FILE)
+    }
+}
+
+impl std::fmt::Display for Expect {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Expect::FreeFlow => Self::NAMES[0],
+            Expect::Learned => Self::NAMES[1],
+        })
+    }
+}
+
+impl std::str::FromStr for Expect {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "free-flow" => Ok(Expect::FreeFlow),
+            "learned" => Ok(Expect::Learned),
+            _ => Err(Error::Invalid(format!(
+                "unknown expectation {s:?}; known: {}",
+                Self::NAMES.join(", ")
+            ))),
+        }
+    }
 }
 
 fn default_warmup() -> f64 {
@@ -445,6 +499,7 @@ impl Default for TrafficSpec {
             time_to_teleport_s: default_teleport(),
             stuck_limit_s: default_stuck(),
             max_time_s: default_max_time(),
+            expect: Expect::FreeFlow,
         }
     }
 }
@@ -963,6 +1018,13 @@ impl Scenario {
                 inputs.insert("weights".to_string(), sum(&w)?);
             }
         }
+        // Under SUMO a learned expectation reads the travel-time model: a new fit is a new run.
+        if self.traffic.expect == Expect::Learned {
+            let m = cwd.join(Expect::model_file());
+            if m.is_file() {
+                inputs.insert("travel-time model".to_string(), sum(&m)?);
+            }
+        }
         Ok(inputs)
     }
 
@@ -1403,7 +1465,14 @@ impl Region {
 
     /// The environment graph of the region (all-pairs free-flow times included).
     pub fn env_graph(&self) -> EnvGraph {
-        let ff: Vec<f64> = self.segments.iter().map(Segment::free_flow_s).collect();
+        self.env_graph_timed(self.segments.iter().map(Segment::free_flow_s).collect())
+    }
+
+    /// [`Region::env_graph`] with each segment taking `times_s[v]` instead of its free-flow
+    /// time (the expected times of `sumo::travel_time`): every planner, router and network of
+    /// the episode then reads these times.
+    pub fn env_graph_timed(&self, times_s: Vec<f64>) -> EnvGraph {
+        let ff = times_s;
         let edges: Vec<Edge> = self
             .transitions
             .iter()

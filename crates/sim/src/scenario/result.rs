@@ -300,6 +300,10 @@ pub struct Summary {
     pub read_mode: String,
     /// Fleet's observed traversal time over free-flow time (1 = no congestion).
     pub observed_over_free_flow: f64,
+    /// Under SUMO, what the fleet expected of the segments it had not driven: `free-flow`, or
+    /// `learned (<model file>)`.
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub expect: String,
     /// Background demand.
     pub demand: DemandReport,
     /// What netconvert built.

@@ -36,15 +36,16 @@
 use super::demand::{self, shortest_path, DemandReport};
 use super::net::{self, NetReport};
 use super::simulation::{ReadMode, Simulation, StepReport, VehicleState};
+use super::travel_time::{self, TravelTimeModel};
 use super::{bridge_err, sumo_err};
 use crate::scenario::result::{
     self as report, AgentSummary, CoveragePoint, DroppedSegment, Incident, Summary,
 };
-use crate::scenario::{PlacedDraw, Region, Scenario};
+use crate::scenario::{Expect, PlacedDraw, Region, Scenario};
 use marvin_base::error::Result;
 use marvin_core::env::{Env, EpisodeSetup};
 use marvin_core::policy::Policy;
-use marvin_core::traffic::{density_of_slowdown, Congestion};
+use marvin_core::traffic::Congestion;
 use marvin_graph::picture::Painter;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -185,6 +186,11 @@ struct Loop<'a, S> {
     agents: Vec<Agent>,
     incidents: Vec<Incident>,
     coverage: Vec<CoveragePoint>,
+    /// The lowest slowdown a drive of each segment is believed at: its free-flow time over
+    /// its time in the fleet's graph.
+    floor: Vec<f64>,
+    /// The times each segment took the fleet, seconds ([`travel_time::TABLE_FILE`]).
+    driven_s: Vec<Vec<f64>>,
     ff_sum: f64,
     obs_sum: f64,
     policy_s: f64,
@@ -232,6 +238,11 @@ pub struct Prepared {
     pub network: Network,
     /// The background demand written for SUMO.
     pub demand: DemandReport,
+    /// Background vehicles per hour routed through each segment.
+    pub background_vph: Vec<f64>,
+    /// The travel-time model the fleet expects its undriven segments by (`expect =
+    /// "learned"`), with the file it came from; `None`: free flow.
+    pub expect: Option<(PathBuf, TravelTimeModel)>,
 }
 
 fn say(opts: &RunOptions, m: &str) {
@@ -404,9 +415,24 @@ pub fn prepare(
         (t.demand.per_hour(region.lane_km())?, None)
     };
     let rou = opts.out.join("sumo").join("background.rou.xml");
-    let mut demand = demand::write(region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
+    let (mut demand, background_vph) =
+        demand::write(region, vph, t.seed, t.max_time_s + t.warmup_s, &rou)?;
     demand.calibration = calibration;
-    Ok(Prepared { network, demand })
+    let expect = match t.expect {
+        Expect::FreeFlow => None,
+        Expect::Learned => {
+            let file = Expect::model_file();
+            let model = TravelTimeModel::load(&file)?;
+            say(opts, &format!("expected travel times: {}", file.display()));
+            Some((file, model))
+        }
+    };
+    Ok(Prepared {
+        network,
+        demand,
+        background_vph,
+        expect,
+    })
 }
 
 /// SUMO's command line (without the program) for a prepared run.
@@ -487,7 +513,21 @@ pub fn co_simulate<S: Simulation>(
     wall: Instant,
 ) -> Result<Summary> {
     let region = &prepared.network.region;
-    let g = region.env_graph();
+    // The fleet's graph is timed by what it expects of each segment; what it measures is
+    // believed relative to that, never below free flow.
+    let (g, floor) = match &prepared.expect {
+        Some((_, model)) => {
+            let times = model.expected_times(region, &prepared.background_vph);
+            let floor = region
+                .segments
+                .iter()
+                .zip(&times)
+                .map(|(s, t)| s.free_flow_s() / t)
+                .collect();
+            (region.env_graph_timed(times), floor)
+        }
+        None => (region.env_graph(), vec![1.0; region.len()]),
+    };
     let starts = prepared.network.draw.starts.clone();
     let passes = prepared.network.draw.passes.clone();
     let total_passes: u64 = passes.iter().map(|&p| u64::from(p)).sum();
@@ -509,6 +549,8 @@ pub fn co_simulate<S: Simulation>(
         agents: Vec::new(),
         incidents: Vec::new(),
         coverage: Vec::new(),
+        floor,
+        driven_s: vec![Vec::new(); region.len()],
         ff_sum: 0.0,
         obs_sum: 0.0,
         policy_s: 0.0,
@@ -530,6 +572,7 @@ pub fn co_simulate<S: Simulation>(
         summary.status = "aborted".into();
         summary.statement = format!("SUMO run aborted at t={end_time:.0}s: {e}");
     }
+    travel_time::write_table(&opts.out, region, &prepared.background_vph, &lp.driven_s)?;
     report::write_all(
         &opts.out,
         &summary,
@@ -1299,11 +1342,12 @@ impl<S: Simulation> Loop<'_, S> {
             let left = self.agents[a].route[k - 1];
             let dt = span * ffs[j] / ff_total;
             t_enter += dt;
-            let ff = env.graph().free_flow_s[left];
             if self.agents[a].driven.last().map(|d| d.1) == Some(left) {
-                env.record_congestion(left, density_of_slowdown(dt / ff));
-                self.ff_sum += ff;
+                let time = env.graph().free_flow_s[left];
+                env.record_slowdown(left, (dt / time).max(self.floor[left]));
+                self.ff_sum += self.region.segments[left].free_flow_s();
                 self.obs_sum += dt;
+                self.driven_s[left].push(dt);
             }
             let v = self.agents[a].route[k];
             let ag = &mut self.agents[a];
@@ -1530,6 +1574,10 @@ impl<S: Simulation> Loop<'_, S> {
             1.0
         };
         s.demand = prepared.demand.clone();
+        s.expect = match &prepared.expect {
+            Some((file, _)) => format!("learned ({})", file.display()),
+            None => "free-flow".into(),
+        };
         s.network = prepared.network.net.clone();
         s.versions = self.sim.versions().map(Into::into);
         Ok(s)
@@ -1638,6 +1686,8 @@ mod tests {
                 net: NetReport::default(),
             },
             demand: DemandReport::default(),
+            background_vph: Vec::new(),
+            expect: None,
         };
         let fake = FakeSumo::new(edges, sc.traffic.step_s, 12.0, script);
         let mut policy = marvin_core::policy::Method::Greedy

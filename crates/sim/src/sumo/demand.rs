@@ -100,14 +100,15 @@ pub fn successors(region: &Region) -> Vec<Vec<usize>> {
 }
 
 /// Writes `background.rou.xml`: `vehicles_per_hour` spread over random OD routes from `begin`
-/// to `end` seconds.
+/// to `end` seconds. Returns its report and the vehicles per hour routed through each segment
+/// (what the travel-time model reads of the demand).
 pub fn write(
     region: &Region,
     vehicles_per_hour: f64,
     seed: u64,
     end_s: f64,
     path: &Path,
-) -> Result<DemandReport> {
+) -> Result<(DemandReport, Vec<f64>)> {
     let mut xml = String::from(
         "<routes>\n  <vType id=\"background\" vClass=\"passenger\" color=\"0.6,0.6,0.6\"/>\n",
     );
@@ -115,6 +116,7 @@ pub fn write(
         vehicles_per_hour,
         ..DemandReport::default()
     };
+    let mut through_vph = vec![0.0; region.len()];
     if vehicles_per_hour > 0.0 && region.len() > 1 {
         let out = successors(region);
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fb6);
@@ -178,6 +180,9 @@ pub fn write(
                 .iter()
                 .map(|&v| region.segments[v].length_m)
                 .sum::<f64>();
+            for &v in &path {
+                through_vph[v] += rate * 3600.0;
+            }
             let edges: Vec<String> = path.iter().map(|&v| region.segments[v].key()).collect();
             let _ = writeln!(
                 xml,
@@ -194,5 +199,5 @@ pub fn write(
     }
     xml.push_str("</routes>\n");
     marvin_base::fsutil::write_atomic(path, xml.as_bytes())?;
-    Ok(rep)
+    Ok((rep, through_vph))
 }

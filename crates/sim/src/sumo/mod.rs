@@ -15,6 +15,7 @@ pub mod demand;
 mod fake;
 pub mod net;
 pub mod simulation;
+pub mod travel_time;
 
 use marvin_base::error::{Error, Result};
 pub use marvin_bridge::{Install, ReadMode, Versions, SUMO_VERSION};

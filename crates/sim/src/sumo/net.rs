@@ -13,7 +13,6 @@ use super::{sumo_err, tool_output};
 use crate::scenario::Region;
 use marvin_base::error::{Error, Result};
 use marvin_bridge::Install;
-use marvin_graph::graph::road::HighwayClass;
 use marvin_graph::graph::Segment;
 use quick_xml::escape::escape;
 use quick_xml::events::Event;
@@ -44,18 +43,6 @@ pub struct BuiltNet {
     pub connections: HashSet<(String, String)>,
     /// Junctions of type traffic_light.
     pub traffic_lights: usize,
-}
-
-/// SUMO's priority of a road class: higher wins at unsignalised junctions.
-fn priority(c: HighwayClass) -> u32 {
-    match c {
-        HighwayClass::Motorway | HighwayClass::MotorwayLink => 13,
-        HighwayClass::Trunk | HighwayClass::TrunkLink => 12,
-        HighwayClass::Primary | HighwayClass::PrimaryLink => 11,
-        HighwayClass::Secondary | HighwayClass::SecondaryLink => 10,
-        HighwayClass::Tertiary | HighwayClass::TertiaryLink => 9,
-        _ => 7,
-    }
 }
 
 fn node_id(osm: i64) -> String {
@@ -108,7 +95,7 @@ pub fn write_plain(region: &Region, dir: &Path) -> Result<[PathBuf; 3]> {
             node_id(s.to_node),
             s.lanes.max(1),
             s.speed_mps,
-            priority(s.class),
+            super::travel_time::class_priority(s.class),
             shape.join(" "),
             s.name
                 .as_deref()
