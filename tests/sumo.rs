@@ -331,6 +331,15 @@ fn a_travel_time_model_fitted_on_a_run_times_the_next_run() {
     let ratio = s2["observed_over_free_flow"].as_f64().expect("ratio");
     assert!(ratio > 1.0 && ratio < 3.0, "{ratio}");
 
+    // The table is part of the result folder: a run replaces a folder that holds it.
+    let again = run(&sc, "sumo", &first);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert!(first.join("travel-times.csv").is_file());
+
     // A file that is not a travel-time model is never replaced.
     let before = std::fs::read(&sc).expect("scenario");
     let refused = marvin(&[

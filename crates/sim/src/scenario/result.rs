@@ -600,6 +600,9 @@ pub fn write_summary(dir: &Path, s: &Summary) -> Result<()> {
     write_atomic(&path, &json)
 }
 
+/// What a SUMO run's fleet drove, segment by segment (`sumo::travel_time`'s table).
+pub const TRAVEL_TIMES_FILE: &str = "travel-times.csv";
+
 /// A run's result folder: what [`write_all`] and the SUMO co-simulation write there.
 pub const FOLDER: marvin_base::fsutil::FolderKind = marvin_base::fsutil::FolderKind {
     what: "a run result",
@@ -618,6 +621,7 @@ pub const FOLDER: marvin_base::fsutil::FolderKind = marvin_base::fsutil::FolderK
         "tripinfo.xml",
         "sumo-summary.xml",
         "sumo-errors.log",
+        TRAVEL_TIMES_FILE,
         "sumo",
     ],
 };

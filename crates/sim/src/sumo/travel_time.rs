@@ -29,7 +29,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 /// The per-segment table every SUMO run writes into its result folder.
-pub const TABLE_FILE: &str = "travel-times.csv";
+pub const TABLE_FILE: &str = crate::scenario::result::TRAVEL_TIMES_FILE;
 /// The slowdowns a prediction is kept within: SUMO rarely drives a segment faster than its
 /// limit, and the fleet's believed slowdowns stop at 4 (`marvin_core::traffic::slowdown`).
 pub const SLOWDOWN_RANGE: (f64, f64) = (0.8, 4.0);
