@@ -837,9 +837,9 @@ impl<'g> Env<'g> {
     /// times are expected times, and this drive was quicker) the congestion feature is free
     /// flow.
     pub fn record_slowdown(&mut self, v: usize, factor: f64) {
-        let max = 1.0 / crate::traffic::MIN_SPEED_FRACTION;
+        let min = crate::traffic::MIN_SPEED_FRACTION;
         let f = if factor.is_finite() {
-            factor.clamp(1.0 / max, max)
+            factor.clamp(min, 1.0 / min)
         } else {
             1.0
         };

@@ -304,7 +304,7 @@ fn left_out(c: &mut DrawCheck, da: &Dropped, db: &Dropped, names: [&str; 2]) {
 }
 
 /// Reads `summary.json` from a result folder (or the file itself).
-fn read_summary(path: &Path) -> Result<(PathBuf, Value)> {
+pub(crate) fn read_summary(path: &Path) -> Result<(PathBuf, Value)> {
     let file = if path.is_dir() {
         path.join("summary.json")
     } else {

@@ -435,8 +435,6 @@ pub enum Expect {
 }
 
 impl Expect {
-    /// Every value, as written.
-    pub const NAMES: [&'static str; 2] = ["free-flow", "learned"];
     /// Where `learned` finds its model, under the models folder.
     pub const MODEL_FILE: &'static str = "sumo/travel-time.json";
 
@@ -451,26 +449,11 @@ impl Expect {
 
 impl std::fmt::Display for Expect {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Expect::FreeFlow => Self::NAMES[0],
-            Expect::Learned => Self::NAMES[1],
-        })
+        f.write_str(&marvin_base::names::name(self))
     }
 }
 
-impl std::str::FromStr for Expect {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "free-flow" => Ok(Expect::FreeFlow),
-            "learned" => Ok(Expect::Learned),
-            _ => Err(Error::Invalid(format!(
-                "unknown expectation {s:?}; known: {}",
-                Self::NAMES.join(", ")
-            ))),
-        }
-    }
-}
+marvin_base::from_str_by_name!(Expect);
 
 fn default_warmup() -> f64 {
     300.0
@@ -1468,11 +1451,10 @@ impl Region {
         self.env_graph_timed(self.segments.iter().map(Segment::free_flow_s).collect())
     }
 
-    /// [`Region::env_graph`] with each segment taking `times_s[v]` instead of its free-flow
+    /// [`Region::env_graph`] with each segment taking `ff[v]` seconds instead of its free-flow
     /// time (the expected times of `sumo::travel_time`): every planner, router and network of
     /// the episode then reads these times.
-    pub fn env_graph_timed(&self, times_s: Vec<f64>) -> EnvGraph {
-        let ff = times_s;
+    pub fn env_graph_timed(&self, ff: Vec<f64>) -> EnvGraph {
         let edges: Vec<Edge> = self
             .transitions
             .iter()

@@ -186,9 +186,6 @@ struct Loop<'a, S> {
     agents: Vec<Agent>,
     incidents: Vec<Incident>,
     coverage: Vec<CoveragePoint>,
-    /// The lowest slowdown a drive of each segment is believed at: its free-flow time over
-    /// its time in the fleet's graph.
-    floor: Vec<f64>,
     /// The times each segment took the fleet, seconds ([`travel_time::TABLE_FILE`]).
     driven_s: Vec<Vec<f64>>,
     ff_sum: f64,
@@ -515,18 +512,10 @@ pub fn co_simulate<S: Simulation>(
     let region = &prepared.network.region;
     // The fleet's graph is timed by what it expects of each segment; what it measures is
     // believed relative to that, never below free flow.
-    let (g, floor) = match &prepared.expect {
-        Some((_, model)) => {
-            let times = model.expected_times(region, &prepared.background_vph);
-            let floor = region
-                .segments
-                .iter()
-                .zip(&times)
-                .map(|(s, t)| s.free_flow_s() / t)
-                .collect();
-            (region.env_graph_timed(times), floor)
-        }
-        None => (region.env_graph(), vec![1.0; region.len()]),
+    let features = travel_time::features(region, &prepared.background_vph);
+    let g = match &prepared.expect {
+        Some((_, model)) => region.env_graph_timed(model.expected_times(region, &features)),
+        None => region.env_graph(),
     };
     let starts = prepared.network.draw.starts.clone();
     let passes = prepared.network.draw.passes.clone();
@@ -549,7 +538,6 @@ pub fn co_simulate<S: Simulation>(
         agents: Vec::new(),
         incidents: Vec::new(),
         coverage: Vec::new(),
-        floor,
         driven_s: vec![Vec::new(); region.len()],
         ff_sum: 0.0,
         obs_sum: 0.0,
@@ -572,7 +560,7 @@ pub fn co_simulate<S: Simulation>(
         summary.status = "aborted".into();
         summary.statement = format!("SUMO run aborted at t={end_time:.0}s: {e}");
     }
-    travel_time::write_table(&opts.out, region, &prepared.background_vph, &lp.driven_s)?;
+    travel_time::write_table(&opts.out, region, &features, &lp.driven_s)?;
     report::write_all(
         &opts.out,
         &summary,
@@ -1343,9 +1331,13 @@ impl<S: Simulation> Loop<'_, S> {
             let dt = span * ffs[j] / ff_total;
             t_enter += dt;
             if self.agents[a].driven.last().map(|d| d.1) == Some(left) {
-                let time = env.graph().free_flow_s[left];
-                env.record_slowdown(left, (dt / time).max(self.floor[left]));
-                self.ff_sum += self.region.segments[left].free_flow_s();
+                // Relative to the segment's time in the fleet's graph, never below free flow.
+                let (time, ff) = (
+                    env.graph().free_flow_s[left],
+                    self.region.segments[left].free_flow_s(),
+                );
+                env.record_slowdown(left, dt.max(ff) / time);
+                self.ff_sum += ff;
                 self.obs_sum += dt;
                 self.driven_s[left].push(dt);
             }

@@ -39,6 +39,9 @@ const RIDGE: f64 = 0.01;
 /// step is most of their observed time.
 const MIN_FREE_FLOW_S: f64 = 1.0;
 
+/// One segment's inputs, in the order of [`FEATURES`].
+pub type Features = [f64; FEATURES.len()];
+
 /// Names of the model's inputs, in order.
 pub const FEATURES: [&str; 11] = [
     "ln_length_m",
@@ -56,7 +59,7 @@ pub const FEATURES: [&str; 11] = [
 
 /// The features of every segment of `region`, given the background demand routed through each
 /// (vehicles per hour).
-pub fn features(region: &Region, background_vph: &[f64]) -> Vec<[f64; FEATURES.len()]> {
+pub fn features(region: &Region, background_vph: &[f64]) -> Vec<Features> {
     let mut ending: HashMap<i64, Vec<usize>> = HashMap::new();
     let mut leaving: HashMap<i64, usize> = HashMap::new();
     for (i, s) in region.segments.iter().enumerate() {
@@ -188,7 +191,7 @@ impl TravelTimeModel {
     }
 
     /// The predicted slowdown of a segment with features `x`.
-    pub fn slowdown(&self, x: &[f64; FEATURES.len()]) -> f64 {
+    pub fn slowdown(&self, x: &Features) -> f64 {
         let z: f64 = x
             .iter()
             .zip(&self.mean)
@@ -201,10 +204,10 @@ impl TravelTimeModel {
             .clamp(SLOWDOWN_RANGE.0, SLOWDOWN_RANGE.1)
     }
 
-    /// The expected time of every segment of `region`, seconds: free flow times the predicted
-    /// slowdown.
-    pub fn expected_times(&self, region: &Region, background_vph: &[f64]) -> Vec<f64> {
-        features(region, background_vph)
+    /// The expected time of every segment of `region`, seconds, given their [`features`]: free
+    /// flow times the predicted slowdown.
+    pub fn expected_times(&self, region: &Region, features: &[Features]) -> Vec<f64> {
+        features
             .iter()
             .zip(&region.segments)
             .map(|(x, s)| s.free_flow_s() * self.slowdown(x))
@@ -216,7 +219,7 @@ impl TravelTimeModel {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observed {
     /// Features ([`FEATURES`]).
-    pub x: [f64; FEATURES.len()],
+    pub x: Features,
     /// Free-flow time, seconds.
     pub free_flow_s: f64,
     /// Median time the fleet took over it, seconds.
@@ -226,12 +229,12 @@ pub struct Observed {
 /// The columns of [`TABLE_FILE`] before the features.
 const TABLE_HEAD: [&str; 4] = ["segment", "free_flow_s", "driven", "median_s"];
 
-/// Writes a run's table: every segment the fleet drove at least once with its features, its
-/// free-flow time and the median time it took.
+/// Writes a run's table: every segment the fleet drove at least once with its [`features`],
+/// its free-flow time and the median time it took.
 pub fn write_table(
     dir: &Path,
     region: &Region,
-    background_vph: &[f64],
+    features: &[Features],
     driven_s: &[Vec<f64>],
 ) -> Result<()> {
     let path = dir.join(TABLE_FILE);
@@ -239,12 +242,7 @@ pub fn write_table(
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record(TABLE_HEAD.into_iter().chain(FEATURES))
         .map_err(err)?;
-    for ((s, x), times) in region
-        .segments
-        .iter()
-        .zip(features(region, background_vph))
-        .zip(driven_s)
-    {
+    for ((s, x), times) in region.segments.iter().zip(features).zip(driven_s) {
         let Some(median) = median(times) else {
             continue;
         };
@@ -280,24 +278,18 @@ fn median(times: &[f64]) -> Option<f64> {
 /// Reads a run's table (its result folder's [`TABLE_FILE`]) and the scenario it ran.
 pub fn read_table(dir: &Path) -> Result<(String, Vec<Observed>)> {
     let path = dir.join(TABLE_FILE);
-    let summary = dir.join("summary.json");
-    let scenario = std::fs::read_to_string(&summary)
-        .map_err(|e| Error::io(&summary, e))
-        .and_then(|t| {
-            serde_json::from_str::<serde_json::Value>(&t)
-                .map_err(|e| Error::Invalid(format!("{}: {e}", summary.display())))
-        })?
+    let (summary, s) = crate::scenario::compare::read_summary(dir)?;
+    let scenario = s
         .get("scenario")
         .and_then(|s| s.as_str())
         .map(str::to_string)
         .ok_or_else(|| Error::Invalid(format!("{}: no `scenario`", summary.display())))?;
-    let mut r = csv::Reader::from_path(&path).map_err(|e| match e.kind() {
-        csv::ErrorKind::Io(_) => Error::Invalid(format!(
-            "{}: cannot read it ({e}); a SUMO run writes it into its result folder",
-            path.display()
-        )),
-        _ => Error::Invalid(format!("{}: {e}", path.display())),
+    let text = marvin_base::fsutil::read_input_text(&path).map_err(|e| {
+        Error::Invalid(format!(
+            "{e} (a SUMO run writes {TABLE_FILE} into its result folder)"
+        ))
     })?;
+    let mut r = csv::Reader::from_reader(text.as_bytes());
     let expected: Vec<&str> = TABLE_HEAD.into_iter().chain(FEATURES).collect();
     let header = r
         .headers()
@@ -340,7 +332,7 @@ pub fn read_table(dir: &Path) -> Result<(String, Vec<Observed>)> {
 }
 
 /// The rows that teach the model: long enough to time, with a positive time.
-fn usable(rows: &[Observed]) -> impl Iterator<Item = (&[f64; FEATURES.len()], f64)> {
+fn usable(rows: &[Observed]) -> impl Iterator<Item = (&Features, f64)> {
     rows.iter()
         .filter(|r| r.free_flow_s >= MIN_FREE_FLOW_S && r.median_s > 0.0)
         .map(|r| {
@@ -357,26 +349,13 @@ pub fn fit(runs: &[PathBuf]) -> Result<TravelTimeModel> {
         let (scenario, rows) = read_table(dir)?;
         tables.push((scenario, dir.clone(), rows));
     }
-    let all: Vec<&Observed> = tables.iter().flat_map(|t| &t.2).collect();
-    if all
-        .iter()
-        .filter(|r| r.free_flow_s >= MIN_FREE_FLOW_S)
-        .count()
-        < 2 * FEATURES.len()
-    {
-        return Err(Error::Invalid(format!(
-            "the runs give {} segments to fit on; at least {} are needed",
-            all.len(),
-            2 * FEATURES.len()
-        )));
-    }
-    let solve = |keep: &dyn Fn(&str) -> bool| -> Result<TravelTimeModel> {
-        let rows: Vec<Observed> = tables
+    // The rows of the scenarios `keep` takes.
+    let rows_of = |keep: &dyn Fn(&str) -> bool| -> Vec<Observed> {
+        tables
             .iter()
             .filter(|t| keep(&t.0))
             .flat_map(|t| t.2.iter().cloned())
-            .collect();
-        ridge(&rows)
+            .collect()
     };
     let mut scenarios: Vec<&str> = tables.iter().map(|t| t.0.as_str()).collect();
     scenarios.sort_unstable();
@@ -384,16 +363,11 @@ pub fn fit(runs: &[PathBuf]) -> Result<TravelTimeModel> {
     let mut held_out = Vec::new();
     if scenarios.len() > 1 {
         for &name in &scenarios {
-            let m = solve(&|s| s != name)?;
-            let rows: Vec<Observed> = tables
-                .iter()
-                .filter(|t| t.0 == name)
-                .flat_map(|t| t.2.iter().cloned())
-                .collect();
-            held_out.push(m.error_on(name, &rows));
+            let m = ridge(&rows_of(&|s| s != name))?;
+            held_out.push(m.error_on(name, &rows_of(&|s| s == name)));
         }
     }
-    let mut model = solve(&|_| true)?;
+    let mut model = ridge(&rows_of(&|_| true))?;
     model.trained_on = tables
         .iter()
         .map(|(_, dir, rows)| (dir.display().to_string(), usable(rows).count()))
@@ -426,7 +400,7 @@ impl TravelTimeModel {
 
 /// Ridge regression of the log slowdown on the standardised features.
 fn ridge(rows: &[Observed]) -> Result<TravelTimeModel> {
-    let data: Vec<(&[f64; FEATURES.len()], f64)> = usable(rows).collect();
+    let data: Vec<(&Features, f64)> = usable(rows).collect();
     let (n, k) = (data.len(), FEATURES.len());
     if n < 2 * k {
         return Err(Error::Invalid(format!(
